@@ -1,0 +1,229 @@
+"""The exoskeleton spec: which fiducial board sits where on which link (exoskeleton.toml).
+
+One source of truth for detection, estimation, simulation and printables. Board frame:
+origin at the centre of the marker grid, x right and y up as printed, z out of the printed
+face. Marker ids run row-major from the top-left marker; a marker's corners follow OpenCV's
+order (top-left, top-right, bottom-right, bottom-left as printed). The format is documented
+in docs/exoskeleton.md.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fidex_graph.transforms import transform_from_xyz_rpy, transform_points
+
+# The published boards are cut with a 2.5 mm margin around the marker grid.
+DEFAULT_MARGIN_M = 0.0025
+
+
+class SpecError(ValueError):
+    """exoskeleton.toml is malformed or inconsistent with the robot."""
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    name: str  # unique board name
+    link: str  # URDF link the board is mounted on
+    rows: int  # markers per column
+    cols: int  # markers per row
+    marker_length: float  # side of one marker's black square (m)
+    marker_separation: float  # gap between neighbouring markers (m)
+    ids: tuple[int, ...]  # dictionary ids, row-major from the top-left marker as printed
+    link_T_board: np.ndarray = field(repr=False)  # 4x4 board pose in its link frame (m)
+    outline: float  # side of the cut square the board is printed on (m)
+
+    def __post_init__(self):
+        if self.rows < 1 or self.cols < 1:
+            raise SpecError(f"board {self.name!r}: rows and cols must be positive")
+        if len(self.ids) != self.rows * self.cols:
+            raise SpecError(f"board {self.name!r}: {self.rows}x{self.cols} grid needs "
+                            f"{self.rows * self.cols} ids, has {len(self.ids)}")
+        if self.marker_length <= 0 or self.marker_separation < 0:
+            raise SpecError(f"board {self.name!r}: marker_length must be > 0 and marker_separation >= 0")
+        if self.outline < max(self.grid_width, self.grid_height):
+            raise SpecError(f"board {self.name!r}: outline {self.outline} m is smaller than its marker grid")
+
+    @property
+    def pitch(self) -> float:
+        return self.marker_length + self.marker_separation
+
+    @property
+    def grid_width(self) -> float:
+        return self.cols * self.pitch - self.marker_separation
+
+    @property
+    def grid_height(self) -> float:
+        return self.rows * self.pitch - self.marker_separation
+
+    def marker_corners(self) -> np.ndarray:
+        """Board-frame corners (n_markers, 4, 3) in id order, OpenCV corner order (m)."""
+        out = np.zeros((len(self.ids), 4, 3))
+        for k in range(len(self.ids)):
+            row, col = divmod(k, self.cols)
+            left = -self.grid_width / 2 + col * self.pitch
+            top = self.grid_height / 2 - row * self.pitch
+            right, bottom = left + self.marker_length, top - self.marker_length
+            out[k, :, :2] = [(left, top), (right, top), (right, bottom), (left, bottom)]
+        return out
+
+    def outline_corners(self) -> np.ndarray:
+        """Board-frame corners (4, 3) of the cut square, same order as a marker's (m)."""
+        h = self.outline / 2
+        return np.array([(-h, h, 0.0), (h, h, 0.0), (h, -h, 0.0), (-h, -h, 0.0)])
+
+
+@dataclass(frozen=True)
+class ExoskeletonSpec:
+    dictionary_name: str  # OpenCV predefined dictionary, e.g. "DICT_6X6_250"
+    boards: tuple[BoardSpec, ...]
+
+    @property
+    def dictionary(self) -> cv2.aruco.Dictionary:
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary_name))
+
+    def board(self, name: str) -> BoardSpec:
+        for board in self.boards:
+            if board.name == name:
+                return board
+        raise KeyError(name)
+
+    def marker_lookup(self) -> dict[int, tuple[int, int]]:
+        """id -> (board index, marker index within the board)."""
+        return {marker_id: (b, k) for b, board in enumerate(self.boards) for k, marker_id in enumerate(board.ids)}
+
+
+def load_spec(path: Path, links: tuple[str, ...]) -> ExoskeletonSpec:
+    """Read and validate exoskeleton.toml against the robot's link names."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise SpecError(f"{path}: {err}") from None
+    return parse_spec(data, links, source=str(path))
+
+
+def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec") -> ExoskeletonSpec:
+    dictionary_name = data.get("dictionary")
+    if not isinstance(dictionary_name, str) or not dictionary_name.startswith("DICT_") \
+            or not hasattr(cv2.aruco, dictionary_name):
+        raise SpecError(f"{source}: dictionary {dictionary_name!r} is not an OpenCV predefined dictionary")
+    dictionary_size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary_name)).bytesList.shape[0]
+    boards = []
+    for entry in data.get("boards", []):
+        boards.append(_parse_board(entry, source))
+    if not boards:
+        raise SpecError(f"{source}: no [[boards]]")
+    _validate(boards, links, dictionary_size, source)
+    return ExoskeletonSpec(dictionary_name, tuple(boards))
+
+
+def _parse_board(entry: dict, source: str) -> BoardSpec:
+    name = entry.get("name", "<unnamed>")
+    required = ("name", "link", "rows", "cols", "marker_length", "marker_separation", "ids", "xyz", "rpy")
+    missing = [key for key in required if key not in entry]
+    if missing:
+        raise SpecError(f"{source}: board {name!r} lacks {', '.join(missing)}")
+    try:
+        rows, cols = int(entry["rows"]), int(entry["cols"])
+        marker_length = float(entry["marker_length"])
+        separation = float(entry["marker_separation"])
+        xyz, rpy = np.array(entry["xyz"], float), np.array(entry["rpy"], float)
+        ids = tuple(int(i) for i in entry["ids"])
+    except (TypeError, ValueError) as err:
+        raise SpecError(f"{source}: board {name!r}: {err}") from None
+    if xyz.shape != (3,) or rpy.shape != (3,):
+        raise SpecError(f"{source}: board {name!r}: xyz and rpy need three numbers each")
+    grid = max(rows, cols) * (marker_length + separation) - separation
+    outline = float(entry.get("outline", grid + 2 * DEFAULT_MARGIN_M))
+    return BoardSpec(name, str(entry["link"]), rows, cols, marker_length, separation, ids,
+                     transform_from_xyz_rpy(xyz, rpy), outline)
+
+
+def _validate(boards: list[BoardSpec], links: tuple[str, ...], dictionary_size: int, source: str) -> None:
+    names, owner = set(), {}
+    for board in boards:
+        if board.name in names:
+            raise SpecError(f"{source}: two boards are named {board.name!r}")
+        names.add(board.name)
+        if board.link not in links:
+            raise SpecError(f"{source}: board {board.name!r} is on unknown link {board.link!r} "
+                            f"(the robot has {', '.join(links)})")
+        for marker_id in board.ids:
+            if not 0 <= marker_id < dictionary_size:
+                raise SpecError(f"{source}: board {board.name!r}: id {marker_id} is outside the "
+                                f"dictionary (0..{dictionary_size - 1})")
+            if marker_id in owner:
+                raise SpecError(f"{source}: id {marker_id} is on both board {owner[marker_id]!r} "
+                                f"and board {board.name!r}")
+            owner[marker_id] = board.name
+    for i, a in enumerate(boards):
+        for b in boards[i + 1:]:
+            if a.link == b.link and squares_intersect(_outline_in_link(a), _outline_in_link(b)):
+                raise SpecError(f"{source}: boards {a.name!r} and {b.name!r} overlap on link {a.link!r}")
+
+
+def _outline_in_link(board: BoardSpec) -> np.ndarray:
+    return transform_points(board.link_T_board, board.outline_corners())
+
+
+def squares_intersect(a: np.ndarray, b: np.ndarray, tolerance: float = 1e-4) -> bool:
+    """Whether two planar convex quads (4, 3) in one frame touch or cross (tolerance in m).
+
+    Two convex planar polygons meet when an edge of one pierces the other, or, when they are
+    coplanar, when their 2D outlines overlap (separating-axis test).
+    """
+    normal_a = np.cross(a[1] - a[0], a[3] - a[0])
+    normal_a /= np.linalg.norm(normal_a)
+    normal_b = np.cross(b[1] - b[0], b[3] - b[0])
+    normal_b /= np.linalg.norm(normal_b)
+    coplanar = abs(abs(normal_a @ normal_b) - 1.0) < 1e-9 and abs((b[0] - a[0]) @ normal_a) < tolerance
+    if coplanar:
+        frame = invert_plane_frame(a, normal_a)
+        return _convex_2d_overlap(frame(a), frame(b))
+    return _edges_pierce(a, b, normal_b, tolerance) or _edges_pierce(b, a, normal_a, tolerance)
+
+
+def invert_plane_frame(quad: np.ndarray, normal: np.ndarray):
+    """A function taking points (N, 3) to 2D coordinates in the quad's plane."""
+    u = (quad[1] - quad[0]) / np.linalg.norm(quad[1] - quad[0])
+    v = np.cross(normal, u)
+    return lambda points: np.stack([(points - quad[0]) @ u, (points - quad[0]) @ v], axis=1)
+
+
+def _edges_pierce(edges_of: np.ndarray, quad: np.ndarray, normal: np.ndarray, tolerance: float) -> bool:
+    to_2d = invert_plane_frame(quad, normal)
+    quad_2d = to_2d(quad)
+    for start, end in zip(edges_of, np.roll(edges_of, -1, axis=0)):
+        ds, de = (start - quad[0]) @ normal, (end - quad[0]) @ normal
+        if ds * de > tolerance**2 and min(abs(ds), abs(de)) > tolerance:
+            continue  # both ends on one side of the plane
+        t = 0.5 if abs(ds - de) < 1e-15 else np.clip(ds / (ds - de), 0.0, 1.0)
+        crossing = to_2d((start + t * (end - start))[None, :])[0]
+        if _point_in_convex(crossing, quad_2d, tolerance):
+            return True
+    return False
+
+
+def _point_in_convex(point: np.ndarray, polygon: np.ndarray, tolerance: float) -> bool:
+    signs = []
+    for p, q in zip(polygon, np.roll(polygon, -1, axis=0)):
+        edge = q - p
+        signs.append((edge[0] * (point[1] - p[1]) - edge[1] * (point[0] - p[0])) / np.linalg.norm(edge))
+    signs = np.array(signs)
+    return bool(np.all(signs >= -tolerance) or np.all(signs <= tolerance))
+
+
+def _convex_2d_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    for polygon in (a, b):
+        for p, q in zip(polygon, np.roll(polygon, -1, axis=0)):
+            axis = np.array([q[1] - p[1], p[0] - q[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() <= pb.min() or pb.max() <= pa.min():
+                return False
+    return True
+

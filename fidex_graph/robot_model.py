@@ -1,0 +1,132 @@
+"""Kinematic model of a serial robot, read once from a URDF and evaluated in numpy.
+
+Each revolute joint places its child at `parent_T_child_zero` and then rotates it about
+`axis` (child frame, unit vector) by the joint angle, at the child origin — the URDF and
+MuJoCo convention. yourdfpy reads the file; forward kinematics is our own code so the
+estimator can take analytic derivatives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yourdfpy
+
+from fidex_graph.transforms import axis_angle_to_matrix, transform_points
+
+
+class RobotModelError(ValueError):
+    """The URDF cannot serve as a kinematic model."""
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    parent: str  # parent link name
+    child: str  # child link name
+    parent_T_child_zero: np.ndarray  # 4x4, child pose in parent at zero angle (m)
+    axis: np.ndarray  # unit rotation axis in the child frame
+    lower: float  # rad
+    upper: float  # rad
+
+
+@dataclass(frozen=True)
+class ChainJacobian:
+    """What a point attached to a link needs for its derivative w.r.t. the joint angles."""
+
+    base_T_link: np.ndarray  # 4x4 (m)
+    joint_indices: tuple[int, ...]  # joints from the root to the link, in model order
+    base_axes: np.ndarray  # (n, 3) each joint's axis in the base frame
+    base_origins: np.ndarray  # (n, 3) each joint's rotation centre in the base frame (m)
+
+    def point_jacobian(self, base_p: np.ndarray) -> np.ndarray:
+        """d base_p / d angles for points (N, 3) fixed to the link: shape (N, 3, n)."""
+        lever = base_p[:, None, :] - self.base_origins[None, :, :]
+        return np.cross(self.base_axes[None, :, :], lever).transpose(0, 2, 1)
+
+
+class RobotModel:
+    """A tree of revolute joints rooted at one link; angles are indexed in `joints` order."""
+
+    def __init__(self, name: str, root: str, joints: tuple[Joint, ...]):
+        self.name = name
+        self.root = root
+        self.joints = joints
+        self.joint_names = tuple(j.name for j in joints)
+        self.links = (root,) + tuple(j.child for j in joints)
+        self.lower = np.array([j.lower for j in joints])
+        self.upper = np.array([j.upper for j in joints])
+        self._joint_of_child = {j.child: i for i, j in enumerate(joints)}
+        self._path = {link: self._path_to(link) for link in self.links}
+
+    @classmethod
+    def from_urdf(cls, path: Path) -> "RobotModel":
+        urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+        by_child = {}
+        for joint in urdf.robot.joints:
+            if joint.type not in ("revolute", "continuous"):
+                raise RobotModelError(f"{path}: joint {joint.name!r} is {joint.type}; only revolute joints are supported")
+            if joint.child in by_child:
+                raise RobotModelError(f"{path}: link {joint.child!r} has two parent joints")
+            by_child[joint.child] = joint
+        roots = [link.name for link in urdf.robot.links if link.name not in by_child]
+        if len(roots) != 1:
+            raise RobotModelError(f"{path}: expected one root link, found {roots}")
+        ordered, frontier = [], [roots[0]]
+        while frontier:  # breadth-first, so every joint comes after its parent's joint
+            parent = frontier.pop(0)
+            for joint in urdf.robot.joints:
+                if joint.parent == parent:
+                    ordered.append(joint)
+                    frontier.append(joint.child)
+        joints = []
+        for joint in ordered:
+            origin = np.eye(4) if joint.origin is None else np.array(joint.origin, float)
+            axis = np.array(joint.axis, float)
+            axis /= np.linalg.norm(axis)
+            limit = joint.limit
+            lower = -np.inf if limit is None or limit.lower is None else float(limit.lower)
+            upper = np.inf if limit is None or limit.upper is None else float(limit.upper)
+            joints.append(Joint(joint.name, joint.parent, joint.child, origin, axis, lower, upper))
+        return cls(urdf.robot.name, roots[0], tuple(joints))
+
+    def _path_to(self, link: str) -> tuple[int, ...]:
+        path = []
+        while link in self._joint_of_child:
+            index = self._joint_of_child[link]
+            path.append(index)
+            link = self.joints[index].parent
+        return tuple(reversed(path))
+
+    def joint_index(self, name: str) -> int:
+        return self.joint_names.index(name)
+
+    def joints_to(self, link: str) -> tuple[int, ...]:
+        """Indices of the joints between the root and `link`, root first."""
+        return self._path[link]
+
+    def link_poses(self, angles: np.ndarray) -> dict[str, np.ndarray]:
+        """base_T_link (4x4, m) for every link at joint angles (rad)."""
+        poses = {self.root: np.eye(4)}
+        for joint, angle in zip(self.joints, angles):
+            rotation = np.eye(4)
+            rotation[:3, :3] = axis_angle_to_matrix(joint.axis, angle)
+            poses[joint.child] = poses[joint.parent] @ joint.parent_T_child_zero @ rotation
+        return poses
+
+    def chain_jacobians(self, angles: np.ndarray) -> dict[str, ChainJacobian]:
+        """Every link's pose with the joint axes and centres it depends on, in the base frame."""
+        poses = self.link_poses(angles)
+        out = {}
+        for link in self.links:
+            path = self._path[link]
+            axes = np.array([poses[self.joints[i].child][:3, :3] @ self.joints[i].axis for i in path]).reshape(-1, 3)
+            origins = np.array([poses[self.joints[i].child][:3, 3] for i in path]).reshape(-1, 3)
+            out[link] = ChainJacobian(poses[link], path, axes, origins)
+        return out
+
+    def point_in_base(self, angles: np.ndarray, link: str, link_p: np.ndarray) -> np.ndarray:
+        """A point (3,) fixed to `link`, in the base frame (m)."""
+        return transform_points(self.link_poses(angles)[link], link_p[None, :])[0]

@@ -1,0 +1,79 @@
+"""Rigid transforms as 4x4 homogeneous numpy matrices (metres, radians).
+
+Names follow `parent_T_child`: `a_T_c = a_T_b @ b_T_c`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """URDF roll-pitch-yaw (rad, fixed axes x then y then z) to a 3x3 rotation Rz @ Ry @ Rx."""
+    roll, pitch, yaw = rpy
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by `angle` (rad) about the unit vector `axis` (Rodrigues)."""
+    k = skew(axis)
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The 3x3 matrix [v]x with [v]x @ w == cross(v, w)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """4x4 transform from a 3x3 rotation and a translation (m)."""
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = translation
+    return t
+
+
+def transform_from_xyz_rpy(xyz, rpy) -> np.ndarray:
+    """4x4 transform from URDF-style xyz (m) and roll-pitch-yaw (rad)."""
+    return make_transform(rpy_to_matrix(np.asarray(rpy, float)), np.asarray(xyz, float))
+
+
+def invert(a_T_b: np.ndarray) -> np.ndarray:
+    """b_T_a from a_T_b, without a general matrix inverse."""
+    rotation = a_T_b[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = rotation.T
+    out[:3, 3] = -rotation.T @ a_T_b[:3, 3]
+    return out
+
+
+def transform_points(a_T_b: np.ndarray, b_p: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in frame b expressed in frame a."""
+    return b_p @ a_T_b[:3, :3].T + a_T_b[:3, 3]
+
+
+def rotation_angle(rotation: np.ndarray) -> float:
+    """Angle (rad) of a 3x3 rotation, robust near 0 and pi."""
+    cos = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
+    sin = np.linalg.norm([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0],
+                          rotation[1, 0] - rotation[0, 1]]) / 2.0
+    return float(np.arctan2(sin, cos))
+
+
+def best_angle_about_axis(axis: np.ndarray, rotation: np.ndarray) -> float:
+    """The angle theta (rad) minimising ||R(axis, theta) - rotation||_F.
+
+    With R(theta) = cos I + sin [a]x + (1 - cos) a a^T, trace(R(theta)^T M) =
+    cos (tr M - a^T M a) + sin tr([a]x^T M) + a^T M a, maximised in closed form.
+    """
+    along = axis @ rotation @ axis
+    return float(np.arctan2(np.trace(skew(axis).T @ rotation), np.trace(rotation) - along))

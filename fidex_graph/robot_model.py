@@ -33,18 +33,22 @@ class Joint:
 
 
 @dataclass(frozen=True)
-class ChainJacobian:
-    """What a point attached to a link needs for its derivative w.r.t. the joint angles."""
+class Kinematics:
+    """Forward kinematics at one set of angles, with what derivatives w.r.t. the angles need."""
 
-    base_T_link: np.ndarray  # 4x4 (m)
-    joint_indices: tuple[int, ...]  # joints from the root to the link, in model order
+    base_T_link: dict[str, np.ndarray]  # 4x4 pose of every link in the base frame (m)
     base_axes: np.ndarray  # (n, 3) each joint's axis in the base frame
     base_origins: np.ndarray  # (n, 3) each joint's rotation centre in the base frame (m)
 
-    def point_jacobian(self, base_p: np.ndarray) -> np.ndarray:
-        """d base_p / d angles for points (N, 3) fixed to the link: shape (N, 3, n)."""
+    def point_jacobian(self, base_p: np.ndarray, depends: np.ndarray) -> np.ndarray:
+        """d base_p / d angles (N, 3, n) for points (N, 3) whose links depend on joints `depends` (N, n)."""
         lever = base_p[:, None, :] - self.base_origins[None, :, :]
-        return np.cross(self.base_axes[None, :, :], lever).transpose(0, 2, 1)
+        jacobian = np.cross(self.base_axes[None, :, :], lever) * depends[:, :, None]
+        return jacobian.transpose(0, 2, 1)
+
+    def base_twists(self) -> np.ndarray:
+        """(n, 6) each joint's unit twist in the base frame, gtsam order (rotation, translation)."""
+        return np.concatenate([self.base_axes, np.cross(self.base_origins, self.base_axes)], axis=1)
 
 
 class RobotModel:
@@ -60,6 +64,7 @@ class RobotModel:
         self.upper = np.array([j.upper for j in joints])
         self._joint_of_child = {j.child: i for i, j in enumerate(joints)}
         self._path = {link: self._path_to(link) for link in self.links}
+        self._depends = {link: np.isin(np.arange(len(joints)), self._path[link]) for link in self.links}
 
     @classmethod
     def from_urdf(cls, path: Path) -> "RobotModel":
@@ -111,21 +116,21 @@ class RobotModel:
         """base_T_link (4x4, m) for every link at joint angles (rad)."""
         poses = {self.root: np.eye(4)}
         for joint, angle in zip(self.joints, angles):
-            rotation = np.eye(4)
-            rotation[:3, :3] = axis_angle_to_matrix(joint.axis, angle)
-            poses[joint.child] = poses[joint.parent] @ joint.parent_T_child_zero @ rotation
+            parent_T_child = joint.parent_T_child_zero.copy()
+            parent_T_child[:3, :3] = parent_T_child[:3, :3] @ axis_angle_to_matrix(joint.axis, angle)
+            poses[joint.child] = poses[joint.parent] @ parent_T_child
         return poses
 
-    def chain_jacobians(self, angles: np.ndarray) -> dict[str, ChainJacobian]:
-        """Every link's pose with the joint axes and centres it depends on, in the base frame."""
+    def depends_on(self, link: str) -> np.ndarray:
+        """(n,) bool: which joints move `link`."""
+        return self._depends[link]
+
+    def kinematics(self, angles: np.ndarray) -> Kinematics:
         poses = self.link_poses(angles)
-        out = {}
-        for link in self.links:
-            path = self._path[link]
-            axes = np.array([poses[self.joints[i].child][:3, :3] @ self.joints[i].axis for i in path]).reshape(-1, 3)
-            origins = np.array([poses[self.joints[i].child][:3, 3] for i in path]).reshape(-1, 3)
-            out[link] = ChainJacobian(poses[link], path, axes, origins)
-        return out
+        children = [poses[joint.child] for joint in self.joints]
+        axes = np.array([pose[:3, :3] @ joint.axis for pose, joint in zip(children, self.joints)])
+        origins = np.array([pose[:3, 3] for pose in children])
+        return Kinematics(poses, axes, origins)
 
     def point_in_base(self, angles: np.ndarray, link: str, link_p: np.ndarray) -> np.ndarray:
         """A point (3,) fixed to `link`, in the base frame (m)."""

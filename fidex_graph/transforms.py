@@ -26,12 +26,20 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
 def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     """Rotation by `angle` (rad) about the unit vector `axis` (Rodrigues)."""
     k = skew(axis)
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (np.outer(axis, axis) - np.eye(3))
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     """The 3x3 matrix [v]x with [v]x @ w == cross(v, w)."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def skew_many(v: np.ndarray) -> np.ndarray:
+    """[v]x for each row of v (N, 3): shape (N, 3, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:

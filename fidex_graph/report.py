@@ -1,0 +1,52 @@
+"""The `fidex estimate` JSON object: a contract other programs read (docs/estimate-json.md).
+
+Only add keys; never rename or drop one. Units: radians, metres, pixels, milliseconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fidex_graph.pipeline import FrameResult
+
+SCHEMA = "fidex.estimate/1"
+
+
+def _matrix(m: np.ndarray | None):
+    return None if m is None else np.asarray(m, float).tolist()
+
+
+def frame_json(image: str, robot: str, result: FrameResult) -> dict:
+    estimate = result.estimate
+    out = {
+        "schema": SCHEMA,
+        "image": image,
+        "robot": robot,
+        "status": estimate.status,
+        "reason": "; ".join(estimate.reasons),
+        "reasons": list(estimate.reasons),
+        "joints": estimate.joints,
+        "joint_sigmas": estimate.joint_sigmas,
+        "unobserved_joints": estimate.unobserved_joints,
+        "base_T_camera": _matrix(estimate.base_T_camera),
+        "camera_sigmas": None,
+        "camera_matrix": _matrix(estimate.camera_matrix),
+        "boards": estimate.boards,
+        "markers_detected": result.markers_detected,
+        "rejected_markers": estimate.rejected_markers,
+        "corner_shift_px": estimate.corner_shift_px,
+        "residual_rms_px": estimate.residual_rms_px,
+        "iterations": estimate.iterations,
+        "detect_ms": round(result.detect_ms, 3),
+        "solve_ms": round(estimate.solve_ms, 3),
+        "total_ms": round(result.total_ms, 3),
+    }
+    if estimate.camera_covariance is not None:
+        sigmas = np.sqrt(np.clip(np.diag(estimate.camera_covariance), 0, None))
+        out["camera_sigmas"] = {"rotation_rad": sigmas[:3].tolist(), "translation_m": sigmas[3:].tolist()}
+    if estimate.focal_sigma_px is not None:
+        out["focal_sigma_px"] = estimate.focal_sigma_px
+    if estimate.offsets is not None:
+        out["offsets"] = estimate.offsets
+        out["offset_sigmas"] = estimate.offset_sigmas
+    return out

@@ -1,0 +1,42 @@
+"""The `fidex` command: one entry point, one subcommand per job.
+
+Each subcommand lives in its own module exposing `add_parser(subparsers)`, which registers
+its arguments and sets `run(args) -> exit code`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from tools import estimate_command
+
+SUBCOMMANDS = (estimate_command,)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fidex",
+        description="Robot state from one camera image of a robot wearing a fiducial exoskeleton.",
+        epilog="Run `fidex COMMAND --help` for each command's options and examples.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress and solver details to stderr")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in SUBCOMMANDS:
+        module.add_parser(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.run(args)
+    except KeyboardInterrupt:
+        print("fidex: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""`fidex estimate`: images in, one JSON object per image out (JSON Lines on stdout)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
+from fidex_graph.config import FORMULATIONS, EstimatorConfig
+from fidex_graph.detection import REFINEMENTS
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.pipeline import FramePipeline
+from fidex_graph.report import frame_json
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import UnknownRobotError, load_robot
+
+EXAMPLES = """
+examples:
+  fidex estimate --demo                          render a scene of the simulated SO-100 and estimate it
+  fidex estimate photo.png --camera cam.yaml     one calibrated photo
+  fidex estimate *.png --camera cam.yaml --encoders readings.jsonl
+  fidex estimate photo.png                       uncalibrated camera: the focal length is estimated too
+
+--encoders takes a .json object {"shoulder_pan": 0.1, ...} (rad) applied to every image, or a
+.jsonl file with one such object per image, in order. Readings are angles under the current
+calibration: true angle = reading + offset, and the offsets are estimated.
+"""
+
+
+class InputError(ValueError):
+    """A user-supplied file is missing or malformed."""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "estimate", help="estimate camera pose, joint angles and encoder offsets from images",
+        description="Estimate the camera pose in the robot base frame, every joint angle with its sigma and, "
+                    "given encoder readings, each encoder's offset, from single images. Prints one JSON object "
+                    "per image (docs/estimate-json.md).",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("images", nargs="*", type=Path, help="image files (PNG, JPEG, ...)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder with a URDF and "
+                        "exoskeleton.toml (default: so100)")
+    parser.add_argument("--camera", type=Path, help="OpenCV calibration YAML (camera_matrix, "
+                        "distortion_coefficients, image_width, image_height); without it the focal length is "
+                        "estimated and frames are marked degraded")
+    parser.add_argument("--encoders", type=Path, help="encoder readings, .json (all images) or .jsonl (one line "
+                        "per image)")
+    parser.add_argument("--formulation", choices=FORMULATIONS, default="corners",
+                        help="marker factors: corner reprojection (default) or one PnP pose prior per board")
+    parser.add_argument("--refinement", choices=sorted(REFINEMENTS), default="contour",
+                        help="ArUco corner refinement (default: contour, chosen by measurement)")
+    parser.add_argument("--corner-sigma", type=float, default=EstimatorConfig.marker_corner_sigma_px,
+                        metavar="PX", help="corner noise sigma in pixels (default: %(default)s)")
+    parser.add_argument("--demo", action="store_true", help="render a scene of the SO-100 and estimate it "
+                        "(prints the truth beside the estimate on stderr)")
+    parser.add_argument("--seed", type=int, default=1, help="scene seed for --demo (default: %(default)s)")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    if not args.images and not args.demo:
+        print("fidex estimate: give one or more images, or --demo", file=sys.stderr)
+        return 2
+    if args.corner_sigma <= 0:
+        print("fidex estimate: --corner-sigma must be positive", file=sys.stderr)
+        return 2
+    try:
+        robot = load_robot(args.robot)
+        camera = load_camera_yaml(args.camera) if args.camera else None
+        encoders = read_encoders(args.encoders, len(args.images)) if args.encoders else None
+    except (UnknownRobotError, SpecError, RobotModelError, CameraError, InputError) as err:
+        print(f"fidex estimate: {err}", file=sys.stderr)
+        return 2
+    config = EstimatorConfig(formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
+    if args.demo:
+        return run_demo(robot, config, args)
+    pipeline = FramePipeline(robot, camera, config, args.refinement)
+    failures = 0
+    for index, path in enumerate(args.images):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            print(f"fidex estimate: cannot read image {path}", file=sys.stderr)
+            failures += 1
+            continue
+        try:
+            result = pipeline.process(image, encoders[index] if encoders else None)
+        except (CameraError, ValueError) as err:
+            print(f"fidex estimate: {path}: {err}", file=sys.stderr)
+            failures += 1
+            continue
+        print(json.dumps(frame_json(str(path), robot.name, result)), flush=True)
+    return 1 if failures else 0
+
+
+def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
+    """One readings dict per image from a .json (shared) or .jsonl (per image) file."""
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(f"cannot read encoder file {path}: {err.strerror}") from None
+    try:
+        if path.suffix == ".jsonl":
+            rows = [json.loads(line) for line in text.splitlines() if line.strip()]
+            if image_count and len(rows) != image_count:
+                raise InputError(f"{path} has {len(rows)} readings for {image_count} images")
+        else:
+            rows = [json.loads(text)] * max(image_count, 1)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    for row in rows:
+        if not isinstance(row, dict) or not all(isinstance(v, (int, float)) for v in row.values()):
+            raise InputError(f"{path}: each reading must be an object {{joint: radians}}")
+    return rows
+
+
+def run_demo(robot, config: EstimatorConfig, args) -> int:
+    """Render a seeded scene of the robot, estimate it, and show the errors against the truth."""
+    from fidex_graph.synthetic import render_scene, sample_scene
+
+    rng = np.random.default_rng(args.seed)
+    scene = sample_scene(robot, rng)
+    image = render_scene(robot, scene, rng)
+    readings = None
+    if args.encoders is None and args.demo:
+        readings = None
+    pipeline = FramePipeline(robot, scene.camera, config, args.refinement)
+    result = pipeline.process(image, readings)
+    print(json.dumps(frame_json(f"demo-seed-{args.seed}", robot.name, result)))
+    estimate = result.estimate
+    if estimate.joints:
+        print(f"{'joint':<14}{'true deg':>10}{'est deg':>10}{'err deg':>9}{'sigma deg':>10}", file=sys.stderr)
+        for j, name in enumerate(robot.model.joint_names):
+            true, est = np.degrees(scene.angles[j]), np.degrees(estimate.joints[name])
+            print(f"{name:<14}{true:>10.3f}{est:>10.3f}{est - true:>9.3f}"
+                  f"{np.degrees(estimate.joint_sigmas[name]):>10.3f}", file=sys.stderr)
+        error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) * 1e3
+        print(f"camera position error {error_mm:.2f} mm; status {estimate.status}; "
+              f"{result.total_ms:.1f} ms image to estimate", file=sys.stderr)
+    return 0 if estimate.status != "failed" else 1

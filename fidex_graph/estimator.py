@@ -32,6 +32,10 @@ log = logging.getLogger(__name__)
 OK, DEGRADED, FAILED = "ok", "degraded", "failed"
 # A solve whose corner residuals exceed this RMS in sigmas tries the other starting points.
 ACCEPTABLE_RMS_SIGMAS = 2.0
+MAX_REJECTED_SHARE = 0.2
+# A second solution whose error is within this (half a chi2 of 9) of the best makes the frame ambiguous.
+AMBIGUITY_ERROR = 4.5
+AMBIGUITY_SEPARATION_RAD = np.radians(1.0)
 
 
 @dataclass
@@ -99,24 +103,28 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
 
     hypotheses = [(o, board_pose_hypotheses(o, camera_matrix, config.marker_corner_sigma_px)) for o in observations]
     guesses = _initial_guesses(problem, hypotheses)
-    best = None
+    solutions = []
     for guess in guesses:
-        solution = _solve(problem, hypotheses, guess)
-        if best is None or solution.error < best.error:
-            best = solution
-        if best.rms_sigmas < ACCEPTABLE_RMS_SIGMAS or not config.multi_start:
-            break
+        # Other kinematic branches are always solved: only their fits tell whether the image decides.
+        if solutions and not guess.label.startswith("branch") and (
+                min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
+            continue
+        solutions.append(_solve(problem, hypotheses, guess))
+    best = min(solutions, key=lambda s: s.error)
+    rivals = [s for s in solutions if s is not best and s.error - best.error < AMBIGUITY_ERROR
+              and np.max(np.abs(s.angles() - best.angles())) > AMBIGUITY_SEPARATION_RAD]
     # Markers far off the solution are wrong detections: drop them and solve again from there.
     outliers = best.outlier_markers(config.outlier_threshold, config.huber_k) \
         if config.formulation == "corners" else set()
     rejected = []
-    if outliers:
+    # Many markers off at once means a wrong solution, not wrong detections.
+    if outliers and len(outliers) <= MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in observations):
         rejected = sorted(outliers)
         kept = [o2 for o in observations if (o2 := o.without(outliers)) is not None]
         problem = _Problem(model, config, kept, problem.camera_matrix, estimate_focal, encoder_vector)
         hypotheses = [(o, board_pose_hypotheses(o, camera_matrix, config.marker_corner_sigma_px)) for o in kept]
         best = _solve(problem, hypotheses, best.as_guess())
-    estimate = _report(problem, best, reasons, rejected)
+    estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = _ms(start)
     return estimate
 
@@ -171,9 +179,11 @@ class _Solution:
     converged: bool
     model: RobotModel
 
+    def angles(self) -> np.ndarray:
+        return np.array([self.values.atDouble(keys.joint_key(j)) for j in range(len(self.model.joints))])
+
     def as_guess(self) -> InitialGuess:
-        angles = np.array([self.values.atDouble(keys.joint_key(j)) for j in range(len(self.model.joints))])
-        return InitialGuess(self.values.atPose3(keys.camera_key()).matrix(), angles, self.error, "previous")
+        return InitialGuess(self.values.atPose3(keys.camera_key()).matrix(), self.angles(), self.error, "previous")
 
     def outlier_markers(self, threshold: float, huber_k: float) -> set[int]:
         """Markers whose whitened residual norm exceeds `threshold` sigmas."""
@@ -258,7 +268,8 @@ def _pose_distance(a_T_b: np.ndarray, a_T_c: np.ndarray) -> float:
     return rotation_angle(difference[:3, :3]) + np.linalg.norm(difference[:3, 3]) / 0.02
 
 
-def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int]) -> FrameEstimate:
+def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int],
+            rivals: list[_Solution]) -> FrameEstimate:
     model, config, values = problem.model, problem.config, solution.values
     names = model.joint_names
     angles = np.array([values.atDouble(keys.joint_key(j)) for j in range(len(names))])
@@ -275,6 +286,12 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
         return FrameEstimate(FAILED, reasons + ["covariance not computable: information matrix singular"],
                              iterations=solution.iterations)
     sigmas = np.array([covariance.sigma(keys.joint_key(j)) for j in range(len(names))])
+    if rivals:
+        # Two branches fit equally: report the spread of the two-mode mixture, not one mode's sigma.
+        spread = np.max([np.abs(r.angles() - angles) for r in rivals], axis=0)
+        sigmas = np.sqrt(sigmas**2 + (spread / 2) ** 2)
+        differing = [f"{n} {np.degrees(d):.1f} deg" for n, d in zip(names, spread) if d > AMBIGUITY_SEPARATION_RAD]
+        reasons = reasons + [f"ambiguous: another kinematic branch fits as well ({', '.join(differing)} apart)"]
     estimate = FrameEstimate(
         OK, reasons,
         joints=dict(zip(names, angles.tolist())),

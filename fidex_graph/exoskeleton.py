@@ -134,14 +134,17 @@ def _parse_board(entry: dict, source: str) -> BoardSpec:
         separation = float(entry["marker_separation"])
         xyz, rpy = np.array(entry["xyz"], float), np.array(entry["rpy"], float)
         ids = tuple(int(i) for i in entry["ids"])
+        grid = max(rows, cols) * (marker_length + separation) - separation
+        outline = float(entry.get("outline", grid + 2 * DEFAULT_MARGIN_M))
     except (TypeError, ValueError) as err:
         raise SpecError(f"{source}: board {name!r}: {err}") from None
     if xyz.shape != (3,) or rpy.shape != (3,):
         raise SpecError(f"{source}: board {name!r}: xyz and rpy need three numbers each")
-    grid = max(rows, cols) * (marker_length + separation) - separation
-    outline = float(entry.get("outline", grid + 2 * DEFAULT_MARGIN_M))
-    return BoardSpec(name, str(entry["link"]), rows, cols, marker_length, separation, ids,
-                     transform_from_xyz_rpy(xyz, rpy), outline)
+    try:
+        return BoardSpec(name, str(entry["link"]), rows, cols, marker_length, separation, ids,
+                         transform_from_xyz_rpy(xyz, rpy), outline)
+    except SpecError as err:
+        raise SpecError(f"{source}: {err}") from None
 
 
 def _validate(boards: list[BoardSpec], links: tuple[str, ...], dictionary_size: int, source: str) -> None:
@@ -174,18 +177,12 @@ def _outline_in_link(board: BoardSpec) -> np.ndarray:
 def squares_intersect(a: np.ndarray, b: np.ndarray, tolerance: float = 1e-4) -> bool:
     """Whether two planar convex quads (4, 3) in one frame touch or cross (tolerance in m).
 
-    Two convex planar polygons meet when an edge of one pierces the other, or, when they are
-    coplanar, when their 2D outlines overlap (separating-axis test).
+    Two convex planar polygons meet exactly when an edge of one meets the other. An edge meets
+    a quad when its part within `tolerance` of the quad's plane, seen in that plane, overlaps
+    the quad (separating-axis test). This treats coplanar, nearly coplanar and crossing quads
+    alike.
     """
-    normal_a = np.cross(a[1] - a[0], a[3] - a[0])
-    normal_a /= np.linalg.norm(normal_a)
-    normal_b = np.cross(b[1] - b[0], b[3] - b[0])
-    normal_b /= np.linalg.norm(normal_b)
-    coplanar = abs(abs(normal_a @ normal_b) - 1.0) < 1e-9 and abs((b[0] - a[0]) @ normal_a) < tolerance
-    if coplanar:
-        frame = invert_plane_frame(a, normal_a)
-        return _convex_2d_overlap(frame(a), frame(b))
-    return _edges_pierce(a, b, normal_b, tolerance) or _edges_pierce(b, a, normal_a, tolerance)
+    return _an_edge_meets(a, b, tolerance) or _an_edge_meets(b, a, tolerance)
 
 
 def invert_plane_frame(quad: np.ndarray, normal: np.ndarray):
@@ -195,35 +192,40 @@ def invert_plane_frame(quad: np.ndarray, normal: np.ndarray):
     return lambda points: np.stack([(points - quad[0]) @ u, (points - quad[0]) @ v], axis=1)
 
 
-def _edges_pierce(edges_of: np.ndarray, quad: np.ndarray, normal: np.ndarray, tolerance: float) -> bool:
+def _an_edge_meets(edges_of: np.ndarray, quad: np.ndarray, tolerance: float) -> bool:
+    normal = np.cross(quad[1] - quad[0], quad[3] - quad[0])
+    normal /= np.linalg.norm(normal)
     to_2d = invert_plane_frame(quad, normal)
     quad_2d = to_2d(quad)
     for start, end in zip(edges_of, np.roll(edges_of, -1, axis=0)):
-        ds, de = (start - quad[0]) @ normal, (end - quad[0]) @ normal
-        if ds * de > tolerance**2 and min(abs(ds), abs(de)) > tolerance:
-            continue  # both ends on one side of the plane
-        t = 0.5 if abs(ds - de) < 1e-15 else np.clip(ds / (ds - de), 0.0, 1.0)
-        crossing = to_2d((start + t * (end - start))[None, :])[0]
-        if _point_in_convex(crossing, quad_2d, tolerance):
+        near = _part_near_plane(start, end, (start - quad[0]) @ normal, (end - quad[0]) @ normal, tolerance)
+        if near is not None and _convex_2d_overlap(to_2d(near), quad_2d, tolerance):
             return True
     return False
 
 
-def _point_in_convex(point: np.ndarray, polygon: np.ndarray, tolerance: float) -> bool:
-    signs = []
-    for p, q in zip(polygon, np.roll(polygon, -1, axis=0)):
-        edge = q - p
-        signs.append((edge[0] * (point[1] - p[1]) - edge[1] * (point[0] - p[0])) / np.linalg.norm(edge))
-    signs = np.array(signs)
-    return bool(np.all(signs >= -tolerance) or np.all(signs <= tolerance))
+def _part_near_plane(start: np.ndarray, end: np.ndarray, ds: float, de: float, tolerance: float):
+    """The piece (2, 3) of segment start-end whose signed plane distances (ds at start, de at
+    end, m) lie within +-tolerance, or None when there is none."""
+    if abs(de - ds) < 1e-15:
+        return np.array([start, end]) if abs(ds) <= tolerance else None
+    t_lo, t_hi = np.sort((np.array([-tolerance, tolerance]) - ds) / (de - ds))
+    t_lo, t_hi = max(t_lo, 0.0), min(t_hi, 1.0)
+    if t_lo > t_hi:
+        return None
+    return start + np.array([[t_lo], [t_hi]]) * (end - start)
 
 
-def _convex_2d_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+def _convex_2d_overlap(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
+    """Whether convex 2D point sets a (N, 2) and b (M, 2), each a polygon in order or a
+    segment, overlap or come within `tolerance` (m) on every separating axis tested."""
     for polygon in (a, b):
         for p, q in zip(polygon, np.roll(polygon, -1, axis=0)):
-            axis = np.array([q[1] - p[1], p[0] - q[0]])
+            length = np.linalg.norm(q - p)
+            if length < 1e-12:
+                continue  # a segment shrunk to a point has no edge normal of its own
+            axis = np.array([q[1] - p[1], p[0] - q[0]]) / length
             pa, pb = a @ axis, b @ axis
-            if pa.max() <= pb.min() or pb.max() <= pa.min():
+            if pa.max() < pb.min() - tolerance or pb.max() < pa.min() - tolerance:
                 return False
     return True
-

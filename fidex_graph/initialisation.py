@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
 from fidex_graph.board_observation import BoardObservation, PoseHypothesis
@@ -18,6 +19,12 @@ from fidex_graph.transforms import axis_angle_to_matrix, best_angle_about_axis, 
 
 # Relative weight of a position mismatch against a rotation mismatch (m per rad).
 POSITION_SCALE_M = 0.02
+# Where each joint of an unseen run starts its IK, as fractions of its range.
+GAP_START_FRACTIONS = (0.05, 0.35, 0.65, 0.95)
+# IK fits of an unseen run of links within this mismatch of the best are kept as other branches.
+BRANCH_COST_MARGIN = 0.1
+BRANCH_SEPARATION_RAD = 0.05
+MAX_BRANCHES = 2  # other branches kept per run, each costs a full solve
 # Below this lever arm an unseen link's angle cannot be read off its child's position (m).
 MIN_LEVER_M = 0.005
 
@@ -52,17 +59,26 @@ def kinematic_guesses(model: RobotModel, observed: dict[str, list[np.ndarray]],
     if not observed:
         return []
     anchor = min(observed, key=lambda link: len(model.joints_to(link)))
-    guesses = []
+    guesses, branches = [], []
     for index, camera_T_anchor in enumerate(observed[anchor]):
         angles = prior_angles.copy()
         camera_T_base = camera_T_anchor @ invert(model.link_poses(angles)[anchor])
-        cost = _fit_chain(model, observed, camera_T_base, angles, skip=set(model.joints_to(anchor)))
+        alternatives: list[tuple[list[int], np.ndarray]] = []
+        cost = _fit_chain(model, observed, camera_T_base, angles, set(model.joints_to(anchor)), alternatives)
         guesses.append(InitialGuess(invert(camera_T_base), angles, cost, f"kinematic[{anchor}:{index}]"))
-    return sorted(guesses, key=lambda g: g.cost)
+        for gap, gap_angles in alternatives:
+            branch = angles.copy()
+            branch[gap] = gap_angles
+            branches.append(InitialGuess(invert(camera_T_base), branch, cost, f"branch[{anchor}:{index}]"))
+    return sorted(guesses, key=lambda g: g.cost) + branches
 
 
-def _fit_chain(model: RobotModel, observed, camera_T_base, angles, skip: set[int]) -> float:
-    """Set, in place, every joint angle the observed links determine; return the total mismatch."""
+def _fit_chain(model: RobotModel, observed, camera_T_base, angles, skip: set[int], alternatives: list) -> float:
+    """Set, in place, every joint angle the observed links determine; return the total mismatch.
+
+    Other kinematic branches that fit a run of unseen links about as well are appended to
+    `alternatives` as (joint indices, their angles).
+    """
     total = 0.0
     for j, joint in enumerate(model.joints):
         if j in skip:
@@ -72,16 +88,101 @@ def _fit_chain(model: RobotModel, observed, camera_T_base, angles, skip: set[int
             angles[j], cost = _best_child_angle(model, j, camera_T_parent, observed[joint.child])
             total += cost
             continue
-        grandchildren = [k for k, other in enumerate(model.joints) if other.parent == joint.child
-                         and other.child in observed]
-        if grandchildren:
-            k = grandchildren[0]
-            angle, child_angle, cost = _bridge_gap(model, j, k, camera_T_parent, observed[model.joints[k].child])
+        gap = _gap_to_next_seen(model, j, observed)
+        if not gap:
+            continue
+        target = model.joints[gap[-1]].child
+        if len(gap) == 2:
+            angle, child_angle, cost = _bridge_gap(model, j, gap[1], camera_T_parent, observed[target])
             if np.isfinite(cost):
-                angles[j], angles[k] = angle, child_angle
-                skip.add(k)
-                total += cost
+                angles[j], angles[gap[1]] = angle, child_angle
+        else:
+            cost = _solve_gap(model, list(gap), target, camera_T_base, angles, observed[target], alternatives)
+        if np.isfinite(cost):
+            skip.update(gap)
+            total += cost
     return total
+
+
+def _gap_to_next_seen(model: RobotModel, j: int, observed) -> tuple[int, ...]:
+    """Joints from j to the nearest seen link downstream of j (empty if none is seen)."""
+    below = [link for link in observed if j in model.joints_to(link)]
+    if not below:
+        return ()
+    path = model.joints_to(min(below, key=lambda link: len(model.joints_to(link))))
+    return path[path.index(j):]
+
+
+def _solve_gap(model: RobotModel, gap: list[int], target: str, camera_T_base, angles, candidates,
+               alternatives: list) -> float:
+    """Several unseen links in a row, then a seen one: inverse kinematics in two steps.
+
+    The seen link's origin moves with every gap joint but the last (that one turns about the
+    origin), so Newton on the origin's position over those joints comes first, from a grid over
+    their range so that every branch (elbow up or down, pan flipped) is reached; the last angle
+    then follows from the rotation in closed form. Keeps the best fit, in place; distinct fits
+    nearly as good go to `alternatives`, since one link's pose can fit two branches.
+    """
+    base_T_camera = invert(camera_T_base)
+    lead, last = gap[:-1], gap[-1]
+    lower, upper = np.maximum(model.lower[lead], -np.pi), np.minimum(model.upper[lead], np.pi)
+    grid = np.array(np.meshgrid(*[GAP_START_FRACTIONS] * len(lead), indexing="ij")).reshape(len(lead), -1).T
+    starts = np.tile(angles, (len(grid), 1))
+    starts[:, lead] = lower + grid * (upper - lower)
+    fits = []
+    for camera_T_target in candidates:
+        base_p_target = (base_T_camera @ camera_T_target)[:3, 3]
+        reached = _reach_all(model, lead, model.joints[last].child, base_p_target, starts.copy())
+        for trial in _distinct(reached, lead):
+            camera_T_parent = camera_T_base @ model.link_poses(trial)[model.joints[last].parent]
+            trial[last], cost = _best_child_angle(model, last, camera_T_parent, [camera_T_target])
+            fits.append((cost, trial[gap]))
+    if not fits:
+        return np.inf
+    fits.sort(key=lambda fit: fit[0])
+    best_cost, best = fits[0]
+    angles[gap] = best
+    kept = [best]
+    for cost, gap_angles in fits[1:]:
+        if len(kept) > MAX_BRANCHES:
+            break
+        if cost < best_cost + BRANCH_COST_MARGIN and all(np.max(np.abs(gap_angles - k)) > BRANCH_SEPARATION_RAD
+                                                          for k in kept):
+            kept.append(gap_angles)
+            alternatives.append((gap, gap_angles))
+    return best_cost
+
+
+def _reach_all(model: RobotModel, joints: list[int], link: str, base_p_goal: np.ndarray, angles: np.ndarray,
+               iterations: int = 25, tolerance_m: float = 2e-3) -> np.ndarray:
+    """Damped Newton on `link`'s origin over `joints` from every row of `angles` (S, n) at once.
+
+    Returns the rows that got within `tolerance_m` of the closest approach: when the goal
+    itself is out of reach (a PnP pose scaled by a wrong focal length) the nearest fits still
+    carry the branch structure.
+    """
+    lower, upper = model.lower[joints], model.upper[joints]
+    for _ in range(iterations):
+        poses = model.batch_link_poses(angles)
+        position = poses[link][:, :3, 3]
+        error = base_p_goal - position
+        children = [poses[model.joints[j].child] for j in joints]
+        axes = np.stack([pose[:, :3, :3] @ model.joints[j].axis for pose, j in zip(children, joints)], axis=1)
+        origins = np.stack([pose[:, :3, 3] for pose in children], axis=1)
+        jacobian = np.cross(axes, position[:, None, :] - origins).transpose(0, 2, 1)  # (S, 3, m)
+        normal = jacobian.transpose(0, 2, 1) @ jacobian + 1e-4 * np.eye(len(joints))
+        step = np.linalg.solve(normal, (jacobian.transpose(0, 2, 1) @ error[:, :, None]))[:, :, 0]
+        angles[:, joints] = np.clip(angles[:, joints] + np.clip(step, -0.5, 0.5), lower, upper)
+    final = np.linalg.norm(base_p_goal - model.batch_link_poses(angles)[link][:, :3, 3], axis=1)
+    return angles[final < final.min() + tolerance_m]
+
+
+def _distinct(rows: np.ndarray, joints: list[int]) -> list[np.ndarray]:
+    out: list[np.ndarray] = []
+    for row in rows:
+        if all(np.max(np.abs(row[joints] - kept[joints])) > BRANCH_SEPARATION_RAD for kept in out):
+            out.append(row.copy())
+    return out
 
 
 def _joint_pose(model: RobotModel, j: int, angle: float) -> np.ndarray:

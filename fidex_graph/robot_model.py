@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import yourdfpy
 
-from fidex_graph.transforms import axis_angle_to_matrix, transform_points
+from fidex_graph.transforms import axis_angle_to_matrix, skew, transform_points
 
 
 class RobotModelError(ValueError):
@@ -118,6 +118,19 @@ class RobotModel:
         for joint, angle in zip(self.joints, angles):
             parent_T_child = joint.parent_T_child_zero.copy()
             parent_T_child[:3, :3] = parent_T_child[:3, :3] @ axis_angle_to_matrix(joint.axis, angle)
+            poses[joint.child] = poses[joint.parent] @ parent_T_child
+        return poses
+
+    def batch_link_poses(self, angles: np.ndarray) -> dict[str, np.ndarray]:
+        """base_T_link (S, 4, 4) for every link at S sets of joint angles (S, n): many IK starts at once."""
+        count = len(angles)
+        poses = {self.root: np.broadcast_to(np.eye(4), (count, 4, 4))}
+        for j, joint in enumerate(self.joints):
+            k = skew(joint.axis)
+            sin, cos = np.sin(angles[:, j])[:, None, None], np.cos(angles[:, j])[:, None, None]
+            turn = np.eye(3) + sin * k + (1 - cos) * (k @ k)
+            parent_T_child = np.broadcast_to(joint.parent_T_child_zero, (count, 4, 4)).copy()
+            parent_T_child[:, :3, :3] = joint.parent_T_child_zero[:3, :3] @ turn
             poses[joint.child] = poses[joint.parent] @ parent_T_child
         return poses
 

@@ -95,6 +95,15 @@ def test_forward_kinematics_matches_table(model, angles):
         np.testing.assert_array_equal(poses[link][3], [0, 0, 0, 1])
 
 
+def test_batch_forward_kinematics_matches_table(model):
+    angles = np.array(list(CONFIGURATIONS.values()))
+    poses = model.batch_link_poses(angles)
+    for link in LINKS:
+        assert poses[link].shape == (len(angles), 4, 4)
+        expected = np.array([reference_link_poses(a)[link] for a in angles])
+        np.testing.assert_allclose(poses[link], expected, atol=1e-6, err_msg=link)
+
+
 def test_forward_kinematics_moves_with_every_joint(model):
     """Each joint changes exactly the links beyond it (guards against a table that ignores angles)."""
     zero = model.link_poses(np.zeros(6))

@@ -1,0 +1,190 @@
+"""Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
+
+    python -m tools.bench_estimator [--scenes N] [--seed S] [--out results.json]
+
+Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
+camera 0.45-0.8 m away looking down 30-65 deg). Errors are taken over the joints a well-seen
+board makes observable: a board with at least OBSERVING_MARKERS detected markers on the
+joint's own link or on the next link down (a longer run of unseen links admits two IK
+branches, which no single image can tell apart). Prints markdown tables; docs/estimator.md
+keeps a run's numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fidex_graph.board_observation import group_by_board
+from fidex_graph.config import EstimatorConfig
+from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.estimator import FAILED, estimate_frame
+from fidex_graph.pipeline import FramePipeline
+from fidex_graph.report import frame_json
+from fidex_graph.robots import load_robot
+from fidex_graph.synthetic import render_scene, sample_scene
+from fidex_graph.transforms import invert, rotation_angle
+
+OBSERVING_MARKERS = 4
+WRONG_BRANCH_DEG = 5.0
+TICKS_PER_TURN = 4096
+BACKLASH_DEG = 0.5  # encoder reads the motor side: the link is up to this far either way
+ARM_OFFSET_SIGMA_DEG = 2.0  # calibration drift per arm joint
+GRIPPER_OFFSET_MAX_RAD = 0.8  # half-turn homing can leave the gripper this far off
+
+METHODS = {
+    "corners_enc": (EstimatorConfig(formulation="corners"), True),
+    "corners_noenc": (EstimatorConfig(formulation="corners"), False),
+    "corners_noshift_enc": (EstimatorConfig(formulation="corners", model_corner_shift=False), True),
+    "pose_priors_enc": (EstimatorConfig(formulation="pose_priors"), True),
+    "pose_priors_noenc": (EstimatorConfig(formulation="pose_priors"), False),
+}
+
+
+def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Readings (rad) and the true offsets: motor side with backlash, quantised, miscalibrated."""
+    offsets = np.radians(rng.normal(0, ARM_OFFSET_SIGMA_DEG, len(angles)))
+    offsets[-1] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD, GRIPPER_OFFSET_MAX_RAD)
+    motor = angles + np.radians(rng.uniform(-BACKLASH_DEG, BACKLASH_DEG, len(angles)))
+    tick = 2 * np.pi / TICKS_PER_TURN
+    return np.round((motor - offsets) / tick) * tick, offsets
+
+
+def observable_joints(model, observations) -> np.ndarray:
+    """(n,) bool: joints whose own link or next link down carries a well-seen board."""
+    seen = {o.board.link for o in observations if len(o.marker_ids) >= OBSERVING_MARKERS}
+    out = np.zeros(len(model.joints), bool)
+    for j, joint in enumerate(model.joints):
+        grandchildren = [other.child for other in model.joints if other.parent == joint.child]
+        out[j] = joint.child in seen or any(link in seen for link in grandchildren)
+    if model.root not in seen:
+        out[0] = False  # without the base board the camera and the first joint trade off
+    return out
+
+
+@dataclass
+class Tally:
+    joint_errors_deg: list = field(default_factory=list)  # observable joints only
+    z_all: list = field(default_factory=list)  # every joint's error / reported sigma
+    camera_mm: list = field(default_factory=list)
+    camera_deg: list = field(default_factory=list)
+    wrong_branch: int = 0
+    answered: int = 0
+    frames: int = 0
+    solve_ms: list = field(default_factory=list)
+
+    def row(self, name: str) -> dict:
+        errors = np.abs(self.joint_errors_deg)
+        return {
+            "method": name, "frames": self.frames,
+            "answered": self.answered / max(self.frames, 1),
+            "joint_median_deg": float(np.median(errors)) if len(errors) else None,
+            "joint_p90_deg": float(np.percentile(errors, 90)) if len(errors) else None,
+            "wrong_branch_rate": self.wrong_branch / max(self.answered, 1),
+            "within_3_sigma": float(np.mean(np.abs(self.z_all) < 3)) if self.z_all else None,
+            "camera_median_mm": float(np.median(self.camera_mm)) if self.camera_mm else None,
+            "camera_median_deg": float(np.median(self.camera_deg)) if self.camera_deg else None,
+            "solve_median_ms": float(np.median(self.solve_ms)) if self.solve_ms else None,
+        }
+
+
+def run(scenes: int, seed: int, progress) -> dict:
+    robot = load_robot("so100")
+    model = robot.model
+    detector = make_detector(robot.spec)
+    tallies = {name: Tally() for name in METHODS}
+    pipeline_ms, render_ms = [], []
+    for index in range(scenes):
+        rng = np.random.default_rng([seed, index])
+        scene = sample_scene(robot, rng)
+        start = time.perf_counter()
+        image = render_scene(robot, scene, rng)
+        render_ms.append((time.perf_counter() - start) * 1e3)
+        readings, _ = simulated_encoders(scene.angles, rng)
+        encoders = dict(zip(model.joint_names, readings.tolist()))
+        # The full path a user runs, image to JSON text, timed on the default method.
+        start = time.perf_counter()
+        result = FramePipeline(robot, scene.camera).process(image, encoders)
+        json.dumps(frame_json("bench", robot.name, result))
+        pipeline_ms.append((time.perf_counter() - start) * 1e3)
+        observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
+        observable = observable_joints(model, observations)
+        for name, (config, with_encoders) in METHODS.items():
+            estimate = estimate_frame(model, observations, scene.camera, (scene.camera.width, scene.camera.height),
+                                      encoders if with_encoders else None, config)
+            _score(tallies[name], estimate, scene, observable, model)
+        progress(index + 1, scenes)
+    return {
+        "scenes": scenes, "seed": seed, "machine": f"{platform.machine()}, {_cores()} cores, {platform.python_version()}",
+        "methods": [tallies[name].row(name) for name in METHODS],
+        "image_to_json_median_ms": float(np.median(pipeline_ms)),
+        "image_to_json_p90_ms": float(np.percentile(pipeline_ms, 90)),
+        "render_median_ms": float(np.median(render_ms)),
+    }
+
+
+def _score(tally: Tally, estimate, scene, observable: np.ndarray, model) -> None:
+    tally.frames += 1
+    if estimate.status == FAILED:
+        return
+    tally.answered += 1
+    tally.solve_ms.append(estimate.solve_ms)
+    angles = np.array([estimate.joints[n] for n in model.joint_names])
+    sigmas = np.array([estimate.joint_sigmas[n] for n in model.joint_names])
+    errors = np.degrees(angles - scene.angles)
+    tally.z_all += (np.radians(errors) / sigmas).tolist()
+    tally.joint_errors_deg += errors[observable].tolist()
+    if np.any(np.abs(errors[observable]) > WRONG_BRANCH_DEG):
+        tally.wrong_branch += 1
+    difference = invert(scene.base_T_camera) @ estimate.base_T_camera
+    tally.camera_mm.append(float(np.linalg.norm(difference[:3, 3]) * 1e3))
+    tally.camera_deg.append(float(np.degrees(rotation_angle(difference[:3, :3]))))
+
+
+def _cores() -> int:
+    import os
+    return len(os.sched_getaffinity(0))
+
+
+def markdown(results: dict) -> str:
+    lines = [f"{results['scenes']} scenes, seed {results['seed']}, {results['machine']}", "",
+             "| method | answered | joint median deg | joint p90 deg | >5 deg frames | within 3 sigma | "
+             "camera mm | camera deg | solve ms |", "|---|---|---|---|---|---|---|---|---|"]
+    for row in results["methods"]:
+        lines.append(f"| {row['method']} | {row['answered']:.0%} | {row['joint_median_deg']:.3f} | "
+                     f"{row['joint_p90_deg']:.3f} | {row['wrong_branch_rate']:.1%} | {row['within_3_sigma']:.1%} | "
+                     f"{row['camera_median_mm']:.2f} | {row['camera_median_deg']:.3f} | {row['solve_median_ms']:.1f} |")
+    lines += ["", f"image to JSON (detection + corners_enc + JSON): median {results['image_to_json_median_ms']:.1f} ms, "
+              f"p90 {results['image_to_json_p90_ms']:.1f} ms; rendering a scene: {results['render_median_ms']:.1f} ms"]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.bench_estimator", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", type=int, default=200, help="rendered scenes (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scene sequence (default: %(default)s)")
+    parser.add_argument("--out", type=Path, help="also write the results as JSON here")
+    args = parser.parse_args(argv)
+    if args.scenes < 1:
+        parser.error("--scenes must be at least 1")
+
+    def progress(done, total):
+        print(f"\rscene {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    results = run(args.scenes, args.seed, progress)
+    print(markdown(results))
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

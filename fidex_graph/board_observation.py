@@ -11,7 +11,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection
 from fidex_graph.exoskeleton import BoardSpec, ExoskeletonSpec
 from fidex_graph.projection import project_with_jacobian
-from fidex_graph.transforms import axis_angle_to_matrix, make_transform, skew_many, transform_points
+from fidex_graph.transforms import make_transform, skew_many, transform_points
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,6 @@ class BoardObservation:
 class PoseHypothesis:
     camera_T_board: np.ndarray  # 4x4 (m)
     rms_px: float  # corner reprojection RMS at this pose
-    covariance: np.ndarray  # 6x6 in gtsam Pose3 tangent order (rotation, translation), right-perturbation
 
 
 def group_by_board(spec: ExoskeletonSpec, detections: list[MarkerDetection],
@@ -61,8 +60,7 @@ def group_by_board(spec: ExoskeletonSpec, detections: list[MarkerDetection],
     return observations
 
 
-def board_pose_hypotheses(observation: BoardObservation, camera_matrix: np.ndarray,
-                          corner_sigma_px: float) -> list[PoseHypothesis]:
+def board_pose_hypotheses(observation: BoardObservation, camera_matrix: np.ndarray) -> list[PoseHypothesis]:
     """Both IPPE solutions for a planar board, lowest reprojection error first.
 
     On small boards the two mirror-image solutions can be close in error and the lower one
@@ -70,26 +68,38 @@ def board_pose_hypotheses(observation: BoardObservation, camera_matrix: np.ndarr
     """
     object_points = observation.board_p.reshape(-1, 3)
     image_points = observation.pixels.reshape(-1, 2)
-    count, rvecs, tvecs, _ = cv2.solvePnPGeneric(object_points, image_points, camera_matrix, None,
-                                                 flags=cv2.SOLVEPNP_IPPE)
-    hypotheses = []
-    for rvec, tvec in zip(rvecs[:count], tvecs[:count]):
-        rvec, tvec = cv2.solvePnPRefineLM(object_points, image_points, camera_matrix, None, rvec, tvec)
-        angle = float(np.linalg.norm(rvec))
-        rotation = np.eye(3) if angle == 0 else axis_angle_to_matrix(rvec.ravel() / angle, angle)
-        camera_T_board = make_transform(rotation, tvec.ravel())
-        residual, jacobian = _reprojection(camera_T_board, object_points, image_points, camera_matrix)
-        information = jacobian.T @ jacobian / corner_sigma_px**2
-        hypotheses.append(PoseHypothesis(camera_T_board, float(np.sqrt(np.mean(residual**2))),
-                                         np.linalg.inv(information)))
+    count, rvecs, tvecs, errors = cv2.solvePnPGeneric(object_points, image_points, camera_matrix, None,
+                                                      flags=cv2.SOLVEPNP_IPPE)
+    hypotheses = [PoseHypothesis(_transform(rvec, tvec), float(error))
+                  for rvec, tvec, error in zip(rvecs[:count], tvecs[:count], np.ravel(errors)[:count])]
     return sorted(hypotheses, key=lambda h: h.rms_px)
 
 
-def _reprojection(camera_T_board, board_p, pixels, camera_matrix):
-    """Residual (2N,) and its Jacobian (2N, 6) w.r.t. camera_T_board · Exp(xi)."""
+def refined_pose(observation: BoardObservation, camera_T_board: np.ndarray, camera_matrix: np.ndarray,
+                 corner_sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The least-squares board pose near `camera_T_board` and its 6x6 covariance.
+
+    Covariance in gtsam Pose3 tangent order (rotation, translation), right perturbation, from
+    the corner noise `corner_sigma_px`.
+    """
+    object_points = observation.board_p.reshape(-1, 3)
+    image_points = observation.pixels.reshape(-1, 2)
+    rvec, _ = cv2.Rodrigues(camera_T_board[:3, :3])
+    rvec, tvec = cv2.solvePnPRefineLM(object_points, image_points, camera_matrix, None, rvec,
+                                      camera_T_board[:3, 3].reshape(3, 1).copy())
+    refined = _transform(rvec, tvec)
+    jacobian = _reprojection_jacobian(refined, object_points, camera_matrix)
+    return refined, np.linalg.inv(jacobian.T @ jacobian) * corner_sigma_px**2
+
+
+def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    return make_transform(cv2.Rodrigues(rvec)[0], np.ravel(tvec))
+
+
+def _reprojection_jacobian(camera_T_board, board_p, camera_matrix) -> np.ndarray:
+    """d pixels (2N) / d xi (6) for camera_T_board * Exp(xi)."""
     camera_p = transform_points(camera_T_board, board_p)
-    predicted, d_pixel = project_with_jacobian(camera_matrix, camera_p)
+    _, d_pixel = project_with_jacobian(camera_matrix, camera_p)
     rotation = camera_T_board[:3, :3]
-    d_point = np.concatenate([-rotation @ skew_many(board_p),
-                              np.broadcast_to(rotation, (len(board_p), 3, 3))], axis=2)
-    return (predicted - pixels).ravel(), (d_pixel @ d_point).reshape(-1, 6)
+    d_point = np.concatenate([-rotation @ skew_many(board_p), np.broadcast_to(rotation, (len(board_p), 3, 3))], axis=2)
+    return (d_pixel @ d_point).reshape(-1, 6)

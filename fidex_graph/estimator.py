@@ -17,13 +17,13 @@ import gtsam
 import numpy as np
 
 from fidex_graph import keys
-from fidex_graph.board_observation import BoardObservation, PoseHypothesis, board_pose_hypotheses
+from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses, refined_pose
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.factors import (KinematicsCache, huber_whitened_norm, PosePriorSetup, corner_setup, make_corner_factor,
                                  make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.focal import focal_from_boards
-from fidex_graph.initialisation import InitialGuess, kinematic_guesses, link_hypotheses
+from fidex_graph.initialisation import MIN_PNP_MARKERS, InitialGuess, kinematic_guesses, link_hypotheses
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import invert, rotation_angle
 
@@ -101,8 +101,12 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         camera_matrix = camera.camera_matrix
     problem = _Problem(model, config, observations, camera_matrix, estimate_focal, encoder_vector)
 
-    hypotheses = [(o, board_pose_hypotheses(o, camera_matrix, config.marker_corner_sigma_px)) for o in observations]
+    hypotheses = [(o, board_pose_hypotheses(o, camera_matrix)) for o in observations]
     guesses = _initial_guesses(problem, hypotheses)
+    if not guesses:
+        return FrameEstimate(FAILED, reasons + [f"no board shows {MIN_PNP_MARKERS} or more markers: nothing to place "
+                                                "the camera from"], boards=[o.board.name for o in observations],
+                             solve_ms=_ms(start))
     solutions = []
     for guess in guesses:
         # Other kinematic branches are always solved: only their fits tell whether the image decides.
@@ -122,7 +126,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         rejected = sorted(outliers)
         kept = [o2 for o in observations if (o2 := o.without(outliers)) is not None]
         problem = _Problem(model, config, kept, problem.camera_matrix, estimate_focal, encoder_vector)
-        hypotheses = [(o, board_pose_hypotheses(o, camera_matrix, config.marker_corner_sigma_px)) for o in kept]
+        hypotheses = [(o, board_pose_hypotheses(o, camera_matrix)) for o in kept]
         best = _solve(problem, hypotheses, best.as_guess())
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = _ms(start)
@@ -160,7 +164,8 @@ def _initial_guesses(problem: _Problem, hypotheses) -> list[InitialGuess]:
     model = problem.model
     observed = link_hypotheses(hypotheses)
     prior = problem.encoders if problem.encoders is not None else _neutral_angles(model)
-    guesses = kinematic_guesses(model, observed, prior)
+    weak = [o for o, _ in hypotheses if o.board.link not in observed]
+    guesses = kinematic_guesses(model, observed, prior, weak, problem.camera_matrix)
     if problem.encoders is not None and guesses:
         # The readings themselves: from there a least-squares fit found no wrong minimum (FACTS.md).
         anchor = guesses[0]
@@ -207,7 +212,7 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
         values.insert(keys.joint_key(j), float(np.clip(angle, model.lower[j], model.upper[j])))
         graph.add(gtsam.PriorFactorDouble(keys.joint_key(j), 0.0,
                                           gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)))
-        graph.add(make_joint_limit_factor(j, model.lower[j], model.upper[j], config.joint_limit_sigma_rad))
+    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad))
     if problem.encoders is not None:
         _add_encoder_factors(graph, values, problem, guess)
     if problem.estimate_focal:
@@ -231,16 +236,21 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
             board = observation.board
             predicted = camera_T_base @ guess_poses[board.link] @ board.link_T_board
             chosen = min(board_hypotheses, key=lambda h: _pose_distance(h.camera_T_board, predicted))
-            setup = PosePriorSetup(board.link, board.link_T_board, chosen.camera_T_board,
-                                   np.linalg.cholesky(np.linalg.inv(chosen.covariance)).T, config.huber_k)
+            measured, covariance = refined_pose(observation, chosen.camera_T_board, problem.camera_matrix,
+                                                config.marker_corner_sigma_px)
+            setup = PosePriorSetup(board.link, board.link_T_board, measured,
+                                   np.linalg.cholesky(np.linalg.inv(covariance)).T, config.huber_k)
             marker_factors.append(([observation], make_pose_prior_factor(model, cache, setup)))
     for _, factor in marker_factors:
         graph.add(factor)
 
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(1e-7)
+    params.setRelativeErrorTol(1e-5)
     params.setAbsoluteErrorTol(1e-10)
+    # Corner Jacobians are ~1e3 per radian in sigmas: the default lambda ceiling (1e5) stays in the
+    # Gauss-Newton regime and gives up far from the solution instead of shortening the step.
+    params.setlambdaUpperBound(1e12)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = optimizer.optimize()
     iterations = optimizer.iterations()

@@ -1,10 +1,11 @@
 """The per-frame graph's custom factors, each error function beside its Jacobians.
 
-All residuals are whitened inside the factor (unit noise models) so that the per-marker
-robust weighting can act on blocks of a stacked residual. Every corner of the image goes
-into one factor: a Python callback costs far more than the numpy work inside it, so one
-vectorised call per linearisation beats one call per board or per marker, while each
-marker still keeps its own robust loss.
+All residuals are whitened inside the factor (unit noise models) so that the robust
+weighting can act per marker on blocks of a stacked residual, the way gtsam's Robust noise
+model acts on a whole factor. Every corner of the image goes into one factor: a Python
+callback costs far more than the numpy work inside it, so one vectorised call per
+linearisation beats one call per board or per marker, while each marker still keeps its
+own robust loss.
 """
 
 from __future__ import annotations
@@ -41,43 +42,50 @@ class KinematicsCache:
         return self._kinematics
 
 
-def huber_rescale(residual: np.ndarray, jacobian: np.ndarray | None, k: float):
-    """Rescale one whitened block so that its squared norm is 2 * Huber(||residual||).
+def huber_loss_blocks(blocks: np.ndarray, k: float) -> np.ndarray:
+    """Blocks (n, m) rescaled so each one's squared norm is 2 * Huber(||block||): the robust cost."""
+    norms = np.linalg.norm(blocks, axis=1, keepdims=True)
+    scale = np.where(norms > k, np.sqrt(np.maximum(2 * k * norms - k * k, 0.0)) / np.maximum(norms, 1e-300), 1.0)
+    return blocks * scale
 
-    Minimising the rescaled least squares is minimising the robust loss itself, and the
-    Jacobian is the exact derivative of the rescaled residual (it passes a numerical check).
+
+def huber_weighted_blocks(blocks: np.ndarray, jacobians: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """Blocks (n, m) and Jacobians (n, m, d) scaled by sqrt(w), w = min(1, k / ||block||).
+
+    Iteratively reweighted least squares, as gtsam's Robust noise model linearises: its fixed
+    point is the Huber minimum and its steps are full Gauss-Newton steps of the weighted problem.
     """
-    e = float(np.linalg.norm(residual))
-    if e <= k:
-        return residual, jacobian
-    root = np.sqrt(2 * k * e - k * k)
-    scale = root / e
-    if jacobian is None:
-        return scale * residual, None
-    d_scale = (k / root) / e - root / e**2
-    return scale * residual, scale * jacobian + np.outer(residual, d_scale * (residual @ jacobian) / e)
-
-
-def huber_rescale_blocks(residuals: np.ndarray, jacobians: np.ndarray | None, k: float):
-    """huber_rescale for each block: residuals (n, m), jacobians (n, m, d) or None.
-
-    Only blocks beyond k change, so the common all-inlier case costs one norm.
-    """
-    outside = np.flatnonzero(np.linalg.norm(residuals, axis=1) > k)
-    if len(outside) == 0:
-        return residuals, jacobians
-    residuals = residuals.copy()
-    jacobians = None if jacobians is None else jacobians.copy()
-    for i in outside:
-        residuals[i], jacobian = huber_rescale(residuals[i], None if jacobians is None else jacobians[i], k)
-        if jacobians is not None:
-            jacobians[i] = jacobian
-    return residuals, jacobians
+    norms = np.linalg.norm(blocks, axis=1)
+    root_weight = np.sqrt(np.minimum(1.0, k / np.maximum(norms, 1e-300)))
+    return blocks * root_weight[:, None], jacobians * root_weight[:, None, None]
 
 
 def huber_whitened_norm(rescaled_norm: float, k: float) -> float:
-    """The whitened norm e of a block that huber_rescale turned into norm sqrt(2 k e - k^2)."""
+    """The whitened norm e of a block that huber_loss_blocks turned into norm sqrt(2 k e - k^2)."""
     return rescaled_norm if rescaled_norm <= k else (rescaled_norm**2 + k * k) / (2 * k)
+
+
+def _robust_callback(residual_function, keys_in_order: list[int], k: float):
+    """A CustomFactor error function with per-block Huber weighting, as gtsam's Robust model does it.
+
+    Evaluating the error returns blocks whose squared norm is the Huber cost; linearising returns
+    the IRLS-weighted blocks and Jacobians. `residual_function(values, want_jacobians)` gives
+    whitened blocks (n, m) and, when asked, Jacobians (n, m, d) in `keys_in_order` order.
+    """
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        if jacobians is None:
+            return huber_loss_blocks(residual_function(values, False)[0], k).ravel()
+        blocks, block_jacobians = residual_function(values, True)
+        blocks, block_jacobians = huber_weighted_blocks(blocks, block_jacobians, k)
+        stacked = block_jacobians.reshape(blocks.size, -1)
+        column = 0
+        for i, key in enumerate(keys_in_order):
+            width = 6 if key == keys.camera_key() else 1
+            jacobians[i] = stacked[:, column:column + width]
+            column += width
+        return blocks.ravel()
+
+    return error
 
 
 @dataclass(frozen=True)
@@ -85,9 +93,10 @@ class CornerFactorSetup:
     """What the image's corner factor needs besides the variables."""
 
     groups: tuple[tuple[str, np.ndarray], ...]  # (link, indices of its markers)
-    link_p: np.ndarray  # (n, 5, 3) each marker's 4 corners then its centre, in its link frame (m)
-    depends: np.ndarray  # (5n, n_joints) bool: which joints move each point (corners and centres)
+    link_p: np.ndarray  # (n, 4, 3) each marker's corners in its link frame (m)
+    depends: np.ndarray  # (4n, n_joints) bool: which joints move each corner
     pixels: np.ndarray  # (n, 4, 2) measured undistorted corners (px)
+    inward: np.ndarray  # (n, 4, 2) unit image direction from each measured corner to its marker's centre
     sigma_px: float
     huber_k: float
     camera_matrix: np.ndarray  # K; its focal length is replaced by the variable when estimated
@@ -99,14 +108,17 @@ def corner_setup(model: RobotModel, observations: list[BoardObservation], **kwar
     links, link_p, depends, pixels = [], [], [], []
     for observation in observations:
         board = observation.board
-        with_centres = np.concatenate([observation.board_p, observation.board_p.mean(axis=1, keepdims=True)], axis=1)
-        link_p.append(transform_points(board.link_T_board, with_centres.reshape(-1, 3)).reshape(-1, 5, 3))
+        link_p.append(transform_points(board.link_T_board, observation.board_p.reshape(-1, 3)).reshape(-1, 4, 3))
         links += [board.link] * len(observation.marker_ids)
-        depends.append(np.tile(model.depends_on(board.link), (5 * len(observation.marker_ids), 1)))
+        depends.append(np.tile(model.depends_on(board.link), (4 * len(observation.marker_ids), 1)))
         pixels.append(observation.pixels)
     groups = tuple((link, np.flatnonzero(np.array(links) == link)) for link in dict.fromkeys(links))
-    return CornerFactorSetup(groups, np.concatenate(link_p), np.concatenate(depends),
-                             np.concatenate(pixels), **kwargs)
+    pixels = np.concatenate(pixels)
+    # The detector's shift acts along the measured diagonals; their direction is known to a few
+    # percent of a marker's size, and the shift is ~1 px, so taking it as data costs ~0.03 px.
+    towards = pixels.mean(axis=1, keepdims=True) - pixels
+    inward = towards / np.linalg.norm(towards, axis=2, keepdims=True)
+    return CornerFactorSetup(groups, np.concatenate(link_p), np.concatenate(depends), pixels, inward, **kwargs)
 
 
 def corner_keys(model: RobotModel, setup: CornerFactorSetup) -> list[int]:
@@ -120,32 +132,28 @@ def corner_keys(model: RobotModel, setup: CornerFactorSetup) -> list[int]:
 
 def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinematics: Kinematics,
                     focal: float | None, shift: float, want_jacobians: bool):
-    """Whitened, per-marker robustified corner residuals (8n,) and Jacobians.
+    """Whitened corner residuals, one block per marker (n, 8), and their Jacobians (n, 8, d).
 
-    Jacobians are listed in corner_keys order: camera pose (8n, 6), one (8n, 1) per joint,
-    then focal and shift when present.
+    The predicted corner is the projected one moved `shift` px towards its marker's centre.
+    Jacobian columns follow corner_keys: camera pose tangent (6), one per joint, then focal and
+    shift when present.
     """
     camera_matrix = setup.camera_matrix.copy()
     if focal is not None:
         camera_matrix[0, 0] = camera_matrix[1, 1] = focal
     n = len(setup.pixels)
-    base_p = np.empty((n, 5, 3))
+    base_p = np.empty((n, 4, 3))
     for link, index in setup.groups:
         base_p[index] = transform_points(kinematics.base_T_link[link],
-                                         setup.link_p[index].reshape(-1, 3)).reshape(-1, 5, 3)
+                                         setup.link_p[index].reshape(-1, 3)).reshape(-1, 4, 3)
     base_p = base_p.reshape(-1, 3)
     camera_T_base = invert(base_T_camera)
     camera_p = transform_points(camera_T_base, base_p)
     pixel, d_pixel = project_with_jacobian(camera_matrix, camera_p)
-    pixel = pixel.reshape(n, 5, 2)
-    corners, centres = pixel[:, :4], pixel[:, 4:5]
-    towards = centres - corners
-    length = np.linalg.norm(towards, axis=2, keepdims=True)
-    inward = towards / length
-    predicted = corners + shift * inward
+    predicted = pixel.reshape(n, 4, 2) + shift * setup.inward
     residual = ((predicted - setup.pixels) / setup.sigma_px).reshape(n, 8)
     if not want_jacobians:
-        return huber_rescale_blocks(residual, None, setup.huber_k)[0].ravel(), None
+        return residual, None
 
     # d camera_p / d [pose tangent | joints], per point. A joint turns a point about its axis,
     # which in the camera frame is the rotated axis through the rotated joint centre.
@@ -156,22 +164,13 @@ def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinemat
     d_point = np.concatenate([skew_many(camera_p), -np.broadcast_to(np.eye(3), (len(camera_p), 3, 3)),
                               d_joints], axis=2)
     # Through the pinhole, written out: batched 2x3 products are slow in numpy.
-    d_pix = _project_derivative(d_pixel, d_point)
+    columns = [_project_derivative(d_pixel, d_point)]
     if focal is not None:
-        d_pix = np.concatenate([d_pix, normalized(camera_p)[:, :, None]], axis=2)
-    d_pix = d_pix.reshape(n, 5, 2, -1)
-    d_corner, d_centre = d_pix[:, :4], d_pix[:, 4:5]
-    # predicted = corner + shift * u, u = (centre - corner) / L: du = (I - u u^T) d(centre - corner) / L
-    d_towards = d_centre - d_corner
-    along = np.sum(inward[..., None] * d_towards, axis=2, keepdims=True)
-    d_predicted = d_corner + shift * (d_towards - inward[..., None] * along) / length[..., None]
-    d_predicted = d_predicted.reshape(n, 8, -1)
+        columns.append(normalized(camera_p)[:, :, None])
     if setup.model_shift:
-        d_predicted = np.concatenate([d_predicted, inward.reshape(n, 8, 1)], axis=2)
-    d_predicted /= setup.sigma_px
-    residual, d_predicted = huber_rescale_blocks(residual, d_predicted, setup.huber_k)
-    jacobian = d_predicted.reshape(8 * n, -1)
-    return residual.ravel(), [jacobian[:, :6]] + [jacobian[:, i:i + 1] for i in range(6, jacobian.shape[1])]
+        columns.append(setup.inward.reshape(-1, 2, 1))
+    d_predicted = np.concatenate(columns, axis=2) if len(columns) > 1 else columns[0]
+    return residual, d_predicted.reshape(n, 8, -1) / setup.sigma_px
 
 
 def _turn_rates(axes: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -191,17 +190,16 @@ def _project_derivative(d_pixel: np.ndarray, d_point: np.ndarray) -> np.ndarray:
 
 
 def make_corner_factor(model: RobotModel, cache: KinematicsCache, setup: CornerFactorSetup) -> gtsam.CustomFactor:
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+    factor_keys = corner_keys(model, setup)
+
+    def residual(values: gtsam.Values, want_jacobians: bool):
         focal = values.atDouble(keys.focal_key()) if setup.estimate_focal else None
         shift = values.atDouble(keys.shift_key()) if setup.model_shift else 0.0
-        residual, split = corner_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values),
-                                          focal, shift, jacobians is not None)
-        if jacobians is not None:
-            for i, block in enumerate(split):
-                jacobians[i] = block
-        return residual
+        return corner_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values),
+                               focal, shift, want_jacobians)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * len(setup.pixels)), corner_keys(model, setup), error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * len(setup.pixels)), factor_keys,
+                              _robust_callback(residual, factor_keys, setup.huber_k))
 
 
 @dataclass(frozen=True)
@@ -217,13 +215,13 @@ class PosePriorSetup:
 
 def pose_prior_residual(setup: PosePriorSetup, base_T_camera: np.ndarray, kinematics: Kinematics,
                         joints: tuple[int, ...], want_jacobians: bool):
-    """Whitened, robustified Log(measured^-1 * predicted) (6,) and Jacobians [pose, joints...]."""
+    """Whitened Log(measured^-1 * predicted) as one block (1, 6) and its Jacobian (1, 6, 6 + joints)."""
     base_T_board = kinematics.base_T_link[setup.link] @ setup.link_T_board
     predicted = gtsam.Pose3(invert(base_T_camera) @ base_T_board)
     difference = gtsam.Pose3(setup.measured_camera_T_board).between(predicted)
     residual = setup.sqrt_information @ gtsam.Pose3.Logmap(difference)
     if not want_jacobians:
-        return huber_rescale(residual, None, setup.huber_k)[0], None
+        return residual[None], None
     d_log = gtsam.Pose3.LogmapDerivative(difference)
     # Perturbing the camera on the right moves the predicted board by -Ad(predicted^-1) in its tangent.
     d_pose = -d_log @ predicted.inverse().AdjointMap()
@@ -232,41 +230,39 @@ def pose_prior_residual(setup: PosePriorSetup, base_T_camera: np.ndarray, kinema
     base_twists = kinematics.base_twists()[list(joints)]
     d_joints = d_log @ gtsam.Pose3(invert(base_T_board)).AdjointMap() @ base_twists.T
     jacobian = setup.sqrt_information @ np.concatenate([d_pose, d_joints], axis=1)
-    residual, jacobian = huber_rescale(residual, jacobian, setup.huber_k)
-    return residual, [jacobian[:, :6]] + [jacobian[:, 6 + i:7 + i] for i in range(d_joints.shape[1])]
+    return residual[None], jacobian[None]
 
 
 def make_pose_prior_factor(model: RobotModel, cache: KinematicsCache, setup: PosePriorSetup) -> gtsam.CustomFactor:
     joints = model.joints_to(setup.link)
     factor_keys = [keys.camera_key()] + [keys.joint_key(j) for j in joints]
 
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        residual, split = pose_prior_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values),
-                                              joints, jacobians is not None)
-        if jacobians is not None:
-            for i, block in enumerate(split):
-                jacobians[i] = block
-        return residual
+    def residual(values: gtsam.Values, want_jacobians: bool):
+        return pose_prior_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values), joints,
+                                   want_jacobians)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6), factor_keys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6), factor_keys,
+                              _robust_callback(residual, factor_keys, setup.huber_k))
 
 
-def joint_limit_residual(angle: float, lower: float, upper: float, sigma: float) -> tuple[float, float]:
-    """Hinge (angle outside [lower, upper]) / sigma and its derivative; zero inside the range."""
-    if angle < lower:
-        return (angle - lower) / sigma, 1.0 / sigma
-    if angle > upper:
-        return (angle - upper) / sigma, 1.0 / sigma
-    return 0.0, 0.0
+def joint_limit_residual(angles: np.ndarray, lower: np.ndarray, upper: np.ndarray, sigma: float):
+    """Hinge of each angle outside [lower, upper], over sigma (n,), and its diagonal slope (n,)."""
+    below, above = angles < lower, angles > upper
+    value = np.where(below, angles - lower, np.where(above, angles - upper, 0.0)) / sigma
+    return value, (below | above) / sigma
 
 
-def make_joint_limit_factor(j: int, lower: float, upper: float, sigma: float) -> gtsam.CustomFactor:
-    key = keys.joint_key(j)
+def make_joint_limit_factor(lower: np.ndarray, upper: np.ndarray, sigma: float) -> gtsam.CustomFactor:
+    """Soft limits on every joint in one factor: one Python callback instead of one per joint."""
+    joint_keys = [keys.joint_key(j) for j in range(len(lower))]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        value, slope = joint_limit_residual(values.atDouble(key), lower, upper, sigma)
+        value, slope = joint_limit_residual(np.array([values.atDouble(k) for k in joint_keys]), lower, upper, sigma)
         if jacobians is not None:
-            jacobians[0] = np.array([[slope]])
-        return np.array([value])
+            for j in range(len(joint_keys)):
+                column = np.zeros((len(joint_keys), 1))
+                column[j, 0] = slope[j]
+                jacobians[j] = column
+        return value
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [key], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(joint_keys)), joint_keys, error)

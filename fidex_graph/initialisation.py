@@ -15,8 +15,16 @@ import numpy as np
 
 from fidex_graph.board_observation import BoardObservation, PoseHypothesis
 from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import axis_angle_to_matrix, best_angle_about_axis, invert, rotation_angle
+from fidex_graph.transforms import best_angle_about_axis, invert, rotation_angle
 
+# Boards with fewer markers than this place no link by PnP.
+MIN_PNP_MARKERS = 2
+# Joints a weakly seen board sets by grid search, and grid points per joint.
+WEAK_GRID_JOINTS = 2
+WEAK_GRID_SIZE = 48
+# A second IPPE pose whose corner RMS exceeds ratio * best + slack is ruled out.
+AMBIGUOUS_RMS_RATIO = 2.0
+AMBIGUOUS_RMS_SLACK_PX = 0.2
 # Relative weight of a position mismatch against a rotation mismatch (m per rad).
 POSITION_SCALE_M = 0.02
 # Where each joint of an unseen run starts its IK, as fractions of its range.
@@ -39,22 +47,32 @@ class InitialGuess:
 
 def link_hypotheses(observations: list[tuple[BoardObservation, list[PoseHypothesis]]]
                     ) -> dict[str, list[np.ndarray]]:
-    """camera_T_link candidates per link, from the link's board with the most detected markers."""
+    """camera_T_link candidates per link, from the link's board with the most detected markers.
+
+    The second IPPE solution stays a candidate only while the corners do not rule it out. A
+    board with fewer than MIN_PNP_MARKERS markers gives no candidate: one small square's pose
+    is too ill-determined to place a link (see place_weak_boards).
+    """
     out: dict[str, tuple[int, list[np.ndarray]]] = {}
     for observation, hypotheses in observations:
         board = observation.board
+        if len(observation.marker_ids) < MIN_PNP_MARKERS:
+            continue
         if board.link not in out or len(observation.marker_ids) > out[board.link][0]:
             board_T_link = invert(board.link_T_board)
-            out[board.link] = (len(observation.marker_ids), [h.camera_T_board @ board_T_link for h in hypotheses])
+            plausible = [h for h in hypotheses if h.rms_px <= AMBIGUOUS_RMS_RATIO * hypotheses[0].rms_px
+                         + AMBIGUOUS_RMS_SLACK_PX]
+            out[board.link] = (len(observation.marker_ids), [h.camera_T_board @ board_T_link for h in plausible])
     return {link: candidates for link, (_, candidates) in out.items()}
 
 
-def kinematic_guesses(model: RobotModel, observed: dict[str, list[np.ndarray]],
-                      prior_angles: np.ndarray) -> list[InitialGuess]:
+def kinematic_guesses(model: RobotModel, observed: dict[str, list[np.ndarray]], prior_angles: np.ndarray,
+                      weak: list[BoardObservation], camera_matrix: np.ndarray) -> list[InitialGuess]:
     """One guess per pose hypothesis of the anchor link, most consistent first.
 
     The anchor is the base when its board is seen, else the seen link nearest the base, placed
-    with `prior_angles` for the joints above it (encoders, or a neutral pose).
+    with `prior_angles` for the joints above it (encoders, or a neutral pose). Boards on links
+    with no PnP candidate (`weak`) then set the joints just above them by a grid search.
     """
     if not observed:
         return []
@@ -64,7 +82,9 @@ def kinematic_guesses(model: RobotModel, observed: dict[str, list[np.ndarray]],
         angles = prior_angles.copy()
         camera_T_base = camera_T_anchor @ invert(model.link_poses(angles)[anchor])
         alternatives: list[tuple[list[int], np.ndarray]] = []
-        cost = _fit_chain(model, observed, camera_T_base, angles, set(model.joints_to(anchor)), alternatives)
+        settled = set(model.joints_to(anchor))
+        cost = _fit_chain(model, observed, camera_T_base, angles, settled, alternatives)
+        place_weak_boards(model, weak, camera_T_base, camera_matrix, angles, settled)
         guesses.append(InitialGuess(invert(camera_T_base), angles, cost, f"kinematic[{anchor}:{index}]"))
         for gap, gap_angles in alternatives:
             branch = angles.copy()
@@ -80,28 +100,36 @@ def _fit_chain(model: RobotModel, observed, camera_T_base, angles, skip: set[int
     `alternatives` as (joint indices, their angles).
     """
     total = 0.0
+    camera_T = {model.root: camera_T_base}  # links placed so far; joints come after their parents
     for j, joint in enumerate(model.joints):
-        if j in skip:
-            continue
-        camera_T_parent = camera_T_base @ model.link_poses(angles)[joint.parent]
-        if joint.child in observed:
-            angles[j], cost = _best_child_angle(model, j, camera_T_parent, observed[joint.child])
-            total += cost
-            continue
-        gap = _gap_to_next_seen(model, j, observed)
-        if not gap:
-            continue
-        target = model.joints[gap[-1]].child
-        if len(gap) == 2:
-            angle, child_angle, cost = _bridge_gap(model, j, gap[1], camera_T_parent, observed[target])
-            if np.isfinite(cost):
-                angles[j], angles[gap[1]] = angle, child_angle
-        else:
-            cost = _solve_gap(model, list(gap), target, camera_T_base, angles, observed[target], alternatives)
-        if np.isfinite(cost):
-            skip.update(gap)
-            total += cost
+        camera_T_parent = camera_T[joint.parent]
+        if j not in skip:
+            total += _fit_joint(model, j, observed, camera_T_base, camera_T_parent, angles, skip, alternatives)
+        camera_T[joint.child] = camera_T_parent @ joint.parent_T_child(angles[j])
     return total
+
+
+def _fit_joint(model, j, observed, camera_T_base, camera_T_parent, angles, skip, alternatives) -> float:
+    """Fit joint j (and the run of unseen links it starts, if any); returns the mismatch."""
+    joint = model.joints[j]
+    if joint.child in observed:
+        angles[j], cost = _best_child_angle(model, j, camera_T_parent, observed[joint.child])
+        skip.add(j)
+        return cost
+    gap = _gap_to_next_seen(model, j, observed)
+    if not gap:
+        return 0.0
+    target = model.joints[gap[-1]].child
+    if len(gap) == 2:
+        angle, child_angle, cost = _bridge_gap(model, j, gap[1], camera_T_parent, observed[target])
+        if np.isfinite(cost):
+            angles[j], angles[gap[1]] = angle, child_angle
+    else:
+        cost = _solve_gap(model, list(gap), target, camera_T_base, angles, observed[target], alternatives)
+    if not np.isfinite(cost):
+        return 0.0
+    skip.update(gap)
+    return cost
 
 
 def _gap_to_next_seen(model: RobotModel, j: int, observed) -> tuple[int, ...]:
@@ -185,13 +213,6 @@ def _distinct(rows: np.ndarray, joints: list[int]) -> list[np.ndarray]:
     return out
 
 
-def _joint_pose(model: RobotModel, j: int, angle: float) -> np.ndarray:
-    joint = model.joints[j]
-    rotation = np.eye(4)
-    rotation[:3, :3] = axis_angle_to_matrix(joint.axis, angle)
-    return joint.parent_T_child_zero @ rotation
-
-
 def _best_child_angle(model, j, camera_T_parent, candidates) -> tuple[float, float]:
     """The angle of joint j that best matches one of the child's observed poses."""
     joint = model.joints[j]
@@ -199,8 +220,8 @@ def _best_child_angle(model, j, camera_T_parent, candidates) -> tuple[float, flo
     best = (0.0, np.inf)
     for camera_T_child in candidates:
         relative = invert(camera_T_zero) @ camera_T_child
-        angle = float(np.clip(best_angle_about_axis(joint.axis, relative[:3, :3]), joint.lower, joint.upper))
-        cost = _mismatch(camera_T_parent @ _joint_pose(model, j, angle), camera_T_child)
+        angle = into_limits(best_angle_about_axis(joint.axis, relative[:3, :3]), joint.lower, joint.upper)
+        cost = _mismatch(camera_T_parent @ model.joints[j].parent_T_child(angle), camera_T_child)
         if cost < best[1]:
             best = (angle, cost)
     return best
@@ -224,12 +245,53 @@ def _bridge_gap(model, j, k, camera_T_parent, candidates) -> tuple[float, float,
     for camera_T_child in candidates:
         target = (invert(camera_T_zero) @ camera_T_child)[:3, 3]
         angle = float(np.arctan2(target @ np.cross(axis, lever), target @ swing))
-        angle = float(np.clip(angle, joint.lower, joint.upper))
-        camera_T_mid = camera_T_parent @ _joint_pose(model, j, angle)
+        angle = into_limits(angle, joint.lower, joint.upper)
+        camera_T_mid = camera_T_parent @ model.joints[j].parent_T_child(angle)
         child_angle, cost = _best_child_angle(model, k, camera_T_mid, [camera_T_child])
         if cost < best[2]:
             best = (angle, child_angle, cost)
     return best
+
+
+def place_weak_boards(model: RobotModel, weak: list[BoardObservation], camera_T_base: np.ndarray,
+                      camera_matrix: np.ndarray, angles: np.ndarray, settled: set[int]) -> None:
+    """Set the (at most two) unsettled joints above each weakly seen board by a grid search.
+
+    The grid minimises the board's own corner reprojection error over those joints' ranges,
+    all configurations in one batched forward kinematics; found joints join `settled`.
+    """
+    for observation in weak:
+        free = [j for j in model.joints_to(observation.board.link) if j not in settled][-WEAK_GRID_JOINTS:]
+        if not free:
+            continue
+        axes = [np.linspace(max(model.lower[j], -np.pi), min(model.upper[j], np.pi), WEAK_GRID_SIZE) for j in free]
+        grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(free), -1).T
+        trials = np.tile(angles, (len(grid), 1))
+        trials[:, free] = grid
+        base_T_link = model.batch_link_poses(trials)[observation.board.link]
+        camera_T_board = camera_T_base @ base_T_link @ observation.board.link_T_board
+        board_p = observation.board_p.reshape(-1, 3)
+        camera_p = board_p @ camera_T_board[:, :3, :3].transpose(0, 2, 1) + camera_T_board[:, None, :3, 3]
+        depth = np.maximum(camera_p[..., 2:3], 1e-6)
+        pixels = camera_p[..., :2] / depth * camera_matrix[[0, 1], [0, 1]] + camera_matrix[:2, 2]
+        error = np.sum((pixels - observation.pixels.reshape(-1, 2)) ** 2, axis=(1, 2))
+        error[np.any(camera_p[..., 2] <= 0, axis=1)] = np.inf
+        angles[free] = grid[int(np.argmin(error))]
+        settled.update(free)
+
+
+def into_limits(angle: float, lower: float, upper: float) -> float:
+    """The turn equivalent to `angle` (rad) that lies within [lower, upper], else the nearest limit.
+
+    Closed forms answer in (-pi, pi]; a joint whose range reaches past pi (the SO-100's
+    shoulder_lift goes to -3.55 rad) needs the other representative.
+    """
+    for candidate in (angle, angle - 2 * np.pi, angle + 2 * np.pi):
+        if lower <= candidate <= upper:
+            return float(candidate)
+    distances = [min(abs(c - lower), abs(c - upper)) for c in (angle, angle - 2 * np.pi, angle + 2 * np.pi)]
+    nearest = (angle, angle - 2 * np.pi, angle + 2 * np.pi)[int(np.argmin(distances))]
+    return float(np.clip(nearest, lower, upper))
 
 
 def _mismatch(camera_T_predicted: np.ndarray, camera_T_observed: np.ndarray) -> float:

@@ -31,6 +31,12 @@ class Joint:
     lower: float  # rad
     upper: float  # rad
 
+    def parent_T_child(self, angle: float) -> np.ndarray:
+        """Child pose (4x4) in the parent frame at joint angle `angle` (rad)."""
+        out = self.parent_T_child_zero.copy()
+        out[:3, :3] = self.parent_T_child_zero[:3, :3] @ axis_angle_to_matrix(self.axis, angle)
+        return out
+
 
 @dataclass(frozen=True)
 class Kinematics:
@@ -116,9 +122,7 @@ class RobotModel:
         """base_T_link (4x4, m) for every link at joint angles (rad)."""
         poses = {self.root: np.eye(4)}
         for joint, angle in zip(self.joints, angles):
-            parent_T_child = joint.parent_T_child_zero.copy()
-            parent_T_child[:3, :3] = parent_T_child[:3, :3] @ axis_angle_to_matrix(joint.axis, angle)
-            poses[joint.child] = poses[joint.parent] @ parent_T_child
+            poses[joint.child] = poses[joint.parent] @ joint.parent_T_child(angle)
         return poses
 
     def batch_link_poses(self, angles: np.ndarray) -> dict[str, np.ndarray]:

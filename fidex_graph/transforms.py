@@ -24,9 +24,13 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
 
 
 def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation by `angle` (rad) about the unit vector `axis` (Rodrigues)."""
-    k = skew(axis)
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (np.outer(axis, axis) - np.eye(3))
+    """Rotation by `angle` (rad) about the unit vector `axis` (Rodrigues), written out for speed."""
+    x, y, z = axis
+    c, s = np.cos(angle), np.sin(angle)
+    t = 1.0 - c
+    return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+                     [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+                     [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -6,8 +6,9 @@ import pytest
 
 from fidex_graph import keys
 from fidex_graph.board_observation import BoardObservation
-from fidex_graph.factors import (CornerFactorSetup, KinematicsCache, PosePriorSetup, corner_residual,
-                                 corner_setup, huber_rescale, joint_limit_residual, make_corner_factor,
+from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_residual,
+                                 corner_setup, huber_loss_blocks, huber_weighted_blocks, huber_whitened_norm,
+                                 joint_limit_residual, make_corner_factor,
                                  make_joint_limit_factor, make_pose_prior_factor, pose_prior_residual)
 
 STEP = 1e-6
@@ -39,34 +40,35 @@ def numeric_jacobian(f, x0, perturb):
     return np.stack(columns, axis=1)
 
 
-def observation_for(board, count=4):
-    """The first `count` markers of a board; pixels are filled in by each test."""
-    return BoardObservation(board, board.ids[:count], board.marker_corners()[:count], np.zeros((count, 4, 2)))
+def observation_for(board, count=4, rng=None):
+    """The first `count` markers of a board, "detected" as 20 px squares scattered over the image."""
+    rng = np.random.default_rng(11) if rng is None else rng
+    square = np.array([[0, 0], [20, 0], [20, 20], [0, 20.0]])
+    pixels = square[None] + rng.uniform([200, 100], [1000, 600], size=(count, 1, 2)) + rng.normal(size=(count, 4, 2))
+    return BoardObservation(board, board.ids[:count], board.marker_corners()[:count], pixels)
 
 
-@pytest.mark.parametrize("focal,shift,huber", [(None, 0.0, 1e9), (880.0, 0.7, 1e9), (910.0, -0.4, 3.0)])
+@pytest.mark.parametrize("focal,shift", [(None, 0.0), (880.0, 0.7), (910.0, -0.4)])
 @pytest.mark.parametrize("board_names", [("wrist",), ("jaw", "base"), ("base", "shoulder", "gripper")])
-def test_corner_jacobians(so100, board_names, focal, shift, huber):
+def test_corner_jacobians(so100, board_names, focal, shift):
     rng = np.random.default_rng(7)
     model = so100.model
     angles = rng.uniform(-0.8, 0.8, size=6)
     observations = [observation_for(so100.spec.board(name)) for name in board_names]
     base_T_camera = camera_facing(model.link_poses(angles)[observations[0].board.link][:3, 3])
-    setup = corner_setup(model, observations, sigma_px=0.5, huber_k=huber,
+    setup = corner_setup(model, observations, sigma_px=0.5, huber_k=4.5,
                          camera_matrix=np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
                          estimate_focal=focal is not None, model_shift=True)
-    # Measurements scattered around the image centre, so Huber is active on some markers when enabled.
-    setup = CornerFactorSetup(**{**setup.__dict__, "pixels": rng.normal(size=setup.pixels.shape) * 3 + 500})
 
     def residual(x):
         pose = gtsam.Pose3(base_T_camera).retract(x[:6]).matrix()
         f = focal + x[12] if focal is not None else None
-        return corner_residual(setup, pose, model.kinematics(angles + x[6:12]), f, shift + x[-1], False)[0]
+        return corner_residual(setup, pose, model.kinematics(angles + x[6:12]), f, shift + x[-1], False)[0].ravel()
 
     dim = 6 + 6 + (focal is not None) + 1
     numeric = numeric_jacobian(residual, np.zeros(dim), lambda x, dx: x + dx)
-    _, split = corner_residual(setup, base_T_camera, model.kinematics(angles), focal, shift, True)
-    analytic = np.concatenate(split, axis=1)
+    blocks, block_jacobians = corner_residual(setup, base_T_camera, model.kinematics(angles), focal, shift, True)
+    analytic = block_jacobians.reshape(blocks.size, -1)
     assert analytic.shape == numeric.shape
     np.testing.assert_allclose(analytic, numeric, atol=1e-4 * max(1, np.abs(numeric).max()))
     # Joints that do not move a board's link get exactly zero columns.
@@ -91,33 +93,37 @@ def test_pose_prior_jacobians(so100, board_name):
         pose = gtsam.Pose3(base_T_camera).retract(x[:6]).matrix()
         q = angles.copy()
         q[list(chain_joints)] += x[6:]
-        return pose_prior_residual(setup, pose, model.kinematics(q), chain_joints, False)[0]
+        return pose_prior_residual(setup, pose, model.kinematics(q), chain_joints, False)[0].ravel()
 
     numeric = numeric_jacobian(residual, np.zeros(6 + len(chain_joints)), lambda x, dx: x + dx)
-    _, split = pose_prior_residual(setup, base_T_camera, model.kinematics(angles), chain_joints, True)
-    np.testing.assert_allclose(np.concatenate(split, axis=1), numeric, atol=1e-5 * np.abs(numeric).max())
+    _, jacobian = pose_prior_residual(setup, base_T_camera, model.kinematics(angles), chain_joints, True)
+    np.testing.assert_allclose(jacobian[0], numeric, atol=1e-5 * np.abs(numeric).max())
 
 
-def test_huber_rescale_is_the_robust_loss_and_its_derivative():
+def test_huber_blocks_give_the_robust_cost_and_irls_weights():
     rng = np.random.default_rng(0)
-    jacobian = rng.normal(size=(8, 3))
-    base = rng.normal(size=8) * 3
-    for k in (1.0, 4.5, 100.0):
-        residual, rescaled_jac = huber_rescale(base, jacobian, k)
-        e = np.linalg.norm(base)
-        expected_loss = e * e / 2 if e <= k else k * e - k * k / 2
-        assert np.isclose(residual @ residual / 2, expected_loss)
-        numeric = numeric_jacobian(lambda x: huber_rescale(base + jacobian @ x, None, k)[0], np.zeros(3),
-                                   lambda x, dx: x + dx)
-        np.testing.assert_allclose(rescaled_jac, numeric, atol=1e-6)
+    k = 4.5
+    blocks = rng.normal(size=(5, 8)) * np.array([[0.5], [1.0], [3.0], [10.0], [100.0]])
+    jacobians = rng.normal(size=(5, 8, 3))
+    norms = np.linalg.norm(blocks, axis=1)
+    huber = np.where(norms <= k, norms**2 / 2, k * norms - k * k / 2)
+    loss = huber_loss_blocks(blocks, k)
+    np.testing.assert_allclose(np.sum(loss**2, axis=1) / 2, huber)
+    np.testing.assert_allclose([huber_whitened_norm(float(np.linalg.norm(b)), k) for b in loss], norms)
+    weighted, weighted_jac = huber_weighted_blocks(blocks, jacobians, k)
+    weights = np.minimum(1, k / norms)
+    np.testing.assert_allclose(weighted, blocks * np.sqrt(weights)[:, None])
+    np.testing.assert_allclose(weighted_jac, jacobians * np.sqrt(weights)[:, None, None])
+    # The IRLS gradient is the gradient of the Huber cost: sum_i psi(e_i)/e_i J_i^T r_i.
+    gradient = np.einsum("nmd,nm->d", weighted_jac, weighted)
+    psi_over_e = np.where(norms <= k, 1.0, k / norms)
+    np.testing.assert_allclose(gradient, np.einsum("n,nmd,nm->d", psi_over_e, jacobians, blocks))
 
 
 def test_joint_limit_hinge():
-    assert joint_limit_residual(0.5, -1, 1, 0.01) == (0.0, 0.0)
-    value, slope = joint_limit_residual(1.2, -1, 1, 0.01)
-    assert np.isclose(value, 20.0) and slope == 100.0
-    value, slope = joint_limit_residual(-1.1, -1, 1, 0.01)
-    assert np.isclose(value, -10.0) and slope == 100.0
+    value, slope = joint_limit_residual(np.array([0.5, 1.2, -1.1]), np.full(3, -1.0), np.ones(3), 0.01)
+    np.testing.assert_allclose(value, [0.0, 20.0, -10.0])
+    np.testing.assert_allclose(slope, [0.0, 100.0, 100.0])
 
 
 def test_gtsam_factors_match_residual_functions(so100):
@@ -139,8 +145,13 @@ def test_gtsam_factors_match_residual_functions(so100):
     corner = make_corner_factor(model, cache, setup)
     prior = make_pose_prior_factor(model, cache, PosePriorSetup("gripper", board.link_T_board,
                                                                 random_pose(rng, 0.3), np.eye(6), 4.1))
-    limit = make_joint_limit_factor(0, -0.1, 0.1, 1e-3)
-    for factor, rows in ((corner, 32), (prior, 6), (limit, 1)):
+    limit = make_joint_limit_factor(np.full(6, -0.1), np.full(6, 0.1), 1e-3)
+    for factor, rows in ((corner, 32), (prior, 6), (limit, 6)):
         linear = factor.linearize(values)
         a, b = linear.jacobian()
         assert a.shape[0] == rows and np.all(np.isfinite(a)) and factor.error(values) >= 0
+    # The corner factor's cost is the sum of per-marker Huber costs of the plain residual blocks.
+    blocks, _ = corner_residual(setup, base_T_camera, model.kinematics(angles), None, 0.3, False)
+    norms = np.linalg.norm(blocks, axis=1)
+    expected = np.sum(np.where(norms <= 4.5, norms**2 / 2, 4.5 * norms - 4.5**2 / 2))
+    assert np.isclose(corner.error(values), expected)

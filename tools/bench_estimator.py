@@ -3,11 +3,11 @@
     python -m tools.bench_estimator [--scenes N] [--seed S] [--out results.json]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
-camera 0.45-0.8 m away looking down 30-65 deg). Errors are taken over the joints a well-seen
-board makes observable: a board with at least OBSERVING_MARKERS detected markers on the
-joint's own link or on the next link down (a longer run of unseen links admits two IK
-branches, which no single image can tell apart). Prints markdown tables; docs/estimator.md
-keeps a run's numbers.
+camera 0.45-0.8 m away looking down 30-65 deg). Joint errors are taken over the joints the
+detected corners make observable: those whose Cramér-Rao bound at the true state, for the
+corner noise measured in the same run, is under OBSERVABLE_BOUND_DEG (so a 5 deg error is
+at least a 5-sigma event for any method). Prints markdown tables; docs/estimator.md keeps a
+run's numbers.
 """
 
 from __future__ import annotations
@@ -24,15 +24,16 @@ import numpy as np
 
 from fidex_graph.board_observation import group_by_board
 from fidex_graph.config import EstimatorConfig
+from fidex_graph.crlb import corner_crlb
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robots import load_robot
-from fidex_graph.synthetic import render_scene, sample_scene
+from fidex_graph.synthetic import project_corners, render_scene, sample_scene
 from fidex_graph.transforms import invert, rotation_angle
 
-OBSERVING_MARKERS = 4
+OBSERVABLE_BOUND_DEG = 1.0
 WRONG_BRANCH_DEG = 5.0
 TICKS_PER_TURN = 4096
 BACKLASH_DEG = 0.5  # encoder reads the motor side: the link is up to this far either way
@@ -57,16 +58,16 @@ def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np
     return np.round((motor - offsets) / tick) * tick, offsets
 
 
-def observable_joints(model, observations) -> np.ndarray:
-    """(n,) bool: joints whose own link or next link down carries a well-seen board."""
-    seen = {o.board.link for o in observations if len(o.marker_ids) >= OBSERVING_MARKERS}
-    out = np.zeros(len(model.joints), bool)
-    for j, joint in enumerate(model.joints):
-        grandchildren = [other.child for other in model.joints if other.parent == joint.child]
-        out[j] = joint.child in seen or any(link in seen for link in grandchildren)
-    if model.root not in seen:
-        out[0] = False  # without the base board the camera and the first joint trade off
-    return out
+def corner_noise(robot, scene, observations) -> np.ndarray:
+    """Detected minus true corners (px, (N, 2)) after removing the image's common inward shift."""
+    truth = project_corners(robot, scene)
+    detected = np.concatenate([o.pixels for o in observations])
+    true = np.concatenate([truth[i] for o in observations for i in o.marker_ids]).reshape(detected.shape)
+    inward = true.mean(axis=1, keepdims=True) - true
+    inward /= np.linalg.norm(inward, axis=2, keepdims=True)
+    error = detected - true
+    shift = np.sum(error * inward) / inward[..., 0].size
+    return (error - shift * inward).reshape(-1, 2)
 
 
 @dataclass
@@ -75,6 +76,7 @@ class Tally:
     z_all: list = field(default_factory=list)  # every joint's error / reported sigma
     camera_mm: list = field(default_factory=list)
     camera_deg: list = field(default_factory=list)
+    z_bound: list = field(default_factory=list)  # observable joints' error / Cramér-Rao bound
     wrong_branch: int = 0
     answered: int = 0
     frames: int = 0
@@ -89,6 +91,8 @@ class Tally:
             "joint_p90_deg": float(np.percentile(errors, 90)) if len(errors) else None,
             "wrong_branch_rate": self.wrong_branch / max(self.answered, 1),
             "within_3_sigma": float(np.mean(np.abs(self.z_all) < 3)) if self.z_all else None,
+            # Robust spread (1.4826 MAD) of error / bound: one wrong-branch frame must not decide it.
+            "efficiency": float(1 / (1.4826 * np.median(np.abs(self.z_bound))) ** 2) if self.z_bound else None,
             "camera_median_mm": float(np.median(self.camera_mm)) if self.camera_mm else None,
             "camera_median_deg": float(np.median(self.camera_deg)) if self.camera_deg else None,
             "solve_median_ms": float(np.median(self.solve_ms)) if self.solve_ms else None,
@@ -100,7 +104,7 @@ def run(scenes: int, seed: int, progress) -> dict:
     model = robot.model
     detector = make_detector(robot.spec)
     tallies = {name: Tally() for name in METHODS}
-    pipeline_ms, render_ms = [], []
+    pipeline_ms, render_ms, frames = [], [], []
     for index in range(scenes):
         rng = np.random.default_rng([seed, index])
         scene = sample_scene(robot, rng)
@@ -115,13 +119,24 @@ def run(scenes: int, seed: int, progress) -> dict:
         json.dumps(frame_json("bench", robot.name, result))
         pipeline_ms.append((time.perf_counter() - start) * 1e3)
         observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
-        observable = observable_joints(model, observations)
+        frames.append((scene, observations, encoders))
+        progress(index + 1, 2 * scenes)
+    # The bound needs the corner noise, which only the whole run measures.
+    noise = np.concatenate([corner_noise(robot, scene, observations) for scene, observations, _ in frames if observations])
+    noise_px = float(np.sqrt(np.mean(noise**2)))
+    for index, (scene, observations, encoders) in enumerate(frames):
+        bound = np.full(len(model.joints), np.inf)
+        if observations:
+            bound = corner_crlb(model, observations, scene.camera.camera_matrix, scene.angles, scene.base_T_camera,
+                                noise_px).joint_sigmas
+        observable = bound < np.radians(OBSERVABLE_BOUND_DEG)
         for name, (config, with_encoders) in METHODS.items():
             estimate = estimate_frame(model, observations, scene.camera, (scene.camera.width, scene.camera.height),
                                       encoders if with_encoders else None, config)
-            _score(tallies[name], estimate, scene, observable, model)
-        progress(index + 1, scenes)
+            _score(tallies[name], estimate, scene, observable, bound, model)
+        progress(scenes + index + 1, 2 * scenes)
     return {
+        "corner_noise_px": noise_px,
         "scenes": scenes, "seed": seed, "machine": f"{platform.machine()}, {_cores()} cores, {platform.python_version()}",
         "methods": [tallies[name].row(name) for name in METHODS],
         "image_to_json_median_ms": float(np.median(pipeline_ms)),
@@ -130,7 +145,7 @@ def run(scenes: int, seed: int, progress) -> dict:
     }
 
 
-def _score(tally: Tally, estimate, scene, observable: np.ndarray, model) -> None:
+def _score(tally: Tally, estimate, scene, observable: np.ndarray, bound: np.ndarray, model) -> None:
     tally.frames += 1
     if estimate.status == FAILED:
         return
@@ -141,6 +156,7 @@ def _score(tally: Tally, estimate, scene, observable: np.ndarray, model) -> None
     errors = np.degrees(angles - scene.angles)
     tally.z_all += (np.radians(errors) / sigmas).tolist()
     tally.joint_errors_deg += errors[observable].tolist()
+    tally.z_bound += (np.radians(errors[observable]) / bound[observable]).tolist()
     if np.any(np.abs(errors[observable]) > WRONG_BRANCH_DEG):
         tally.wrong_branch += 1
     difference = invert(scene.base_T_camera) @ estimate.base_T_camera
@@ -154,13 +170,15 @@ def _cores() -> int:
 
 
 def markdown(results: dict) -> str:
-    lines = [f"{results['scenes']} scenes, seed {results['seed']}, {results['machine']}", "",
+    lines = [f"{results['scenes']} scenes, seed {results['seed']}, {results['machine']}; "
+             f"corner noise {results['corner_noise_px']:.3f} px RMS per coordinate (after the common shift)", "",
              "| method | answered | joint median deg | joint p90 deg | >5 deg frames | within 3 sigma | "
-             "camera mm | camera deg | solve ms |", "|---|---|---|---|---|---|---|---|---|"]
+             "efficiency vs CRLB | camera mm | camera deg | solve ms |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["methods"]:
         lines.append(f"| {row['method']} | {row['answered']:.0%} | {row['joint_median_deg']:.3f} | "
                      f"{row['joint_p90_deg']:.3f} | {row['wrong_branch_rate']:.1%} | {row['within_3_sigma']:.1%} | "
-                     f"{row['camera_median_mm']:.2f} | {row['camera_median_deg']:.3f} | {row['solve_median_ms']:.1f} |")
+                     f"{row['efficiency']:.2f} | {row['camera_median_mm']:.2f} | {row['camera_median_deg']:.3f} | "
+                     f"{row['solve_median_ms']:.1f} |")
     lines += ["", f"image to JSON (detection + corners_enc + JSON): median {results['image_to_json_median_ms']:.1f} ms, "
               f"p90 {results['image_to_json_p90_ms']:.1f} ms; rendering a scene: {results['render_median_ms']:.1f} ms"]
     return "\n".join(lines)

@@ -57,7 +57,8 @@ class FrameEstimate:
     residual_rms_px: float | None = None
     variance_factor: float | None = None  # a-posteriori chi2/dof; sigmas are inflated by it when > 1
     iterations: int = 0
-    solve_ms: float = 0.0
+    solve_ms: float = 0.0  # Levenberg-Marquardt alone, summed over every starting point tried
+    estimate_ms: float = 0.0  # board observations to this estimate: PnP, initialisation, solves, covariance
 
 
 @dataclass(frozen=True)
@@ -83,12 +84,12 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     reasons: list[str] = []
     encoder_vector = _encoder_vector(model, encoders)
     if not observations:
-        return FrameEstimate(FAILED, ["no boards detected"], solve_ms=_ms(start))
+        return FrameEstimate(FAILED, ["no boards detected"], estimate_ms=_ms(start))
     seen_links = {o.board.link for o in observations}
     if encoder_vector is None and len(seen_links) == 1 and model.root not in seen_links:
         return FrameEstimate(FAILED, [f"only one link seen ({next(iter(seen_links))}) without encoders: "
                                       "camera and joints cannot be separated"],
-                             boards=[o.board.name for o in observations], solve_ms=_ms(start))
+                             boards=[o.board.name for o in observations], estimate_ms=_ms(start))
     estimate_focal = camera is None
     if estimate_focal:
         focal = focal_from_boards(observations, width, height) or float(max(width, height))
@@ -106,7 +107,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     if not guesses:
         return FrameEstimate(FAILED, reasons + [f"no board shows {MIN_PNP_MARKERS} or more markers: nothing to place "
                                                 "the camera from"], boards=[o.board.name for o in observations],
-                             solve_ms=_ms(start))
+                             estimate_ms=_ms(start))
     solutions = []
     for guess in guesses:
         # Other kinematic branches are always solved: only their fits tell whether the image decides.
@@ -127,9 +128,10 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         kept = [o2 for o in observations if (o2 := o.without(outliers)) is not None]
         problem = _Problem(model, config, kept, problem.camera_matrix, estimate_focal, encoder_vector)
         hypotheses = [(o, board_pose_hypotheses(o, camera_matrix)) for o in kept]
-        best = _solve(problem, hypotheses, best.as_guess())
+        solutions.append(best := _solve(problem, hypotheses, best.as_guess()))
     estimate = _report(problem, best, reasons, rejected, rivals)
-    estimate.solve_ms = _ms(start)
+    estimate.solve_ms = sum(s.lm_ms for s in solutions)
+    estimate.estimate_ms = _ms(start)
     return estimate
 
 
@@ -183,6 +185,7 @@ class _Solution:
     iterations: int
     converged: bool
     model: RobotModel
+    lm_ms: float
 
     def angles(self) -> np.ndarray:
         return np.array([self.values.atDouble(keys.joint_key(j)) for j in range(len(self.model.joints))])
@@ -232,15 +235,16 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
     else:
         camera_T_base = invert(guess.base_T_camera)
         guess_poses = model.link_poses(guess.angles)
+        setups = []
         for observation, board_hypotheses in hypotheses:
             board = observation.board
             predicted = camera_T_base @ guess_poses[board.link] @ board.link_T_board
             chosen = min(board_hypotheses, key=lambda h: _pose_distance(h.camera_T_board, predicted))
             measured, covariance = refined_pose(observation, chosen.camera_T_board, problem.camera_matrix,
                                                 config.marker_corner_sigma_px)
-            setup = PosePriorSetup(board.link, board.link_T_board, measured,
-                                   np.linalg.cholesky(np.linalg.inv(covariance)).T, config.huber_k)
-            marker_factors.append(([observation], make_pose_prior_factor(model, cache, setup)))
+            setups.append(PosePriorSetup(board.link, board.link_T_board, measured,
+                                         np.linalg.cholesky(np.linalg.inv(covariance)).T, config.huber_k))
+        marker_factors.append(([o for o, _ in hypotheses], make_pose_prior_factor(model, cache, setups)))
     for _, factor in marker_factors:
         graph.add(factor)
 
@@ -252,12 +256,14 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
     # Gauss-Newton regime and gives up far from the solution instead of shortening the step.
     params.setlambdaUpperBound(1e12)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    start = time.perf_counter()
     result = optimizer.optimize()
+    lm_ms = _ms(start)
     iterations = optimizer.iterations()
     marker_error = sum(f.error(result) for _, f in marker_factors)
     rows = sum(f.dim() for _, f in marker_factors)
     return _Solution(result, graph, marker_factors, graph.error(result), float(np.sqrt(2 * marker_error / rows)),
-                     iterations, iterations < config.max_iterations, model)
+                     iterations, iterations < config.max_iterations, model, lm_ms)
 
 
 def _add_encoder_factors(graph, values, problem: _Problem, guess: InitialGuess) -> None:

@@ -17,7 +17,7 @@ import numpy as np
 
 from fidex_graph import keys
 from fidex_graph.board_observation import BoardObservation
-from fidex_graph.projection import normalized, project_with_jacobian
+from fidex_graph.projection import normalized, project, project_with_jacobian
 from fidex_graph.robot_model import Kinematics, RobotModel
 from fidex_graph.transforms import invert, skew_many, transform_points
 
@@ -92,8 +92,9 @@ def _robust_callback(residual_function, keys_in_order: list[int], k: float):
 class CornerFactorSetup:
     """What the image's corner factor needs besides the variables."""
 
-    groups: tuple[tuple[str, np.ndarray], ...]  # (link, indices of its markers)
-    link_p: np.ndarray  # (n, 4, 3) each marker's corners in its link frame (m)
+    links: tuple[str, ...]  # the distinct links carrying markers
+    corner_link: np.ndarray  # (4n,) index into `links` of each corner's link
+    link_p: np.ndarray  # (4n, 3) each marker's corners in its link frame (m)
     depends: np.ndarray  # (4n, n_joints) bool: which joints move each corner
     pixels: np.ndarray  # (n, 4, 2) measured undistorted corners (px)
     inward: np.ndarray  # (n, 4, 2) unit image direction from each measured corner to its marker's centre
@@ -112,13 +113,15 @@ def corner_setup(model: RobotModel, observations: list[BoardObservation], **kwar
         links += [board.link] * len(observation.marker_ids)
         depends.append(np.tile(model.depends_on(board.link), (4 * len(observation.marker_ids), 1)))
         pixels.append(observation.pixels)
-    groups = tuple((link, np.flatnonzero(np.array(links) == link)) for link in dict.fromkeys(links))
+    distinct = tuple(dict.fromkeys(links))
+    corner_link = np.repeat([distinct.index(link) for link in links], 4)
     pixels = np.concatenate(pixels)
     # The detector's shift acts along the measured diagonals; their direction is known to a few
     # percent of a marker's size, and the shift is ~1 px, so taking it as data costs ~0.03 px.
     towards = pixels.mean(axis=1, keepdims=True) - pixels
     inward = towards / np.linalg.norm(towards, axis=2, keepdims=True)
-    return CornerFactorSetup(groups, np.concatenate(link_p), np.concatenate(depends), pixels, inward, **kwargs)
+    return CornerFactorSetup(distinct, corner_link, np.concatenate(link_p).reshape(-1, 3), np.concatenate(depends),
+                             pixels, inward, **kwargs)
 
 
 def corner_keys(model: RobotModel, setup: CornerFactorSetup) -> list[int]:
@@ -142,18 +145,17 @@ def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinemat
     if focal is not None:
         camera_matrix[0, 0] = camera_matrix[1, 1] = focal
     n = len(setup.pixels)
-    base_p = np.empty((n, 4, 3))
-    for link, index in setup.groups:
-        base_p[index] = transform_points(kinematics.base_T_link[link],
-                                         setup.link_p[index].reshape(-1, 3)).reshape(-1, 4, 3)
-    base_p = base_p.reshape(-1, 3)
+    # Straight to the camera frame: camera_T_link for each distinct link, gathered per corner.
     camera_T_base = invert(base_T_camera)
-    camera_p = transform_points(camera_T_base, base_p)
+    camera_T_links = np.array([camera_T_base @ kinematics.base_T_link[link] for link in setup.links])
+    per_corner = camera_T_links[setup.corner_link]
+    camera_p = np.einsum("nij,nj->ni", per_corner[:, :3, :3], setup.link_p) + per_corner[:, :3, 3]
+    if not want_jacobians:
+        predicted = project(camera_matrix, camera_p).reshape(n, 4, 2) + shift * setup.inward
+        return ((predicted - setup.pixels) / setup.sigma_px).reshape(n, 8), None
     pixel, d_pixel = project_with_jacobian(camera_matrix, camera_p)
     predicted = pixel.reshape(n, 4, 2) + shift * setup.inward
     residual = ((predicted - setup.pixels) / setup.sigma_px).reshape(n, 8)
-    if not want_jacobians:
-        return residual, None
 
     # d camera_p / d [pose tangent | joints], per point. A joint turns a point about its axis,
     # which in the camera frame is the rotated axis through the rotated joint centre.
@@ -214,35 +216,41 @@ class PosePriorSetup:
 
 
 def pose_prior_residual(setup: PosePriorSetup, base_T_camera: np.ndarray, kinematics: Kinematics,
-                        joints: tuple[int, ...], want_jacobians: bool):
-    """Whitened Log(measured^-1 * predicted) as one block (1, 6) and its Jacobian (1, 6, 6 + joints)."""
+                        depends: np.ndarray, want_jacobians: bool):
+    """Whitened Log(measured^-1 * predicted) (6,) and its Jacobian (6, 6 + n_joints).
+
+    `depends` (n_joints,) marks the joints that move the board; the others get zero columns.
+    """
     base_T_board = kinematics.base_T_link[setup.link] @ setup.link_T_board
     predicted = gtsam.Pose3(invert(base_T_camera) @ base_T_board)
     difference = gtsam.Pose3(setup.measured_camera_T_board).between(predicted)
     residual = setup.sqrt_information @ gtsam.Pose3.Logmap(difference)
     if not want_jacobians:
-        return residual[None], None
+        return residual, None
     d_log = gtsam.Pose3.LogmapDerivative(difference)
     # Perturbing the camera on the right moves the predicted board by -Ad(predicted^-1) in its tangent.
     d_pose = -d_log @ predicted.inverse().AdjointMap()
     # A joint turns everything downstream about a line (axis, origin) of the base frame: that twist,
     # carried into the board frame, is the board's tangent motion per radian.
-    base_twists = kinematics.base_twists()[list(joints)]
-    d_joints = d_log @ gtsam.Pose3(invert(base_T_board)).AdjointMap() @ base_twists.T
-    jacobian = setup.sqrt_information @ np.concatenate([d_pose, d_joints], axis=1)
-    return residual[None], jacobian[None]
+    d_joints = d_log @ gtsam.Pose3(invert(base_T_board)).AdjointMap() @ kinematics.base_twists().T * depends
+    return residual, setup.sqrt_information @ np.concatenate([d_pose, d_joints], axis=1)
 
 
-def make_pose_prior_factor(model: RobotModel, cache: KinematicsCache, setup: PosePriorSetup) -> gtsam.CustomFactor:
-    joints = model.joints_to(setup.link)
-    factor_keys = [keys.camera_key()] + [keys.joint_key(j) for j in joints]
+def make_pose_prior_factor(model: RobotModel, cache: KinematicsCache, setups: list[PosePriorSetup]) -> gtsam.CustomFactor:
+    """Every board's pose prior in one factor, each board robust on its own (one block per board)."""
+    factor_keys = [keys.camera_key()] + [keys.joint_key(j) for j in range(len(model.joints))]
+    depends = [model.depends_on(setup.link) for setup in setups]
 
     def residual(values: gtsam.Values, want_jacobians: bool):
-        return pose_prior_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values), joints,
-                                   want_jacobians)
+        base_T_camera = values.atPose3(keys.camera_key()).matrix()
+        kinematics = cache.at(values)
+        parts = [pose_prior_residual(setup, base_T_camera, kinematics, d, want_jacobians)
+                 for setup, d in zip(setups, depends)]
+        blocks = np.array([p[0] for p in parts])
+        return blocks, (np.array([p[1] for p in parts]) if want_jacobians else None)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6), factor_keys,
-                              _robust_callback(residual, factor_keys, setup.huber_k))
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6 * len(setups)), factor_keys,
+                              _robust_callback(residual, factor_keys, setups[0].huber_k))
 
 
 def joint_limit_residual(angles: np.ndarray, lower: np.ndarray, upper: np.ndarray, sigma: float):

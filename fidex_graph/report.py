@@ -39,6 +39,7 @@ def frame_json(image: str, robot: str, result: FrameResult) -> dict:
         "iterations": estimate.iterations,
         "detect_ms": round(result.detect_ms, 3),
         "solve_ms": round(estimate.solve_ms, 3),
+        "estimate_ms": round(estimate.estimate_ms, 3),
         "total_ms": round(result.total_ms, 3),
     }
     if estimate.camera_covariance is not None:

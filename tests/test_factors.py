@@ -93,11 +93,13 @@ def test_pose_prior_jacobians(so100, board_name):
         pose = gtsam.Pose3(base_T_camera).retract(x[:6]).matrix()
         q = angles.copy()
         q[list(chain_joints)] += x[6:]
-        return pose_prior_residual(setup, pose, model.kinematics(q), chain_joints, False)[0].ravel()
+        return pose_prior_residual(setup, pose, model.kinematics(q), model.depends_on(board.link), False)[0]
 
     numeric = numeric_jacobian(residual, np.zeros(6 + len(chain_joints)), lambda x, dx: x + dx)
-    _, jacobian = pose_prior_residual(setup, base_T_camera, model.kinematics(angles), chain_joints, True)
-    np.testing.assert_allclose(jacobian[0], numeric, atol=1e-5 * np.abs(numeric).max())
+    _, jacobian = pose_prior_residual(setup, base_T_camera, model.kinematics(angles), model.depends_on(board.link),
+                                      True)
+    np.testing.assert_allclose(jacobian[:, :6 + len(chain_joints)], numeric, atol=1e-5 * np.abs(numeric).max())
+    assert np.all(jacobian[:, 6 + len(chain_joints):] == 0)  # joints past the board's link do not move it
 
 
 def test_huber_blocks_give_the_robust_cost_and_irls_weights():
@@ -143,8 +145,8 @@ def test_gtsam_factors_match_residual_functions(so100):
                          camera_matrix=np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
                          estimate_focal=False, model_shift=True)
     corner = make_corner_factor(model, cache, setup)
-    prior = make_pose_prior_factor(model, cache, PosePriorSetup("gripper", board.link_T_board,
-                                                                random_pose(rng, 0.3), np.eye(6), 4.1))
+    prior = make_pose_prior_factor(model, cache, [PosePriorSetup("gripper", board.link_T_board,
+                                                                 random_pose(rng, 0.3), np.eye(6), 4.1)])
     limit = make_joint_limit_factor(np.full(6, -0.1), np.full(6, 0.1), 1e-3)
     for factor, rows in ((corner, 32), (prior, 6), (limit, 6)):
         linear = factor.linearize(values)

@@ -81,6 +81,7 @@ class Tally:
     answered: int = 0
     frames: int = 0
     solve_ms: list = field(default_factory=list)
+    estimate_ms: list = field(default_factory=list)
 
     def row(self, name: str) -> dict:
         errors = np.abs(self.joint_errors_deg)
@@ -96,6 +97,7 @@ class Tally:
             "camera_median_mm": float(np.median(self.camera_mm)) if self.camera_mm else None,
             "camera_median_deg": float(np.median(self.camera_deg)) if self.camera_deg else None,
             "solve_median_ms": float(np.median(self.solve_ms)) if self.solve_ms else None,
+            "estimate_median_ms": float(np.median(self.estimate_ms)) if self.estimate_ms else None,
         }
 
 
@@ -151,6 +153,7 @@ def _score(tally: Tally, estimate, scene, observable: np.ndarray, bound: np.ndar
         return
     tally.answered += 1
     tally.solve_ms.append(estimate.solve_ms)
+    tally.estimate_ms.append(estimate.estimate_ms)
     angles = np.array([estimate.joints[n] for n in model.joint_names])
     sigmas = np.array([estimate.joint_sigmas[n] for n in model.joint_names])
     errors = np.degrees(angles - scene.angles)
@@ -173,12 +176,12 @@ def markdown(results: dict) -> str:
     lines = [f"{results['scenes']} scenes, seed {results['seed']}, {results['machine']}; "
              f"corner noise {results['corner_noise_px']:.3f} px RMS per coordinate (after the common shift)", "",
              "| method | answered | joint median deg | joint p90 deg | >5 deg frames | within 3 sigma | "
-             "efficiency vs CRLB | camera mm | camera deg | solve ms |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "efficiency vs CRLB | camera mm | camera deg | LM ms | estimate ms |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["methods"]:
         lines.append(f"| {row['method']} | {row['answered']:.0%} | {row['joint_median_deg']:.3f} | "
                      f"{row['joint_p90_deg']:.3f} | {row['wrong_branch_rate']:.1%} | {row['within_3_sigma']:.1%} | "
                      f"{row['efficiency']:.2f} | {row['camera_median_mm']:.2f} | {row['camera_median_deg']:.3f} | "
-                     f"{row['solve_median_ms']:.1f} |")
+                     f"{row['solve_median_ms']:.1f} | {row['estimate_median_ms']:.1f} |")
     lines += ["", f"image to JSON (detection + corners_enc + JSON): median {results['image_to_json_median_ms']:.1f} ms, "
               f"p90 {results['image_to_json_p90_ms']:.1f} ms; rendering a scene: {results['render_median_ms']:.1f} ms"]
     return "\n".join(lines)

@@ -47,6 +47,10 @@ MAX_FACING_ANGLE_DEG = 80.0  # a board faces the camera when its +z is closer th
 MIN_FACING_BOARDS = 3
 MAX_SAMPLING_ATTEMPTS = 10_000
 NEAR_PLANE_M = 0.02  # boards with a corner nearer than this to the camera plane are not drawn
+TICKS_PER_TURN = 4096  # STS3215 encoder resolution
+BACKLASH_DEG = 0.5  # free play between motor and link, either way
+ARM_OFFSET_SIGMA_DEG = 2.0  # calibration drift per arm joint
+GRIPPER_OFFSET_MAX_RAD = 0.8  # half-turn homing can leave the gripper this far off
 
 
 class SceneError(ValueError):
@@ -165,6 +169,20 @@ def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
         if len(facing_boards(robot, scene)) >= MIN_FACING_BOARDS:
             return scene
     raise SceneError(f"no scene with {MIN_FACING_BOARDS} facing boards in {MAX_SAMPLING_ATTEMPTS} draws")
+
+
+def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Encoder readings (rad) of an SO-100 at true `angles`, and the true offsets (true = reading + offset).
+
+    The encoder sits on the motor side of the backlash (the link is up to BACKLASH_DEG either
+    way of the motor), reads in 4096 ticks a turn, and its calibration has drifted: a few
+    degrees per arm joint, up to GRIPPER_OFFSET_MAX_RAD on the gripper (half-turn homing).
+    """
+    offsets = np.radians(rng.normal(0.0, ARM_OFFSET_SIGMA_DEG, len(angles)))
+    offsets[-1] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD, GRIPPER_OFFSET_MAX_RAD)
+    motor = angles + np.radians(rng.uniform(-BACKLASH_DEG, BACKLASH_DEG, len(angles)))
+    tick = 2 * np.pi / TICKS_PER_TURN
+    return np.round((motor - offsets) / tick) * tick, offsets
 
 
 # ---------------------------------------------------------------- geometry

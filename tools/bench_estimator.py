@@ -30,15 +30,11 @@ from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robots import load_robot
-from fidex_graph.synthetic import project_corners, render_scene, sample_scene
+from fidex_graph.synthetic import project_corners, render_scene, sample_scene, simulated_encoders
 from fidex_graph.transforms import invert, rotation_angle
 
 OBSERVABLE_BOUND_DEG = 1.0
 WRONG_BRANCH_DEG = 5.0
-TICKS_PER_TURN = 4096
-BACKLASH_DEG = 0.5  # encoder reads the motor side: the link is up to this far either way
-ARM_OFFSET_SIGMA_DEG = 2.0  # calibration drift per arm joint
-GRIPPER_OFFSET_MAX_RAD = 0.8  # half-turn homing can leave the gripper this far off
 
 METHODS = {
     "corners_enc": (EstimatorConfig(formulation="corners"), True),
@@ -47,15 +43,6 @@ METHODS = {
     "pose_priors_enc": (EstimatorConfig(formulation="pose_priors"), True),
     "pose_priors_noenc": (EstimatorConfig(formulation="pose_priors"), False),
 }
-
-
-def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Readings (rad) and the true offsets: motor side with backlash, quantised, miscalibrated."""
-    offsets = np.radians(rng.normal(0, ARM_OFFSET_SIGMA_DEG, len(angles)))
-    offsets[-1] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD, GRIPPER_OFFSET_MAX_RAD)
-    motor = angles + np.radians(rng.uniform(-BACKLASH_DEG, BACKLASH_DEG, len(angles)))
-    tick = 2 * np.pi / TICKS_PER_TURN
-    return np.round((motor - offsets) / tick) * tick, offsets
 
 
 def corner_noise(robot, scene, observations) -> np.ndarray:

@@ -57,9 +57,10 @@ def add_parser(subparsers) -> None:
                         help="ArUco corner refinement (default: contour, chosen by measurement)")
     parser.add_argument("--corner-sigma", type=float, default=EstimatorConfig.marker_corner_sigma_px,
                         metavar="PX", help="corner noise sigma in pixels (default: %(default)s)")
-    parser.add_argument("--demo", action="store_true", help="render a scene of the SO-100 and estimate it "
-                        "(prints the truth beside the estimate on stderr)")
-    parser.add_argument("--seed", type=int, default=1, help="scene seed for --demo (default: %(default)s)")
+    parser.add_argument("--demo", action="store_true", help="render a scene of the SO-100 with miscalibrated "
+                        "encoders and estimate it (prints the truth beside the estimate on stderr)")
+    parser.add_argument("--seed", type=int, default=13, help="scene seed for --demo (default: %(default)s)")
+    parser.add_argument("--save-image", type=Path, metavar="PNG", help="with --demo, also write the rendered image")
     parser.set_defaults(run=run)
 
 
@@ -120,26 +121,31 @@ def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
 
 
 def run_demo(robot, config: EstimatorConfig, args) -> int:
-    """Render a seeded scene of the robot, estimate it, and show the errors against the truth."""
-    from fidex_graph.synthetic import render_scene, sample_scene
+    """Render a seeded scene with miscalibrated encoders, estimate it, and compare with the truth."""
+    from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 
     rng = np.random.default_rng(args.seed)
     scene = sample_scene(robot, rng)
     image = render_scene(robot, scene, rng)
-    readings = None
-    if args.encoders is None and args.demo:
-        readings = None
-    pipeline = FramePipeline(robot, scene.camera, config, args.refinement)
-    result = pipeline.process(image, readings)
+    readings, true_offsets = simulated_encoders(scene.angles, rng)
+    names = robot.model.joint_names
+    if args.save_image:
+        cv2.imwrite(str(args.save_image), image)
+        print(f"rendered scene written to {args.save_image}", file=sys.stderr)
+    result = FramePipeline(robot, scene.camera, config, args.refinement).process(image, dict(zip(names, readings)))
     print(json.dumps(frame_json(f"demo-seed-{args.seed}", robot.name, result)))
     estimate = result.estimate
-    if estimate.joints:
-        print(f"{'joint':<14}{'true deg':>10}{'est deg':>10}{'err deg':>9}{'sigma deg':>10}", file=sys.stderr)
-        for j, name in enumerate(robot.model.joint_names):
-            true, est = np.degrees(scene.angles[j]), np.degrees(estimate.joints[name])
-            print(f"{name:<14}{true:>10.3f}{est:>10.3f}{est - true:>9.3f}"
-                  f"{np.degrees(estimate.joint_sigmas[name]):>10.3f}", file=sys.stderr)
-        error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) * 1e3
-        print(f"camera position error {error_mm:.2f} mm; status {estimate.status}; "
-              f"{result.total_ms:.1f} ms image to estimate", file=sys.stderr)
-    return 0 if estimate.status != "failed" else 1
+    if not estimate.joints:
+        print(f"demo: {estimate.status}: {'; '.join(estimate.reasons)}", file=sys.stderr)
+        return 1
+    print(f"\n{'joint':<14}{'true':>9}{'estimate':>10}{'error':>8}{'sigma':>8}   "
+          f"{'offset':>8}{'estimate':>10}   (degrees)", file=sys.stderr)
+    for j, name in enumerate(names):
+        true, est = np.degrees(scene.angles[j]), np.degrees(estimate.joints[name])
+        print(f"{name:<14}{true:>9.2f}{est:>10.2f}{est - true:>8.2f}{np.degrees(estimate.joint_sigmas[name]):>8.2f}   "
+              f"{np.degrees(true_offsets[j]):>8.2f}{np.degrees(estimate.offsets[name]):>10.2f}", file=sys.stderr)
+    error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) * 1e3
+    print(f"camera position error {error_mm:.2f} mm; boards {', '.join(estimate.boards)}; status {estimate.status}"
+          f"{' (' + '; '.join(estimate.reasons) + ')' if estimate.reasons else ''}; "
+          f"{result.total_ms:.1f} ms from image to estimate", file=sys.stderr)
+    return 0

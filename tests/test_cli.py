@@ -1,0 +1,114 @@
+"""`fidex estimate` as a user runs it: files in, JSON Lines out, one clear line per mistake."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from fidex_graph.camera import save_camera_yaml
+from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+from tools.cli import main
+
+REQUIRED_KEYS = {"image", "status", "reason", "joints", "joint_sigmas", "base_T_camera", "boards", "solve_ms",
+                 "total_ms", "camera_matrix"}
+
+
+@pytest.fixture(scope="module")
+def scene_files(so100, tmp_path_factory):
+    """Two rendered images, their camera YAML and per-image encoder readings."""
+    folder = tmp_path_factory.mktemp("scenes")
+    paths, readings, scenes = [], [], []
+    for seed in (13, 16):
+        rng = np.random.default_rng(seed)
+        scene = sample_scene(so100, rng)
+        path = folder / f"scene{seed}.png"
+        cv2.imwrite(str(path), render_scene(so100, scene, rng))
+        values, _ = simulated_encoders(scene.angles, rng)
+        paths.append(path)
+        readings.append(dict(zip(so100.model.joint_names, values.tolist())))
+        scenes.append(scene)
+    camera = folder / "camera.yaml"
+    save_camera_yaml(camera, scenes[0].camera)
+    encoders = folder / "encoders.jsonl"
+    encoders.write_text("".join(json.dumps(r) + "\n" for r in readings))
+    return paths, camera, encoders, scenes
+
+
+def run(capsys, *argv):
+    code = main(["estimate", *map(str, argv)])
+    captured = capsys.readouterr()
+    return code, [json.loads(line) for line in captured.out.splitlines()], captured.err
+
+
+def test_images_with_camera_and_encoders(capsys, scene_files, so100):
+    paths, camera, encoders, scenes = scene_files
+    code, rows, err = run(capsys, *paths, "--camera", camera, "--encoders", encoders)
+    assert code == 0, err
+    assert len(rows) == 2
+    for row, scene, path in zip(rows, scenes, paths):
+        assert REQUIRED_KEYS <= set(row) and row["image"] == str(path)
+        assert row["status"] == "ok", row["reason"]
+        errors = np.array([row["joints"][n] for n in so100.model.joint_names]) - scene.angles
+        assert np.all(np.abs(errors) < np.radians(1))
+        assert set(row["offsets"]) == set(so100.model.joint_names)
+        base_T_camera = np.array(row["base_T_camera"])
+        assert base_T_camera.shape == (4, 4)
+        assert np.linalg.norm(base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) < 0.005
+
+
+def test_uncalibrated_photo_estimates_focal_and_says_degraded(capsys, scene_files):
+    paths, _, _, _ = scene_files
+    code, rows, _ = run(capsys, paths[0])
+    assert code == 0
+    assert rows[0]["status"] == "degraded" and "focal length estimated" in rows[0]["reason"]
+    assert abs(rows[0]["camera_matrix"][0][0] - 900) < 20
+
+
+def test_unreadable_image_is_one_line_and_the_rest_still_run(capsys, scene_files, tmp_path):
+    paths, camera, _, _ = scene_files
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"not a png")
+    code, rows, err = run(capsys, paths[0], tmp_path / "missing.png", junk, "--camera", camera)
+    assert code == 1
+    assert len(rows) == 1
+    assert err.count("\n") == 2 and "cannot read image" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--robot", "r2d2"], "unknown robot 'r2d2'"),
+    (["--camera", "/nonexistent.yaml"], "no such camera file"),
+    (["--encoders", "/nonexistent.json"], "cannot read encoder file"),
+])
+def test_bad_inputs_give_one_clear_line(capsys, scene_files, argv, message):
+    code, rows, err = run(capsys, scene_files[0][0], *argv)
+    assert code == 2 and rows == []
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_bad_yaml_and_bad_encoders(capsys, scene_files, tmp_path):
+    paths, camera, _, _ = scene_files
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("%YAML:1.0\nimage_width: 10\n")
+    code, _, err = run(capsys, paths[0], "--camera", bad_yaml)
+    assert code == 2 and "no camera_matrix" in err
+    short = tmp_path / "short.jsonl"
+    short.write_text('{"shoulder_pan": 0.1}\n')
+    code, _, err = run(capsys, *paths, "--camera", camera, "--encoders", short)
+    assert code == 2 and "1 readings for 2 images" in err
+    partial = tmp_path / "partial.json"
+    partial.write_text('{"shoulder_pan": 0.1}')
+    code, rows, err = run(capsys, paths[0], "--camera", camera, "--encoders", partial)
+    assert code == 1 and rows == [] and "missing" in err and "Traceback" not in err
+
+
+def test_demo_and_console_script():
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "estimate", "--demo"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(done.stdout)
+    assert row["status"] == "ok" and "camera position error" in done.stderr
+    helped = subprocess.run([sys.executable, "-m", "tools.cli", "estimate", "--help"], capture_output=True, text=True)
+    assert helped.returncode == 0 and "--encoders" in helped.stdout and "examples:" in helped.stdout

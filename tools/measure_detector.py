@@ -4,9 +4,10 @@
 
 Scene i is sampled from numpy.random.default_rng([seed, i]) by fidex_graph.synthetic and
 rendered at 1280x720 twice: with the default settings (blur 0.6 px, noise 2) and harder (blur
-1.0 px, noise 4). Every configuration is a fidex_graph.detection.make_detector call: first
-one factor at a time around OpenCV's defaults with CONTOUR refinement and no board recovery,
-then the winners added one by one; the last row is the library's own default.
+1.0 px, noise 4). Every configuration is a fidex_graph.detection.make_detector call (run on
+an enlarged image for the upscale rows): first one factor at a time around OpenCV's defaults
+with CONTOUR refinement and no board recovery, then the winners added one at a time, the
+library's default, and what else was tried on top of it.
 
 Columns:
   found     detected / projected markers (project_corners), pooled over scenes
@@ -37,13 +38,15 @@ import cv2
 import numpy as np
 
 from fidex_graph import synthetic
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
 from fidex_graph.robots import Robot, load_robot
 from fidex_graph.transforms import transform_points
 
 WRONG_PLACE_PX = 3.0  # a detection this far off (mean over its corners) found something else
 SETTINGS = {"default render (blur 0.6 px, noise 2)": {},
             "hard render (blur 1.0 px, noise 4)": {"blur_sigma_px": 1.0, "noise_std": 4.0}}
+COLUMNS = ("configuration", "scenes", "found", "visible", "false", "error px", "inward px", "debiased px", "ms",
+           "clutter")
 CLUTTER_CELL_PX = 40  # one random square per cell of this size
 CLUTTER_SIDE_PX = (12.0, 28.0)  # side of a random square's black border, uniform
 CLUTTER_STREAM = 1_000_000  # clutter images draw from default_rng([seed, this]), apart from any scene's
@@ -54,9 +57,9 @@ class Config:
     name: str
     parameters: dict | None = field(default_factory=dict)  # DetectorParameters overrides; None: the tuned ones
     refinement: str = "contour"
-    upscale: float | None = 1.0  # None: the library's default
     recover: bool | None = False  # board recovery; None: the library's default
-    slow: bool = False  # measured on --slow-scenes scenes only
+    upscale: float = 1.0  # detect on the image enlarged this much
+    slow: bool = False  # measured on --slow-scenes scenes, once each
 
 
 def one_factor(name: str, values) -> list[Config]:
@@ -67,23 +70,23 @@ def windows(low: int, high: int, step: int) -> dict:
     return {"adaptiveThreshWinSizeMin": low, "adaptiveThreshWinSizeMax": high, "adaptiveThreshWinSizeStep": step}
 
 
+POINT_SAMPLED_BITS = {"perspectiveRemovePixelPerCell": 3, "perspectiveRemoveIgnoredMarginPerCell": 0.34}
 CONFIGS = [
     Config("OpenCV defaults, CONTOUR"),
     Config("refinement NONE", refinement="none"),
     Config("refinement SUBPIX", refinement="subpix"),
     Config("refinement APRILTAG", refinement="apriltag", slow=True),
     *[Config(f"threshold windows {low}..{high} step {step}", windows(low, high, step))
-      for low, high, step in [(3, 13, 10), (3, 33, 10), (3, 23, 5), (3, 11, 2), (5, 15, 5), (7, 23, 8)]],
+      for low, high, step in [(3, 13, 10), (3, 33, 10), (3, 23, 5), (3, 7, 2), (3, 11, 2), (5, 15, 5), (7, 23, 8)]],
     *one_factor("adaptiveThreshConstant", [3, 5, 10]),
     *one_factor("minMarkerPerimeterRate", [0.02, 0.01]),
     *one_factor("polygonalApproxAccuracyRate", [0.05, 0.08]),
     *one_factor("minCornerDistanceRate", [0.02]),
     *one_factor("minMarkerDistanceRate", [0.05, 0.02]),
     *one_factor("minDistanceToBorder", [1]),
-    *one_factor("perspectiveRemovePixelPerCell", [2, 3, 5, 6, 8]),
+    *one_factor("perspectiveRemovePixelPerCell", [2, 3, 5, 8]),
     *one_factor("perspectiveRemoveIgnoredMarginPerCell", [0.05, 0.2, 0.3]),
-    Config("perspectiveRemovePixelPerCell 3, IgnoredMargin 0.34",
-           {"perspectiveRemovePixelPerCell": 3, "perspectiveRemoveIgnoredMarginPerCell": 0.34}),
+    Config("perspectiveRemovePixelPerCell 3, IgnoredMargin 0.34", POINT_SAMPLED_BITS),
     *one_factor("maxErroneousBitsInBorderRate", [0.2, 0.5]),
     *one_factor("errorCorrectionRate", [0.3, 0.8, 1.0]),
     Config("useAruco3Detection", {"useAruco3Detection": True}),
@@ -91,8 +94,38 @@ CONFIGS = [
     Config("upscale 2", upscale=2.0),
     Config("upscale 2, threshold windows 5..45 step 20", windows(5, 45, 20), upscale=2.0),
     Config("board recovery", recover=True),
-    Config("tuned (library default)", parameters=None, upscale=None, recover=None),
+    # The winners, added one at a time.
+    Config("+ point-sampled bits (PixelPerCell 3, IgnoredMargin 0.34)", POINT_SAMPLED_BITS, recover=True),
+    Config("+ adaptiveThreshConstant 5", {**POINT_SAMPLED_BITS, "adaptiveThreshConstant": 5}, recover=True),
+    Config("+ threshold windows 3..7 step 2 (= tuned)",
+           {**POINT_SAMPLED_BITS, "adaptiveThreshConstant": 5, **windows(3, 7, 2)}, recover=True),
+    Config("tuned (library default)", parameters=None, recover=None),
+    # What else was tried on top.
+    Config("tuned + errorCorrectionRate 0.8", {**TUNED_PARAMETERS, "errorCorrectionRate": 0.8}, recover=True),
+    Config("tuned + adaptiveThreshConstant 4", {**TUNED_PARAMETERS, "adaptiveThreshConstant": 4}, recover=True),
+    Config("tuned, upscale 2, threshold windows 5..13 step 4", {**TUNED_PARAMETERS, **windows(5, 13, 4)},
+           recover=True, upscale=2.0),
 ]
+
+
+class UpscaledDetector:
+    """A MarkerDetector run on the image enlarged `factor` times, reporting input-image pixels."""
+
+    def __init__(self, inner: MarkerDetector, factor: float):
+        self.inner = inner
+        self.factor = factor
+
+    def detect(self, grey: np.ndarray):
+        large = cv2.resize(grey, None, fx=self.factor, fy=self.factor, interpolation=cv2.INTER_LINEAR)
+        corners, ids = self.inner.detect(large)
+        # cv2.resize centres enlarged pixel x at (x + 0.5) / factor - 0.5 in the input image.
+        return [(c + 0.5) / self.factor - 0.5 for c in corners], ids
+
+
+def build(config: Config, spec):
+    options = {} if config.recover is None else {"recover": config.recover}
+    detector = make_detector(spec, config.refinement, parameters=config.parameters, **options)
+    return detector if config.upscale == 1.0 else UpscaledDetector(detector, config.upscale)
 
 
 @dataclass
@@ -136,11 +169,10 @@ class Tally:
 
     def row(self, name: str, scenes: int, clutter_per_1000: float | None) -> str:
         clutter = "–" if clutter_per_1000 is None else f"{clutter_per_1000:.1f}"
-        if not self.errors:
-            return f"| {name} | {scenes} | 0 % | 0 % | {self.false} | – | – | – | {np.median(self.ms):.1f} | {clutter} |"
-        return (f"| {name} | {scenes} | {100 * self.found / self.projected:.1f} % "
-                f"| {100 * self.visible_found / self.visible:.1f} % | {self.false} "
-                f"| {np.median(self.errors):.2f} | {np.mean(self.shifts):+.2f} | {np.median(self.debiased):.2f} "
+        corners = (f"{np.median(self.errors):.2f} | {np.mean(self.shifts):+.2f} | {np.median(self.debiased):.2f}"
+                   if self.errors else "– | – | –")
+        return (f"| {name} | {scenes} | {100 * self.found / max(self.projected, 1):.1f} % "
+                f"| {100 * self.visible_found / max(self.visible, 1):.1f} % | {self.false} | {corners} "
                 f"| {np.median(self.ms):.1f} | {clutter} |")
 
 
@@ -210,22 +242,23 @@ def clutter_image(rng: np.random.Generator, width: int = 1280, height: int = 720
     return cv2.cvtColor(np.clip(noisy, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR), count
 
 
-def build(config: Config, spec):
-    options = {name: getattr(config, name) for name in ("upscale", "recover") if getattr(config, name) is not None}
-    return make_detector(spec, config.refinement, parameters=config.parameters, **options)
-
-
-def measure(detector, images: list, repeats: int) -> Tally:
-    tally = Tally()
-    for image, truth, visible in images:
-        fastest = np.inf
-        for _ in range(repeats):
-            start = time.perf_counter()
-            detections = detect_markers(detector, image)
-            fastest = min(fastest, time.perf_counter() - start)
-        tally.ms.append(fastest * 1e3)
-        tally.add(detections, truth, visible)
-    return tally
+def score(detectors: list, slow: list[bool], images: list, repeats: int, slow_scenes: int, progress) -> list:
+    """One Tally per detector. Images go round all detectors in turn, so load spikes from
+    other processes hit every configuration alike; each time kept is the fastest of `repeats`."""
+    tallies = [Tally() for _ in detectors]
+    for index, (image, truth, visible) in enumerate(images):
+        progress(f"image {index + 1}/{len(images)}")
+        for detector, is_slow, tally in zip(detectors, slow, tallies):
+            if is_slow and index >= slow_scenes:
+                continue
+            fastest = np.inf
+            for _ in range(1 if is_slow else repeats):
+                start = time.perf_counter()
+                detections = detect_markers(detector, image)
+                fastest = min(fastest, time.perf_counter() - start)
+            tally.ms.append(fastest * 1e3)
+            tally.add(detections, truth, visible)
+    return tallies
 
 
 def clutter_rate(detector, clutter: list) -> float:
@@ -253,25 +286,22 @@ def main(argv: list[str] | None = None) -> None:
 
     robot = load_robot("so100")
     configs = [c for c in CONFIGS if not args.only or any(text in c.name for text in args.only)]
+    detectors = [build(config, robot.spec) for config in configs]
     clutter_rng = np.random.default_rng([args.seed, CLUTTER_STREAM])
     clutter = [clutter_image(clutter_rng) for _ in range(args.clutter)]
-    clutter_rates: dict[str, float] = {}
     print(f"{args.scenes} scenes per setting, seed {args.seed}; {platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, OpenCV {cv2.__version__}\n")
+    progress("clutter images")
+    clutter_rates = [None if config.slow or not clutter else clutter_rate(detector, clutter)
+                     for config, detector in zip(configs, detectors)]
     for setting_name, setting in SETTINGS.items():
         images = render_images(robot, args.scenes, args.seed, setting, progress)
-        print(f"### {setting_name}\n")
-        print("| configuration | scenes | found | visible | false | error px | inward px | debiased px | ms | clutter |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for k, config in enumerate(configs):
-            progress(f"{setting_name}: {k + 1}/{len(configs)} {config.name}")
-            detector = build(config, robot.spec)
-            subset = images[:args.slow_scenes] if config.slow else images
-            tally = measure(detector, subset, 1 if config.slow else args.repeats)
-            if config.name not in clutter_rates and clutter and not config.slow:
-                clutter_rates[config.name] = clutter_rate(detector, clutter)
-            print(tally.row(config.name, len(subset), clutter_rates.get(config.name)), flush=True)
-        print()
+        tallies = score(detectors, [c.slow for c in configs], images, args.repeats, args.slow_scenes,
+                        lambda message: progress(f"{setting_name}: {message}"))
+        print(f"### {setting_name}\n\n| {' | '.join(COLUMNS)} |\n|{'---|' * len(COLUMNS)}")
+        for config, tally, rate in zip(configs, tallies, clutter_rates):
+            print(tally.row(config.name, len(tally.ms), rate))
+        print(flush=True)
     progress("done\n")
 
 

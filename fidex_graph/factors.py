@@ -19,7 +19,7 @@ from fidex_graph import keys
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.projection import normalized, project, project_with_jacobian
 from fidex_graph.robot_model import Kinematics, RobotModel
-from fidex_graph.transforms import invert, skew_many, transform_points
+from fidex_graph.transforms import invert, skew_many, so3_log_many, so3_right_jacobian_inverse_many, transform_points
 
 
 class KinematicsCache:
@@ -215,39 +215,47 @@ class PosePriorSetup:
     huber_k: float
 
 
-def pose_prior_residual(setup: PosePriorSetup, base_T_camera: np.ndarray, kinematics: Kinematics,
-                        depends: np.ndarray, want_jacobians: bool):
-    """Whitened Log(measured^-1 * predicted) (6,) and its Jacobian (6, 6 + n_joints).
+def pose_prior_residuals(setups: list[PosePriorSetup], base_T_camera: np.ndarray, kinematics: Kinematics,
+                         depends: np.ndarray, want_jacobians: bool):
+    """Whitened pose errors, one block per board (B, 6), and their Jacobians (B, 6, 6 + n_joints).
 
-    `depends` (n_joints,) marks the joints that move the board; the others get zero columns.
+    The error of predicted P against measured M is (Log(R_M^T R_P), R_M^T (t_P - t_M)): the
+    right-perturbation coordinates in which the PnP covariance was computed. `depends`
+    (B, n_joints) marks the joints that move each board; the others get zero columns.
     """
-    base_T_board = kinematics.base_T_link[setup.link] @ setup.link_T_board
-    predicted = gtsam.Pose3(invert(base_T_camera) @ base_T_board)
-    difference = gtsam.Pose3(setup.measured_camera_T_board).between(predicted)
-    residual = setup.sqrt_information @ gtsam.Pose3.Logmap(difference)
+    camera_T_base = invert(base_T_camera)
+    predicted = np.array([camera_T_base @ kinematics.base_T_link[s.link] @ s.link_T_board for s in setups])
+    measured = np.array([s.measured_camera_T_board for s in setups])
+    information = np.array([s.sqrt_information for s in setups])
+    rotation_p, rotation_m_t = predicted[:, :3, :3], measured[:, :3, :3].transpose(0, 2, 1)
+    rotation_error = so3_log_many(rotation_m_t @ rotation_p)
+    position_p = predicted[:, :3, 3]
+    position_error = np.einsum("bij,bj->bi", rotation_m_t, position_p - measured[:, :3, 3])
+    residual = np.einsum("bij,bj->bi", information, np.concatenate([rotation_error, position_error], axis=1))
     if not want_jacobians:
         return residual, None
-    d_log = gtsam.Pose3.LogmapDerivative(difference)
-    # Perturbing the camera on the right moves the predicted board by -Ad(predicted^-1) in its tangent.
-    d_pose = -d_log @ predicted.inverse().AdjointMap()
-    # A joint turns everything downstream about a line (axis, origin) of the base frame: that twist,
-    # carried into the board frame, is the board's tangent motion per radian.
-    d_joints = d_log @ gtsam.Pose3(invert(base_T_board)).AdjointMap() @ kinematics.base_twists().T * depends
-    return residual, setup.sqrt_information @ np.concatenate([d_pose, d_joints], axis=1)
+    log_derivative = so3_right_jacobian_inverse_many(rotation_error) @ rotation_p.transpose(0, 2, 1)
+    # The camera on the right: every predicted board moves by Exp(-delta) in the camera frame.
+    d_rotation = [-log_derivative, np.zeros((len(setups), 3, 3))]
+    d_position = [rotation_m_t @ skew_many(position_p), -rotation_m_t]
+    # A joint turns each board about its axis, a line of the camera frame.
+    axes = kinematics.base_axes @ camera_T_base[:3, :3].T  # (n, 3)
+    origins = transform_points(camera_T_base, kinematics.base_origins)
+    d_rotation.append((log_derivative @ axes.T) * depends[:, None, :])
+    swing = np.cross(axes[None], position_p[:, None, :] - origins[None])  # (B, n, 3)
+    d_position.append((rotation_m_t @ swing.transpose(0, 2, 1)) * depends[:, None, :])
+    jacobian = np.concatenate([np.concatenate(d_rotation, axis=2), np.concatenate(d_position, axis=2)], axis=1)
+    return residual, information @ jacobian
 
 
 def make_pose_prior_factor(model: RobotModel, cache: KinematicsCache, setups: list[PosePriorSetup]) -> gtsam.CustomFactor:
     """Every board's pose prior in one factor, each board robust on its own (one block per board)."""
     factor_keys = [keys.camera_key()] + [keys.joint_key(j) for j in range(len(model.joints))]
-    depends = [model.depends_on(setup.link) for setup in setups]
+    depends = np.array([model.depends_on(setup.link) for setup in setups])
 
     def residual(values: gtsam.Values, want_jacobians: bool):
-        base_T_camera = values.atPose3(keys.camera_key()).matrix()
-        kinematics = cache.at(values)
-        parts = [pose_prior_residual(setup, base_T_camera, kinematics, d, want_jacobians)
-                 for setup, d in zip(setups, depends)]
-        blocks = np.array([p[0] for p in parts])
-        return blocks, (np.array([p[1] for p in parts]) if want_jacobians else None)
+        return pose_prior_residuals(setups, values.atPose3(keys.camera_key()).matrix(), cache.at(values), depends,
+                                    want_jacobians)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6 * len(setups)), factor_keys,
                               _robust_callback(residual, factor_keys, setups[0].huber_k))

@@ -89,3 +89,31 @@ def best_angle_about_axis(axis: np.ndarray, rotation: np.ndarray) -> float:
     """
     along = axis @ rotation @ axis
     return float(np.arctan2(np.trace(skew(axis).T @ rotation), np.trace(rotation) - along))
+
+
+def so3_log_many(rotations: np.ndarray) -> np.ndarray:
+    """Rotation vectors (B, 3) of rotations (B, 3, 3): axis times angle, angle in [0, pi]."""
+    cos = np.clip((np.trace(rotations, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    vee = np.stack([rotations[:, 2, 1] - rotations[:, 1, 2], rotations[:, 0, 2] - rotations[:, 2, 0],
+                    rotations[:, 1, 0] - rotations[:, 0, 1]], axis=1) / 2  # sin(angle) * axis
+    sin = np.sin(angle)
+    scale = np.where(angle < 1e-8, 1.0 + angle**2 / 6, angle / np.where(sin > 1e-12, sin, 1.0))
+    out = vee * scale[:, None]
+    for i in np.flatnonzero(angle > np.pi - 1e-3):
+        # Near a half turn sin(angle) vanishes: take the axis from the symmetric part instead.
+        symmetric = (rotations[i] + rotations[i].T) / 2 - cos[i] * np.eye(3)
+        axis = symmetric[np.argmax(np.diag(symmetric))]
+        axis = axis / np.linalg.norm(axis)
+        out[i] = axis * angle[i] * (1.0 if axis @ vee[i] >= 0 else -1.0)
+    return out
+
+
+def so3_right_jacobian_inverse_many(vectors: np.ndarray) -> np.ndarray:
+    """J_r^-1 (B, 3, 3) at rotation vectors (B, 3): d log(R Exp(d)) / d d at d = 0."""
+    angle = np.linalg.norm(vectors, axis=1)
+    k = skew_many(vectors)
+    small = angle < 1e-6
+    safe = np.where(small, 1.0, angle)
+    coefficient = np.where(small, 1.0 / 12, 1 / safe**2 - (1 + np.cos(safe)) / (2 * safe * np.sin(safe)))
+    return np.eye(3) + 0.5 * k + coefficient[:, None, None] * (k @ k)

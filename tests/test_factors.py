@@ -9,7 +9,8 @@ from fidex_graph.board_observation import BoardObservation
 from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_residual,
                                  corner_setup, huber_loss_blocks, huber_weighted_blocks, huber_whitened_norm,
                                  joint_limit_residual, make_corner_factor,
-                                 make_joint_limit_factor, make_pose_prior_factor, pose_prior_residual)
+                                 make_joint_limit_factor, make_pose_prior_factor, pose_prior_residuals)
+from fidex_graph.transforms import so3_log_many, so3_right_jacobian_inverse_many
 
 STEP = 1e-6
 
@@ -77,29 +78,39 @@ def test_corner_jacobians(so100, board_names, focal, shift):
         assert np.all(analytic[~rows_moved, 6 + j] == 0)
 
 
-@pytest.mark.parametrize("board_name", ["shoulder", "gripper", "jaw"])
-def test_pose_prior_jacobians(so100, board_name):
+@pytest.mark.parametrize("board_names", [("shoulder",), ("gripper", "jaw"), ("base", "upper_arm", "wrist")])
+def test_pose_prior_jacobians(so100, board_names):
     rng = np.random.default_rng(3)
     model = so100.model
-    board = so100.spec.board(board_name)
     angles = rng.uniform(-1, 1, size=6)
     base_T_camera = random_pose(rng)
-    measured = random_pose(rng, 0.5)
-    information = np.linalg.qr(rng.normal(size=(6, 6)))[1] * 10
-    setup = PosePriorSetup(board.link, board.link_T_board, measured, information, huber_k=1e9)
-    chain_joints = model.joints_to(board.link)
+    setups = [PosePriorSetup(so100.spec.board(name).link, so100.spec.board(name).link_T_board, random_pose(rng, 0.5),
+                             np.linalg.qr(rng.normal(size=(6, 6)))[1] * 10, huber_k=1e9) for name in board_names]
+    depends = np.array([model.depends_on(s.link) for s in setups])
 
     def residual(x):
         pose = gtsam.Pose3(base_T_camera).retract(x[:6]).matrix()
-        q = angles.copy()
-        q[list(chain_joints)] += x[6:]
-        return pose_prior_residual(setup, pose, model.kinematics(q), model.depends_on(board.link), False)[0]
+        return pose_prior_residuals(setups, pose, model.kinematics(angles + x[6:]), depends, False)[0].ravel()
 
-    numeric = numeric_jacobian(residual, np.zeros(6 + len(chain_joints)), lambda x, dx: x + dx)
-    _, jacobian = pose_prior_residual(setup, base_T_camera, model.kinematics(angles), model.depends_on(board.link),
-                                      True)
-    np.testing.assert_allclose(jacobian[:, :6 + len(chain_joints)], numeric, atol=1e-5 * np.abs(numeric).max())
-    assert np.all(jacobian[:, 6 + len(chain_joints):] == 0)  # joints past the board's link do not move it
+    numeric = numeric_jacobian(residual, np.zeros(12), lambda x, dx: x + dx)
+    blocks, jacobian = pose_prior_residuals(setups, base_T_camera, model.kinematics(angles), depends, True)
+    np.testing.assert_allclose(jacobian.reshape(blocks.size, -1), numeric, atol=1e-5 * np.abs(numeric).max())
+    for b in range(len(setups)):
+        assert np.all(jacobian[b][:, 6:][:, ~depends[b]] == 0)  # joints past a board's link do not move it
+
+
+def test_rotation_log_and_its_derivative_near_zero_and_half_turns():
+    rng = np.random.default_rng(4)
+    vectors = np.concatenate([rng.normal(size=(20, 3)) * 1.2, [[1e-9, 0, 0], [0, np.pi - 1e-5, 0]]])
+    rotations = np.array([gtsam.Rot3.Expmap(v).matrix() for v in vectors])
+    logs = so3_log_many(rotations)
+    for log, rotation in zip(logs, rotations):
+        np.testing.assert_allclose(gtsam.Rot3.Expmap(log).matrix(), rotation, atol=1e-9)
+    inverse = so3_right_jacobian_inverse_many(logs[:20])
+    for log, rotation, jr_inv in zip(logs[:20], rotations[:20], inverse):
+        numeric = numeric_jacobian(lambda d: gtsam.Rot3.Logmap(gtsam.Rot3(rotation @ gtsam.Rot3.Expmap(d).matrix())),
+                                   np.zeros(3), lambda x, dx: x + dx)
+        np.testing.assert_allclose(jr_inv, numeric, atol=1e-6)
 
 
 def test_huber_blocks_give_the_robust_cost_and_irls_weights():

@@ -20,13 +20,18 @@ class BoardObservation:
     marker_ids: tuple[int, ...]  # detected ids on this board
     board_p: np.ndarray  # (n, 4, 3) marker corners in the board frame (m)
     pixels: np.ndarray  # (n, 4, 2) detected corners, undistorted to the pinhole model (px)
+    recovered: np.ndarray | None = None  # (n,) bool: found by board recovery, corners unrefined
+
+    def __post_init__(self):
+        if self.recovered is None:
+            object.__setattr__(self, "recovered", np.zeros(len(self.marker_ids), bool))
 
     def without(self, marker_ids: set[int]) -> "BoardObservation | None":
         keep = [k for k, i in enumerate(self.marker_ids) if i not in marker_ids]
         if not keep:
             return None
         return BoardObservation(self.board, tuple(self.marker_ids[k] for k in keep),
-                                self.board_p[keep], self.pixels[keep])
+                                self.board_p[keep], self.pixels[keep], self.recovered[keep])
 
 
 @dataclass(frozen=True)
@@ -42,21 +47,22 @@ def group_by_board(spec: ExoskeletonSpec, detections: list[MarkerDetection],
     counts: dict[int, int] = {}
     for detection in detections:
         counts[detection.marker_id] = counts.get(detection.marker_id, 0) + 1
-    per_board: dict[int, list[tuple[int, int, np.ndarray]]] = {}
+    per_board: dict[int, list[tuple[int, int, np.ndarray, bool]]] = {}
     for detection in detections:
         # An id seen twice in one image cannot be told apart from its impostor: drop both.
         if detection.marker_id not in lookup or counts[detection.marker_id] > 1:
             continue
         board_index, marker_index = lookup[detection.marker_id]
-        per_board.setdefault(board_index, []).append((detection.marker_id, marker_index, detection.corners))
+        per_board.setdefault(board_index, []).append((detection.marker_id, marker_index, detection.corners,
+                                                      detection.recovered))
     observations = []
     for board_index in sorted(per_board):
         board = spec.boards[board_index]
         entries = sorted(per_board[board_index], key=lambda e: e[1])
         corners = board.marker_corners()
         pixels = camera.undistort(np.concatenate([e[2] for e in entries])).reshape(-1, 4, 2)
-        observations.append(BoardObservation(board, tuple(e[0] for e in entries),
-                                             corners[[e[1] for e in entries]], pixels))
+        observations.append(BoardObservation(board, tuple(e[0] for e in entries), corners[[e[1] for e in entries]],
+                                             pixels, np.array([e[3] for e in entries])))
     return observations
 
 

@@ -15,6 +15,9 @@ class EstimatorConfig:
     formulation: str = "corners"
     # Random error of one detected corner coordinate (px); measured in docs/estimator.md.
     marker_corner_sigma_px: float = 0.5
+    # Markers found by board recovery keep unrefined corners: their sigma is this many times larger
+    # (measured: 0.5 px against 0.23 px, docs/detector.md).
+    recovered_corner_sigma_scale: float = 2.0
     # Model the detector's common inward corner shift as one unknown per image.
     model_corner_shift: bool = True
     # Prior on that shift (px): it is ~0.6-0.9 px on real detections.
@@ -43,7 +46,7 @@ class EstimatorConfig:
     def __post_init__(self):
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, not {self.formulation!r}")
-        positive = ("marker_corner_sigma_px", "corner_shift_prior_sigma_px", "encoder_sigma_rad",
+        positive = ("marker_corner_sigma_px", "recovered_corner_sigma_scale", "corner_shift_prior_sigma_px", "encoder_sigma_rad",
                     "weak_joint_prior_sigma_rad", "joint_limit_sigma_rad", "huber_k", "outlier_threshold")
         for name in positive:
             if not getattr(self, name) > 0:

@@ -25,9 +25,13 @@ class CornerBound:
 
 def corner_crlb(model: RobotModel, observations: list[BoardObservation], camera_matrix: np.ndarray,
                 angles: np.ndarray, base_T_camera: np.ndarray, corner_sigma_px: float,
-                model_shift: bool = True) -> CornerBound:
-    """The bound for the markers in `observations` (only which corners were seen matters)."""
-    setup = corner_setup(model, observations, sigma_px=corner_sigma_px, huber_k=np.inf,
+                recovered_sigma_px: float | None = None, model_shift: bool = True) -> CornerBound:
+    """The bound for the markers in `observations` (only which corners were seen matters).
+
+    `recovered_sigma_px` is the noise of markers found by board recovery (default: the same).
+    """
+    scale = 1.0 if recovered_sigma_px is None else recovered_sigma_px / corner_sigma_px
+    setup = corner_setup(model, observations, sigma_px=corner_sigma_px, recovered_sigma_scale=scale, huber_k=np.inf,
                          camera_matrix=camera_matrix, estimate_focal=False, model_shift=model_shift)
     _, jacobian = corner_residual(setup, base_T_camera, model.kinematics(angles), None, 0.0, True)
     jacobian = jacobian.reshape(-1, jacobian.shape[-1])

@@ -73,6 +73,8 @@ RECOVERY_ERROR_CORRECTION_RATE = 1.6
 class MarkerDetection:
     marker_id: int
     corners: np.ndarray  # (4, 2) image pixels, OpenCV corner order, as detected (distorted)
+    # Found by board recovery: its corners skipped CONTOUR refinement, ~2x the random error.
+    recovered: bool = False
 
 
 class MarkerDetector:
@@ -86,13 +88,15 @@ class MarkerDetector:
                                         spec.dictionary, np.array(board.ids))
                         for board in spec.boards] if recover else []
 
-    def detect(self, grey: np.ndarray) -> tuple[list[np.ndarray], np.ndarray | None]:
-        """Corners (each (4, 2), px) and ids (n, 1) or None, as OpenCV returns them."""
+    def detect(self, grey: np.ndarray) -> tuple[list[np.ndarray], np.ndarray | None, int]:
+        """Corners (each (4, 2), px), ids (n, 1) or None as OpenCV returns them, and how many of
+        them came from the first pass (the rest were recovered)."""
         corners, ids, rejected = self._aruco.detectMarkers(grey)
+        first_pass = 0 if ids is None else len(ids)
         if ids is not None:
             for board in self._boards:
                 corners, ids, rejected, _ = self._aruco.refineDetectedMarkers(grey, board, corners, ids, rejected)
-        return [c.reshape(4, 2).astype(float) for c in corners], ids
+        return [c.reshape(4, 2).astype(float) for c in corners], ids, first_pass
 
 
 def make_detector(spec: ExoskeletonSpec, refinement: str = "contour", *,
@@ -116,7 +120,8 @@ def make_detector(spec: ExoskeletonSpec, refinement: str = "contour", *,
 def detect_markers(detector: MarkerDetector, image: np.ndarray) -> list[MarkerDetection]:
     """All markers of the detector's dictionary in a BGR or grey image."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    corners, ids = detector.detect(grey)
+    corners, ids, first_pass = detector.detect(grey)
     if ids is None:
         return []
-    return [MarkerDetection(int(i), c) for i, c in zip(ids.ravel(), corners)]
+    # refineDetectedMarkers appends what it recovers after the markers it was given.
+    return [MarkerDetection(int(i), c, k >= first_pass) for k, (i, c) in enumerate(zip(ids.ravel(), corners))]

@@ -229,6 +229,7 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
     if config.formulation == "corners":
         observations = [o for o, _ in hypotheses]
         setup = corner_setup(model, observations, sigma_px=config.marker_corner_sigma_px,
+                             recovered_sigma_scale=config.recovered_corner_sigma_scale,
                              huber_k=config.huber_k, camera_matrix=problem.camera_matrix,
                              estimate_focal=problem.estimate_focal, model_shift=use_shift)
         marker_factors.append((observations, make_corner_factor(model, cache, setup)))

@@ -98,15 +98,19 @@ class CornerFactorSetup:
     depends: np.ndarray  # (4n, n_joints) bool: which joints move each corner
     pixels: np.ndarray  # (n, 4, 2) measured undistorted corners (px)
     inward: np.ndarray  # (n, 4, 2) unit image direction from each measured corner to its marker's centre
-    sigma_px: float
+    sigma_px: np.ndarray  # (n,) each marker's corner sigma (px)
     huber_k: float
     camera_matrix: np.ndarray  # K; its focal length is replaced by the variable when estimated
     estimate_focal: bool
     model_shift: bool
 
 
-def corner_setup(model: RobotModel, observations: list[BoardObservation], **kwargs) -> CornerFactorSetup:
+def corner_setup(model: RobotModel, observations: list[BoardObservation], sigma_px: float,
+                 recovered_sigma_scale: float = 1.0, **kwargs) -> CornerFactorSetup:
+    """The image's corners as one factor's data; recovered markers get `recovered_sigma_scale` x sigma."""
     links, link_p, depends, pixels = [], [], [], []
+    recovered = np.concatenate([o.recovered for o in observations])
+    sigmas = np.where(recovered, sigma_px * recovered_sigma_scale, sigma_px)
     for observation in observations:
         board = observation.board
         link_p.append(transform_points(board.link_T_board, observation.board_p.reshape(-1, 3)).reshape(-1, 4, 3))
@@ -121,7 +125,7 @@ def corner_setup(model: RobotModel, observations: list[BoardObservation], **kwar
     towards = pixels.mean(axis=1, keepdims=True) - pixels
     inward = towards / np.linalg.norm(towards, axis=2, keepdims=True)
     return CornerFactorSetup(distinct, corner_link, np.concatenate(link_p).reshape(-1, 3), np.concatenate(depends),
-                             pixels, inward, **kwargs)
+                             pixels, inward, sigmas, **kwargs)
 
 
 def corner_keys(model: RobotModel, setup: CornerFactorSetup) -> list[int]:
@@ -152,10 +156,10 @@ def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinemat
     camera_p = np.einsum("nij,nj->ni", per_corner[:, :3, :3], setup.link_p) + per_corner[:, :3, 3]
     if not want_jacobians:
         predicted = project(camera_matrix, camera_p).reshape(n, 4, 2) + shift * setup.inward
-        return ((predicted - setup.pixels) / setup.sigma_px).reshape(n, 8), None
+        return ((predicted - setup.pixels) / setup.sigma_px[:, None, None]).reshape(n, 8), None
     pixel, d_pixel = project_with_jacobian(camera_matrix, camera_p)
     predicted = pixel.reshape(n, 4, 2) + shift * setup.inward
-    residual = ((predicted - setup.pixels) / setup.sigma_px).reshape(n, 8)
+    residual = ((predicted - setup.pixels) / setup.sigma_px[:, None, None]).reshape(n, 8)
 
     # d camera_p / d [pose tangent | joints], per point. A joint turns a point about its axis,
     # which in the camera frame is the rotated axis through the rotated joint centre.
@@ -172,7 +176,7 @@ def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinemat
     if setup.model_shift:
         columns.append(setup.inward.reshape(-1, 2, 1))
     d_predicted = np.concatenate(columns, axis=2) if len(columns) > 1 else columns[0]
-    return residual, d_predicted.reshape(n, 8, -1) / setup.sigma_px
+    return residual, d_predicted.reshape(n, 8, -1) / setup.sigma_px[:, None, None]
 
 
 def _turn_rates(axes: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:

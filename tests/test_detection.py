@@ -59,6 +59,9 @@ def test_board_recovery_only_adds_markers(so100, scenes):
     assert set(plain) < set(recovered) <= set(truth)
     for marker_id, corners in plain.items():
         np.testing.assert_array_equal(recovered[marker_id], corners)
+    # The flag names exactly the markers the first pass missed.
+    flagged = {d.marker_id for d in detect_markers(make_detector(so100.spec), image) if d.recovered}
+    assert flagged == set(recovered) - set(plain)
 
 
 def test_upscaled_detection_reports_input_image_pixels(so100, scenes):

@@ -45,8 +45,9 @@ METHODS = {
 }
 
 
-def corner_noise(robot, scene, observations) -> np.ndarray:
-    """Detected minus true corners (px, (N, 2)) after removing the image's common inward shift."""
+def corner_noise(robot, scene, observations) -> tuple[np.ndarray, np.ndarray]:
+    """Detected minus true corners (px, (N, 2)) after removing the image's common inward shift,
+    and whether each came from a recovered marker (N,)."""
     truth = project_corners(robot, scene)
     detected = np.concatenate([o.pixels for o in observations])
     true = np.concatenate([truth[i] for o in observations for i in o.marker_ids]).reshape(detected.shape)
@@ -54,7 +55,8 @@ def corner_noise(robot, scene, observations) -> np.ndarray:
     inward /= np.linalg.norm(inward, axis=2, keepdims=True)
     error = detected - true
     shift = np.sum(error * inward) / inward[..., 0].size
-    return (error - shift * inward).reshape(-1, 2)
+    recovered = np.repeat(np.concatenate([o.recovered for o in observations]), 4)
+    return (error - shift * inward).reshape(-1, 2), recovered
 
 
 @dataclass
@@ -111,13 +113,15 @@ def run(scenes: int, seed: int, progress) -> dict:
         frames.append((scene, observations, encoders))
         progress(index + 1, 2 * scenes)
     # The bound needs the corner noise, which only the whole run measures.
-    noise = np.concatenate([corner_noise(robot, scene, observations) for scene, observations, _ in frames if observations])
-    noise_px = float(np.sqrt(np.mean(noise**2)))
+    pairs = [corner_noise(robot, scene, observations) for scene, observations, _ in frames if observations]
+    noise, recovered = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+    noise_px = float(np.sqrt(np.mean(noise[~recovered] ** 2)))
+    recovered_noise_px = float(np.sqrt(np.mean(noise[recovered] ** 2))) if recovered.any() else noise_px
     for index, (scene, observations, encoders) in enumerate(frames):
         bound = np.full(len(model.joints), np.inf)
         if observations:
             bound = corner_crlb(model, observations, scene.camera.camera_matrix, scene.angles, scene.base_T_camera,
-                                noise_px).joint_sigmas
+                                noise_px, recovered_noise_px).joint_sigmas
         observable = bound < np.radians(OBSERVABLE_BOUND_DEG)
         for name, (config, with_encoders) in METHODS.items():
             estimate = estimate_frame(model, observations, scene.camera, (scene.camera.width, scene.camera.height),
@@ -126,6 +130,8 @@ def run(scenes: int, seed: int, progress) -> dict:
         progress(scenes + index + 1, 2 * scenes)
     return {
         "corner_noise_px": noise_px,
+        "recovered_corner_noise_px": recovered_noise_px,
+        "recovered_share": float(recovered.mean()),
         "scenes": scenes, "seed": seed, "machine": f"{platform.machine()}, {_cores()} cores, {platform.python_version()}",
         "methods": [tallies[name].row(name) for name in METHODS],
         "image_to_json_median_ms": float(np.median(pipeline_ms)),
@@ -161,7 +167,9 @@ def _cores() -> int:
 
 def markdown(results: dict) -> str:
     lines = [f"{results['scenes']} scenes, seed {results['seed']}, {results['machine']}; "
-             f"corner noise {results['corner_noise_px']:.3f} px RMS per coordinate (after the common shift)", "",
+             f"corner noise {results['corner_noise_px']:.3f} px RMS per coordinate after the common shift "
+             f"({results['recovered_corner_noise_px']:.3f} px on the {results['recovered_share']:.0%} of corners "
+             "from recovered markers)", "",
              "| method | answered | joint median deg | joint p90 deg | >5 deg frames | within 3 sigma | "
              "efficiency vs CRLB | camera mm | camera deg | LM ms | estimate ms |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in results["methods"]:

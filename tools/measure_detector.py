@@ -117,9 +117,9 @@ class UpscaledDetector:
 
     def detect(self, grey: np.ndarray):
         large = cv2.resize(grey, None, fx=self.factor, fy=self.factor, interpolation=cv2.INTER_LINEAR)
-        corners, ids = self.inner.detect(large)
+        corners, ids, first_pass = self.inner.detect(large)
         # cv2.resize centres enlarged pixel x at (x + 0.5) / factor - 0.5 in the input image.
-        return [(c + 0.5) / self.factor - 0.5 for c in corners], ids
+        return [(c + 0.5) / self.factor - 0.5 for c in corners], ids, first_pass
 
 
 def build(config: Config, spec):

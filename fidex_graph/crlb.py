@@ -25,27 +25,33 @@ class CornerBound:
 
 def corner_crlb(model: RobotModel, observations: list[BoardObservation], camera_matrix: np.ndarray,
                 angles: np.ndarray, base_T_camera: np.ndarray, corner_sigma_px: float,
-                recovered_sigma_px: float | None = None, model_shift: bool = True) -> CornerBound:
+                recovered_sigma_px: float | None = None, model_shift: bool = True,
+                joint_prior_sigmas: np.ndarray | None = None) -> CornerBound:
     """The bound for the markers in `observations` (only which corners were seen matters).
 
     `recovered_sigma_px` is the noise of markers found by board recovery (default: the same).
+    `joint_prior_sigmas` (n,) rad adds independent Gaussian priors on the joints (an encoder
+    with its offset prior), giving the Bayesian bound of an estimator that uses them.
     """
     scale = 1.0 if recovered_sigma_px is None else recovered_sigma_px / corner_sigma_px
     setup = corner_setup(model, observations, sigma_px=corner_sigma_px, recovered_sigma_scale=scale, huber_k=np.inf,
                          camera_matrix=camera_matrix, estimate_focal=False, model_shift=model_shift)
     _, jacobian = corner_residual(setup, base_T_camera, model.kinematics(angles), None, 0.0, True)
     jacobian = jacobian.reshape(-1, jacobian.shape[-1])
-    covariance = np.linalg.pinv(jacobian.T @ jacobian, hermitian=True, rcond=1e-12)
+    information = jacobian.T @ jacobian
+    if joint_prior_sigmas is not None:
+        joints = np.arange(6, 6 + len(model.joints))
+        information[joints, joints] += 1 / np.asarray(joint_prior_sigmas) ** 2
+    covariance = np.linalg.pinv(information, hermitian=True, rcond=1e-12)
     variances = np.diag(covariance)[6:6 + len(model.joints)]
     # pinv gives zero variance along null directions: those joints are unobservable, say so.
-    null = _null_joints(jacobian, len(model.joints))
+    null = _null_joints(information, len(model.joints))
     sigmas = np.where(null, np.inf, np.sqrt(np.maximum(variances, 0)))
     return CornerBound(sigmas, covariance[:6, :6])
 
 
-def _null_joints(jacobian: np.ndarray, joint_count: int, tolerance: float = 1e-9) -> np.ndarray:
+def _null_joints(information: np.ndarray, joint_count: int, tolerance: float = 1e-9) -> np.ndarray:
     """Joints that take part in a near-null direction of the information matrix."""
-    information = jacobian.T @ jacobian
     values, vectors = np.linalg.eigh(information)
     weak = vectors[:, values < tolerance * max(values.max(), 1e-300)]
     return np.any(np.abs(weak[6:6 + joint_count]) > 1e-3, axis=1) if weak.size else np.zeros(joint_count, bool)

@@ -18,7 +18,7 @@ from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import best_angle_about_axis, invert, rotation_angle
 
 # Boards with fewer markers than this place no link by PnP.
-MIN_PNP_MARKERS = 2
+MIN_PNP_MARKERS = 3
 # Joints a weakly seen board sets by grid search, and grid points per joint.
 WEAK_GRID_JOINTS = 2
 WEAK_GRID_SIZE = 48
@@ -50,8 +50,8 @@ def link_hypotheses(observations: list[tuple[BoardObservation, list[PoseHypothes
     """camera_T_link candidates per link, from the link's board with the most detected markers.
 
     The second IPPE solution stays a candidate only while the corners do not rule it out. A
-    board with fewer than MIN_PNP_MARKERS markers gives no candidate: one small square's pose
-    is too ill-determined to place a link (see place_weak_boards).
+    board with fewer than MIN_PNP_MARKERS markers gives no candidate: the pose of one or two
+    small squares is too ill-determined to place a link (see place_weak_boards).
     """
     out: dict[str, tuple[int, list[np.ndarray]]] = {}
     for observation, hypotheses in observations:

@@ -24,13 +24,14 @@ import numpy as np
 
 from fidex_graph.board_observation import group_by_board
 from fidex_graph.config import EstimatorConfig
+from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robots import load_robot
-from fidex_graph.synthetic import project_corners, render_scene, sample_scene, simulated_encoders
+from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex_graph.transforms import invert, rotation_angle
 
 OBSERVABLE_BOUND_DEG = 1.0
@@ -45,18 +46,9 @@ METHODS = {
 }
 
 
-def corner_noise(robot, scene, observations) -> tuple[np.ndarray, np.ndarray]:
-    """Detected minus true corners (px, (N, 2)) after removing the image's common inward shift,
-    and whether each came from a recovered marker (N,)."""
-    truth = project_corners(robot, scene)
-    detected = np.concatenate([o.pixels for o in observations])
-    true = np.concatenate([truth[i] for o in observations for i in o.marker_ids]).reshape(detected.shape)
-    inward = true.mean(axis=1, keepdims=True) - true
-    inward /= np.linalg.norm(inward, axis=2, keepdims=True)
-    error = detected - true
-    shift = np.sum(error * inward) / inward[..., 0].size
-    recovered = np.repeat(np.concatenate([o.recovered for o in observations]), 4)
-    return (error - shift * inward).reshape(-1, 2), recovered
+def camera_T_boards_links(robot, scene) -> dict[str, np.ndarray]:
+    camera_T_base = invert(scene.base_T_camera)
+    return {link: camera_T_base @ pose for link, pose in robot.model.link_poses(scene.angles).items()}
 
 
 @dataclass
@@ -113,10 +105,10 @@ def run(scenes: int, seed: int, progress) -> dict:
         frames.append((scene, observations, encoders))
         progress(index + 1, 2 * scenes)
     # The bound needs the corner noise, which only the whole run measures.
-    pairs = [corner_noise(robot, scene, observations) for scene, observations, _ in frames if observations]
-    noise, recovered = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
-    noise_px = float(np.sqrt(np.mean(noise[~recovered] ** 2)))
-    recovered_noise_px = float(np.sqrt(np.mean(noise[recovered] ** 2))) if recovered.any() else noise_px
+    pairs = [debiased_corner_errors(observations, scene.camera.camera_matrix, camera_T_boards_links(robot, scene))
+             for scene, observations, _ in frames]
+    noise_px, recovered_noise_px = pooled_noise([p[0] for p in pairs], [p[1] for p in pairs])
+    recovered_share = float(np.mean(np.concatenate([p[1] for p in pairs])))
     for index, (scene, observations, encoders) in enumerate(frames):
         bound = np.full(len(model.joints), np.inf)
         if observations:
@@ -131,7 +123,7 @@ def run(scenes: int, seed: int, progress) -> dict:
     return {
         "corner_noise_px": noise_px,
         "recovered_corner_noise_px": recovered_noise_px,
-        "recovered_share": float(recovered.mean()),
+        "recovered_share": recovered_share,
         "scenes": scenes, "seed": seed, "machine": f"{platform.machine()}, {_cores()} cores, {platform.python_version()}",
         "methods": [tallies[name].row(name) for name in METHODS],
         "image_to_json_median_ms": float(np.median(pipeline_ms)),

@@ -1,0 +1,11 @@
+"""A simulated SO-100 in MuJoCo with the real arm's faults: the simulated robot backend.
+
+`SimWorld` is the arm, its scene and its camera; `sample_world` makes a seeded one like the
+synthetic scenes. See docs/simulation.md.
+"""
+
+from service.sim.faults import ArmFaults, ServoModel
+from service.sim.style import SceneStyle
+from service.sim.world import SimWorld, SimWorldError, sample_world
+
+__all__ = ["ArmFaults", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world"]

@@ -1,0 +1,247 @@
+"""A simulated SO-100 on a table (or hanging from a ceiling), seen by one camera: the sim backend.
+
+Frames and units as in fidex: metres, radians, 4x4 `parent_T_child` poses, the robot base
+frame for everything the caller sees, OpenCV camera frames (x right, y down, z forward).
+Joint angle vectors are in RobotModel joint order; dicts are keyed by joint name.
+
+The world holds physics state that only `command`, `step` and `settle` change. Reading
+angles and rendering never change it.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render on the CPU through EGL (Mesa)
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fidex_graph.camera import CameraIntrinsics  # noqa: E402
+from fidex_graph.robots import Robot  # noqa: E402
+from fidex_graph.synthetic import sample_scene, world_T_base  # noqa: E402
+from fidex_graph.transforms import invert  # noqa: E402
+from service.sim.camera import mujoco_camera_pose  # noqa: E402
+from service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
+from service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model  # noqa: E402
+from service.sim.render import OffscreenRenderer  # noqa: E402
+from service.sim.style import SceneStyle  # noqa: E402
+
+SETTLE_CHUNK_S = 0.05  # settle() checks for rest this often (simulated time)
+
+
+class SimWorldError(ValueError):
+    """A request the simulated world cannot serve."""
+
+
+class SimWorld:
+    """The simulated arm with its faults, its scene and its camera.
+
+    `rng` draws the faults (unless given) and then the scene style (unless given), so a seed
+    fixes the world. The arm starts at rest with its links and motors at `initial_angles`
+    (rad, default zero within the limits) and its servos holding there; gravity has not yet
+    acted, so call `settle()` before reading a static pose.
+    """
+
+    def __init__(self, robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics, base_T_camera: np.ndarray, *,
+                 faults: ArmFaults | None = None, servo: ServoModel = ServoModel(), upside_down: bool = False,
+                 style: SceneStyle | None = None, initial_angles: np.ndarray | None = None):
+        self.robot = robot
+        self.camera = camera
+        self.servo = servo
+        self.upside_down = upside_down
+        self.faults = ArmFaults.sample(rng, robot.model.joint_names) if faults is None else faults
+        self.style = SceneStyle.sample(rng) if style is None else style
+        self._sim: SimModel = build_model(robot, servo, self.faults, self.style, camera, world_T_base(upside_down))
+        self._model = self._sim.model
+        self._data = mujoco.MjData(self._model)
+        self._probe = mujoco.MjData(self._model)  # a second state for kinematic renders at other poses
+        start = np.clip(np.zeros(len(robot.model.joints)) if initial_angles is None else
+                        np.asarray(initial_angles, float), robot.model.lower, robot.model.upper)
+        self._data.qpos[self._sim.motor_qpos] = start
+        self._data.ctrl[:] = start
+        self._renderer = OffscreenRenderer(self._model, camera.width, camera.height)
+        self._everything = mujoco.MjvOption()
+        self._robot_only = mujoco.MjvOption()
+        self._robot_only.geomgroup[:] = 0
+        self._robot_only.geomgroup[list(ROBOT_GROUPS)] = 1
+        self.set_camera(base_T_camera)
+        mujoco.mj_forward(self._model, self._data)
+
+    # ------------------------------------------------------------ physics
+
+    @property
+    def time(self) -> float:
+        """Simulated time since construction (s)."""
+        return float(self._data.time)
+
+    @property
+    def true_offsets(self) -> dict[str, float]:
+        """The true calibration offsets (rad): true angle = reading + offset."""
+        return dict(zip(self.robot.model.joint_names, self.faults.offsets_rad.tolist()))
+
+    def command(self, targets: dict[str, float]) -> dict[str, float]:
+        """Send joint targets (rad, the encoders' calibrated frame) to the named servos; the others
+        keep theirs. Each servo drives its motor to target + offset, clamped to the joint's limits.
+        Returns the targets as the servos took them (calibrated frame, after clamping)."""
+        names = self.robot.model.joint_names
+        unknown = set(targets) - set(names)
+        if unknown:
+            raise SimWorldError(f"no joints named {sorted(unknown)} (the robot has {', '.join(names)})")
+        taken = {}
+        for name, target in targets.items():
+            i = self.robot.model.joint_index(name)
+            offset = self.faults.offsets_rad[i]
+            motor = float(np.clip(target + offset, self.robot.model.lower[i], self.robot.model.upper[i]))
+            self._data.ctrl[i] = motor
+            taken[name] = motor - offset
+        return taken
+
+    def step(self, seconds: float) -> None:
+        """Advance the physics by `seconds` (rounded to whole timesteps, at least one)."""
+        steps = max(1, int(round(seconds / self._model.opt.timestep)))
+        mujoco.mj_step(self._model, self._data, nstep=steps)
+
+    def settle(self, max_seconds: float = 3.0, tolerance: float = 1e-3) -> bool:
+        """Step until every joint (motor and play) turns slower than `tolerance` (rad/s) at two checks
+        in a row, SETTLE_CHUNK_S apart, or `max_seconds` have passed; whether it came to rest."""
+        still = 0
+        elapsed = 0.0
+        while elapsed < max_seconds - 1e-12:
+            chunk = min(SETTLE_CHUNK_S, max_seconds - elapsed)
+            self.step(chunk)
+            elapsed += chunk
+            still = still + 1 if np.max(np.abs(self._data.qvel)) < tolerance else 0
+            if still >= 2:
+                return True
+        return False
+
+    # ------------------------------------------------------------ state
+
+    def link_angles(self) -> np.ndarray:
+        """True link-side joint angles (rad, URDF convention): what the camera sees, the ground truth."""
+        return self._sim.link_angles(self._data.qpos)
+
+    def motor_angles(self) -> np.ndarray:
+        """Motor-side joint angles (rad), before the play."""
+        return self._data.qpos[self._sim.motor_qpos].copy()
+
+    def encoder_readings(self) -> dict[str, float]:
+        """What the servos report (rad): quantise(motor) - offset, by joint name."""
+        readings = encoder_readings(self.motor_angles(), self.faults.offsets_rad, self.servo)
+        return dict(zip(self.robot.model.joint_names, readings.tolist()))
+
+    def base_T_links(self) -> dict[str, np.ndarray]:
+        """Every link's pose (4x4, m) in the base frame, read from the simulation."""
+        return self._link_poses(self._data)
+
+    def base_T_links_at(self, angles: np.ndarray) -> dict[str, np.ndarray]:
+        """Every link's pose (4x4, m) in the base frame as the model places it at link angles `angles`
+        (rad) without play; the physics state is untouched."""
+        self._pose_probe(angles)
+        return self._link_poses(self._probe)
+
+    # ------------------------------------------------------------ camera and rendering
+
+    @property
+    def base_T_camera(self) -> np.ndarray:
+        return self._base_T_camera.copy()
+
+    def set_camera(self, base_T_camera: np.ndarray) -> None:
+        """Move the camera (4x4 OpenCV camera pose in the base frame, m)."""
+        self._base_T_camera = self._place_camera(self._sim.main_camera, base_T_camera)
+
+    def render(self) -> np.ndarray:
+        """What the camera sees: BGR uint8 (height, width, 3)."""
+        self._refresh(self._data)
+        rgb = self._renderer.rgb(self._data, self._sim.main_camera, self._everything)
+        return np.ascontiguousarray(rgb[:, :, ::-1])
+
+    def render_depth(self) -> np.ndarray:
+        """Depth along the optical axis (camera-frame z, m) of every pixel, float32 (height, width)."""
+        self._refresh(self._data)
+        return self._renderer.depth(self._data, self._sim.main_camera, self._everything)
+
+    def render_segmentation(self) -> np.ndarray:
+        """int32 (height, width): the link index (RobotModel.links order) seen at each pixel, boards
+        counting as their link's, or -1 for the table, the ceiling and the background."""
+        self._refresh(self._data)
+        return self._links_seen(self._data, self._sim.main_camera, self._everything)
+
+    def render_robot_mask_at(self, angles: np.ndarray, base_T_camera: np.ndarray) -> np.ndarray:
+        """bool (height, width): where the robot alone (links and boards, nothing else in the scene)
+        would appear at link angles `angles` (rad, no play) from camera pose `base_T_camera`."""
+        self._pose_probe(angles)
+        self._place_camera(self._sim.probe_camera, base_T_camera)
+        self._refresh(self._probe)
+        return self._links_seen(self._probe, self._sim.probe_camera, self._robot_only) >= 0
+
+    def close(self) -> None:
+        self._renderer.close()
+
+    def __enter__(self) -> "SimWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ internals
+
+    def _place_camera(self, camera_id: int, base_T_camera: np.ndarray) -> np.ndarray:
+        base_T_camera = np.array(base_T_camera, float)
+        if base_T_camera.shape != (4, 4):
+            raise SimWorldError("base_T_camera must be a 4x4 transform")
+        position, quaternion = mujoco_camera_pose(self._sim.world_T_base @ base_T_camera)
+        self._model.cam_pos[camera_id] = position
+        self._model.cam_quat[camera_id] = quaternion
+        return base_T_camera
+
+    def _pose_probe(self, angles: np.ndarray) -> None:
+        angles = np.asarray(angles, float)
+        if angles.shape != (len(self.robot.model.joints),):
+            raise SimWorldError(f"angles must have shape ({len(self.robot.model.joints)},)")
+        self._probe.qpos[:] = 0.0
+        self._probe.qpos[self._sim.motor_qpos] = angles
+
+    def _refresh(self, data: mujoco.MjData) -> None:
+        """Recompute poses from qpos (mj_step leaves them one step behind) and the cameras' placement.
+        Position-level only, so physics is untouched."""
+        mujoco.mj_kinematics(self._model, data)
+        mujoco.mj_comPos(self._model, data)
+        mujoco.mj_camlight(self._model, data)
+
+    def _link_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        self._refresh(data)
+        base_T_world = invert(self._sim.world_T_base)
+        out = {}
+        for link, body in zip(self.robot.model.links, self._sim.link_bodies):
+            world_T_link = np.eye(4)
+            world_T_link[:3, :3] = data.xmat[body].reshape(3, 3)
+            world_T_link[:3, 3] = data.xpos[body]
+            out[link] = base_T_world @ world_T_link
+        return out
+
+    def _links_seen(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption) -> np.ndarray:
+        geoms = self._renderer.geom_ids(data, camera_id, option)
+        return np.where(geoms >= 0, self._sim.geom_link[np.maximum(geoms, 0)], -1).astype(np.int32)
+
+
+def sample_world(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None, *,
+                 upside_down: bool = False, faults: ArmFaults | None = None, style: SceneStyle | None = None,
+                 distance_range: tuple[float, float] = (0.45, 0.8),
+                 elevation_deg_range: tuple[float, float] = (30.0, 65.0), settle_seconds: float = 3.0) -> SimWorld:
+    """A seeded world like fidex_graph.synthetic's scenes, at rest.
+
+    synthetic.sample_scene draws the intended link angles and a camera that sees at least three
+    boards; the arm starts there, is commanded to hold them (targets = angles - true offsets, as a
+    perfectly calibrated user would send) and settles under gravity, so its true angles end up
+    within the play and the servos' compliance of the intended ones. `camera` defaults to
+    sample_scene's (f = 900 px, 1280x720).
+    """
+    scene = sample_scene(robot, rng, camera, distance_range=distance_range, elevation_deg_range=elevation_deg_range,
+                         upside_down=upside_down)
+    world = SimWorld(robot, rng, scene.camera, scene.base_T_camera, faults=faults, upside_down=upside_down,
+                     style=style, initial_angles=scene.angles)
+    world.command(dict(zip(robot.model.joint_names, (scene.angles - world.faults.offsets_rad).tolist())))
+    world.settle(settle_seconds)
+    return world

@@ -1,0 +1,76 @@
+"""`fidex bench`: its scores against hand-made truths, and a tiny run writing every output."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tools.bench.metrics import failed, mask_iou, score
+
+STATE_KEYS = {"method", "mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
+              "ms_per_frame", "fail_rate", "frames"}
+
+
+def test_mask_iou():
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    a[:2] = True
+    b[1:3] = True
+    assert mask_iou(a, b) == pytest.approx(4 / 12)
+    assert mask_iou(a, a) == 1.0
+
+
+def test_scores_of_a_perfect_and_an_off_estimate(so100):
+    model = so100.model
+    angles = np.array([0.3, -1.2, 1.4, 0.6, -0.4, 0.5])
+    camera = np.eye(4)
+    camera[:3, 3] = [0.4, -0.3, 0.5]
+    mask = np.ones((3, 3), bool)
+    perfect = score(model, angles, camera, mask, angles, camera, mask, 1.0)
+    assert perfect.joint_l2_rad == 0 and perfect.ee_trans_mm == 0 and perfect.cam_trans_mm == 0
+    assert perfect.mask_iou == 1.0 and not failed(perfect, np.ones(6, bool))
+    off = angles.copy()
+    off[0] += np.radians(6)
+    moved = camera.copy()
+    moved[0, 3] += 0.01
+    wrong = score(model, angles, camera, mask, off, moved, mask, 1.0)
+    assert wrong.cam_trans_mm == pytest.approx(10.0)
+    assert wrong.joint_l2_rad == pytest.approx(np.radians(6))
+    # Turning the pan by 6 deg moves the end effector along a circle of its distance to the pan axis.
+    assert wrong.ee_trans_mm > 10
+    assert failed(wrong, np.ones(6, bool)) and not failed(wrong, np.zeros(6, bool))
+    nothing = score(model, angles, camera, mask, None, None, None, 1.0)
+    assert not nothing.answered and failed(nothing, np.zeros(6, bool))
+
+
+def test_a_tiny_run_writes_every_output(so100, tmp_path: Path):
+    from tools.bench.methods import Methods
+    from tools.bench.report import write_plots, write_report, write_results
+    from tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+
+    size = BenchSize(worlds=1, poses_per_world=3, robustness_frames=1, hand_eye_worlds=1)
+    methods = Methods(so100)
+    quiet = lambda *args: None  # noqa: E731
+    state = state_estimation(so100, methods, 5, size, quiet)
+    results = {"state_estimation": state_rows(state, methods.names),
+               "robustness": robustness(so100, methods, 5, size, quiet),
+               "extrinsics": extrinsics(so100, methods, 5, size, quiet),
+               "corner_noise_px": state.corner_noise_px, "recovered_corner_noise_px": state.recovered_noise_px,
+               "seed": 5}
+    write_results(tmp_path, results)
+    write_report(tmp_path, results, "tiny")
+    write_plots(tmp_path, state, methods.names)
+    loaded = json.loads((tmp_path / "results.json").read_text())
+    rows = {row["method"]: row for row in loaded["state_estimation"]}
+    assert set(rows) == {"ours_enc", "ours_noenc", "just_enc", "fidex_baseline", "crlb"}
+    assert all(STATE_KEYS <= set(row) for row in rows.values())
+    assert rows["ours_enc"]["frames"] == 3 and rows["ours_enc"]["mask_iou"] > 0.9
+    assert {r["condition"] for r in loaded["robustness"]} >= {"1_boards_occluded", "3_boards_occluded",
+                                                               "4_boards_occluded", "upside_down"}
+    assert {r["method"] for r in loaded["extrinsics"]} == {"handeye_tsai", "handeye_park", "handeye_daniilidis",
+                                                           "ours_single_image"}
+    assert 0.05 < loaded["corner_noise_px"] < 1.0
+    assert "## State estimation" in (tmp_path / "REPORT.md").read_text()
+    assert (tmp_path / "error_vs_distance.png").stat().st_size > 1000
+    assert (tmp_path / "error_vs_boards.png").stat().st_size > 1000

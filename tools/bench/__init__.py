@@ -1,0 +1,1 @@
+"""`fidex bench`: every method on the same simulated frames, in one run."""

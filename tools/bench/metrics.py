@@ -1,0 +1,59 @@
+"""Scores of one method on one frame, against the simulation's truth (SI inside, mm/deg out)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fidex_graph.robot_model import RobotModel
+from fidex_graph.transforms import invert, rotation_angle
+
+# The end-effector point the reference code tracks, in the gripper (Fixed_Jaw) frame (m).
+GRIPPER_P_END_EFFECTOR = np.array([0.015, -0.08, 0.0])
+END_EFFECTOR_LINK = "gripper"
+WRONG_DEG = 5.0  # an observable joint this far off fails the frame
+WRONG_CAMERA_M = 0.020  # so does a camera this far off
+
+
+@dataclass(frozen=True)
+class FrameScore:
+    answered: bool
+    mask_iou: float
+    ee_trans_mm: float
+    ee_rot_deg: float
+    joint_l2_rad: float
+    joint_errors_rad: np.ndarray  # (n,) signed
+    cam_trans_mm: float
+    cam_rot_deg: float
+    ms: float
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
+def score(model: RobotModel, true_angles, true_base_T_camera, true_mask, angles, base_T_camera,
+          estimate_mask, ms: float) -> FrameScore:
+    if angles is None:
+        nan = float("nan")
+        return FrameScore(False, 0.0, nan, nan, nan, np.full(len(model.joints), np.nan), nan, nan, ms)
+    true_ee = model.link_poses(true_angles)[END_EFFECTOR_LINK]
+    ee = model.link_poses(angles)[END_EFFECTOR_LINK]
+    ee_offset = (ee[:3, :3] @ GRIPPER_P_END_EFFECTOR + ee[:3, 3]) - (true_ee[:3, :3] @ GRIPPER_P_END_EFFECTOR
+                                                                      + true_ee[:3, 3])
+    camera = invert(true_base_T_camera) @ base_T_camera
+    errors = np.asarray(angles) - true_angles
+    return FrameScore(True, mask_iou(true_mask, estimate_mask), float(np.linalg.norm(ee_offset) * 1e3),
+                      float(np.degrees(rotation_angle(true_ee[:3, :3].T @ ee[:3, :3]))),
+                      float(np.linalg.norm(errors)), errors, float(np.linalg.norm(camera[:3, 3]) * 1e3),
+                      float(np.degrees(rotation_angle(camera[:3, :3]))), ms)
+
+
+def failed(frame_score: FrameScore, observable: np.ndarray) -> bool:
+    """No answer, an observable joint over WRONG_DEG off, or the camera over WRONG_CAMERA_M off."""
+    if not frame_score.answered:
+        return True
+    return bool(np.any(np.abs(frame_score.joint_errors_rad[observable]) > np.radians(WRONG_DEG))
+                or frame_score.cam_trans_mm > WRONG_CAMERA_M * 1e3)

@@ -1,0 +1,101 @@
+"""results.json, REPORT.md and the plots of a benchmark run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tools.bench.run import StateResults
+
+# The paper's real-arm numbers, for orientation only (a real SO-100, not this simulation).
+PAPER = {
+    "state_estimation": "joint L2 0.0855 rad (Dr. Robot 3.39); camera 5.3 mm, 0.21 deg; optimisation 42.7 ms "
+                        "(Dr. Robot 4.93 s); mask IoU 0.85 with encoders, 0.84 without, 0.78 encoders only",
+    "robustness": "with 4 of 5 link boards occluded and no encoders the optimisation can fall into a wrong minimum",
+}
+STATE_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
+                 "ms_per_frame", "fail_rate", "frames")
+
+
+def write_results(out: Path, results: dict) -> Path:
+    path = out / "results.json"
+    path.write_text(json.dumps(results, indent=2))
+    return path
+
+
+def _cell(value, key: str) -> str:
+    if value is None:
+        return "–"
+    if key == "frames" or key == "trials":
+        return str(value)
+    if key == "fail_rate" or key == "answered":
+        return f"{value:.1%}"
+    return f"{value:.4f}" if abs(value) < 1 else f"{value:.2f}"
+
+
+def _table(rows: list[dict], columns) -> list[str]:
+    lines = ["| " + " | ".join(("method",) + tuple(columns)) + " |", "|" + "---|" * (len(columns) + 1)]
+    for row in rows:
+        lines.append("| " + " | ".join([row["method"]] + [_cell(row.get(c), c) for c in columns]) + " |")
+    return lines
+
+
+def write_report(out: Path, results: dict, header: str) -> Path:
+    lines = [f"# fidex bench", "", header, "",
+             "All numbers are medians over frames; `fail_rate` is the share of frames with no answer, an observable "
+             "joint (Cramér–Rao bound under 1°) more than 5° off, or the camera more than 20 mm off.", "",
+             "## State estimation", ""]
+    lines += _table(results["state_estimation"], STATE_COLUMNS)
+    efficiency = [f"{r['method']} {r['efficiency']:.2f}" for r in results["state_estimation"] if r.get("efficiency")]
+    lines += ["", f"Efficiency against the bound (1.0 = the bound): {', '.join(efficiency)}.",
+              f"Corner noise measured in this run: {results['corner_noise_px']:.3f} px "
+              f"({results['recovered_corner_noise_px']:.3f} px on recovered markers).", "",
+              f"Paper, real arm (orientation only): {PAPER['state_estimation']}.", "", "## Robustness", ""]
+    conditions = sorted({r["condition"] for r in results["robustness"]}, key=[r["condition"] for r in
+                                                                               results["robustness"]].index)
+    for condition in conditions:
+        rows = [r for r in results["robustness"] if r["condition"] == condition]
+        lines += [f"### {condition}", ""] + _table(rows, ("mask_iou", "joint_l2_rad", "answered", "frames")) + [""]
+    lines += [f"Paper: {PAPER['robustness']}.", "", "## Extrinsics", ""]
+    lines += _table(results["extrinsics"], ("cam_trans_mm", "cam_rot_deg", "trials"))
+    lines += ["", "Hand–eye rows: OpenCV calibrateHandEye (eye-to-hand) from 10 arm poses with the gripper board, "
+              "the encoder readings as robot poses; ours: one image each, same worlds.", "",
+              "Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_plots(out: Path, state: StateResults, names) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for key, label, bins, filename in (
+            ("distance_m", "camera distance (m)", np.linspace(0.4, 0.85, 6), "error_vs_distance.png"),
+            ("boards_seen", "boards detected", np.arange(0.5, 8.5, 1.0), "error_vs_boards.png")):
+        figure, axis = plt.subplots(figsize=(6.4, 4.0))
+        for name in names:
+            x = np.array([getattr(r, key) for r in state.records])
+            y = np.array([r.scores[name].joint_l2_rad for r in state.records])
+            centres, medians = [], []
+            for low, high in zip(bins[:-1], bins[1:]):
+                chosen = (x >= low) & (x < high) & np.isfinite(y)
+                if chosen.any():
+                    centres.append((low + high) / 2)
+                    medians.append(np.median(y[chosen]))
+            axis.plot(centres, medians, marker="o", label=name)
+        axis.set_xlabel(label)
+        axis.set_ylabel("median joint L2 error (rad)")
+        axis.set_yscale("log")
+        axis.grid(True, which="both", alpha=0.3)
+        axis.legend()
+        figure.tight_layout()
+        path = out / filename
+        figure.savefig(path, dpi=100)
+        plt.close(figure)
+        paths.append(path)
+    return paths

@@ -1,0 +1,74 @@
+"""`fidex bench`: every method on the same simulated frames, tables and plots out."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+EXAMPLES = """
+examples:
+  fidex bench --quick                 a few minutes; results in bench-out/
+  fidex bench --out /tmp/run --seed 3 the full run (about 20 minutes on 2 cores)
+
+Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots.
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "bench", help="benchmark ours against the reference method, encoders alone and the Cramér–Rao bound",
+        description="Run every method on the same simulated SO-100 frames (MuJoCo, with backlash, sag, "
+                    "quantised and miscalibrated encoders) and write results.json, REPORT.md and plots.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="a small run (under 5 minutes)")
+    parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from fidex_graph.robots import load_robot
+    from tools.bench.methods import Methods
+    from tools.bench.report import write_plots, write_report, write_results
+    from tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"fidex bench: cannot create {args.out}: {err.strerror}", file=sys.stderr)
+        return 2
+    size = BenchSize.quick() if args.quick else BenchSize.full()
+    robot = load_robot("so100")
+    methods = Methods(robot)
+    start = time.perf_counter()
+
+    def progress(stage: str, done: int, total: int) -> None:
+        print(f"\r{stage}: {done}/{total}  ({time.perf_counter() - start:.0f} s)", end="\n" if done == total else "",
+              file=sys.stderr, flush=True)
+
+    state = state_estimation(robot, methods, args.seed, size, progress)
+    results = {
+        "state_estimation": state_rows(state, methods.names),
+        "robustness": robustness(robot, methods, args.seed, size, progress),
+        "extrinsics": extrinsics(robot, methods, args.seed, size, progress),
+        "corner_noise_px": state.corner_noise_px,
+        "recovered_corner_noise_px": state.recovered_noise_px,
+        "seed": args.seed,
+        "quick": args.quick,
+        "machine": f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}",
+        "date": datetime.date.today().isoformat(),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    header = (f"{'Quick' if args.quick else 'Full'} run, seed {args.seed}, {results['date']}, {results['machine']}, "
+              f"{results['seconds']:.0f} s. Simulated SO-100 (MuJoCo), 1280x720, f = 900 px.")
+    paths = [write_results(args.out, results), write_report(args.out, results, header),
+             *write_plots(args.out, state, methods.names)]
+    print(open(paths[1]).read())
+    print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
+    return 0

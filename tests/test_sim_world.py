@@ -6,6 +6,8 @@ One 1280x720 (f = 900 px) world is posed by hand so that every board faces the c
 worlds are small (640x360, f = 450 px) and render little.
 """
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -55,9 +57,15 @@ def hold(world, angles):
 
 @pytest.fixture(scope="module")
 def posed(so100):
-    """The all-boards world at rest, with sampled faults and scene, and its renders."""
-    world = SimWorld(so100, np.random.default_rng(0), FULL_CAMERA, looking_at(ALL_BOARDS_EYE, ALL_BOARDS_LOOK_AT),
-                     initial_angles=ALL_BOARDS_ANGLES)
+    """The all-boards world at rest, with sampled faults and scene, and its renders.
+
+    The sensor is left perfect here: these tests check geometry, not the detector's noise tolerance.
+    """
+    rng = np.random.default_rng(0)
+    faults = ArmFaults.sample(rng, so100.model.joint_names)
+    style = replace(SceneStyle.sample(rng), blur_sigma_px=0.0, noise_std=0.0)
+    world = SimWorld(so100, rng, FULL_CAMERA, looking_at(ALL_BOARDS_EYE, ALL_BOARDS_LOOK_AT), faults=faults,
+                     style=style, initial_angles=ALL_BOARDS_ANGLES)
     hold(world, ALL_BOARDS_ANGLES)
     renders = {"image": world.render(), "segmentation": world.render_segmentation(), "depth": world.render_depth()}
     yield world, renders

@@ -33,6 +33,8 @@ class SceneStyle:
     servo_rgb: tuple[float, float, float]  # the servos' housings
     paper_rgb: tuple[float, float, float]  # the boards' paper
     ink_level: float  # the markers' ink as a fraction of the paper's brightness (0..1)
+    blur_sigma_px: float = 0.0  # the lens and focus: Gaussian blur of the rendered image (px)
+    noise_std: float = 0.0  # the sensor: Gaussian noise added to each channel (grey levels of 255)
 
     def __post_init__(self):
         directions = np.asarray(self.light_directions, float).reshape(-1, 3)
@@ -46,10 +48,13 @@ class SceneStyle:
         object.__setattr__(self, "light_intensities", intensities)
         if not 0.0 <= self.ink_level < 1.0:
             raise StyleError("ink_level must be in [0, 1)")
+        if self.blur_sigma_px < 0 or self.noise_std < 0:
+            raise StyleError("blur_sigma_px and noise_std must not be negative")
 
     @classmethod
     def plain(cls) -> "SceneStyle":
-        """One light from above and in front, a grey table, an orange arm: for tests and figures."""
+        """One light from above and in front, a grey table, an orange arm, a perfect sensor: for tests
+        and figures."""
         return cls(light_directions=np.array([[0.3, 0.5, -1.0]]), light_intensities=np.array([0.7]), ambient=0.35,
                    shadows=True, table_rgb=(0.45, 0.45, 0.43), table_texture_seed=0, background_rgb=(0.25, 0.27, 0.3),
                    part_rgb=PART_COLOURS[0], servo_rgb=(0.08, 0.08, 0.08), paper_rgb=(0.92, 0.92, 0.9), ink_level=0.06)
@@ -71,7 +76,8 @@ class SceneStyle:
                    part_rgb=PART_COLOURS[int(rng.integers(len(PART_COLOURS)))],
                    servo_rgb=_rgb(rng.uniform(0.05, 0.12) * np.ones(3)),
                    paper_rgb=_rgb(rng.uniform(0.85, 1.0) * rng.uniform(0.95, 1.0, 3)),
-                   ink_level=float(rng.uniform(0.03, 0.12)))
+                   ink_level=float(rng.uniform(0.03, 0.12)),
+                   blur_sigma_px=float(rng.uniform(0.3, 0.8)), noise_std=float(rng.uniform(1.0, 3.0)))
 
 
 def _rgb(values) -> tuple[float, float, float]:

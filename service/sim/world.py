@@ -14,6 +14,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render on the CPU through EGL (Mesa)
 
+import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -52,6 +53,7 @@ class SimWorld:
         self.upside_down = upside_down
         self.faults = ArmFaults.sample(rng, robot.model.joint_names) if faults is None else faults
         self.style = SceneStyle.sample(rng) if style is None else style
+        self._sensor_rng = np.random.default_rng(rng.integers(2**63))  # the camera's own noise, per render
         self._sim: SimModel = build_model(robot, servo, self.faults, self.style, camera, world_T_base(upside_down))
         self._model = self._sim.model
         self._data = mujoco.MjData(self._model)
@@ -152,10 +154,15 @@ class SimWorld:
         self._base_T_camera = self._place_camera(self._sim.main_camera, base_T_camera)
 
     def render(self) -> np.ndarray:
-        """What the camera sees: BGR uint8 (height, width, 3)."""
+        """What the camera sees, through the style's blur and sensor noise: BGR uint8 (height, width, 3)."""
         self._refresh(self._data)
-        rgb = self._renderer.rgb(self._data, self._sim.main_camera, self._everything)
-        return np.ascontiguousarray(rgb[:, :, ::-1])
+        bgr = np.ascontiguousarray(self._renderer.rgb(self._data, self._sim.main_camera, self._everything)[:, :, ::-1])
+        if self.style.blur_sigma_px > 0:
+            bgr = cv2.GaussianBlur(bgr, (0, 0), self.style.blur_sigma_px)
+        if self.style.noise_std > 0:
+            noisy = bgr + self._sensor_rng.normal(0.0, self.style.noise_std, bgr.shape)
+            bgr = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        return bgr
 
     def render_depth(self) -> np.ndarray:
         """Depth along the optical axis (camera-frame z, m) of every pixel, float32 (height, width)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -57,9 +58,9 @@ def add_parser(subparsers) -> None:
                         help="ArUco corner refinement (default: contour, chosen by measurement)")
     parser.add_argument("--corner-sigma", type=float, default=EstimatorConfig.marker_corner_sigma_px,
                         metavar="PX", help="corner noise sigma in pixels (default: %(default)s)")
-    parser.add_argument("--demo", action="store_true", help="render a scene of the SO-100 with miscalibrated "
-                        "encoders and estimate it (prints the truth beside the estimate on stderr)")
-    parser.add_argument("--seed", type=int, default=13, help="scene seed for --demo (default: %(default)s)")
+    parser.add_argument("--demo", action="store_true", help="render the simulated SO-100 (MuJoCo, with backlash and "
+                        "miscalibrated encoders) and estimate it; prints the truth beside the estimate on stderr")
+    parser.add_argument("--seed", type=int, default=16, help="scene seed for --demo (default: %(default)s)")
     parser.add_argument("--save-image", type=Path, metavar="PNG", help="with --demo, also write the rendered image")
     parser.set_defaults(run=run)
 
@@ -121,18 +122,19 @@ def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
 
 
 def run_demo(robot, config: EstimatorConfig, args) -> int:
-    """Render a seeded scene with miscalibrated encoders, estimate it, and compare with the truth."""
-    from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+    """Render the simulated arm (seeded faults and pose), estimate it, and compare with the truth."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from service.sim.world import sample_world
 
-    rng = np.random.default_rng(args.seed)
-    scene = sample_scene(robot, rng)
-    image = render_scene(robot, scene, rng)
-    readings, true_offsets = simulated_encoders(scene.angles, rng)
     names = robot.model.joint_names
+    with sample_world(robot, np.random.default_rng(args.seed)) as world:
+        image, readings = world.render(), world.encoder_readings()
+        true_angles, true_offsets = world.link_angles(), world.faults.offsets_rad
+        true_base_T_camera, camera = world.base_T_camera, world.camera
     if args.save_image:
         cv2.imwrite(str(args.save_image), image)
         print(f"rendered scene written to {args.save_image}", file=sys.stderr)
-    result = FramePipeline(robot, scene.camera, config, args.refinement).process(image, dict(zip(names, readings)))
+    result = FramePipeline(robot, camera, config, args.refinement).process(image, readings)
     print(json.dumps(frame_json(f"demo-seed-{args.seed}", robot.name, result)))
     estimate = result.estimate
     if not estimate.joints:
@@ -141,10 +143,10 @@ def run_demo(robot, config: EstimatorConfig, args) -> int:
     print(f"\n{'joint':<14}{'true':>9}{'estimate':>10}{'error':>8}{'sigma':>8}   "
           f"{'offset':>8}{'estimate':>10}   (degrees)", file=sys.stderr)
     for j, name in enumerate(names):
-        true, est = np.degrees(scene.angles[j]), np.degrees(estimate.joints[name])
+        true, est = np.degrees(true_angles[j]), np.degrees(estimate.joints[name])
         print(f"{name:<14}{true:>9.2f}{est:>10.2f}{est - true:>8.2f}{np.degrees(estimate.joint_sigmas[name]):>8.2f}   "
               f"{np.degrees(true_offsets[j]):>8.2f}{np.degrees(estimate.offsets[name]):>10.2f}", file=sys.stderr)
-    error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) * 1e3
+    error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - true_base_T_camera[:3, 3]) * 1e3
     print(f"camera position error {error_mm:.2f} mm; boards {', '.join(estimate.boards)}; status {estimate.status}"
           f"{' (' + '; '.join(estimate.reasons) + ')' if estimate.reasons else ''}; "
           f"{result.total_ms:.1f} ms from image to estimate", file=sys.stderr)

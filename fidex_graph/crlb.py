@@ -20,7 +20,8 @@ from fidex_graph.robot_model import RobotModel
 @dataclass(frozen=True)
 class CornerBound:
     joint_sigmas: np.ndarray  # (n,) rad
-    camera_covariance: np.ndarray  # 6x6, base_T_camera tangent (rotation rad, translation m), right perturbation
+    camera_covariance: np.ndarray  # 6x6, base_T_camera tangent (rotation rad, translation m), right perturbation;
+    # infinite when the camera is not observable (no base board: the shoulder_pan gauge)
 
 
 def corner_crlb(model: RobotModel, observations: list[BoardObservation], camera_matrix: np.ndarray,
@@ -45,13 +46,18 @@ def corner_crlb(model: RobotModel, observations: list[BoardObservation], camera_
     covariance = np.linalg.pinv(information, hermitian=True, rcond=1e-12)
     variances = np.diag(covariance)[6:6 + len(model.joints)]
     # pinv gives zero variance along null directions: those joints are unobservable, say so.
-    null = _null_joints(information, len(model.joints))
-    sigmas = np.where(null, np.inf, np.sqrt(np.maximum(variances, 0)))
-    return CornerBound(sigmas, covariance[:6, :6])
+    null = _null_parameters(information)
+    sigmas = np.where(null[6:6 + len(model.joints)], np.inf, np.sqrt(np.maximum(variances, 0)))
+    camera = np.full((6, 6), np.inf) if null[:6].any() else covariance[:6, :6]
+    return CornerBound(sigmas, camera)
 
 
-def _null_joints(information: np.ndarray, joint_count: int, tolerance: float = 1e-9) -> np.ndarray:
-    """Joints that take part in a near-null direction of the information matrix."""
+def _null_parameters(information: np.ndarray) -> np.ndarray:
+    """Parameters that take part in a null direction of the information matrix.
+
+    Null means below both the round-off of the largest eigenvalue and 1e-3 (a sigma of 30 rad):
+    any real prior, even the gripper's 0.8 rad offset prior, stays well above it.
+    """
     values, vectors = np.linalg.eigh(information)
-    weak = vectors[:, values < tolerance * max(values.max(), 1e-300)]
-    return np.any(np.abs(weak[6:6 + joint_count]) > 1e-3, axis=1) if weak.size else np.zeros(joint_count, bool)
+    weak = vectors[:, values < max(1e-3, 1e-12 * values.max())]
+    return np.any(np.abs(weak) > 1e-3, axis=1) if weak.size else np.zeros(len(information), bool)

@@ -197,11 +197,9 @@ class _Solution:
         """Markers whose whitened residual norm exceeds `threshold` sigmas."""
         out = set()
         for observations, factor in self.marker_factors:
-            marker_ids = [i for o in observations for i in o.marker_ids]
-            blocks = factor.unwhitenedError(self.values)
-            for marker_id, block in zip(marker_ids, blocks.reshape(len(marker_ids), -1)):
-                if huber_whitened_norm(float(np.linalg.norm(block)), huber_k) > threshold:
-                    out.add(marker_id)
+            marker_ids = np.array([i for o in observations for i in o.marker_ids])
+            norms = np.linalg.norm(factor.unwhitenedError(self.values).reshape(len(marker_ids), -1), axis=1)
+            out.update(marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
         return out
 
 

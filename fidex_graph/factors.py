@@ -60,9 +60,10 @@ def huber_weighted_blocks(blocks: np.ndarray, jacobians: np.ndarray, k: float) -
     return blocks * root_weight[:, None], jacobians * root_weight[:, None, None]
 
 
-def huber_whitened_norm(rescaled_norm: float, k: float) -> float:
-    """The whitened norm e of a block that huber_loss_blocks turned into norm sqrt(2 k e - k^2)."""
-    return rescaled_norm if rescaled_norm <= k else (rescaled_norm**2 + k * k) / (2 * k)
+def huber_whitened_norm(rescaled_norm, k: float):
+    """The whitened norm e of blocks that huber_loss_blocks turned into norm sqrt(2 k e - k^2)."""
+    rescaled_norm = np.asarray(rescaled_norm, float)
+    return np.where(rescaled_norm <= k, rescaled_norm, (rescaled_norm**2 + k * k) / (2 * k))
 
 
 def _robust_callback(residual_function, keys_in_order: list[int], k: float):

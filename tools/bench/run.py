@@ -52,8 +52,7 @@ class FrameRecord:
     boards_seen: int
     scores: dict[str, FrameScore]
     bound_sigmas: np.ndarray | None = None  # (n,) rad, corners alone; filled in once the run's noise is known
-    prior_bound_sigmas: np.ndarray | None = None  # (n,) rad, corners + encoder and offset priors
-    prior_bound_camera: np.ndarray | None = None  # 6x6
+    bound_camera: np.ndarray | None = None  # 6x6, base_T_camera tangent
 
 
 @dataclass
@@ -79,17 +78,11 @@ def state_estimation(robot: Robot, methods: Methods, seed: int, size: BenchSize,
         kept.append((frame.observations, frame.world.camera.camera_matrix, frame.angles, frame.base_T_camera))
         progress("state estimation", len(results.records), total)
     results.corner_noise_px, results.recovered_noise_px = pooled_noise(errors, recovered)
-    config = methods.config
-    priors = np.hypot(config.encoder_sigma_rad, np.array(config.offset_prior_sigma_rad))
     for record, (observations, camera_matrix, angles, base_T_camera) in zip(results.records, kept):
         if observations:
-            noise = (results.corner_noise_px, results.recovered_noise_px)
-            record.bound_sigmas = corner_crlb(robot.model, observations, camera_matrix, angles, base_T_camera,
-                                              *noise).joint_sigmas
-            with_priors = corner_crlb(robot.model, observations, camera_matrix, angles, base_T_camera, *noise,
-                                      joint_prior_sigmas=priors)
-            record.prior_bound_sigmas, record.prior_bound_camera = with_priors.joint_sigmas, \
-                with_priors.camera_covariance
+            bound = corner_crlb(robot.model, observations, camera_matrix, angles, base_T_camera,
+                                results.corner_noise_px, results.recovered_noise_px)
+            record.bound_sigmas, record.bound_camera = bound.joint_sigmas, bound.camera_covariance
     return results
 
 
@@ -148,15 +141,18 @@ def _efficiency(results: StateResults, name: str) -> float | None:
 
 
 def _bound_row(results: StateResults) -> dict:
-    """The Cramér-Rao bound as a row: the joint L2 and camera errors an efficient estimator with
-    ours_enc's information (corners, encoders and offset priors) expects."""
+    """The Cramér-Rao bound of the corners alone, at the noise measured in this run, as a row: the
+    camera over every frame that sees the base board, the joint L2 (√Σσ²) over the frames in which
+    every joint is observable (`frames` counts those)."""
     joint, trans, rot = [], [], []
     for record in results.records:
-        if record.prior_bound_sigmas is None or not np.all(np.isfinite(record.prior_bound_sigmas)):
+        if record.bound_sigmas is None:
             continue
-        joint.append(float(np.sqrt(np.sum(record.prior_bound_sigmas**2))))
-        trans.append(float(np.sqrt(np.trace(record.prior_bound_camera[3:, 3:])) * 1e3))
-        rot.append(float(np.degrees(np.sqrt(np.trace(record.prior_bound_camera[:3, :3])))))
+        if np.all(np.isfinite(record.bound_sigmas)):
+            joint.append(float(np.sqrt(np.sum(record.bound_sigmas**2))))
+        if np.all(np.isfinite(record.bound_camera)):
+            trans.append(float(np.sqrt(np.trace(record.bound_camera[3:, 3:])) * 1e3))
+            rot.append(float(np.degrees(np.sqrt(np.trace(record.bound_camera[:3, :3])))))
     return {"method": "crlb", "mask_iou": None, "ee_trans_mm": None, "ee_rot_deg": None,
             "joint_l2_rad": _median(joint), "cam_trans_mm": _median(trans), "cam_rot_deg": _median(rot),
             "ms_per_frame": None, "fail_rate": None, "frames": len(joint)}

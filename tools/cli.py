@@ -10,9 +10,9 @@ import argparse
 import logging
 import sys
 
-from tools import bench_command, estimate_command
+from tools import bench_command, estimate_command, serve_command
 
-SUBCOMMANDS = (estimate_command, bench_command)
+SUBCOMMANDS = (estimate_command, bench_command, serve_command)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,486 @@
+"""The estimator daemon behind `fidex serve`: camera frames in, robot state out on Zenoh.
+
+Per frame: take the next image, pair it with the latest encoder reading if that reading is
+fresh, run fidex_graph's FramePipeline, publish a StateMessage on `fidex/<robot>/state` and,
+when the calibration estimate moved, an OffsetsMessage on `fidex/<robot>/offsets`. The service
+also holds the liveliness token `fidex/<robot>/alive/estimator` and answers the queryables
+`state/latest` and `calibrate` (docs/protocol.md).
+
+Time: stamps on the wire are UNIX seconds (time.time()); ages and latencies are measured on
+time.perf_counter() within this process, except the encoder delivery latency, which compares
+the actuator's stamp with this host's clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import statistics
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import Counter, deque
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+import zenoh
+
+from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.config import EstimatorConfig
+from fidex_graph.estimator import FAILED, FrameEstimate
+from fidex_graph.pipeline import FramePipeline
+from fidex_graph.robots import Robot
+from service import protocol
+from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
+from service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
+
+log = logging.getLogger(__name__)
+
+SIM_SOURCE = "sim"
+
+
+class SourceError(RuntimeError):
+    """The camera source cannot be opened or does not match its intrinsics."""
+
+
+# ------------------------------------------------------------------ frame sources
+
+
+class FrameSource(ABC):
+    """Where images come from. `camera` is the intrinsics of its images, None when unknown."""
+
+    camera: CameraIntrinsics | None
+
+    @abstractmethod
+    def read(self) -> np.ndarray | None:
+        """The next BGR uint8 image (blocking until it arrives), or None when the source has ended."""
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class VideoSource(FrameSource):
+    """An OpenCV VideoCapture: a device index ("0"), a video file, or a stream URL."""
+
+    def __init__(self, spec: str, camera: CameraIntrinsics | None):
+        self.camera = camera
+        target = int(spec) if spec.isdigit() else spec
+        # OpenCV reports a failed open through its own stderr warnings; the SourceError says it once.
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            self._capture = cv2.VideoCapture(target)
+            opened = self._capture.isOpened()
+            ok, self._first = self._capture.read() if opened else (False, None)
+        except cv2.error as err:
+            raise SourceError(f"camera source {spec!r}: {err.err}") from None
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if not opened or not ok:
+            self._capture.release()
+            hint = " (no such file)" if isinstance(target, str) and "://" not in target and not os.path.exists(target) \
+                else ""
+            raise SourceError(f"camera source {spec!r}{hint}: OpenCV could not "
+                              f"{'read a frame from' if opened else 'open'} it")
+        height, width = self._first.shape[:2]
+        if camera is not None and (camera.width, camera.height) != (width, height):
+            self._capture.release()
+            raise SourceError(f"camera source {spec!r} gives {width}x{height} images but the camera file is "
+                              f"calibrated at {camera.width}x{camera.height}")
+
+    def read(self) -> np.ndarray | None:
+        if self._first is not None:
+            frame, self._first = self._first, None
+            return frame
+        ok, frame = self._capture.read()
+        return frame if ok else None
+
+    def close(self) -> None:
+        self._capture.release()
+
+
+class SimSource(FrameSource):
+    """An in-process simulated SO-100 (service.sim.sample_world), rendered at each read. Its physics
+    advances by the wall time between reads (at most MAX_STEP_S), so the arm moves as commanded.
+
+    A `camera` with a shorter focal length than sample_world's default (900 px) brings the camera
+    closer in proportion, so the markers keep the pixel size they have in the default scenes."""
+
+    MAX_STEP_S = 0.5
+    DEFAULT_FOCAL_PX = 900.0  # sample_world's camera, at DEFAULT_DISTANCE_M
+    DEFAULT_DISTANCE_M = (0.45, 0.8)
+
+    def __init__(self, robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None):
+        from service.sim import sample_world  # MuJoCo is only needed for this source
+
+        scale = 1.0 if camera is None else camera.camera_matrix[0, 0] / self.DEFAULT_FOCAL_PX
+        self.world = sample_world(robot, rng, camera, distance_range=tuple(d * scale for d in self.DEFAULT_DISTANCE_M))
+        self.camera = self.world.camera
+        self._last_read: float | None = None
+
+    def read(self) -> np.ndarray:
+        now = time.perf_counter()
+        if self._last_read is not None:
+            self.world.step(min(now - self._last_read, self.MAX_STEP_S))
+        self._last_read = now
+        return self.world.render()
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def open_source(spec: str, robot: Robot, camera: CameraIntrinsics | None, rng: np.random.Generator,
+                sim_camera: CameraIntrinsics | None = None) -> FrameSource:
+    """`sim` for the simulated world (its own intrinsics, `sim_camera` or sample_world's default),
+    anything else for OpenCV."""
+    if spec == SIM_SOURCE:
+        return SimSource(robot, rng, sim_camera)
+    return VideoSource(spec, camera)
+
+
+# ------------------------------------------------------------------ encoders
+
+
+@dataclass(frozen=True)
+class ReceivedReading:
+    message: EncoderMessage
+    arrival_s: float  # time.perf_counter() when it arrived
+    delivery_ms: float  # the message's stamp to its arrival, by this host's wall clock
+
+
+class LatestEncoders:
+    """The newest encoder reading of the robot's joints, filled from Zenoh's callback thread."""
+
+    def __init__(self, joint_names: tuple[str, ...], history: int = 1000):
+        self._joints = set(joint_names)
+        self._latest: ReceivedReading | None = None
+        self._rejected: set[str] = set()
+        self._delivery_ms: deque[float] = deque(maxlen=history)
+        self._lock = threading.Lock()  # the deque is appended here and read by the frame loop
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        arrival_wall, arrival = time.time(), time.perf_counter()
+        try:
+            message = EncoderMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            self._reject(f"malformed encoder message ({err})")
+            return
+        if set(message.positions) != self._joints:
+            self._reject(f"encoder message names {sorted(message.positions)}, the robot has {sorted(self._joints)}")
+            return
+        delivery_ms = (arrival_wall - message.stamp) * 1e3
+        with self._lock:
+            self._delivery_ms.append(delivery_ms)
+        self._latest = ReceivedReading(message, arrival, delivery_ms)  # one reference swap: safe under the GIL
+
+    def fresh(self, at_s: float, max_age_s: float) -> ReceivedReading | None:
+        """The latest reading if it arrived at most `max_age_s` before `at_s` (perf_counter s)."""
+        latest = self._latest
+        return latest if latest is not None and at_s - latest.arrival_s <= max_age_s else None
+
+    def recent_delivery_ms(self) -> list[float]:
+        """Delivery latencies (ms) of the most recent readings, oldest first."""
+        with self._lock:
+            return list(self._delivery_ms)
+
+    def _reject(self, problem: str) -> None:
+        if problem not in self._rejected:  # once per kind of problem, not at 50 Hz
+            self._rejected.add(problem)
+            log.warning("ignoring %s", problem)
+
+
+# ------------------------------------------------------------------ calibration offsets
+
+
+class OffsetTracker:
+    """The encoder offsets across frames (rad, true = reading + offset), one Gaussian per joint.
+
+    Each frame with encoders is estimated with the current offsets as its prior, and its
+    posterior marginals become the next prior, joint by joint, where the frame added at least
+    MIN_INFORMATION_GAIN of the prior's information: what a frame adds to a joint it does not see
+    comes from the weak joint prior and the limits, which every frame repeats. Frames of one pose
+    share their errors (the play, the boards' mounting), so no sigma goes below
+    `sigma_floor_rad`. A frame whose offsets disagree with the prior beyond GATE_SIGMAS is not
+    fused (a wrong minimum); RESET_AFTER such frames in a row mean the calibration itself changed
+    (re-homing), and the tracker restarts from the configured prior.
+    """
+
+    MIN_INFORMATION_GAIN = 0.2
+    GATE_SIGMAS = 5.0
+    RESET_AFTER = 5
+    # Republish when an offset moved by this share of its sigma, or a sigma shrank by this share.
+    REPUBLISH_SHARE = 0.25
+
+    def __init__(self, joint_names: tuple[str, ...], config: EstimatorConfig, sigma_floor_rad: float):
+        self.joint_names = joint_names
+        self._config = config
+        self._floor = sigma_floor_rad
+        self._restart()
+
+    def _restart(self) -> None:
+        self.mean = np.array(self._config.offset_prior_mean_rad, float)
+        self.sigma = np.array(self._config.offset_prior_sigma_rad, float)
+        self.frames = 0
+        self._rejections = 0
+        self._published: tuple[np.ndarray, np.ndarray] | None = None
+
+    def frame_config(self, config: EstimatorConfig) -> EstimatorConfig:
+        """`config` with the current offsets as the prior of the next frame."""
+        return replace(config, offset_prior_mean_rad=tuple(self.mean.tolist()),
+                       offset_prior_sigma_rad=tuple(self.sigma.tolist()))
+
+    def update(self, estimate: FrameEstimate) -> bool:
+        """Fuse one frame's offsets (estimated with frame_config's prior); whether the fused
+        offsets changed enough to be republished."""
+        if estimate.status == FAILED or estimate.offsets is None:
+            return False
+        mean = np.array([estimate.offsets[n] for n in self.joint_names])
+        sigma = np.maximum([estimate.offset_sigmas[n] for n in self.joint_names], 1e-12)
+        gain = (self.sigma / sigma) ** 2 - 1
+        informed = gain > self.MIN_INFORMATION_GAIN
+        if not np.any(informed):
+            return False
+        # What the frame alone said (posterior with the prior divided out) against the prior.
+        information = np.where(informed, gain, 1.0) / self.sigma**2
+        frame_mean = (mean / sigma**2 - self.mean / self.sigma**2) / information
+        innovation = (frame_mean - self.mean) / np.sqrt(self.sigma**2 + 1 / information)
+        if np.any(np.abs(innovation[informed]) > self.GATE_SIGMAS):
+            self._rejections += 1
+            if self._rejections >= self.RESET_AFTER:
+                log.warning("%d frames in a row disagree with the encoder offsets: restarting their estimate",
+                            self._rejections)
+                self._restart()
+            return False
+        self._rejections = 0
+        self.mean = np.where(informed, mean, self.mean)
+        self.sigma = np.where(informed, np.maximum(sigma, self._floor), self.sigma)
+        self.frames += 1
+        if self._published is not None:
+            moved = np.abs(self.mean - self._published[0]) > self.REPUBLISH_SHARE * self._published[1]
+            sharper = self.sigma < (1 - self.REPUBLISH_SHARE) * self._published[1]
+            if not np.any(moved | sharper):
+                return False
+        self._published = (self.mean.copy(), self.sigma.copy())
+        return True
+
+    def current(self) -> tuple[dict[str, float], dict[str, float]] | None:
+        if self.frames == 0:
+            return None
+        return dict(zip(self.joint_names, self.mean.tolist())), dict(zip(self.joint_names, self.sigma.tolist()))
+
+
+# ------------------------------------------------------------------ the service
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    # A reading that arrived longer than this before the image is not used for it (s).
+    max_encoder_age_s: float = 0.1
+    # Upper bound on the frame rate (Hz); None: as fast as frames arrive and are estimated.
+    rate_hz: float | None = None
+    # Log throughput and latencies every this many frames.
+    log_every: int = 100
+    # No offset sigma goes below this (rad): about the gear play, which frames of one pose share.
+    offset_sigma_floor_rad: float = 0.01
+    # Also publish joints as a ROS 2 JointState on this topic (rmw_zenoh keys); None: off.
+    ros2_topic: str | None = None
+    ros2_domain_id: int = 0
+    ros2_type_hash: str = JOINT_STATE_TYPE_HASH
+
+    def __post_init__(self):
+        if not self.max_encoder_age_s > 0:
+            raise ValueError("max_encoder_age_s must be positive")
+        if self.rate_hz is not None and not self.rate_hz > 0:
+            raise ValueError("rate_hz must be positive")
+        if self.log_every < 1:
+            raise ValueError("log_every must be at least 1")
+        if not self.offset_sigma_floor_rad > 0:
+            raise ValueError("offset_sigma_floor_rad must be positive")
+
+
+class EstimatorService:
+    """One robot's estimator on an open Zenoh session. Drive it with `step()` (one frame) or
+    `run(stop_event)`; `close()` (or leaving the `with` block) undeclares everything it declared.
+    The session and the source stay the caller's."""
+
+    def __init__(self, session: zenoh.Session, robot: Robot, source: FrameSource, *,
+                 config: EstimatorConfig = EstimatorConfig(), settings: ServiceSettings = ServiceSettings(),
+                 refinement: str = "contour"):
+        self.robot = robot
+        self.settings = settings
+        self._source = source
+        self._config = config
+        self._pipeline = FramePipeline(robot, source.camera, config, refinement)
+        names = robot.model.joint_names
+        self._encoders = LatestEncoders(names)
+        self._offsets = OffsetTracker(names, config, settings.offset_sigma_floor_rad)
+        self._seq = 0
+        self._offsets_seq = 0
+        self._latest_state: str | None = None  # JSON, swapped whole: read by queryable threads
+        self._latest_offsets: str | None = None
+        self._window = _Window()
+        with contextlib.ExitStack() as declared:
+            name = robot.name
+            self._state_publisher = declared.enter_context(_undeclaring(session.declare_publisher(
+                protocol.state_key(name), encoding=protocol.encoding(StateMessage), express=True,
+                congestion_control=zenoh.CongestionControl.DROP)))
+            # Rare and stateful: never dropped under congestion.
+            self._offsets_publisher = declared.enter_context(_undeclaring(session.declare_publisher(
+                protocol.offsets_key(name), encoding=protocol.encoding(OffsetsMessage),
+                congestion_control=zenoh.CongestionControl.BLOCK)))
+            declared.enter_context(_undeclaring(session.declare_subscriber(
+                protocol.encoders_key(name), self._encoders.on_sample)))
+            declared.enter_context(_undeclaring(session.declare_queryable(
+                protocol.latest_state_key(name), self._answer_latest_state, complete=True)))
+            declared.enter_context(_undeclaring(session.declare_queryable(
+                protocol.calibrate_key(name), self._answer_calibrate, complete=True)))
+            self._ros2 = None
+            if settings.ros2_topic is not None:
+                self._ros2 = JointStatePublisher(session, settings.ros2_topic, settings.ros2_domain_id,
+                                                 settings.ros2_type_hash)
+                declared.callback(self._ros2.close)
+            declared.enter_context(_undeclaring(session.liveliness().declare_token(protocol.estimator_alive_key(name))))
+            self._declared = declared.pop_all()
+        log.info("estimator for %s up: publishing %s%s", name, protocol.state_key(name),
+                 f", ROS 2 on {self._ros2.key}" if self._ros2 else "")
+
+    # -------------------------------------------------------------- frames
+
+    def step(self) -> StateMessage | None:
+        """Read, estimate and publish one frame; None once the source has ended."""
+        image = self._source.read()
+        if image is None:
+            return None
+        arrival, stamp = time.perf_counter(), time.time()
+        reading = self._encoders.fresh(arrival, self.settings.max_encoder_age_s)
+        self._pipeline.config = self._offsets.frame_config(self._config) if reading else self._config
+        result = self._pipeline.process(image, reading.message.positions if reading else None)
+        estimate = result.estimate
+        offsets_changed = reading is not None and self._offsets.update(estimate)
+        current = self._offsets.current()
+        angles = [estimate.joints[n] for n in self.robot.model.joint_names] if estimate.joints else None
+        message = StateMessage(
+            self.robot.name, stamp, self._seq, (time.perf_counter() - arrival) * 1e3, estimate.status,
+            list(estimate.reasons), estimate.joints, estimate.joint_sigmas, estimate.base_T_camera,
+            self.robot.model.link_poses(np.array(angles)) if angles else {},
+            current[0] if current else None, current[1] if current else None,
+            (arrival - reading.arrival_s) * 1e3 if reading else None, reading.delivery_ms if reading else None,
+            list(estimate.unobserved_joints), list(estimate.boards))
+        payload = message.to_json()
+        self._state_publisher.put(payload)
+        published_ms = (time.perf_counter() - arrival) * 1e3
+        self._latest_state = payload
+        if offsets_changed:
+            self._publish_offsets(stamp, *current)
+        if self._ros2 is not None and estimate.joints:
+            self._ros2.publish(stamp, estimate.joints)
+        self._seq += 1
+        self._window.add(published_ms, result.total_ms, estimate.status, reading is not None)
+        if self._seq % self.settings.log_every == 0:
+            self._log_progress()
+        return message
+
+    def run(self, stop_event: threading.Event) -> int:
+        """Process frames until `stop_event` is set or the source ends; the number of frames done."""
+        period = 1.0 / self.settings.rate_hz if self.settings.rate_hz else 0.0
+        due = time.perf_counter()
+        done = 0
+        while not stop_event.is_set():
+            if period:
+                if stop_event.wait(max(0.0, due - time.perf_counter())):
+                    break
+                due = max(due + period, time.perf_counter())
+            if self.step() is None:
+                log.info("camera source ended after %d frames", done)
+                break
+            done += 1
+        return done
+
+    def _publish_offsets(self, stamp: float, offsets: dict[str, float], sigmas: dict[str, float]) -> None:
+        message = OffsetsMessage(self.robot.name, stamp, self._offsets_seq, offsets, sigmas, self._offsets.frames)
+        self._offsets_seq += 1
+        payload = message.to_json()
+        self._offsets_publisher.put(payload)
+        self._latest_offsets = payload
+        log.info("offsets now %s (deg)", ", ".join(f"{n} {np.degrees(v):+.2f}±{np.degrees(sigmas[n]):.2f}"
+                                                   for n, v in offsets.items()))
+
+    def _log_progress(self) -> None:
+        delivery = self._encoders.recent_delivery_ms()
+        log.info("%d frames: %s; encoder delivery median %s", self._seq, self._window.summary(),
+                 f"{statistics.median(delivery):.2f} ms" if delivery else "n/a")
+
+    # -------------------------------------------------------------- queries (Zenoh's threads)
+
+    def _answer_latest_state(self, query: zenoh.Query) -> None:
+        self._reply(query, protocol.latest_state_key(self.robot.name), self._latest_state, StateMessage,
+                    "no frame estimated yet")
+
+    def _answer_calibrate(self, query: zenoh.Query) -> None:
+        self._reply(query, protocol.calibrate_key(self.robot.name), self._latest_offsets, OffsetsMessage,
+                    "no encoder offsets estimated yet: publish encoder readings and show the camera the arm")
+
+    def _reply(self, query: zenoh.Query, key: str, payload: str | None, kind: type, missing: str) -> None:
+        if payload is None:
+            query.reply_err(ErrorMessage(self.robot.name, missing).to_json(), encoding=protocol.encoding(ErrorMessage))
+        else:
+            query.reply(key, payload, encoding=protocol.encoding(kind))
+
+    # -------------------------------------------------------------- lifetime
+
+    def close(self) -> None:
+        self._declared.close()
+        log.info("estimator for %s stopped after %d frames", self.robot.name, self._seq)
+
+    def __enter__(self) -> "EstimatorService":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@contextlib.contextmanager
+def _undeclaring(entity):
+    try:
+        yield entity
+    finally:
+        entity.undeclare()
+
+
+class _Window:
+    """Per-frame numbers since the last progress log."""
+
+    def __init__(self):
+        self._reset()
+
+    def _reset(self) -> None:
+        self._start = time.perf_counter()
+        self._published_ms: list[float] = []
+        self._estimate_ms: list[float] = []
+        self._statuses: Counter[str] = Counter()
+        self._with_encoders = 0
+
+    def add(self, published_ms: float, estimate_ms: float, status: str, with_encoders: bool) -> None:
+        self._published_ms.append(published_ms)
+        self._estimate_ms.append(estimate_ms)
+        self._statuses[status] += 1
+        self._with_encoders += with_encoders
+
+    def summary(self) -> str:
+        """One line about the frames since the last summary; starts a new window."""
+        frames = len(self._published_ms)
+        rate = frames / max(time.perf_counter() - self._start, 1e-9)
+        text = (f"{rate:.1f} frames/s, image to state published median {statistics.median(self._published_ms):.1f} ms "
+                f"(max {max(self._published_ms):.1f}), estimate median {statistics.median(self._estimate_ms):.1f} ms, "
+                f"{100 * self._with_encoders // frames}% with encoders, "
+                + ", ".join(f"{status} {count}" for status, count in sorted(self._statuses.items())))
+        self._reset()
+        return text

@@ -1,0 +1,318 @@
+"""The fidex wire protocol on Zenoh: key expressions and the JSON messages on them (docs/protocol.md).
+
+Every payload is a UTF-8 JSON object whose `schema` names its kind and version
+(`fidex.<kind>/1`); it travels with the Zenoh encoding `application/json;fidex.<kind>/1`, and
+service/schemas/<kind>.json is its JSON Schema (draft 2020-12). Keys, field names and meanings
+are a contract: only add optional fields; a breaking change gets a new schema version.
+
+Units: seconds (stamps are UNIX time, float), radians, metres, milliseconds where a name ends
+in `_ms`. Poses are 4x4 row-major `parent_T_child` matrices in the robot base frame; the camera
+frame is OpenCV's (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import json
+import re
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+import zenoh
+
+PREFIX = "fidex"
+# One key chunk: no separators or wildcards, nothing Zenoh would read as a pattern.
+_ROBOT_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+class ProtocolError(ValueError):
+    """A payload is not a well-formed message of the expected kind."""
+
+
+# ------------------------------------------------------------------ key expressions
+
+
+def _robot(robot: str) -> str:
+    if not _ROBOT_NAME.match(robot):
+        raise ValueError(f"robot name {robot!r} cannot be a key chunk: use letters, digits, '_', '-' or '.'")
+    return f"{PREFIX}/{robot}"
+
+
+def state_key(robot: str) -> str:
+    """Published by the estimator once per frame: StateMessage."""
+    return f"{_robot(robot)}/state"
+
+
+def offsets_key(robot: str) -> str:
+    """Published by the estimator when its calibration offsets change: OffsetsMessage."""
+    return f"{_robot(robot)}/offsets"
+
+
+def encoders_key(robot: str) -> str:
+    """Published by the actuator at its read rate (>= 50 Hz): EncoderMessage."""
+    return f"{_robot(robot)}/encoders"
+
+
+def command_key(robot: str) -> str:
+    """Joint targets for the actuator: CommandMessage."""
+    return f"{_robot(robot)}/command"
+
+
+def estimator_alive_key(robot: str) -> str:
+    """Liveliness token held while the estimator runs."""
+    return f"{_robot(robot)}/alive/estimator"
+
+
+def actuator_alive_key(robot: str) -> str:
+    """Liveliness token held while the actuator runs."""
+    return f"{_robot(robot)}/alive/actuator"
+
+
+def alive_pattern(robot: str) -> str:
+    """Every liveliness token of one robot (for liveliness subscribers and gets)."""
+    return f"{_robot(robot)}/alive/*"
+
+
+def latest_state_key(robot: str) -> str:
+    """Queryable: replies with the latest StateMessage (ErrorMessage before the first frame)."""
+    return f"{_robot(robot)}/state/latest"
+
+
+def calibrate_key(robot: str) -> str:
+    """Queryable: replies with the current OffsetsMessage (ErrorMessage before any encoder frame)."""
+    return f"{_robot(robot)}/calibrate"
+
+
+# ------------------------------------------------------------------ decoding helpers
+
+
+def _load(payload: bytes | str, schema: str) -> dict:
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ProtocolError(f"not UTF-8 JSON: {err}") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError("payload is not a JSON object")
+    if obj.get("schema") != schema:
+        raise ProtocolError(f"expected schema {schema!r}, got {obj.get('schema')!r}")
+    return obj
+
+
+def _field(obj: dict, name: str, kinds: type | tuple[type, ...]):
+    try:
+        value = obj[name]
+    except KeyError:
+        raise ProtocolError(f"{obj['schema']}: missing {name!r}") from None
+    if isinstance(value, bool) or not isinstance(value, kinds):  # JSON true is not a number here
+        raise ProtocolError(f"{obj['schema']}: {name!r} has the wrong type ({type(value).__name__})")
+    return value
+
+
+def _angles(obj: dict, name: str) -> dict[str, float]:
+    value = _field(obj, name, dict)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value.values()):
+        raise ProtocolError(f"{obj['schema']}: {name!r} must map names to numbers")
+    return {k: float(v) for k, v in value.items()}
+
+
+def _optional_angles(obj: dict, name: str) -> dict[str, float] | None:
+    return None if obj.get(name) is None else _angles(obj, name)
+
+
+def _optional_number(obj: dict, name: str) -> float | None:
+    return None if obj.get(name) is None else float(_field(obj, name, (int, float)))
+
+
+def _pose(value, what: str) -> np.ndarray:
+    try:
+        pose = np.array(value, float)
+    except (TypeError, ValueError):
+        raise ProtocolError(f"{what} is not a 4x4 matrix") from None
+    if pose.shape != (4, 4):
+        raise ProtocolError(f"{what} is not a 4x4 matrix")
+    return pose
+
+
+def _dumps(obj: dict) -> str:
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        raise ProtocolError(f"{obj['schema']}: a number is NaN or infinite") from None
+
+
+def _floats(angles: dict[str, float] | None) -> dict[str, float] | None:
+    return None if angles is None else {k: float(v) for k, v in angles.items()}
+
+
+# ------------------------------------------------------------------ messages
+
+
+@dataclass(frozen=True)
+class EncoderMessage:
+    """What the actuator read from the servos. Kept small: it is encoded at >= 50 Hz."""
+
+    SCHEMA: ClassVar[str] = "fidex.encoders/1"
+    robot: str
+    stamp: float  # s, UNIX time at which the servos were read
+    seq: int  # counts up from 0 per actuator run
+    positions: dict[str, float]  # rad, the actuator's calibrated frame: true angle = position + offset
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
+                       "positions": _floats(self.positions)})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "EncoderMessage":
+        obj = _load(payload, cls.SCHEMA)
+        return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
+                   _angles(obj, "positions"))
+
+
+@dataclass(frozen=True)
+class CommandMessage:
+    """Joint targets for the actuator, in the servos' calibrated frame (what they are sent as-is)."""
+
+    SCHEMA: ClassVar[str] = "fidex.command/1"
+    FRAME: ClassVar[str] = "calibrated"
+    robot: str
+    stamp: float  # s, UNIX time the command was issued
+    seq: int
+    targets: dict[str, float]  # rad, calibrated frame; joints not named keep their targets
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
+                       "frame": self.FRAME, "targets": _floats(self.targets)})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "CommandMessage":
+        obj = _load(payload, cls.SCHEMA)
+        if obj.get("frame") != cls.FRAME:
+            raise ProtocolError(f"{cls.SCHEMA}: frame must be {cls.FRAME!r}, got {obj.get('frame')!r}")
+        return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
+                   _angles(obj, "targets"))
+
+
+@dataclass(frozen=True)
+class OffsetsMessage:
+    """The estimator's current encoder calibration: true angle = encoder reading + offset."""
+
+    SCHEMA: ClassVar[str] = "fidex.offsets/1"
+    robot: str
+    stamp: float  # s, UNIX arrival time of the last image that changed the estimate
+    seq: int  # counts the estimate's changes
+    offsets: dict[str, float]  # rad
+    offset_sigmas: dict[str, float]  # rad, 1 sigma
+    frames: int  # images with encoder readings fused into this estimate
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
+                       "offsets": _floats(self.offsets), "offset_sigmas": _floats(self.offset_sigmas),
+                       "frames": int(self.frames)})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "OffsetsMessage":
+        obj = _load(payload, cls.SCHEMA)
+        return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
+                   _angles(obj, "offsets"), _angles(obj, "offset_sigmas"), _field(obj, "frames", int))
+
+
+@dataclass(frozen=True, eq=False)
+class StateMessage:
+    """One image's robot state. `joints`, `base_T_camera` and `base_T_link` are empty or None when
+    `status` is "failed"."""
+
+    SCHEMA: ClassVar[str] = "fidex.state/1"
+    robot: str
+    stamp: float  # s, UNIX time the image arrived at the estimator
+    seq: int  # frame counter of this estimator run, from 0
+    frame_latency_ms: float  # image arrival to this message handed to Zenoh
+    status: str  # ok, degraded or failed (docs/estimate-json.md)
+    reasons: list[str]  # why not ok, most important first
+    joints: dict[str, float]  # rad, true angles (URDF convention)
+    joint_sigmas: dict[str, float]  # rad, 1 sigma marginals
+    base_T_camera: np.ndarray | None  # 4x4, m
+    base_T_link: dict[str, np.ndarray]  # 4x4 per link, m, forward kinematics of `joints`
+    offsets: dict[str, float] | None = None  # rad, the calibration in use after this frame; None before any
+    offset_sigmas: dict[str, float] | None = None  # rad
+    encoder_age_ms: float | None = None  # age of the encoder reading used at image arrival; None: none used
+    encoder_latency_ms: float | None = None  # that reading's stamp to its arrival here (clocks of two hosts)
+    unobserved_joints: list[str] = field(default_factory=list)
+    boards: list[str] = field(default_factory=list)  # boards that contributed markers
+
+    @property
+    def reason(self) -> str:
+        return "; ".join(self.reasons)
+
+    def to_json(self) -> str:
+        return _dumps({
+            "schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
+            "frame_latency_ms": float(self.frame_latency_ms), "status": self.status,
+            "reason": self.reason, "reasons": list(self.reasons),
+            "joints": _floats(self.joints), "joint_sigmas": _floats(self.joint_sigmas),
+            "base_T_camera": None if self.base_T_camera is None else np.asarray(self.base_T_camera, float).tolist(),
+            "base_T_link": {link: np.asarray(pose, float).tolist() for link, pose in self.base_T_link.items()},
+            "offsets": _floats(self.offsets), "offset_sigmas": _floats(self.offset_sigmas),
+            "encoder_age_ms": None if self.encoder_age_ms is None else float(self.encoder_age_ms),
+            "encoder_latency_ms": None if self.encoder_latency_ms is None else float(self.encoder_latency_ms),
+            "unobserved_joints": list(self.unobserved_joints), "boards": list(self.boards),
+        })
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "StateMessage":
+        obj = _load(payload, cls.SCHEMA)
+        camera = obj.get("base_T_camera")
+        links = _field(obj, "base_T_link", dict)
+        return cls(
+            _field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
+            float(_field(obj, "frame_latency_ms", (int, float))), _field(obj, "status", str),
+            list(_field(obj, "reasons", list)), _angles(obj, "joints"), _angles(obj, "joint_sigmas"),
+            None if camera is None else _pose(camera, "base_T_camera"),
+            {link: _pose(pose, f"base_T_link[{link!r}]") for link, pose in links.items()},
+            _optional_angles(obj, "offsets"), _optional_angles(obj, "offset_sigmas"),
+            _optional_number(obj, "encoder_age_ms"), _optional_number(obj, "encoder_latency_ms"),
+            list(obj.get("unobserved_joints", [])), list(obj.get("boards", [])))
+
+
+@dataclass(frozen=True)
+class ErrorMessage:
+    """The payload of a query's error reply: why the queryable could not answer."""
+
+    SCHEMA: ClassVar[str] = "fidex.error/1"
+    robot: str
+    error: str
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "error": self.error})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "ErrorMessage":
+        obj = _load(payload, cls.SCHEMA)
+        return cls(_field(obj, "robot", str), _field(obj, "error", str))
+
+
+MESSAGE_TYPES = {cls.SCHEMA: cls for cls in (StateMessage, OffsetsMessage, EncoderMessage, CommandMessage,
+                                              ErrorMessage)}
+Message = StateMessage | OffsetsMessage | EncoderMessage | CommandMessage | ErrorMessage
+
+
+def encoding(message_type: type) -> zenoh.Encoding:
+    """The Zenoh encoding a message kind travels with: application/json plus its schema id."""
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(message_type.SCHEMA)
+
+
+def decode(payload: bytes | str) -> Message:
+    """Any fidex message, by the `schema` it names."""
+    try:
+        schema = json.loads(payload).get("schema")
+    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        raise ProtocolError("not a JSON object") from None
+    if schema not in MESSAGE_TYPES:
+        raise ProtocolError(f"unknown schema {schema!r}")
+    return MESSAGE_TYPES[schema].from_json(payload)
+
+
+def json_schema(message_type: type) -> dict:
+    """The JSON Schema of one message kind, read from service/schemas/."""
+    kind = message_type.SCHEMA.split(".", 1)[1].split("/", 1)[0]
+    return json.loads(importlib.resources.files("service").joinpath("schemas", f"{kind}.json").read_text())

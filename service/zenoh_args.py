@@ -1,0 +1,90 @@
+"""Zenoh's own command-line flags, shared by every fidex program that opens a session.
+
+The flags are those of Zenoh's examples: -m/--mode, -e/--connect, -l/--listen, -c/--config,
+--cfg KEY:VALUE and --no-multicast-scouting. Without a config file a program is a peer that
+listens on tcp/127.0.0.1:7447 (or the endpoints its caller chooses) with multicast scouting
+off, so nothing leaves the machine unless asked to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+
+import zenoh
+
+DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+MODES = ("peer", "client", "router")
+
+
+class ZenohConfigError(ValueError):
+    """The Zenoh flags or config file do not make a valid configuration."""
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...] = DEFAULT_LISTEN,
+                        connect: tuple[str, ...] = ()) -> None:
+    """Add Zenoh's flags to `parser`. `listen` and `connect` are the endpoints used when neither
+    the flags nor a config file name any: a second program on the same host would pass
+    listen=() and connect=DEFAULT_LISTEN, since two sessions cannot listen on one port."""
+    group = parser.add_argument_group("zenoh", "session options (as in Zenoh's examples)")
+    group.add_argument("-m", "--mode", choices=MODES, help="session mode (default: peer)")
+    group.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", default=[],
+                       help="endpoint to connect to, e.g. tcp/192.168.1.2:7447 (repeatable)"
+                            + (f"; default {', '.join(connect)}" if connect else ""))
+    group.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", default=[],
+                       help="endpoint to listen on (repeatable)" + (f"; default {', '.join(listen)}" if listen else ""))
+    group.add_argument("-c", "--config", metavar="FILE", help="Zenoh JSON5 config file; the flags override it")
+    group.add_argument("--cfg", action="append", metavar="KEY:VALUE", default=[],
+                       help="one config entry, VALUE in JSON5, e.g. --cfg 'transport/shared_memory/enabled:true' "
+                            "(repeatable)")
+    group.add_argument("--no-multicast-scouting", action="store_true",
+                       help="disable multicast scouting (already off unless a config file turns it on)")
+    parser.set_defaults(zenoh_default_listen=list(listen), zenoh_default_connect=list(connect))
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """The session configuration the parsed flags describe. Raises ZenohConfigError with one line."""
+    if args.config:
+        config = _attempt(lambda: zenoh.Config.from_file(args.config), f"config file {args.config}")
+    else:
+        config = zenoh.Config()
+        _insert(config, "scouting/multicast/enabled", "false")
+        if (args.mode or "peer") != "client" and not args.listen:
+            _insert(config, "listen/endpoints", json.dumps(args.zenoh_default_listen))
+        if not args.connect and args.zenoh_default_connect:
+            _insert(config, "connect/endpoints", json.dumps(args.zenoh_default_connect))
+    if args.mode:
+        _insert(config, "mode", json.dumps(args.mode))
+    if args.connect:
+        _insert(config, "connect/endpoints", json.dumps(args.connect))
+    if args.listen:
+        _insert(config, "listen/endpoints", json.dumps(args.listen))
+    if args.no_multicast_scouting:
+        _insert(config, "scouting/multicast/enabled", "false")
+    for entry in args.cfg:
+        key, sep, value = entry.partition(":")
+        if not sep or not key or not value:
+            raise ZenohConfigError(f"--cfg {entry!r}: expected KEY:VALUE, e.g. mode:\"client\"")
+        _insert(config, key, value, f"--cfg {entry}")
+    return config
+
+
+def describe_error(err: Exception) -> str:
+    """A Zenoh error as one readable line, without its Rust source locations."""
+    text = " ".join(str(err).split())
+    if text.startswith("Json5Err"):
+        return "the value is not JSON5 (strings need quotes)"
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)
+    return re.sub(r'^Str\("(.*)"\)$', r"\1", text.strip())
+
+
+def _insert(config: zenoh.Config, key: str, value: str, what: str | None = None) -> None:
+    _attempt(lambda: config.insert_json5(key, value), what or f"{key}={value}")
+
+
+def _attempt(action, what: str):
+    try:
+        return action()
+    except zenoh.ZError as err:
+        raise ZenohConfigError(f"zenoh config: {what}: {describe_error(err)}") from None

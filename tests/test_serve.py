@@ -1,0 +1,274 @@
+"""The estimator daemon on loopback Zenoh: a service session and a separate client session, peers
+on tcp/127.0.0.1 with a free port each test and multicast scouting off.
+
+The simulated world is small (640x360, f = 450 px, camera brought closer to match) and built
+once; a seed whose camera sees five boards keeps each frame's estimate meaningful."""
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import jsonschema
+import numpy as np
+import pytest
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from fidex_graph.camera import CameraIntrinsics
+from service import protocol
+from service.estimator_service import (EstimatorService, FrameSource, ServiceSettings, SimSource, SourceError,
+                                       VideoSource)
+from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
+from service.ros2 import topic_key
+from service.zenoh_args import add_zenoh_arguments, zenoh_config
+
+SIM_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
+SIM_SEED = 3
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 10.0
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def config(*argv: str) -> zenoh.Config:
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    return zenoh_config(parser.parse_args(list(argv)))
+
+
+def validate(sample, kind):
+    """The sample's payload checked against its kind's schema and encoding, decoded."""
+    assert str(sample.encoding) == f"application/json;{kind.SCHEMA}"
+    obj = json.loads(sample.payload.to_bytes())
+    jsonschema.Draft202012Validator(protocol.json_schema(kind)).validate(obj)
+    return kind.from_json(sample.payload.to_bytes())
+
+
+class Inbox:
+    """Samples of one subscription, for waiting on from the test's thread."""
+
+    def __init__(self):
+        self.samples = []
+        self._arrived = threading.Condition()
+
+    def __call__(self, sample):
+        with self._arrived:
+            self.samples.append(sample)
+            self._arrived.notify_all()
+
+    def wait_for(self, count, timeout=TIMEOUT_S):
+        with self._arrived:
+            self._arrived.wait_for(lambda: len(self.samples) >= count, timeout)
+            return list(self.samples)
+
+
+@pytest.fixture(scope="module")
+def sim(so100):
+    with SimSource(so100, np.random.default_rng(SIM_SEED), SIM_CAMERA) as source:
+        yield source
+
+
+@pytest.fixture
+def peers():
+    """(service session, client session), connected on a fresh loopback port."""
+    endpoint = free_endpoint()
+    with zenoh.open(config("-l", endpoint)) as service_side, \
+            zenoh.open(config("-l", free_endpoint(), "-e", endpoint)) as client_side:
+        yield service_side, client_side
+
+
+@contextlib.contextmanager
+def actuator(session, readings, period_s=0.02):
+    """A test actuator publishing `readings` (rad) on the encoders key every `period_s` (50 Hz)."""
+    stop = threading.Event()
+
+    def publish():
+        with session.declare_publisher(protocol.encoders_key("so100"),
+                                       encoding=protocol.encoding(EncoderMessage)) as publisher:
+            seq = 0
+            while not stop.wait(period_s):
+                publisher.put(EncoderMessage("so100", time.time(), seq, readings).to_json())
+                seq += 1
+
+    thread = threading.Thread(target=publish)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(TIMEOUT_S)
+
+
+def step_until(service, done, max_steps=30):
+    """Step the service until `done(state it published)` holds; subscriptions reach the service a
+    moment after they are declared, so the first frames may go unheard."""
+    return any(done(service.step()) for _ in range(max_steps))
+
+
+def query(session, key):
+    replies = list(session.get(key, timeout=TIMEOUT_S))
+    assert len(replies) == 1
+    return replies[0]
+
+
+def test_a_subscriber_receives_valid_states(so100, sim, peers):
+    service_side, client_side = peers
+    inbox, ros = Inbox(), Inbox()
+    settings = ServiceSettings(ros2_topic="/joint_states")
+    with client_side.declare_subscriber(protocol.state_key("so100"), inbox), \
+            client_side.declare_subscriber(topic_key("/joint_states"), ros), \
+            EstimatorService(service_side, so100, sim, settings=settings) as service:
+        assert step_until(service, lambda _: len(inbox.samples) >= 2 and ros.samples)
+    states = [validate(s, StateMessage) for s in inbox.wait_for(2)]
+    assert [s.seq for s in states] == sorted(s.seq for s in states)
+    state = states[-1]
+    assert state.status in ("ok", "degraded") and len(state.boards) >= 3
+    assert set(state.joints) == set(so100.model.joint_names) == set(state.joint_sigmas)
+    assert set(state.base_T_link) == set(so100.model.links)
+    np.testing.assert_allclose(state.base_T_link[so100.model.root], np.eye(4))
+    assert np.linalg.norm(state.base_T_camera[:3, 3] - sim.world.base_T_camera[:3, 3]) < 0.02
+    assert state.frame_latency_ms > 0 and abs(state.stamp - time.time()) < 60
+    assert state.encoder_age_ms is None and state.offsets is None  # nobody published encoders
+    joint_state = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(ros.samples[-1].payload.to_bytes(),
+                                                                   "sensor_msgs/msg/JointState")
+    assert joint_state.name == list(so100.model.joint_names)
+
+
+def test_encoders_at_50_hz_are_used_and_offsets_estimated(so100, sim, peers):
+    service_side, client_side = peers
+    states, offsets = Inbox(), Inbox()
+    with client_side.declare_subscriber(protocol.state_key("so100"), states), \
+            client_side.declare_subscriber(protocol.offsets_key("so100"), offsets), \
+            EstimatorService(service_side, so100, sim) as service, \
+            actuator(client_side, sim.world.encoder_readings()):
+        assert step_until(service, lambda _: len([s for s in states.samples
+                                                   if StateMessage.from_json(s.payload.to_bytes()).offsets]) >= 3)
+    state = [m for m in (validate(s, StateMessage) for s in states.samples) if m.offsets is not None][-1]
+    assert 0 <= state.encoder_age_ms <= ServiceSettings.max_encoder_age_s * 1e3
+    assert 0 <= state.encoder_latency_ms < 100
+    published = [validate(s, OffsetsMessage) for s in offsets.wait_for(1)]
+    assert published and published[-1].frames >= 1
+    true_offsets = sim.world.true_offsets
+    for name, sigma in published[-1].offset_sigmas.items():
+        if sigma < 0.05:  # a joint the camera sees: its offset is pinned near the truth
+            assert abs(published[-1].offsets[name] - true_offsets[name]) < 5 * sigma, name
+
+
+def test_queryables_answer_latest_state_and_calibration(so100, sim, peers):
+    service_side, client_side = peers
+    with EstimatorService(service_side, so100, sim) as service:
+        for key in (protocol.latest_state_key("so100"), protocol.calibrate_key("so100")):
+            reply = query(client_side, key)
+            assert reply.err is not None, f"{key} answered before anything was estimated"
+            assert validate(reply.err, ErrorMessage).error
+        first = service.step()
+        state = validate(query(client_side, protocol.latest_state_key("so100")).ok, StateMessage)
+        assert state.seq == first.seq
+        with actuator(client_side, sim.world.encoder_readings()):
+            assert step_until(service, lambda state: state.offsets is not None)
+        calibration = validate(query(client_side, protocol.calibrate_key("so100")).ok, OffsetsMessage)
+        assert set(calibration.offsets) == set(so100.model.joint_names)
+
+
+def test_the_liveliness_token_comes_and_goes_with_the_service(so100, sim, peers):
+    service_side, client_side = peers
+    events = Inbox()
+    with client_side.liveliness().declare_subscriber(protocol.alive_pattern("so100"), events):
+        with EstimatorService(service_side, so100, sim):
+            seen = events.wait_for(1)
+            alive = [str(r.ok.key_expr) for r in client_side.liveliness().get(protocol.alive_pattern("so100"),
+                                                                                timeout=TIMEOUT_S) if r.ok]
+            assert alive == [protocol.estimator_alive_key("so100")]
+        seen = events.wait_for(2)
+    assert [(str(s.key_expr), s.kind) for s in seen] == [
+        (protocol.estimator_alive_key("so100"), zenoh.SampleKind.PUT),
+        (protocol.estimator_alive_key("so100"), zenoh.SampleKind.DELETE)]
+
+
+class Frames(FrameSource):
+    """A fixed list of images, then the end of the stream."""
+
+    def __init__(self, images, camera):
+        self._images = list(images)
+        self.camera = camera
+
+    def read(self):
+        return self._images.pop(0) if self._images else None
+
+
+def test_run_processes_until_the_source_ends_or_stop_is_set(so100, sim, peers):
+    service_side, _ = peers
+    image = sim.read()
+    with EstimatorService(service_side, so100, Frames([image] * 3, sim.camera),
+                          settings=ServiceSettings(rate_hz=100.0)) as service:
+        assert service.run(threading.Event()) == 3
+    stop = threading.Event()
+    stop.set()
+    with EstimatorService(service_side, so100, Frames([image], sim.camera)) as service:
+        assert service.run(stop) == 0
+
+
+def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):
+    service_side, _ = peers
+    path = tmp_path / "arm.avi"
+    image = sim.read()
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (sim.camera.width, sim.camera.height))
+    for _ in range(3):
+        writer.write(image)
+    writer.release()
+    with VideoSource(str(path), sim.camera) as source, EstimatorService(service_side, so100, source) as service:
+        assert service.run(threading.Event()) == 3
+    with pytest.raises(SourceError, match="calibrated at 1280x720"):
+        VideoSource(str(path), CameraIntrinsics.pinhole(900.0, 1280, 720))
+
+
+def run_fidex(*argv, timeout=60):
+    return subprocess.run([sys.executable, "-m", "tools.cli", *argv], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "MUJOCO_GL": "egl"})
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--camera-source", "/no/such/video.mp4", "--uncalibrated"], "no such file"),
+    (["--camera-source", "0"], "--camera CAMERA.yaml is required"),
+    (["--camera-source", "sim", "--uncalibrated"], "own intrinsics"),
+    (["--camera-source", "sim", "--cfg", "mode:client"], "not JSON5"),
+])
+def test_bad_sources_and_options_fail_in_one_line(argv, message):
+    result = run_fidex("serve", *argv, "-l", free_endpoint())
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fidex serve: ") and message in lines[0], result.stderr
+
+
+def test_fidex_serve_publishes_and_stops_cleanly_on_sigterm():
+    endpoint = free_endpoint()
+    process = subprocess.Popen([sys.executable, "-m", "tools.cli", "serve", "--camera-source", "sim",
+                                "--sim-resolution", "320x180", "-l", endpoint], cwd=REPO,
+                               env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
+    try:
+        states, alive = Inbox(), Inbox()
+        with zenoh.open(config("-l", free_endpoint(), "-e", endpoint)) as session, \
+                session.declare_subscriber(protocol.state_key("so100"), states), \
+                session.liveliness().declare_subscriber(protocol.alive_pattern("so100"), alive):
+            assert states.wait_for(1, timeout=60), "fidex serve published no state"
+            validate(states.samples[0], StateMessage)
+            process.send_signal(signal.SIGTERM)
+            assert process.wait(timeout=20) == 0, process.stderr.read()
+            assert [s.kind for s in alive.wait_for(2)][-1] == zenoh.SampleKind.DELETE
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()

@@ -1,0 +1,156 @@
+"""`fidex serve`: the estimator daemon, camera frames in and robot state out on Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
+from fidex_graph.detection import REFINEMENTS
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import UnknownRobotError, load_robot
+from service.estimator_service import SIM_SOURCE, EstimatorService, ServiceSettings, SourceError, open_source
+from service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
+from service.zenoh_args import ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+
+# The synthetic scenes' camera, scaled with --sim-resolution.
+SIM_FOCAL_PX_AT_1280 = 900.0
+
+EXAMPLES = f"""
+examples:
+  fidex serve --camera-source sim -v                     a simulated SO-100, state on fidex/so100/state
+  fidex serve --camera-source 0 --camera cam.yaml        the first webcam, calibrated
+  fidex serve --camera-source rtsp://cam/stream --uncalibrated -e tcp/192.168.1.10:7447
+  fidex serve --camera-source sim --ros2                 also sensor_msgs/JointState for rmw_zenoh
+
+The actuator publishes encoder readings on fidex/<robot>/encoders; a reading fresher than
+--max-encoder-age at an image's arrival is used for that image. Ctrl-C or SIGTERM stops the
+service cleanly. Keys and payloads: docs/protocol.md. With --ros2 the type hash defaults to
+Jazzy's (and later); give --ros2-type-hash {TYPE_HASH_NOT_SUPPORTED} for Humble.
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "serve", help="run the estimator daemon: camera in, robot state out on Zenoh",
+        description="Estimate the robot's state from every camera frame and publish it on Zenoh "
+                    "(fidex/<robot>/state), fusing the actuator's encoder readings and tracking their "
+                    "calibration offsets (fidex/<robot>/offsets).",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--camera-source", required=True, metavar="SOURCE",
+                        help=f"OpenCV VideoCapture source (device index, video file or stream URL), or "
+                             f"'{SIM_SOURCE}' for an in-process simulated arm")
+    parser.add_argument("--camera", type=Path, metavar="CAMERA.yaml",
+                        help="OpenCV calibration YAML of the source (required unless --uncalibrated or sim)")
+    parser.add_argument("--uncalibrated", action="store_true",
+                        help="no intrinsics: estimate the focal length in every frame (frames are degraded)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
+    parser.add_argument("--rate", type=float, metavar="HZ", help="frame-rate cap (default: as fast as possible)")
+    parser.add_argument("--max-encoder-age", type=float, default=ServiceSettings.max_encoder_age_s, metavar="S",
+                        help="use an encoder reading only if it arrived at most this long before the image "
+                             "(default: %(default)s s)")
+    parser.add_argument("--log-every", type=int, default=ServiceSettings.log_every, metavar="N",
+                        help="log throughput and latencies every N frames (default: %(default)s; see -v)")
+    parser.add_argument("--refinement", choices=sorted(REFINEMENTS), default="contour",
+                        help="ArUco corner refinement (default: contour)")
+    parser.add_argument("--sim-resolution", default="1280x720", metavar="WxH",
+                        help="sim image size; the focal length scales with the width (900 px at 1280)")
+    parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
+    parser.add_argument("--ros2", action="store_true",
+                        help="also publish sensor_msgs/JointState the way rmw_zenoh does (docs/protocol.md)")
+    parser.add_argument("--ros2-topic", default="/joint_states", help="ROS 2 topic (default: %(default)s)")
+    parser.add_argument("--ros2-domain", type=int, help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
+    parser.add_argument("--ros2-type-hash", default=JOINT_STATE_TYPE_HASH,
+                        help="type hash in the key (default: Jazzy's RIHS01 of JointState)")
+    add_zenoh_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    try:
+        camera, settings = _check_options(args)
+        robot = load_robot(args.robot)
+        config = zenoh_config(args)
+    except (ValueError, UnknownRobotError, SpecError, RobotModelError, CameraError, ZenohConfigError) as err:
+        print(f"fidex serve: {err}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    restore = _stop_on_signals(stop)
+    try:
+        try:
+            source = open_source(args.camera_source, robot, camera, np.random.default_rng(args.seed),
+                                 _sim_camera(args.sim_resolution))
+        except SourceError as err:
+            print(f"fidex serve: {err}", file=sys.stderr)
+            return 2
+        with source:
+            try:
+                session = zenoh.open(config)
+            except zenoh.ZError as err:
+                print(f"fidex serve: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                return 1
+            with session, EstimatorService(session, robot, source, settings=settings,
+                                           refinement=args.refinement) as service:
+                try:
+                    service.run(stop)
+                except CameraError as err:
+                    print(f"fidex serve: {err}", file=sys.stderr)
+                    return 1
+        return 0
+    finally:
+        restore()
+
+
+def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
+    sim = args.camera_source == SIM_SOURCE
+    if sim and (args.camera or args.uncalibrated):
+        raise ValueError("the sim source has its own intrinsics: drop --camera/--uncalibrated")
+    if not sim and not args.camera and not args.uncalibrated:
+        raise ValueError(f"--camera CAMERA.yaml is required for camera source {args.camera_source!r} "
+                         "(or --uncalibrated to estimate the focal length)")
+    if args.camera and args.uncalibrated:
+        raise ValueError("--camera and --uncalibrated exclude each other")
+    camera = load_camera_yaml(args.camera) if args.camera else None
+    domain = args.ros2_domain
+    if domain is None:
+        try:
+            domain = int(os.environ.get("ROS_DOMAIN_ID") or 0)
+        except ValueError:
+            raise ValueError(f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']!r} is not a domain id") from None
+    if args.ros2:
+        topic_key(args.ros2_topic, domain, args.ros2_type_hash)
+    settings = ServiceSettings(max_encoder_age_s=args.max_encoder_age, rate_hz=args.rate, log_every=args.log_every,
+                               ros2_topic=args.ros2_topic if args.ros2 else None, ros2_domain_id=domain,
+                               ros2_type_hash=args.ros2_type_hash)
+    _sim_camera(args.sim_resolution)
+    return camera, settings
+
+
+def _sim_camera(resolution: str) -> CameraIntrinsics:
+    try:
+        width, height = (int(v) for v in resolution.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--sim-resolution {resolution!r}: expected WIDTHxHEIGHT, e.g. 640x360") from None
+    return CameraIntrinsics.pinhole(SIM_FOCAL_PX_AT_1280 * width / 1280, width, height)
+
+
+def _stop_on_signals(stop: threading.Event):
+    """Ctrl-C and SIGTERM set `stop`; a second Ctrl-C interrupts at once. Returns the undo."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handle(signum, frame):
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
+    return lambda: [signal.signal(s, h) for s, h in previous.items()]

@@ -26,6 +26,7 @@ import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.exoskeleton import BoardSpec
+from fidex_graph.projection import project
 from fidex_graph.robots import Robot
 from fidex_graph.transforms import axis_angle_to_matrix, invert, make_transform, transform_points
 
@@ -204,12 +205,6 @@ def _cos_view_angle(camera_T_board: np.ndarray) -> float:
 def faces_camera(camera_T_board: np.ndarray) -> bool:
     """Whether the printed face is turned to the camera by less than MAX_FACING_ANGLE_DEG."""
     return _cos_view_angle(camera_T_board) > np.cos(np.radians(MAX_FACING_ANGLE_DEG))
-
-
-def project(camera_matrix: np.ndarray, camera_p: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) of camera-frame points (N, 3, m) through the full 3x3 K (no distortion)."""
-    homogeneous = camera_p @ camera_matrix.T
-    return homogeneous[:, :2] / homogeneous[:, 2:3]
 
 
 def _inside_image(pixels: np.ndarray, camera: CameraIntrinsics) -> bool:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from fidex_graph.projection import project
 from fidex_graph import synthetic
 from fidex_graph.robots import load_robot
 from fidex_graph.transforms import transform_points
@@ -71,7 +72,7 @@ def ink_area_centroid(board, camera_T_board, camera, dictionary):
         for row, col in zip(*np.nonzero(bits == 0)):
             x, y = left + col * module, top - row * module
             square = np.array([[x, y, 0], [x + module, y, 0], [x + module, y - module, 0], [x, y - module, 0]])
-            pixels = synthetic.project(camera.camera_matrix, transform_points(camera_T_board, square))
+            pixels = project(camera.camera_matrix, transform_points(camera_T_board, square))
             area, centroid = polygon_area_centroid(pixels)
             total += abs(area)
             moment += abs(area) * centroid
@@ -114,7 +115,7 @@ def test_rasterized_boards_land_on_their_projection(robot):
         scene = synthetic.sample_scene(robot, np.random.default_rng(seed))
         for board in robot.spec.boards:
             camera_T_board = synthetic.camera_T_boards(robot, scene)[board.name]
-            outline = synthetic.project(scene.camera.camera_matrix,
+            outline = project(scene.camera.camera_matrix,
                                         transform_points(camera_T_board, board.outline_corners()))
             image_size = np.array([scene.camera.width, scene.camera.height])
             if not synthetic.faces_camera(camera_T_board) or np.any(outline < 0) or np.any(outline > image_size - 1):

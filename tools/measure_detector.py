@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from fidex_graph.projection import project
 from fidex_graph import synthetic
 from fidex_graph.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
 from fidex_graph.robots import Robot, load_robot
@@ -184,7 +185,7 @@ def unoccluded(robot: Robot, scene: synthetic.Scene, truth: dict[int, np.ndarray
         camera_p = transform_points(poses[board.name], board.outline_corners())
         if board.name not in scene.hidden_boards and synthetic.faces_camera(poses[board.name]) \
                 and np.all(camera_p[:, 2] >= synthetic.NEAR_PLANE_M):
-            pixels = synthetic.project(scene.camera.camera_matrix, camera_p).astype(np.float32)
+            pixels = project(scene.camera.camera_matrix, camera_p).astype(np.float32)
             outlines[board.name] = (np.linalg.norm(poses[board.name][:3, 3]), pixels)
     lookup = robot.spec.marker_lookup()
     out = set()

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.projection import project
 from fidex_graph import synthetic
+from fidex_graph.projection import project
 from fidex_graph.robots import load_robot
 from fidex_graph.transforms import transform_points
 

@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fidex_graph.projection import project
 from fidex_graph import synthetic
 from fidex_graph.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
+from fidex_graph.projection import project
 from fidex_graph.robots import Robot, load_robot
 from fidex_graph.transforms import transform_points
 

@@ -23,7 +23,7 @@ from fidex_graph.config import EstimatorConfig
 from fidex_graph.factors import (KinematicsCache, huber_whitened_norm, PosePriorSetup, corner_setup, make_corner_factor,
                                  make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.focal import focal_from_boards
-from fidex_graph.initialisation import MIN_PNP_MARKERS, InitialGuess, kinematic_guesses, link_hypotheses
+from fidex_graph.initialisation import MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses, link_hypotheses
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import invert, rotation_angle
 
@@ -166,7 +166,7 @@ def _initial_guesses(problem: _Problem, hypotheses) -> list[InitialGuess]:
     model = problem.model
     observed = link_hypotheses(hypotheses)
     prior = problem.encoders if problem.encoders is not None else _neutral_angles(model)
-    weak = [o for o, _ in hypotheses if o.board.link not in observed]
+    weak = [o for o, _ in hypotheses if len(o.marker_ids) < WEAK_BOARD_MARKERS]
     guesses = kinematic_guesses(model, observed, prior, weak, problem.camera_matrix)
     if problem.encoders is not None and guesses:
         # The readings themselves: from there a least-squares fit found no wrong minimum (FACTS.md).

@@ -18,7 +18,9 @@ from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import best_angle_about_axis, invert, rotation_angle
 
 # Boards with fewer markers than this place no link by PnP.
-MIN_PNP_MARKERS = 3
+MIN_PNP_MARKERS = 2
+# Boards with fewer markers than this also get a grid search on their own corners.
+WEAK_BOARD_MARKERS = 3
 # Joints a weakly seen board sets by grid search, and grid points per joint.
 WEAK_GRID_JOINTS = 2
 WEAK_GRID_SIZE = 48
@@ -50,8 +52,8 @@ def link_hypotheses(observations: list[tuple[BoardObservation, list[PoseHypothes
     """camera_T_link candidates per link, from the link's board with the most detected markers.
 
     The second IPPE solution stays a candidate only while the corners do not rule it out. A
-    board with fewer than MIN_PNP_MARKERS markers gives no candidate: the pose of one or two
-    small squares is too ill-determined to place a link (see place_weak_boards).
+    board with fewer than MIN_PNP_MARKERS markers gives no candidate: one small square's pose is
+    too ill-determined to place a link (see place_weak_boards).
     """
     out: dict[str, tuple[int, list[np.ndarray]]] = {}
     for observation, hypotheses in observations:
@@ -82,9 +84,8 @@ def kinematic_guesses(model: RobotModel, observed: dict[str, list[np.ndarray]], 
         angles = prior_angles.copy()
         camera_T_base = camera_T_anchor @ invert(model.link_poses(angles)[anchor])
         alternatives: list[tuple[list[int], np.ndarray]] = []
-        settled = set(model.joints_to(anchor))
-        cost = _fit_chain(model, observed, camera_T_base, angles, settled, alternatives)
-        place_weak_boards(model, weak, camera_T_base, camera_matrix, angles, settled)
+        cost = _fit_chain(model, observed, camera_T_base, angles, set(model.joints_to(anchor)), alternatives)
+        place_weak_boards(model, weak, camera_T_base, camera_matrix, angles, set(model.joints_to(anchor)))
         guesses.append(InitialGuess(invert(camera_T_base), angles, cost, f"kinematic[{anchor}:{index}]"))
         for gap, gap_angles in alternatives:
             branch = angles.copy()
@@ -255,10 +256,11 @@ def _bridge_gap(model, j, k, camera_T_parent, candidates) -> tuple[float, float,
 
 def place_weak_boards(model: RobotModel, weak: list[BoardObservation], camera_T_base: np.ndarray,
                       camera_matrix: np.ndarray, angles: np.ndarray, settled: set[int]) -> None:
-    """Set the (at most two) unsettled joints above each weakly seen board by a grid search.
+    """Set the (at most two) joints nearest each weakly seen board by a grid search.
 
     The grid minimises the board's own corner reprojection error over those joints' ranges,
-    all configurations in one batched forward kinematics; found joints join `settled`.
+    all configurations in one batched forward kinematics. Joints the anchor placed stay; joints
+    a small board's shaky PnP pose placed are kept only if the grid fits no better.
     """
     for observation in weak:
         free = [j for j in model.joints_to(observation.board.link) if j not in settled][-WEAK_GRID_JOINTS:]
@@ -266,6 +268,7 @@ def place_weak_boards(model: RobotModel, weak: list[BoardObservation], camera_T_
             continue
         axes = [np.linspace(max(model.lower[j], -np.pi), min(model.upper[j], np.pi), WEAK_GRID_SIZE) for j in free]
         grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(free), -1).T
+        grid = np.vstack([grid, angles[free]])  # the current angles compete too
         trials = np.tile(angles, (len(grid), 1))
         trials[:, free] = grid
         base_T_link = model.batch_link_poses(trials)[observation.board.link]
@@ -277,7 +280,6 @@ def place_weak_boards(model: RobotModel, weak: list[BoardObservation], camera_T_
         error = np.sum((pixels - observation.pixels.reshape(-1, 2)) ** 2, axis=(1, 2))
         error[np.any(camera_p[..., 2] <= 0, axis=1)] = np.inf
         angles[free] = grid[int(np.argmin(error))]
-        settled.update(free)
 
 
 def into_limits(angle: float, lower: float, upper: float) -> float:

@@ -130,7 +130,7 @@ def test_statuses_say_why(so100):
     assert estimate_frame(so100.model, [], frame.scene.camera, SIZE).status == FAILED
     single_markers = [o.without(set(o.marker_ids[1:])) for o in frame.observations]
     lonely = estimate_frame(so100.model, single_markers, frame.scene.camera, SIZE)
-    assert lonely.status == FAILED and "3 or more markers" in lonely.reasons[0]
+    assert lonely.status == FAILED and "2 or more markers" in lonely.reasons[0]
     only_wrist = [o for o in frame.observations if o.board.name == "wrist"]
     lone = estimate_frame(so100.model, only_wrist, frame.scene.camera, SIZE)
     assert lone.status == FAILED and "only one link" in lone.reasons[0]

@@ -1,0 +1,69 @@
+"""Open an arm device by backend name; each backend's modules are imported only when it is chosen.
+
+- feetech: port; calibration (a LeRobot calibration file) or robot_id (LeRobot's robot id, for its
+  file at LeRobot's default place); baudrate; write_calibration (write the file into the servos);
+  reply_timeout_ms.
+- lerobot: port; robot_id; calibration_dir.
+- sim: world (a service.sim.SimWorld).
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from pathlib import Path
+
+from fidex_graph.robots import Robot
+from service.actuator.device import ArmDevice
+from service.actuator.lerobot_calibration import calibration_path, load_calibration
+
+
+class BackendError(ValueError):
+    """No such backend, or options it cannot take."""
+
+
+def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, robot_id: str | None = None,
+             baudrate: int | None = None, write_calibration: bool = False,
+             reply_timeout_ms: float | None = None) -> ArmDevice:
+    from service.actuator.feetech import DEFAULT_BAUDRATE, DEFAULT_REPLY_TIMEOUT_MS, FeetechArm
+
+    if (calibration is None) == (robot_id is None):
+        raise BackendError("feetech: give exactly one of calibration (a file) and robot_id (LeRobot's robot id)")
+    path = Path(calibration) if calibration is not None else calibration_path(robot_id)
+    return FeetechArm(port, load_calibration(path), baudrate=baudrate or DEFAULT_BAUDRATE,
+                      write_calibration=write_calibration,
+                      reply_timeout_ms=reply_timeout_ms or DEFAULT_REPLY_TIMEOUT_MS)
+
+
+def _lerobot(robot: Robot, *, port: str, robot_id: str, calibration_dir: str | Path | None = None) -> ArmDevice:
+    from service.actuator.lerobot_backend import so_follower_arm
+
+    return so_follower_arm(port, robot_id, None if calibration_dir is None else Path(calibration_dir))
+
+
+def _sim(robot: Robot, *, world) -> ArmDevice:
+    from service.actuator.sim_backend import SimArm
+
+    return SimArm(world)
+
+
+BACKENDS: dict[str, Callable[..., ArmDevice]] = {"feetech": _feetech, "lerobot": _lerobot, "sim": _sim}
+
+
+def open_device(backend: str, robot: Robot, **options) -> ArmDevice:
+    """The (not yet connected) device of `backend` for `robot` (fidex_graph.robots.Robot), built from
+    the backend's `options`; BackendError for an unknown backend, bad options, or a device whose
+    joints are not the robot's."""
+    factory = BACKENDS.get(backend)
+    if factory is None:
+        raise BackendError(f"unknown actuator backend {backend!r} (available: {', '.join(BACKENDS)})")
+    try:
+        inspect.signature(factory).bind(robot, **options)
+    except TypeError as error:
+        takes = ", ".join(name for name in inspect.signature(factory).parameters if name != "robot")
+        raise BackendError(f"backend {backend!r}: {error} (it takes {takes})") from None
+    device = factory(robot, **options)
+    if device.joint_names != robot.model.joint_names:
+        raise BackendError(f"backend {backend!r} drives joints {device.joint_names}, but {robot.name} has "
+                           f"{robot.model.joint_names}")
+    return device

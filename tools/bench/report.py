@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tools.bench.control import CORRECTIONS
 from tools.bench.run import StateResults
 
 # The paper's real-arm numbers, for orientation only (a real SO-100, not this simulation).
@@ -14,7 +15,10 @@ PAPER = {
     "state_estimation": "joint L2 0.0855 rad (Dr. Robot 3.39); camera 5.3 mm, 0.21 deg; optimisation 42.7 ms "
                         "(Dr. Robot 4.93 s); mask IoU 0.85 with encoders, 0.84 without, 0.78 encoders only",
     "robustness": "with 4 of 5 link boards occluded and no encoders the optimisation can fall into a wrong minimum",
+    "control": "end-effector control error 0.21 with delta refinement vs 0.37 commanding through the raw "
+               "calibration (about -45 %)",
 }
+CONTROL_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "corrections", "frames")
 STATE_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
                  "ms_per_frame", "fail_rate", "frames")
 
@@ -30,6 +34,8 @@ def _cell(value, key: str) -> str:
         return "–"
     if key == "frames" or key == "trials":
         return str(value)
+    if key == "corrections":
+        return f"{value:.1f}"
     if key == "fail_rate" or key == "answered":
         return f"{value:.1%}"
     return f"{value:.4f}" if abs(value) < 1 else f"{value:.2f}"
@@ -61,8 +67,15 @@ def write_report(out: Path, results: dict, header: str) -> Path:
     lines += [f"Paper: {PAPER['robustness']}.", "", "## Extrinsics", ""]
     lines += _table(results["extrinsics"], ("cam_trans_mm", "cam_rot_deg", "trials"))
     lines += ["", "Hand–eye rows: OpenCV calibrateHandEye (eye-to-hand) from 10 arm poses with the gripper board, "
-              "the encoder readings as robot poses; ours: one image each, same worlds.", "",
-              "Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
+              "the encoder readings as robot poses; ours: one image each, same worlds.", ""]
+    if "control" in results:
+        lines += ["## Control", ""] + _table(results["control"], CONTROL_COLUMNS)
+        lines += ["", "True final pose against the target: end-effector error and the IoU of the robot's masks at "
+                  "the two poses. naive_move sends the target through the miscalibrated servos; ours_no_delta "
+                  "subtracts the offsets calibrated from one image; ours_delta then corrects by the estimated error "
+                  f"(`corrections`: mean steps taken, at most {CORRECTIONS}).", "",
+                  f"Paper, real arm (orientation only): {PAPER['control']}.", ""]
+    lines += ["Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path

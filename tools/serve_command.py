@@ -83,7 +83,7 @@ def run(args) -> int:
         print(f"fidex serve: {err}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    restore = _stop_on_signals(stop)
+    restore = stop_on_signals(stop)
     try:
         try:
             source = open_source(args.camera_source, robot, camera, np.random.default_rng(args.seed),
@@ -142,7 +142,7 @@ def _sim_camera(resolution: str) -> CameraIntrinsics:
     return CameraIntrinsics.pinhole(SIM_FOCAL_PX_AT_1280 * width / 1280, width, height)
 
 
-def _stop_on_signals(stop: threading.Event):
+def stop_on_signals(stop: threading.Event):
     """Ctrl-C and SIGTERM set `stop`; a second Ctrl-C interrupts at once. Returns the undo."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None

@@ -1,0 +1,250 @@
+"""The actuator process on loopback Zenoh: the service's session and a client session, peers on
+127.0.0.1 with a fresh port each test and multicast scouting off. A recording fake arm checks what
+reaches the device; the sim backend (small camera, never rendered) checks that commands move it."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+
+import numpy as np
+import pytest
+import zenoh
+
+from service import protocol
+from service.actuator import ArmDevice, SafetyLimits, open_device
+from service.actuator.device import checked_targets
+from service.actuator_service import ActuatorService, ActuatorSettings
+from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage
+from tests.test_serve import REPO, Inbox, config, free_endpoint, validate
+from tools.actuate_command import SIM_CAMERA, SIM_DISTANCE_M
+
+TIMEOUT_S = 10.0
+
+
+class RecordingArm(ArmDevice):
+    """Reads fixed positions (rad); records every send, and moves its reading there."""
+
+    def __init__(self, joint_names, positions):
+        self.joint_names = tuple(joint_names)
+        self.positions = dict(positions)
+        self.sent: list[dict[str, float]] = []
+
+    def connect(self):
+        pass
+
+    def read(self):
+        return dict(self.positions)
+
+    def send(self, targets: Mapping[str, float]):
+        targets = checked_targets(targets, self.joint_names)
+        self.sent.append(targets)
+        self.positions.update(targets)
+        return targets
+
+    def disconnect(self):
+        pass
+
+
+@pytest.fixture
+def peers():
+    endpoint = free_endpoint()
+    with zenoh.open(config("-l", endpoint)) as service_side, \
+            zenoh.open(config("-l", free_endpoint(), "-e", endpoint)) as client_side:
+        yield service_side, client_side
+
+
+@pytest.fixture
+def limits(so100):
+    return SafetyLimits.from_model(so100.model, estimate_stale_after_s=float("inf"))
+
+
+def middle(so100):
+    return dict(zip(so100.model.joint_names, ((so100.model.lower + so100.model.upper) / 2).tolist()))
+
+
+class Running:
+    """ActuatorService.run in a thread, for the length of a `with`."""
+
+    def __init__(self, service):
+        self.service, self.stop = service, threading.Event()
+        self.thread = threading.Thread(target=service.run, args=(self.stop,))
+
+    def __enter__(self):
+        self.thread.start()
+        return self.service
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(TIMEOUT_S)
+
+
+def commander(session):
+    publisher = session.declare_publisher(protocol.command_key("so100"), encoding=protocol.encoding(CommandMessage))
+    seq = iter(range(10**9))
+
+    def send(targets, robot="so100"):
+        # json.dumps rather than to_json, which refuses NaN: a broken sender may not.
+        publisher.put(json.dumps({"schema": CommandMessage.SCHEMA, "robot": robot, "stamp": time.time(),
+                                  "seq": next(seq), "frame": "calibrated", "targets": targets}))
+    return send
+
+
+def wait_until(condition, timeout=TIMEOUT_S):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_encoders_arrive_at_50_hz_or_more_with_a_valid_schema(so100, limits, peers):
+    service_side, client_side = peers
+    inbox = Inbox()
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    with client_side.declare_subscriber(protocol.encoders_key("so100"), inbox), \
+            ActuatorService(service_side, so100, arm, limits) as service, Running(service):
+        samples = inbox.wait_for(150)
+    readings = [validate(s, EncoderMessage) for s in samples[-100:]]
+    assert all(r.positions == middle(so100) and r.robot == "so100" for r in readings)
+    assert [r.seq for r in readings] == list(range(readings[0].seq, readings[0].seq + 100))
+    assert 99 / (readings[-1].stamp - readings[0].stamp) >= 50.0
+
+
+def test_a_command_moves_the_simulated_arm_in_bounded_steps(so100, limits, peers):
+    from service.sim import sample_world
+
+    service_side, client_side = peers
+    send = commander(client_side)
+    with sample_world(so100, np.random.default_rng(0), SIM_CAMERA, distance_range=SIM_DISTANCE_M) as world, \
+            open_device("sim", so100, world=world) as arm:
+        start = arm.read()
+        target = {"elbow_flex": start["elbow_flex"] + 0.4, "wrist_flex": start["wrist_flex"] - 0.3}
+        sent = []
+        real_send = arm.send
+        arm.send = lambda targets: sent.append((arm.read(), dict(targets))) or real_send(targets)
+        with ActuatorService(service_side, so100, arm, limits, physics=world.step) as service, Running(service):
+            time.sleep(0.3)  # the command subscription reaches the client
+            for _ in range(60):
+                send(target)
+                time.sleep(0.05)
+            assert wait_until(lambda: all(abs(arm.read()[n] - v) < 0.03 for n, v in target.items()), 3.0), \
+                (arm.read(), target)
+    moves = [(reading, targets) for reading, targets in sent if set(targets) == set(target)]
+    assert len(moves) > 10
+    for reading, targets in moves:  # every command within one step of the reading it was bounded against
+        assert all(abs(v - reading[n]) <= limits.max_step_rad + 0.01 for n, v in targets.items())
+
+
+@pytest.mark.parametrize("targets, robot", [
+    ({"elbow_flex": float("nan")}, "so100"),
+    ({"elbow_flex": 0.1, "shoulder_pan": float("inf")}, "so100"),
+    ({"elbow_flex": 0.1, "tail": 0.2}, "so100"),
+    ({"elbow_flex": 0.1}, "other_robot"),
+])
+def test_bad_commands_never_reach_the_device(so100, limits, peers, caplog, targets, robot):
+    service_side, client_side = peers
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    send = commander(client_side)
+    with ActuatorService(service_side, so100, arm, limits) as service:
+        assert wait_until(lambda: send({"elbow_flex": middle(so100)["elbow_flex"] + 0.01}) or arm.sent)
+        time.sleep(0.2)  # the probes still in flight
+        good = len(arm.sent)
+        with caplog.at_level("WARNING", logger="service.actuator_service"):
+            send(targets, robot)
+            assert wait_until(lambda: any("rejected command" in r.message for r in caplog.records))
+        assert len(arm.sent) == good
+        assert len([r for r in caplog.records if "rejected command" in r.message]) == 1
+
+
+def test_out_of_limit_targets_are_clamped_to_the_limits(so100, limits, peers):
+    service_side, client_side = peers
+    upper = so100.model.upper[so100.model.joint_index("elbow_flex")]
+    arm = RecordingArm(so100.model.joint_names, {**middle(so100), "elbow_flex": float(upper) - 0.01})
+    send = commander(client_side)
+    with ActuatorService(service_side, so100, arm, limits):
+        assert wait_until(lambda: send({"elbow_flex": 50.0}) or arm.sent)
+    assert arm.sent[0] == {"elbow_flex": pytest.approx(upper)}
+
+
+def test_stale_commands_hold_the_position(so100, peers, caplog):
+    service_side, client_side = peers
+    limits = SafetyLimits.from_model(so100.model, command_stale_after_s=0.2, estimate_stale_after_s=float("inf"))
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    send = commander(client_side)
+    with caplog.at_level("WARNING", logger="service.actuator_service"), \
+            ActuatorService(service_side, so100, arm, limits) as service, Running(service):
+        assert wait_until(lambda: send({"elbow_flex": middle(so100)["elbow_flex"] + 0.1}) or arm.sent)
+        assert wait_until(lambda: len(arm.sent[-1]) == len(so100.model.joint_names))
+        time.sleep(0.5)
+        held = [sent for sent in arm.sent if len(sent) > 1]
+    assert held == [arm.read()]  # the reading, once, not at every step
+    assert any("holding position" in r.message and "command" in r.message for r in caplog.records)
+
+
+def test_commands_wait_for_the_estimators_liveliness_token(so100, peers):
+    service_side, client_side = peers
+    limits = SafetyLimits.from_model(so100.model)
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    send = commander(client_side)
+    target = {"elbow_flex": middle(so100)["elbow_flex"] + 0.05}
+    with ActuatorService(service_side, so100, arm, limits, ActuatorSettings()):
+        assert not wait_until(lambda: send(target) or arm.sent, 1.0)
+        token = client_side.liveliness().declare_token(protocol.estimator_alive_key("so100"))
+        assert wait_until(lambda: send(target) or arm.sent)
+        token.undeclare()
+
+
+def test_offsets_within_bounds_are_kept_and_not_applied(so100, limits, peers):
+    service_side, client_side = peers
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    publisher = client_side.declare_publisher(protocol.offsets_key("so100"), encoding=protocol.encoding(OffsetsMessage))
+    inbox = Inbox()
+    offsets = {"elbow_flex": 0.05, "shoulder_pan": 2.0}
+    with client_side.declare_subscriber(protocol.encoders_key("so100"), inbox), \
+            ActuatorService(service_side, so100, arm, limits) as service:
+        assert wait_until(lambda: publisher.put(OffsetsMessage("so100", 0.0, 0, offsets, {}, 1).to_json())
+                          or service.offsets)
+        service.step()
+        reading = validate(inbox.wait_for(1)[-1], EncoderMessage)
+    assert service.offsets == {"elbow_flex": 0.05}
+    assert reading.positions == middle(so100)  # raw readings: the estimator applies the offsets
+
+
+def test_the_liveliness_token_is_held_while_running(so100, limits, peers):
+    service_side, client_side = peers
+    arm = RecordingArm(so100.model.joint_names, middle(so100))
+
+    def alive():
+        return [str(r.ok.key_expr) for r in client_side.liveliness().get(protocol.alive_pattern("so100"),
+                                                                          timeout=2.0) if r.ok]
+    with ActuatorService(service_side, so100, arm, limits):
+        assert wait_until(lambda: alive() == [protocol.actuator_alive_key("so100")])
+    assert wait_until(lambda: alive() == [])
+    assert arm.sent[-1] == arm.read()  # closing held the position
+
+
+def test_fidex_actuate_sim_publishes_and_stops_cleanly_on_sigterm():
+    endpoint = free_endpoint()
+    with zenoh.open(config("-l", endpoint)) as session:
+        encoders, alive = Inbox(), Inbox()
+        with session.declare_subscriber(protocol.encoders_key("so100"), encoders), \
+                session.liveliness().declare_subscriber(protocol.alive_pattern("so100"), alive):
+            process = subprocess.Popen(
+                [sys.executable, "-m", "tools.cli", "actuate", "--backend", "sim", "--no-estimator", "-e", endpoint],
+                cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
+            try:
+                assert encoders.wait_for(10, timeout=60), "fidex actuate published no readings"
+                validate(encoders.samples[-1], EncoderMessage)
+                process.send_signal(signal.SIGTERM)
+                assert process.wait(timeout=20) == 0, process.stderr.read()
+                assert [s.kind for s in alive.wait_for(2)][-1] == zenoh.SampleKind.DELETE
+            finally:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()

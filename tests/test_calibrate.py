@@ -1,0 +1,181 @@
+"""`fidex calibrate`: offsets from a rendered image of the simulated arm against its true offsets,
+from a stand-in estimator's queryable on loopback Zenoh, and the guards around writing LeRobot's
+calibration file."""
+
+import argparse
+import io
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+
+from fidex_graph.camera import save_camera_yaml
+from service import protocol
+from service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
+from service.protocol import ErrorMessage, OffsetsMessage
+from tests.test_serve import config, free_endpoint
+from tools import calibrate_command
+
+SEED = 16  # `fidex estimate --demo`'s scene: five boards in view
+
+
+def fidex_calibrate(*argv):
+    parser = argparse.ArgumentParser()
+    calibrate_command.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["calibrate", *argv])
+    return args.run(args)
+
+
+@pytest.fixture(scope="module")
+def scene(so100, tmp_path_factory):
+    """(image, camera.yaml, encoders.json, true offsets in rad) of one simulated view."""
+    from service.sim import sample_world
+
+    folder = tmp_path_factory.mktemp("scene")
+    with sample_world(so100, np.random.default_rng(SEED)) as world:
+        cv2.imwrite(str(folder / "arm.png"), world.render())
+        save_camera_yaml(folder / "camera.yaml", world.camera)
+        (folder / "encoders.json").write_text(json.dumps(world.encoder_readings()))
+        truth = world.true_offsets
+    return folder / "arm.png", folder / "camera.yaml", folder / "encoders.json", truth
+
+
+@pytest.fixture
+def no_tty(monkeypatch):
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+
+
+def image_args(scene):
+    image, camera, encoders, _ = scene
+    return [str(image), "--camera", str(camera), "--encoders", str(encoders)]
+
+
+def test_offsets_from_a_rendered_image_match_the_true_offsets(scene, capsys):
+    assert fidex_calibrate(*image_args(scene), "--json") == 0
+    out = json.loads(capsys.readouterr().out)
+    truth = scene[3]
+    observed = [name for name, seen in out["observed"].items() if seen]
+    assert len(observed) >= 4
+    for name in observed:
+        assert abs(out["offsets_rad"][name] - truth[name]) < 3 * out["offset_sigmas_rad"][name], name
+
+
+def test_the_table_has_one_row_per_joint(so100, scene, capsys):
+    assert fidex_calibrate(*image_args(scene)) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].split() == ["joint", "offset_deg", "sigma_deg", "observed"]
+    assert [line.split()[0] for line in lines[1:]] == list(so100.model.joint_names)
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([], "give an image"),
+    (["missing.png", "--camera", "{camera}", "--encoders", "{encoders}"], "cannot read image"),
+    (["{image}", "--camera", "{camera}", "--encoders", "{bad}"], "names"),
+    (["--live", "{image}"], "--live asks the estimator"),
+    (["{image}", "--camera", "{camera}", "--encoders", "{encoders}", "--write", "c.json"], "--motor-map"),
+])
+def test_bad_inputs_fail_in_one_line(scene, tmp_path, capsys, argv, message):
+    image, camera, encoders, _ = scene
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"elbow_flex": 0.1}))
+    paths = {"image": image, "camera": camera, "encoders": encoders, "bad": bad}
+    assert fidex_calibrate(*[a.format(**paths) for a in argv]) != 0
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert captured.out == "" and len(lines) == 1 and lines[0].startswith("fidex calibrate: ") and message in lines[0]
+
+
+def offsets_reply(so100, offsets, sigmas):
+    return OffsetsMessage("so100", 0.0, 0, dict(zip(so100.model.joint_names, offsets)),
+                          dict(zip(so100.model.joint_names, sigmas)), 3).to_json()
+
+
+def stand_in_estimator(session, reply):
+    """A queryable on the calibrate key answering `reply` (an OffsetsMessage JSON), or an error (None)."""
+    def answer(query):
+        if reply is None:
+            query.reply_err(ErrorMessage("so100", "no encoder offsets estimated yet").to_json())
+        else:
+            query.reply(protocol.calibrate_key("so100"), reply)
+    return session.declare_queryable(protocol.calibrate_key("so100"), answer, complete=True)
+
+
+def test_live_asks_a_running_estimator(so100, capsys):
+    endpoint = free_endpoint()
+    n = len(so100.model.joint_names)
+    with zenoh.open(config("-l", endpoint)) as session, \
+            stand_in_estimator(session, offsets_reply(so100, [0.01] * n, [0.02] * n)):
+        assert fidex_calibrate("--live", "--json", "-e", endpoint) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["offsets_rad"] == dict.fromkeys(so100.model.joint_names, 0.01)
+    assert set(out["observed"].values()) == {None}
+
+
+def test_live_reports_the_estimators_error_or_its_absence(capsys):
+    endpoint = free_endpoint()
+    with zenoh.open(config("-l", endpoint)) as session, stand_in_estimator(session, None):
+        assert fidex_calibrate("--live", "-e", endpoint) == 1
+    assert "no encoder offsets estimated yet" in capsys.readouterr().err
+    assert fidex_calibrate("--live", "--timeout", "0.5", "-e", free_endpoint()) == 1
+    assert "no estimator answered" in capsys.readouterr().err
+
+
+@pytest.fixture
+def lerobot_file(so100, tmp_path):
+    path = tmp_path / "my_arm.json"
+    save_calibration({name: MotorCalibration(i + 1, 0, 0, 1000, 3000)
+                      for i, name in enumerate(so100.model.joint_names)}, path)
+    return path
+
+
+@pytest.fixture
+def signs(so100, tmp_path):
+    path = tmp_path / "signs.json"
+    path.write_text(json.dumps({**dict.fromkeys(so100.model.joint_names, 1), "wrist_roll": -1}))
+    return path
+
+
+def live_write(so100, endpoint, *argv):
+    n = len(so100.model.joint_names)
+    sigmas = [0.01] * (n - 1) + [0.5]  # the gripper too uncertain to write
+    with zenoh.open(config("-l", endpoint)) as session, \
+            stand_in_estimator(session, offsets_reply(so100, [0.02] * n, sigmas)):
+        return fidex_calibrate("--live", "-e", endpoint, *argv)
+
+
+def test_write_without_yes_on_a_pipe_refuses_and_changes_nothing(so100, lerobot_file, signs, no_tty, capsys):
+    before = lerobot_file.read_text()
+    assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--motor-map", str(signs)) == 1
+    assert "pass --yes" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert lerobot_file.read_text() == before and not lerobot_file.with_name("my_arm.json.bak").exists()
+
+
+def test_write_with_yes_moves_the_chosen_joints_and_keeps_a_backup(so100, lerobot_file, signs, no_tty, capsys):
+    before = load_calibration(lerobot_file)
+    assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--motor-map", str(signs), "--yes") == 0
+    err = capsys.readouterr().err
+    after = load_calibration(lerobot_file)
+    shift = round(0.02 * 4095 / (2 * math.pi))
+    written = {"shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex"}
+    for name in so100.model.joint_names:
+        expected = before[name].homing_offset - (shift if name in written else 0)
+        assert after[name].homing_offset == expected, name
+    assert "wrist_roll: reversed" in err and "gripper: sigma" in err
+    assert load_calibration(lerobot_file.with_name("my_arm.json.bak")) == before
+
+
+def test_write_asks_on_a_terminal(so100, lerobot_file, signs, monkeypatch, capsys):
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr("sys.stdin", Terminal("n\n"))
+    before = lerobot_file.read_text()
+    assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--motor-map", str(signs)) == 1
+    assert "[y/N]" in capsys.readouterr().err and lerobot_file.read_text() == before
+    monkeypatch.setattr("sys.stdin", Terminal("y\n"))
+    assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--motor-map", str(signs)) == 0
+    assert lerobot_file.read_text() != before

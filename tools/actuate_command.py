@@ -1,0 +1,125 @@
+"""`fidex actuate`: the actuator process, the arm's servos on Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import threading
+
+import numpy as np
+import zenoh
+
+from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import UnknownRobotError, load_robot
+from service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, open_device
+from service.actuator.lerobot_calibration import CalibrationError
+from service.actuator.safety import SafetyConfigError
+from service.actuator_service import ActuatorService, ActuatorSettings
+from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from tools.serve_command import stop_on_signals
+
+# The sim world is only read, never rendered, by the actuator: its camera is kept small and cheap.
+SIM_CAMERA = CameraIntrinsics.pinhole(225.0, 320, 180)
+SIM_DISTANCE_M = (0.45 / 4, 0.8 / 4)  # sample_world's range, scaled with the focal length (900 -> 225 px)
+
+EXAMPLES = """
+examples:
+  fidex actuate --backend sim                                   a simulated arm beside `fidex serve --camera-source sim`
+  fidex actuate --backend feetech --port /dev/ttyACM0 --robot-id my_arm
+  fidex actuate --backend feetech --port /dev/ttyACM0 --calibration my_arm.json -e tcp/192.168.1.10:7447
+
+Readings go out on fidex/<robot>/encoders in the servos' calibrated frame (not corrected by the
+estimator's offsets), commands on fidex/<robot>/command are bounded by the URDF limits, --max-step
+and --max-velocity, and the arm holds its position when commands stop for --command-timeout or
+the estimator's liveliness token disappears for --estimate-timeout (--no-estimator: never).
+By default the actuator connects to tcp/127.0.0.1:7447, where `fidex serve` listens. Ctrl-C or
+SIGTERM holds the position and stops. See docs/actuator.md.
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "actuate", help="run the actuator: servo readings out and safe commands in on Zenoh",
+        description="Own the arm's servos: publish their readings on fidex/<robot>/encoders and apply the "
+                    "commands on fidex/<robot>/command through the safety envelope.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--backend", choices=sorted(BACKENDS), required=True, help="the device behind the arm")
+    parser.add_argument("--port", help="serial port of the servo bus (feetech, lerobot), e.g. /dev/ttyACM0")
+    parser.add_argument("--calibration", help="LeRobot calibration JSON of the arm (feetech)")
+    parser.add_argument("--robot-id", help="LeRobot robot id, for its calibration at LeRobot's default place")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
+    parser.add_argument("--rate", type=float, default=ActuatorSettings.rate_hz, metavar="HZ",
+                        help="encoder publication rate, >= 50 (default: %(default)s Hz)")
+    parser.add_argument("--max-step", type=float, default=SafetyLimits.max_step_rad, metavar="RAD",
+                        help="largest move of a target from the present reading (default: %(default)s rad)")
+    parser.add_argument("--max-velocity", type=float, default=SafetyLimits.max_velocity_rad_s, metavar="RAD/S",
+                        help="largest target speed between commands (default: %(default)s rad/s)")
+    parser.add_argument("--command-timeout", type=float, default=SafetyLimits.command_stale_after_s, metavar="S",
+                        help="hold after this long without a command (default: %(default)s s)")
+    parser.add_argument("--estimate-timeout", type=float, default=SafetyLimits.estimate_stale_after_s, metavar="S",
+                        help="hold after the estimator has been gone this long (default: %(default)s s)")
+    parser.add_argument("--no-estimator", action="store_true",
+                        help="let commands through without a running estimator")
+    parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    try:
+        robot = load_robot(args.robot)
+        limits = SafetyLimits.from_model(robot.model, max_step_rad=args.max_step,
+                                         max_velocity_rad_s=args.max_velocity,
+                                         command_stale_after_s=args.command_timeout,
+                                         estimate_stale_after_s=args.estimate_timeout)
+        settings = ActuatorSettings(rate_hz=args.rate, watch_estimator=not args.no_estimator)
+        config = zenoh_config(args)
+        options = _device_options(args)
+    except (ValueError, UnknownRobotError, SpecError, RobotModelError, SafetyConfigError, ZenohConfigError) as err:
+        print(f"fidex actuate: {err}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    restore = stop_on_signals(stop)
+    try:
+        with contextlib.ExitStack() as stack:
+            physics = None
+            if args.backend == "sim":
+                world = stack.enter_context(_sim_world(robot, args.seed))
+                options["world"], physics = world, world.step
+            try:
+                device = open_device(args.backend, robot, **options)
+                stack.enter_context(device)
+            except (BackendError, CalibrationError, DeviceError) as err:
+                print(f"fidex actuate: {err}", file=sys.stderr)
+                return 2
+            try:
+                session = stack.enter_context(zenoh.open(config))
+            except zenoh.ZError as err:
+                print(f"fidex actuate: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                return 1
+            try:
+                with ActuatorService(session, robot, device, limits, settings, physics=physics) as service:
+                    service.run(stop)
+            except DeviceError as err:
+                print(f"fidex actuate: {err}", file=sys.stderr)
+                return 1
+        return 0
+    finally:
+        restore()
+
+
+def _device_options(args) -> dict:
+    """The open_device options the flags give; open_device refuses those its backend does not take."""
+    given = {"port": args.port, "calibration": args.calibration, "robot_id": args.robot_id}
+    return {name: value for name, value in given.items() if value is not None}
+
+
+def _sim_world(robot, seed: int):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from service.sim import sample_world  # MuJoCo is only needed for the sim backend
+
+    return sample_world(robot, np.random.default_rng(seed), SIM_CAMERA, distance_range=SIM_DISTANCE_M)

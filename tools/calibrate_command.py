@@ -1,0 +1,236 @@
+"""`fidex calibrate`: the encoder offsets (true angle = reading + offset) from one image, or from a
+running estimator, and optionally into a LeRobot calibration file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import zenoh
+
+from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.pipeline import FramePipeline
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import Robot, UnknownRobotError, load_robot
+from service import protocol
+from service.actuator import SafetyLimits, check_offsets
+from service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
+from service.protocol import ErrorMessage, OffsetsMessage, ProtocolError
+from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from tools.estimate_command import InputError, read_encoders
+
+EXAMPLES = """
+examples:
+  fidex calibrate photo.png --camera cam.yaml --encoders readings.json
+  fidex calibrate --live                         ask the running `fidex serve` (tcp/127.0.0.1:7447)
+  fidex calibrate --live --json
+  fidex calibrate photo.png --camera cam.yaml --encoders readings.json \\
+      --write ~/.cache/huggingface/lerobot/calibration/robots/so_follower/my_arm.json --motor-map signs.json
+
+--encoders is a JSON object {"shoulder_pan": 0.1, ...}: the readings (rad) when the photo was taken.
+--write needs --motor-map: a JSON object giving, per joint, +1 or -1, whether the servo's reading
+turns with (+1) or against (-1) the URDF's joint axis, measured on the arm. LeRobot's zero and sign
+differ from the URDF's and fidex ships no such map yet (docs/actuator.md), so without one an
+offset cannot be trusted to mean the same thing in the file. Only joints the image observed, with
+a sigma under --max-sigma, a +1 in the map and an offset the actuator accepts are written; the old
+file is kept as <file>.bak.
+"""
+
+
+class CalibrateError(ValueError):
+    """A bad input or a refused write: one line for the user."""
+
+
+class LiveError(CalibrateError):
+    """The estimator could not be reached or could not answer."""
+
+
+@dataclass(frozen=True)
+class JointOffset:
+    joint: str
+    offset_rad: float  # true angle = reading + offset
+    sigma_rad: float  # 1 sigma
+    observed: bool | None  # whether the image pins the joint down; None: the source does not say
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "calibrate", help="encoder offsets from one image or a running estimator; optionally into LeRobot's file",
+        description="Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
+                    "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("image", nargs="?", type=Path, help="image file (PNG, JPEG, ...); not with --live")
+    parser.add_argument("--camera", type=Path, help="OpenCV calibration YAML of the image's camera")
+    parser.add_argument("--encoders", type=Path, help="JSON object of the encoder readings (rad) at the image")
+    parser.add_argument("--live", action="store_true", help="query fidex/<robot>/calibrate on Zenoh instead")
+    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                        help="how long --live waits for the estimator (default: %(default)s s)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--write", type=Path, metavar="CALIBRATION.json",
+                        help="apply the offsets to this LeRobot calibration file (needs --motor-map)")
+    parser.add_argument("--motor-map", type=Path, metavar="SIGNS.json",
+                        help="per joint +1 or -1: the servo reading's direction against the URDF axis")
+    parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
+                        help="write only offsets known better than this (default: %(default)s deg)")
+    parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    try:
+        robot = load_robot(args.robot)
+        _check_options(args)
+        offsets = live_offsets(args, robot) if args.live else image_offsets(args, robot)
+    except (CalibrateError, InputError, UnknownRobotError, SpecError, RobotModelError, CameraError,
+            ZenohConfigError) as err:
+        print(f"fidex calibrate: {err}", file=sys.stderr)
+        return 1 if isinstance(err, LiveError) else 2
+    print(_json(offsets) if args.json else _table(offsets))
+    if args.write is None:
+        return 0
+    try:
+        write_offsets(args, robot, offsets)
+    except (CalibrateError, CalibrationError) as err:
+        print(f"fidex calibrate: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _check_options(args) -> None:
+    if args.live and (args.image or args.camera or args.encoders):
+        raise CalibrateError("--live asks the estimator: drop the image, --camera and --encoders")
+    if not args.live and not (args.image and args.camera and args.encoders):
+        raise CalibrateError("give an image with --camera CAMERA.yaml and --encoders READINGS.json, or --live")
+    if not args.max_sigma > 0:
+        raise CalibrateError("--max-sigma must be > 0 degrees")
+    if args.write is not None and args.motor_map is None:
+        raise CalibrateError("--write needs --motor-map: LeRobot's zero and sign differ from the URDF's and no "
+                             "motor map ships yet, so an offset could be written into the wrong frame")
+
+
+# ------------------------------------------------------------------ sources of offsets
+
+
+def image_offsets(args, robot: Robot) -> list[JointOffset]:
+    """The offsets FramePipeline estimates from one image and its encoder readings."""
+    camera = load_camera_yaml(args.camera)
+    readings = read_encoders(args.encoders, 1)[0]
+    if set(readings) != set(robot.model.joint_names):
+        raise CalibrateError(f"{args.encoders} names {sorted(readings)}; {robot.name} has "
+                             f"{sorted(robot.model.joint_names)}")
+    image = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
+    if image is None:
+        raise CalibrateError(f"cannot read image {args.image}")
+    estimate = FramePipeline(robot, camera).process(image, readings).estimate
+    if estimate.offsets is None:
+        raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")
+    return [JointOffset(name, estimate.offsets[name], estimate.offset_sigmas[name],
+                        name not in estimate.unobserved_joints) for name in robot.model.joint_names]
+
+
+def live_offsets(args, robot: Robot) -> list[JointOffset]:
+    """The offsets a running estimator replies with on fidex/<robot>/calibrate."""
+    key = protocol.calibrate_key(robot.name)
+    try:
+        with zenoh.open(zenoh_config(args)) as session:
+            replies = list(session.get(key, timeout=args.timeout))
+    except zenoh.ZError as err:
+        raise LiveError(f"cannot open the Zenoh session: {describe_error(err)}") from None
+    if not replies:
+        raise LiveError(f"no estimator answered on {key} within {args.timeout:g} s (is `fidex serve` running?)")
+    reply = replies[0]
+    try:
+        if reply.ok is None:
+            raise LiveError(f"the estimator says: {ErrorMessage.from_json(reply.err.payload.to_bytes()).error}")
+        message = OffsetsMessage.from_json(reply.ok.payload.to_bytes())
+    except ProtocolError as err:
+        raise LiveError(f"malformed reply on {key}: {err}") from None
+    if set(message.offsets) != set(robot.model.joint_names) or set(message.offset_sigmas) != set(message.offsets):
+        raise LiveError(f"the reply on {key} names joints {sorted(message.offsets)}; {robot.name} has "
+                        f"{sorted(robot.model.joint_names)}")
+    # The offsets message does not say which joints its frames observed.
+    return [JointOffset(name, message.offsets[name], message.offset_sigmas[name], None)
+            for name in robot.model.joint_names]
+
+
+# ------------------------------------------------------------------ output
+
+
+def _table(offsets: list[JointOffset]) -> str:
+    lines = [f"{'joint':<14}{'offset_deg':>11}{'sigma_deg':>10}  observed"]
+    for row in offsets:
+        seen = "n/a" if row.observed is None else ("yes" if row.observed else "no")
+        lines.append(f"{row.joint:<14}{math.degrees(row.offset_rad):>+11.3f}{math.degrees(row.sigma_rad):>10.3f}  "
+                     f"{seen}")
+    return "\n".join(lines)
+
+
+def _json(offsets: list[JointOffset]) -> str:
+    return json.dumps({"offsets_rad": {r.joint: r.offset_rad for r in offsets},
+                       "offset_sigmas_rad": {r.joint: r.sigma_rad for r in offsets},
+                       "observed": {r.joint: r.observed for r in offsets}})
+
+
+# ------------------------------------------------------------------ writing LeRobot's file
+
+
+def read_motor_map(path: Path, robot: Robot) -> dict[str, int]:
+    """Per joint +1 or -1 from a JSON object; CalibrateError for anything else."""
+    try:
+        signs = json.loads(path.read_text())
+    except OSError as err:
+        raise CalibrateError(f"cannot read motor map {path}: {err.strerror}") from None
+    except json.JSONDecodeError as err:
+        raise CalibrateError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    if not isinstance(signs, dict) or not all(name in robot.model.joint_names and sign in (1, -1)
+                                              and not isinstance(sign, bool) for name, sign in signs.items()):
+        raise CalibrateError(f"{path}: expected an object of {robot.name}'s joints to +1 or -1")
+    return signs
+
+
+def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLimits,
+             max_sigma_rad: float) -> tuple[dict[str, float], list[str]]:
+    """The offsets (rad) fit to write, and why each other joint is left alone."""
+    accepted = check_offsets({r.joint: r.offset_rad for r in offsets}, limits).accepted
+    chosen, skipped = {}, []
+    for row in offsets:
+        if row.observed is False:
+            skipped.append(f"{row.joint}: not observed")
+        elif row.sigma_rad > max_sigma_rad:
+            skipped.append(f"{row.joint}: sigma {math.degrees(row.sigma_rad):.2f} deg above "
+                           f"{math.degrees(max_sigma_rad):.2f}")
+        elif signs.get(row.joint) != 1:
+            skipped.append(f"{row.joint}: " + ("reversed against the URDF: an offset cannot correct it"
+                                               if row.joint in signs else "not in the motor map"))
+        elif row.joint not in accepted:
+            skipped.append(f"{row.joint}: offset {math.degrees(row.offset_rad):+.2f} deg beyond the actuator's bound")
+        else:
+            chosen[row.joint] = row.offset_rad
+    return chosen, skipped
+
+
+def write_offsets(args, robot: Robot, offsets: list[JointOffset]) -> None:
+    signs = read_motor_map(args.motor_map, robot)
+    chosen, skipped = writable(offsets, signs, SafetyLimits.from_model(robot.model), math.radians(args.max_sigma))
+    for reason in skipped:
+        print(f"not writing {reason}", file=sys.stderr)
+    if not chosen:
+        raise CalibrateError(f"no offset fit to write into {args.write}")
+    updated = apply_offsets(load_calibration(args.write), chosen)
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise CalibrateError("--write changes the calibration file: pass --yes when stdin is not a terminal")
+        print(f"write offsets for {', '.join(chosen)} into {args.write}? [y/N] ", end="", file=sys.stderr, flush=True)
+        if sys.stdin.readline().strip().lower() not in ("y", "yes"):
+            raise CalibrateError("not written")
+    backup = save_calibration(updated, args.write)
+    print(f"wrote {', '.join(chosen)} into {args.write}" + (f" (old file kept as {backup})" if backup else ""),
+          file=sys.stderr)

@@ -136,7 +136,7 @@ class ActuatorService:
         try:
             command = CommandMessage.from_json(sample.payload.to_bytes())
         except ProtocolError as err:
-            log.warning("rejected a command: %s", err)
+            log.warning("rejected command (not decodable): %s", err)
             return
         if command.robot != self.robot.name:
             log.warning("rejected command %d: it is for robot %r, this is %r", command.seq, command.robot,

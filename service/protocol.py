@@ -87,9 +87,14 @@ def calibrate_key(robot: str) -> str:
 # ------------------------------------------------------------------ decoding helpers
 
 
+def _refuse_constant(name: str):
+    raise ProtocolError(f"{name} is not JSON (the protocol sends finite numbers only)")
+
+
 def _load(payload: bytes | str, schema: str) -> dict:
     try:
-        obj = json.loads(payload)
+        # Python's parser would take NaN and Infinity; other languages' would not, nor should we.
+        obj = json.loads(payload, parse_constant=_refuse_constant)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ProtocolError(f"not UTF-8 JSON: {err}") from None
     if not isinstance(obj, dict):

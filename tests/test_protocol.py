@@ -153,3 +153,11 @@ def test_the_documented_examples_are_valid_messages():
         kind = protocol.MESSAGE_TYPES[json.loads(example)["schema"]]
         jsonschema.Draft202012Validator(protocol.json_schema(kind)).validate(json.loads(example))
         kind.from_json(example)
+
+
+def test_nan_and_infinity_are_refused_on_decoding():
+    for constant in ("NaN", "Infinity", "-Infinity"):
+        payload = ('{"schema": "fidex.command/1", "robot": "so100", "stamp": 1.0, "seq": 0, "frame": "calibrated", '
+                   f'"targets": {{"shoulder_pan": {constant}}}}}')
+        with pytest.raises(ProtocolError, match="not JSON"):
+            CommandMessage.from_json(payload)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
 
 from fidex_graph.board_observation import BoardObservation, PoseHypothesis

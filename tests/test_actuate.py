@@ -20,7 +20,7 @@ from service.actuator import ArmDevice, SafetyLimits, open_device
 from service.actuator.device import checked_targets
 from service.actuator_service import ActuatorService, ActuatorSettings
 from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage
-from tests.test_serve import REPO, Inbox, config, free_endpoint, validate
+from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
 from tools.actuate_command import SIM_CAMERA, SIM_DISTANCE_M
 
 TIMEOUT_S = 10.0
@@ -48,14 +48,6 @@ class RecordingArm(ArmDevice):
 
     def disconnect(self):
         pass
-
-
-@pytest.fixture
-def peers():
-    endpoint = free_endpoint()
-    with zenoh.open(config("-l", endpoint)) as service_side, \
-            zenoh.open(config("-l", free_endpoint(), "-e", endpoint)) as client_side:
-        yield service_side, client_side
 
 
 @pytest.fixture
@@ -151,7 +143,7 @@ def test_bad_commands_never_reach_the_device(so100, limits, peers, caplog, targe
     service_side, client_side = peers
     arm = RecordingArm(so100.model.joint_names, middle(so100))
     send = commander(client_side)
-    with ActuatorService(service_side, so100, arm, limits) as service:
+    with ActuatorService(service_side, so100, arm, limits):
         assert wait_until(lambda: send({"elbow_flex": middle(so100)["elbow_flex"] + 0.01}) or arm.sent)
         time.sleep(0.2)  # the probes still in flight
         good = len(arm.sent)

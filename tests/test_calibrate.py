@@ -16,7 +16,7 @@ from fidex_graph.camera import save_camera_yaml
 from service import protocol
 from service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
 from service.protocol import ErrorMessage, OffsetsMessage
-from tests.test_serve import config, free_endpoint
+from zenoh_helpers import config, free_endpoint
 from tools import calibrate_command
 
 SEED = 16  # `fidex estimate --demo`'s scene: five boards in view

@@ -4,20 +4,15 @@ on tcp/127.0.0.1 with a free port each test and multicast scouting off.
 The simulated world is small (640x360, f = 450 px, camera brought closer to match) and built
 once; a seed whose camera sees five boards keeps each frame's estimate meaningful."""
 
-import argparse
 import contextlib
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import cv2
-import jsonschema
 import numpy as np
 import pytest
 import zenoh
@@ -29,65 +24,14 @@ from service.estimator_service import (EstimatorService, FrameSource, ServiceSet
                                        VideoSource)
 from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
 from service.ros2 import topic_key
-from service.zenoh_args import add_zenoh_arguments, zenoh_config
+from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
 
 SIM_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
 SIM_SEED = 3
-REPO = Path(__file__).resolve().parents[1]
-TIMEOUT_S = 10.0
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def config(*argv: str) -> zenoh.Config:
-    parser = argparse.ArgumentParser()
-    add_zenoh_arguments(parser)
-    return zenoh_config(parser.parse_args(list(argv)))
-
-
-def validate(sample, kind):
-    """The sample's payload checked against its kind's schema and encoding, decoded."""
-    assert str(sample.encoding) == f"application/json;{kind.SCHEMA}"
-    obj = json.loads(sample.payload.to_bytes())
-    jsonschema.Draft202012Validator(protocol.json_schema(kind)).validate(obj)
-    return kind.from_json(sample.payload.to_bytes())
-
-
-class Inbox:
-    """Samples of one subscription, for waiting on from the test's thread."""
-
-    def __init__(self):
-        self.samples = []
-        self._arrived = threading.Condition()
-
-    def __call__(self, sample):
-        with self._arrived:
-            self.samples.append(sample)
-            self._arrived.notify_all()
-
-    def wait_for(self, count, timeout=TIMEOUT_S):
-        with self._arrived:
-            self._arrived.wait_for(lambda: len(self.samples) >= count, timeout)
-            return list(self.samples)
-
-
 @pytest.fixture(scope="module")
 def sim(so100):
     with SimSource(so100, np.random.default_rng(SIM_SEED), SIM_CAMERA) as source:
         yield source
-
-
-@pytest.fixture
-def peers():
-    """(service session, client session), connected on a fresh loopback port."""
-    endpoint = free_endpoint()
-    with zenoh.open(config("-l", endpoint)) as service_side, \
-            zenoh.open(config("-l", free_endpoint(), "-e", endpoint)) as client_side:
-        yield service_side, client_side
 
 
 @contextlib.contextmanager

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
+from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.config import FORMULATIONS, EstimatorConfig
 from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError

@@ -49,7 +49,7 @@ def _table(rows: list[dict], columns) -> list[str]:
 
 
 def write_report(out: Path, results: dict, header: str) -> Path:
-    lines = [f"# fidex bench", "", header, "",
+    lines = ["# fidex bench", "", header, "",
              "All numbers are medians over frames; `fail_rate` is the share of frames with no answer, an observable "
              "joint (Cramér–Rao bound under 1°) more than 5° off, or the camera more than 20 mm off.", "",
              "## State estimation", ""]

@@ -74,3 +74,13 @@ def test_a_tiny_run_writes_every_output(so100, tmp_path: Path):
     assert "## State estimation" in (tmp_path / "REPORT.md").read_text()
     assert (tmp_path / "error_vs_distance.png").stat().st_size > 1000
     assert (tmp_path / "error_vs_boards.png").stat().st_size > 1000
+
+
+def test_latency_of_the_services_on_loopback(so100):
+    from tools.bench.latency import latency
+
+    measured = latency(so100, 0, 3, lambda *args: None)
+    assert measured["frames"] == 3 and measured["frames_with_encoders"] >= 1
+    assert 0 < measured["image_to_state_published_ms"] < 1000
+    assert 0 <= measured["encoder_to_estimator_ms"] < 100
+    assert measured["encoder_rate_hz"] > 50

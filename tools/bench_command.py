@@ -35,6 +35,7 @@ def run(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from fidex_graph.robots import load_robot
     from tools.bench.control import control
+    from tools.bench.latency import latency
     from tools.bench.methods import Methods
     from tools.bench.report import write_plots, write_report, write_results
     from tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
@@ -59,6 +60,7 @@ def run(args) -> int:
         "robustness": robustness(robot, methods, args.seed, size, progress),
         "extrinsics": extrinsics(robot, methods, args.seed, size, progress),
         "control": control(robot, args.seed, size.control_worlds, size.control_targets_per_world, progress),
+        "latency": latency(robot, args.seed, size.latency_frames, progress),
         "corner_noise_px": state.corner_noise_px,
         "recovered_corner_noise_px": state.recovered_noise_px,
         "seed": args.seed,

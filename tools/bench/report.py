@@ -41,6 +41,10 @@ def _cell(value, key: str) -> str:
     return f"{value:.4f}" if abs(value) < 1 else f"{value:.2f}"
 
 
+def _ms(value) -> str:
+    return "–" if value is None else f"{value:.2f} ms"
+
+
 def _table(rows: list[dict], columns) -> list[str]:
     lines = ["| " + " | ".join(("method",) + tuple(columns)) + " |", "|" + "---|" * (len(columns) + 1)]
     for row in rows:
@@ -75,6 +79,16 @@ def write_report(out: Path, results: dict, header: str) -> Path:
                   "subtracts the offsets calibrated from one image; ours_delta then corrects by the estimated error "
                   f"(`corrections`: mean steps taken, at most {CORRECTIONS}).", "",
                   f"Paper, real arm (orientation only): {PAPER['control']}.", ""]
+    if "latency" in results:
+        latency = results["latency"]
+        lines += ["## Latency", "", "| image to state published | state to a subscriber | encoder reading to the "
+                  "estimator | encoder rate | frames |", "|---|---|---|---|---|",
+                  f"| {_ms(latency['image_to_state_published_ms'])} (p90 {_ms(latency['image_to_state_published_p90_ms'])})"
+                  f" | {_ms(latency['state_delivery_ms'])} | {_ms(latency['encoder_to_estimator_ms'])} "
+                  f"(p90 {_ms(latency['encoder_to_estimator_p90_ms'])}) | "
+                  f"{_cell(latency['encoder_rate_hz'], 'hz')} Hz | {latency['frames']} |", "",
+                  "`fidex serve`'s and `fidex actuate`'s services on loopback Zenoh, one simulated arm (1280x720) "
+                  "shared in process, a third session subscribing.", ""]
     lines += ["Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")

@@ -36,16 +36,17 @@ class BenchSize:
     hand_eye_worlds: int
     control_worlds: int = 2  # the control table: worlds, each calibrated once ...
     control_targets_per_world: int = 4  # ... and sent to this many targets
+    latency_frames: int = 30  # estimator frames timed in the latency table
 
     @classmethod
     def quick(cls) -> "BenchSize":
         return cls(worlds=4, poses_per_world=10, robustness_frames=12, hand_eye_worlds=2, control_worlds=2,
-                   control_targets_per_world=4)
+                   control_targets_per_world=4, latency_frames=30)
 
     @classmethod
     def full(cls) -> "BenchSize":
         return cls(worlds=10, poses_per_world=20, robustness_frames=40, hand_eye_worlds=5, control_worlds=5,
-                   control_targets_per_world=8)
+                   control_targets_per_world=8, latency_frames=100)
 
 
 @dataclass

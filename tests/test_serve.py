@@ -20,8 +20,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from fidex_graph.camera import CameraIntrinsics
 from service import protocol
-from service.estimator_service import (EstimatorService, FrameSource, ServiceSettings, SimSource, SourceError,
-                                       VideoSource)
+from service.estimator_service import EstimatorService, ServiceSettings
+from service.frame_sources import FrameSource, SimSource, SourceError, VideoSource
 from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
 from service.ros2 import topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate

@@ -17,7 +17,8 @@ from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
-from service.estimator_service import SIM_SOURCE, EstimatorService, ServiceSettings, SourceError, open_source
+from service.estimator_service import EstimatorService, ServiceSettings
+from service.frame_sources import SIM_SOURCE, SourceError, open_source
 from service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
 from service.zenoh_args import ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 

@@ -20,7 +20,8 @@ from service import protocol
 from service.actuator import SafetyLimits
 from service.actuator.sim_backend import SimArm
 from service.actuator_service import ActuatorService, ActuatorSettings
-from service.estimator_service import EstimatorService, SimSource
+from service.estimator_service import EstimatorService
+from service.frame_sources import SimSource
 from service.protocol import StateMessage
 
 ENCODER_RATE_HZ = 100.0

@@ -1,0 +1,93 @@
+"""`fidex move`: bring the arm to a target with delta refinement, through the running services."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import zenoh
+
+from fidex_graph.robots import UnknownRobotError, load_robot
+from service.control import move
+from service.move_client import MoveError, StateWatch, ZenohArm, estimator_offsets
+from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+
+EXAMPLES = """
+examples:
+  fidex move '{"shoulder_pan": 0.3, "elbow_flex": 1.2}'          targets in radians (true link angles)
+  fidex move --degrees '{"shoulder_pan": 20}' --max-corrections 5
+
+Needs `fidex serve` (estimates and offsets) and `fidex actuate` (the servos) running on the same
+Zenoh network. The first move sends target - offsets; each correction sends the previous
+command minus the error the estimator sees. Joints not named keep their targets.
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "move", help="move the arm to a target with calibration and delta refinement (needs serve + actuate)",
+        description="Command a target through the running actuator, look with the running estimator, and "
+                    "correct by the observed error until within tolerance (the paper's delta refinement).",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("target", help="JSON object {joint: angle}, true link angles (rad, or deg with --degrees)")
+    parser.add_argument("--degrees", action="store_true", help="the target is in degrees")
+    parser.add_argument("--robot", default="so100", help="robot name (default: %(default)s)")
+    parser.add_argument("--tolerance-deg", type=float, default=0.2, help="stop within this (default: %(default)s)")
+    parser.add_argument("--max-corrections", type=int, default=3, help="refinement steps (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                        help="wait this long for readings, states and answers (default: %(default)s)")
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    try:
+        robot = load_robot(args.robot)
+        target = _target(args.target, args.degrees, robot.model.joint_names)
+        config = zenoh_config(args)
+    except (UnknownRobotError, ValueError, ZenohConfigError) as err:
+        print(f"fidex move: {err}", file=sys.stderr)
+        return 2
+    if args.tolerance_deg <= 0 or args.max_corrections < 0 or args.timeout <= 0:
+        print("fidex move: --tolerance-deg and --timeout must be positive, --max-corrections >= 0", file=sys.stderr)
+        return 2
+    try:
+        with zenoh.open(config) as session:
+            arm, watch = ZenohArm(session, robot.name, timeout_s=args.timeout), StateWatch(session, robot.name,
+                                                                                            args.timeout)
+            try:
+                result = move(arm, watch.capture, watch.estimate, target,
+                              estimator_offsets(session, robot.name, args.timeout),
+                              tolerance_rad=np.radians(args.tolerance_deg), max_corrections=args.max_corrections)
+            finally:
+                arm.close()
+                watch.close()
+    except MoveError as err:
+        print(f"fidex move: {err}", file=sys.stderr)
+        return 1
+    except zenoh.ZError as err:
+        print(f"fidex move: {describe_error(err)}", file=sys.stderr)
+        return 1
+    for index, step in enumerate(result.steps):
+        errors = ", ".join(f"{name} {np.degrees(e):+.2f}" for name, e in step.errors.items())
+        print(f"{'move' if index == 0 else f'correction {index}'}: max error {np.degrees(step.max_error_rad):.2f} deg"
+              f" ({errors})")
+    print("within tolerance" if result.converged else "not within tolerance after the corrections allowed")
+    return 0 if result.converged else 1
+
+
+def _target(text: str, degrees: bool, joints: tuple[str, ...]) -> dict[str, float]:
+    try:
+        target = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"target is not JSON: {err.msg}") from None
+    if not isinstance(target, dict) or not target:
+        raise ValueError("target must be a JSON object {joint: angle}")
+    unknown = sorted(set(target) - set(joints))
+    if unknown:
+        raise ValueError(f"unknown joints {unknown} (the robot has {', '.join(joints)})")
+    if not all(isinstance(v, (int, float)) and np.isfinite(v) for v in target.values()):
+        raise ValueError("target angles must be finite numbers")
+    return {name: float(np.radians(v) if degrees else v) for name, v in target.items()}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -20,12 +20,13 @@ from fidex_graph import keys
 from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses, refined_pose
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.factors import (KinematicsCache, huber_whitened_norm, PosePriorSetup, corner_setup, make_corner_factor,
+from fidex_graph.factors import (KinematicsCache, PosePriorSetup, huber_whitened_norm, corner_setup, make_corner_factor,
                                  make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.focal import focal_from_boards
-from fidex_graph.initialisation import MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses, link_hypotheses
+from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
+                                        link_hypotheses, pose_mismatch)
 from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert, rotation_angle
+from fidex_graph.transforms import invert
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         reasons.append("intrinsics unknown: focal length estimated from the boards")
         if config.formulation != "corners":
             reasons.append("pose priors cannot refine the focal length: corner factors used")
-            config = _with(config, formulation="corners")
+            config = replace(config, formulation="corners")
     else:
         camera_matrix = camera.camera_matrix
     problem = _Problem(model, config, observations, camera_matrix, estimate_focal, encoder_vector)
@@ -139,10 +140,6 @@ def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-def _with(config: EstimatorConfig, **changes) -> EstimatorConfig:
-    return EstimatorConfig(**{**config.__dict__, **changes})
-
-
 def _encoder_vector(model: RobotModel, encoders: dict[str, float] | None) -> np.ndarray | None:
     if encoders is None:
         return None
@@ -180,12 +177,17 @@ class _Solution:
     values: gtsam.Values
     graph: gtsam.NonlinearFactorGraph
     marker_factors: list[tuple[list[BoardObservation], gtsam.CustomFactor]]  # observations in residual order
-    error: float
-    rms_sigmas: float
+    error: float  # the whole graph's at the solution
+    marker_chi2: float  # sum of squared whitened marker residuals (robust cost x 2) at the solution
+    marker_rows: int
     iterations: int
     converged: bool
     model: RobotModel
     lm_ms: float
+
+    @property
+    def rms_sigmas(self) -> float:
+        return float(np.sqrt(self.marker_chi2 / self.marker_rows))
 
     def angles(self) -> np.ndarray:
         return np.array([self.values.atDouble(keys.joint_key(j)) for j in range(len(self.model.joints))])
@@ -238,7 +240,7 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
         for observation, board_hypotheses in hypotheses:
             board = observation.board
             predicted = camera_T_base @ guess_poses[board.link] @ board.link_T_board
-            chosen = min(board_hypotheses, key=lambda h: _pose_distance(h.camera_T_board, predicted))
+            chosen = min(board_hypotheses, key=lambda h: pose_mismatch(h.camera_T_board, predicted))
             measured, covariance = refined_pose(observation, chosen.camera_T_board, problem.camera_matrix,
                                                 config.marker_corner_sigma_px)
             setups.append(PosePriorSetup(board.link, board.link_T_board, measured,
@@ -259,10 +261,10 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
     result = optimizer.optimize()
     lm_ms = _ms(start)
     iterations = optimizer.iterations()
-    marker_error = sum(f.error(result) for _, f in marker_factors)
+    marker_chi2 = 2 * sum(f.error(result) for _, f in marker_factors)
     rows = sum(f.dim() for _, f in marker_factors)
-    return _Solution(result, graph, marker_factors, graph.error(result), float(np.sqrt(2 * marker_error / rows)),
-                     iterations, iterations < config.max_iterations, model, lm_ms)
+    return _Solution(result, graph, marker_factors, optimizer.error(), marker_chi2, rows, iterations,
+                     iterations < config.max_iterations, model, lm_ms)
 
 
 def _add_encoder_factors(graph, values, problem: _Problem, guess: InitialGuess) -> None:
@@ -278,11 +280,6 @@ def _add_encoder_factors(graph, values, problem: _Problem, guess: InitialGuess) 
                                           gtsam.noiseModel.Isotropic.Sigma(1, config.offset_prior_sigma_rad[j])))
 
 
-def _pose_distance(a_T_b: np.ndarray, a_T_c: np.ndarray) -> float:
-    difference = invert(a_T_b) @ a_T_c
-    return rotation_angle(difference[:3, :3]) + np.linalg.norm(difference[:3, 3]) / 0.02
-
-
 def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int],
             rivals: list[_Solution]) -> FrameEstimate:
     model, config, values = problem.model, problem.config, solution.values
@@ -291,10 +288,8 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
     base_T_camera = values.atPose3(keys.camera_key()).matrix()
     if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(base_T_camera))):
         return FrameEstimate(FAILED, reasons + ["solver diverged"], iterations=solution.iterations)
-    marker_rows = sum(f.dim() for _, f in solution.marker_factors)
     free = 6 + len(names) + problem.estimate_focal + (config.formulation == "corners" and config.model_corner_shift)
-    chi2 = 2 * sum(f.error(values) for _, f in solution.marker_factors)
-    variance_factor = chi2 / max(marker_rows - free, 1)
+    variance_factor = solution.marker_chi2 / max(solution.marker_rows - free, 1)
     inflation = max(1.0, variance_factor)
     covariance = _Covariance(solution.graph, values, inflation)
     if not covariance.ok:

@@ -221,7 +221,7 @@ def _best_child_angle(model, j, camera_T_parent, candidates) -> tuple[float, flo
     for camera_T_child in candidates:
         relative = invert(camera_T_zero) @ camera_T_child
         angle = into_limits(best_angle_about_axis(joint.axis, relative[:3, :3]), joint.lower, joint.upper)
-        cost = _mismatch(camera_T_parent @ model.joints[j].parent_T_child(angle), camera_T_child)
+        cost = pose_mismatch(camera_T_parent @ model.joints[j].parent_T_child(angle), camera_T_child)
         if cost < best[1]:
             best = (angle, cost)
     return best
@@ -295,6 +295,7 @@ def into_limits(angle: float, lower: float, upper: float) -> float:
     return float(np.clip(nearest, lower, upper))
 
 
-def _mismatch(camera_T_predicted: np.ndarray, camera_T_observed: np.ndarray) -> float:
+def pose_mismatch(camera_T_predicted: np.ndarray, camera_T_observed: np.ndarray) -> float:
+    """Rotation angle (rad) plus translation over POSITION_SCALE_M between two poses."""
     difference = invert(camera_T_predicted) @ camera_T_observed
     return rotation_angle(difference[:3, :3]) + np.linalg.norm(difference[:3, 3]) / POSITION_SCALE_M

@@ -61,3 +61,13 @@ def _null_parameters(information: np.ndarray) -> np.ndarray:
     values, vectors = np.linalg.eigh(information)
     weak = vectors[:, values < max(1e-3, 1e-12 * values.max())]
     return np.any(np.abs(weak) > 1e-3, axis=1) if weak.size else np.zeros(len(information), bool)
+
+
+def efficiency(errors_over_bound) -> float | None:
+    """1 / (robust spread of error / bound)^2: 1.0 is an estimator at the bound.
+
+    The spread is 1.4826 x the median absolute value (the standard deviation for Gaussian
+    errors), so one wrong-branch frame does not decide it. None without errors.
+    """
+    z = np.abs(np.asarray(errors_over_bound, float))
+    return float(1 / (1.4826 * np.median(z)) ** 2) if z.size else None

@@ -25,7 +25,7 @@ import numpy as np
 from fidex_graph.board_observation import group_by_board
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
-from fidex_graph.crlb import corner_crlb
+from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline
@@ -73,8 +73,7 @@ class Tally:
             "joint_p90_deg": float(np.percentile(errors, 90)) if len(errors) else None,
             "wrong_branch_rate": self.wrong_branch / max(self.answered, 1),
             "within_3_sigma": float(np.mean(np.abs(self.z_all) < 3)) if self.z_all else None,
-            # Robust spread (1.4826 MAD) of error / bound: one wrong-branch frame must not decide it.
-            "efficiency": float(1 / (1.4826 * np.median(np.abs(self.z_bound))) ** 2) if self.z_bound else None,
+            "efficiency": efficiency(self.z_bound),
             "camera_median_mm": float(np.median(self.camera_mm)) if self.camera_mm else None,
             "camera_median_deg": float(np.median(self.camera_deg)) if self.camera_deg else None,
             "solve_median_ms": float(np.median(self.solve_ms)) if self.solve_ms else None,

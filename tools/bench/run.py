@@ -9,7 +9,7 @@ import numpy as np
 
 from fidex_graph.board_observation import board_pose_hypotheses, group_by_board, refined_pose
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
-from fidex_graph.crlb import corner_crlb
+from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.robots import Robot
 from fidex_graph.synthetic import sample_scene
@@ -142,7 +142,7 @@ def _efficiency(results: StateResults, name: str) -> float | None:
         if frame_score.answered and record.bound_sigmas is not None:
             seen = observable(record)
             z += (frame_score.joint_errors_rad[seen] / record.bound_sigmas[seen]).tolist()
-    return float(1 / (1.4826 * np.median(np.abs(z))) ** 2) if z else None
+    return efficiency(z)
 
 
 def _bound_row(results: StateResults) -> dict:

@@ -185,7 +185,7 @@ def squares_intersect(a: np.ndarray, b: np.ndarray, tolerance: float = 1e-4) -> 
     return _an_edge_meets(a, b, tolerance) or _an_edge_meets(b, a, tolerance)
 
 
-def invert_plane_frame(quad: np.ndarray, normal: np.ndarray):
+def _plane_coordinates(quad: np.ndarray, normal: np.ndarray):
     """A function taking points (N, 3) to 2D coordinates in the quad's plane."""
     u = (quad[1] - quad[0]) / np.linalg.norm(quad[1] - quad[0])
     v = np.cross(normal, u)
@@ -195,7 +195,7 @@ def invert_plane_frame(quad: np.ndarray, normal: np.ndarray):
 def _an_edge_meets(edges_of: np.ndarray, quad: np.ndarray, tolerance: float) -> bool:
     normal = np.cross(quad[1] - quad[0], quad[3] - quad[0])
     normal /= np.linalg.norm(normal)
-    to_2d = invert_plane_frame(quad, normal)
+    to_2d = _plane_coordinates(quad, normal)
     quad_2d = to_2d(quad)
     for start, end in zip(edges_of, np.roll(edges_of, -1, axis=0)):
         near = _part_near_plane(start, end, (start - quad[0]) @ normal, (end - quad[0]) @ normal, tolerance)

@@ -23,9 +23,10 @@ from fidex_graph.transforms import invert, skew_many, so3_log_many, so3_right_ja
 
 
 class KinematicsCache:
-    """Forward kinematics of the current joint values, shared by every factor of one graph.
+    """Forward kinematics of the current joint values, for the marker factor of one graph.
 
-    LM evaluates all factors at the same Values, so FK runs once per distinct angle vector.
+    LM evaluates the error at an accepted step and then linearises at the same Values, and the
+    covariance and outlier checks revisit the solution: FK runs once per distinct angle vector.
     """
 
     def __init__(self, model: RobotModel):

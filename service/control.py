@@ -82,23 +82,38 @@ def observed_joints(estimate: FrameEstimate) -> dict[str, float]:
     return {name: angle for name, angle in estimate.joints.items() if name not in estimate.unobserved_joints}
 
 
+APPROACH_RAD = np.radians(3.0)  # more than the play both ways (<= 2 x 1 deg) plus the servo's deadband
+
+
+def approach_point(command: Mapping[str, float], approach_rad: float) -> dict[str, float]:
+    """Where a move to `command` (rad) starts so that every joint arrives moving up: approach_rad below."""
+    return {name: float(angle - approach_rad) for name, angle in command.items()}
+
+
 def move(plant: Plant, capture: Callable[[], np.ndarray], estimate: Callable[[np.ndarray], FrameEstimate],
          target: Mapping[str, float], offsets: Mapping[str, float], *, tolerance_rad: float = np.radians(0.2),
-         max_corrections: int = 3) -> MoveResult:
+         max_corrections: int = 3, approach_rad: float = APPROACH_RAD) -> MoveResult:
     """Bring the arm to `target` (rad, link frame) with offsets (rad, true = reading + offset) from a
-    calibration image, then up to `max_corrections` delta-refinement steps.
+    calibration image, then up to `max_corrections` delta-refinement steps, each command reached
+    from `approach_rad` below (0: straight, the paper's loop).
 
-    `capture` returns an image of the arm at rest and `estimate` turns it into a FrameEstimate
-    (warm-started from the encoders, if the caller has them). The loop stops early once every
-    observed joint is within `tolerance_rad`, and when an estimate observes no joint.
+    `capture` returns an image of the arm at rest (called once per step, after the final settle)
+    and `estimate` turns it into a FrameEstimate (warm-started from the encoders, if the caller
+    has them). The loop stops early once every observed joint is within `tolerance_rad`, and when
+    an estimate observes no joint.
     """
     if max_corrections < 0:
         raise ValueError("max_corrections must be >= 0")
     if tolerance_rad <= 0:
         raise ValueError("tolerance_rad must be positive")
+    if approach_rad < 0:
+        raise ValueError("approach_rad must be >= 0")
     steps = []
     command = calibrated_command(target, offsets)
     while True:
+        if approach_rad > 0:
+            plant.command(approach_point(command, approach_rad))
+            plant.settle()
         command = plant.command(command)
         plant.settle()
         observed = {name: angle for name, angle in observed_joints(estimate(capture())).items() if name in target}

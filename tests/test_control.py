@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from fidex_graph.estimator import FAILED, OK, FrameEstimate
-from service.control import calibrated_command, delta_refinement_step, move, observed_joints
+from service.control import (APPROACH_RAD, approach_point, calibrated_command, delta_refinement_step, move,
+                             observed_joints)
 
 NAMES = ("pan", "lift", "jaw")
 
@@ -25,6 +26,24 @@ class FakePlant:
 
     def settle(self) -> None:
         pass
+
+
+class OvershootPlant(FakePlant):
+    """The link carried past the motor by its own momentum: it rests at the side of the play in the
+    direction of the last motion, as the simulated pan joint does."""
+
+    def command(self, targets: dict) -> dict:
+        for name, c in targets.items():
+            driven = self.offsets[name] + c
+            moved = driven - (self.link[name] - self._side.get(name, 0.0))
+            if moved:
+                self._side[name] = float(np.sign(moved)) * self.play
+            self.link[name] = driven + self._side.get(name, 0.0)
+        return dict(targets)
+
+    def __init__(self, offsets: dict, play: float):
+        super().__init__(offsets, play=play)
+        self._side: dict[str, float] = {}
 
 
 def _seeing(plant: FakePlant, unobserved=()):
@@ -69,6 +88,26 @@ def test_converges_through_a_dead_zone():
     assert all(abs(plant.link[n] - TARGET[n]) < tolerance for n in NAMES)
 
 
+def test_reversing_corrections_swing_across_the_play_unless_every_move_approaches_from_below():
+    play = np.radians(1.0)
+    straight = OvershootPlant(TRUE_OFFSETS, play)
+    result = move(straight, lambda: None, _seeing(straight), TARGET, CALIBRATED, tolerance_rad=np.radians(0.05),
+                  max_corrections=6, approach_rad=0.0)
+    assert not result.converged
+    assert result.max_errors_rad[-1] == pytest.approx(2 * play)  # the limit cycle: +-2 x play, forever
+    approached = OvershootPlant(TRUE_OFFSETS, play)
+    result = move(approached, lambda: None, _seeing(approached), TARGET, CALIBRATED, tolerance_rad=np.radians(0.05),
+                  max_corrections=6)
+    assert result.converged and len(result.steps) == 2  # the play's side is one more constant error
+    assert all(abs(approached.link[n] - TARGET[n]) < np.radians(0.05) for n in NAMES)
+
+
+def test_the_approach_starts_below_every_joint():
+    assert approach_point({"pan": 0.4, "lift": -0.8}, APPROACH_RAD) == pytest.approx(
+        {"pan": 0.4 - APPROACH_RAD, "lift": -0.8 - APPROACH_RAD})
+    assert APPROACH_RAD > 2 * np.radians(1.0)  # the simulated play is at most 1 deg either way
+
+
 def test_unobserved_joints_keep_their_command():
     plant = FakePlant(TRUE_OFFSETS)
     result = move(plant, lambda: None, _seeing(plant, unobserved=("jaw",)), TARGET, CALIBRATED,
@@ -84,6 +123,8 @@ def test_rejects_bad_settings():
         move(plant, lambda: None, _seeing(plant), TARGET, CALIBRATED, max_corrections=-1)
     with pytest.raises(ValueError):
         move(plant, lambda: None, _seeing(plant), TARGET, CALIBRATED, tolerance_rad=0.0)
+    with pytest.raises(ValueError):
+        move(plant, lambda: None, _seeing(plant), TARGET, CALIBRATED, approach_rad=-0.01)
 
 
 def test_delta_refinement_beats_both_open_loop_moves_in_simulation(so100):

@@ -33,7 +33,8 @@ TOLERANCE_RAD = np.radians(0.1)
 
 @dataclass
 class _Recorder:
-    """A SimWorld as service.control's plant, keeping the true link angles (rad) after each settle."""
+    """A SimWorld as service.control's plant; `capture` (once per step, at rest) also keeps the true
+    link angles (rad)."""
 
     world: SimWorld
     finals: list[np.ndarray] = field(default_factory=list)
@@ -43,7 +44,10 @@ class _Recorder:
 
     def settle(self) -> None:
         self.world.settle()
+
+    def capture(self) -> np.ndarray:
         self.finals.append(self.world.link_angles())
+        return self.world.render()
 
 
 def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progress) -> list[dict]:
@@ -71,7 +75,7 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
                 finals = {"naive_move": world.link_angles()}
                 _back_to(world, start)
                 recorder = _Recorder(world)
-                result = move(recorder, world.render, _estimate(pipeline, world), target, offsets,
+                result = move(recorder, recorder.capture, _estimate(pipeline, world), target, offsets,
                               tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
                 finals["ours_no_delta"], finals["ours_delta"] = recorder.finals[0], recorder.finals[-1]
                 corrections.append(len(result.steps) - 1)

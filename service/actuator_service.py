@@ -9,9 +9,10 @@ The service holds the liveliness token `fidex/<robot>/alive/actuator` while it r
 
 Frames: readings are published as the device gives them, in its calibrated frame, and command
 targets are sent in that same frame; the offsets the estimator publishes (true angle = reading +
-offset) are checked and kept (`offsets`) but applied to nothing here, because the estimator
-estimates them against these very readings and a commander converts true angles itself
-(docs/protocol.md, docs/actuator.md).
+offset) are checked and kept (`offsets`), and they place the URDF's limits, which bound true
+angles, in that frame (SafetyLimits.in_calibrated_frame). They change neither readings nor
+targets: the estimator estimates them against these very readings, and a commander converts
+true angles itself (docs/protocol.md, docs/actuator.md).
 
 Time: wire stamps are UNIX seconds (time.time()); staleness and command intervals are measured
 on `clock` (time.monotonic by default), in seconds.
@@ -61,6 +62,7 @@ class ActuatorService:
                  clock: Callable[[], float] = time.monotonic):
         self.robot = robot
         self.settings = settings
+        self._session = session
         self._device = device
         self._limits = limits
         self._physics = physics
@@ -153,7 +155,8 @@ class ActuatorService:
                 return
             # Without a previous command the step bound alone limits the move.
             dt = self._limits.command_stale_after_s if self._last_sent_s is None else now - self._last_sent_s
-            safe = safe_command(command.targets, self._reading, self._limits, max(dt, 1e-9))
+            limits = self._limits.in_calibrated_frame(self.offsets)
+            safe = safe_command(command.targets, self._reading, limits, max(dt, 1e-9))
             if safe.rejected:
                 log.warning("rejected command %d: %s", command.seq, "; ".join(safe.rejected))
                 return
@@ -171,6 +174,23 @@ class ActuatorService:
         except ProtocolError as err:
             log.warning("ignored offsets: %s", err)
             return
+        self._keep_offsets(message)
+
+    def _fetch_offsets(self) -> None:
+        """Ask a newly seen estimator for the offsets it published before this process listened."""
+        try:
+            replies = list(self._session.get(protocol.calibrate_key(self.robot.name), timeout=5.0))
+        except zenoh.ZError as err:  # the session closed meanwhile
+            log.debug("no offsets fetched: %s", err)
+            return
+        for reply in replies:
+            if reply.ok is not None:  # an error reply: no frame with readings yet; publications follow
+                try:
+                    self._keep_offsets(OffsetsMessage.from_json(reply.ok.payload.to_bytes()))
+                except ProtocolError as err:
+                    log.warning("ignored the estimator's offsets: %s", err)
+
+    def _keep_offsets(self, message: OffsetsMessage) -> None:
         if message.robot != self.robot.name:
             return
         check = check_offsets(message.offsets, self._limits)
@@ -185,6 +205,8 @@ class ActuatorService:
             if alive:
                 self._watchdog.estimate_received(self._clock())
         log.info("estimator %s", "up" if alive else "gone")
+        if alive:  # not in Zenoh's callback thread: a get from there would wait on itself
+            threading.Thread(target=self._fetch_offsets, name="fetch offsets", daemon=True).start()
 
     # -------------------------------------------------------------- lifetime
 

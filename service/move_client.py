@@ -1,15 +1,19 @@
 """`fidex move` over Zenoh: the control loop of service.control driving a running actuator and
 reading a running estimator.
 
-The plant publishes commands on `fidex/<robot>/command` and counts the arm at rest once the
-encoder readings on `fidex/<robot>/encoders` stop moving; an "image" is the moment the arm
-came to rest, and its estimate is the first state on `fidex/<robot>/state` stamped after it.
+The plant streams a setpoint on `fidex/<robot>/command`, ramped toward each commanded goal, and
+counts the arm at rest once the encoder readings on `fidex/<robot>/encoders` stop moving; an
+"image" is the moment the arm came to rest, and its estimate is the first state on
+`fidex/<robot>/state` stamped after it.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import threading
 import time
+from collections.abc import Mapping
 
 import zenoh
 
@@ -17,42 +21,146 @@ from fidex_graph.estimator import FrameEstimate
 from service import protocol
 from service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
 
+log = logging.getLogger(__name__)
+
 
 class MoveError(RuntimeError):
     """The services did not answer as the loop needs."""
 
 
+def ramp_toward(setpoint: Mapping[str, float], goal: Mapping[str, float], max_step: float) -> dict[str, float]:
+    """One tick of the ramp: each joint of `goal` (rad) moved from its `setpoint` (rad) toward its goal
+    by at most `max_step` (rad), landing on the goal exactly once within reach. Every joint of `goal`
+    must have a setpoint; joints of `setpoint` without a goal keep theirs."""
+    if not max_step > 0:
+        raise ValueError(f"max_step {max_step!r} must be > 0 rad")
+    stepped = dict(setpoint)
+    for name, target in goal.items():
+        here = setpoint[name]
+        stepped[name] = float(min(max(target, here - max_step), here + max_step))
+    return stepped
+
+
 class ZenohArm:
-    """A control.Plant: commands out, encoder readings in."""
+    """A control.Plant: a setpoint streamed out at `rate_hz`, encoder readings in.
+
+    The actuator moves each target at most one step from its present reading and holds once
+    commands stop for half a second, so one message cannot carry the arm far or keep it there.
+    A daemon thread therefore sends the setpoint every tick, ramped toward the goal at
+    `speed_rad_s`, and keeps sending the goal once there, until close().
+    """
 
     def __init__(self, session: zenoh.Session, robot: str, *, rest_tolerance_rad: float = 1e-3,
-                 rest_window_s: float = 0.3, timeout_s: float = 5.0):
+                 rest_window_s: float = 0.3, timeout_s: float = 5.0, rate_hz: float = 20.0,
+                 speed_rad_s: float = 0.5):
+        # rate_hz: at 20 Hz the actuator lets each command move a target min(0.15 rad, 1.5 rad/s * 0.05 s)
+        # = 0.075 rad from the reading, well above the ~0.04 rad a loaded servo rests short of its goal;
+        # at 50 Hz that bound would be 0.03 rad, under a loaded joint's error, and that joint would stop short.
+        # speed_rad_s: far under the actuator's 1.5 rad/s, so the servos keep up with the ramp.
+        for label, value in (("rate_hz", rate_hz), ("speed_rad_s", speed_rad_s)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{label} {value!r} must be finite and > 0")
         self._session, self._robot = session, robot
         self._rest_tolerance, self._rest_window, self._timeout = rest_tolerance_rad, rest_window_s, timeout_s
+        self._period, self._speed = 1.0 / rate_hz, speed_rad_s
+        # One condition guards the readings, the goal and the setpoint; it is notified when any changes.
+        self._state = threading.Condition()
         self._readings: list[tuple[float, dict[str, float]]] = []  # (arrival, positions), recent first
-        self._lock = threading.Lock()
+        self._goal: dict[str, float] = {}  # rad, command frame: where each commanded joint is going
+        self._setpoint: dict[str, float] = {}  # rad, command frame: what the stream sends now
         self._seq = 0
+        self._stop = threading.Event()
         self._publisher = session.declare_publisher(protocol.command_key(robot), encoding=protocol.encoding(
             CommandMessage))
         self._subscriber = session.declare_subscriber(protocol.encoders_key(robot), self._on_encoders)
+        self._thread = threading.Thread(target=self._stream, name=f"ZenohArm {robot}", daemon=True)
+        self._thread.start()
 
     def _on_encoders(self, sample: zenoh.Sample) -> None:
         message = EncoderMessage.from_json(sample.payload.to_bytes())
-        with self._lock:
+        with self._state:
             self._readings.insert(0, (time.monotonic(), message.positions))
             del self._readings[200:]
+            self._state.notify_all()
+
+    def _stream(self) -> None:
+        failing = False
+        next_tick = time.monotonic()
+        while not self._stop.wait(max(0.0, next_tick - time.monotonic())):
+            # A full period after this tick, never sooner, even after a stall: the actuator bounds each
+            # command by the time since the previous one, so a quick second command would be clamped
+            # back toward the reading.
+            next_tick = time.monotonic() + self._period
+            try:
+                with self._state:
+                    if not self._goal:
+                        continue
+                    self._setpoint = ramp_toward(self._setpoint, self._goal, self._speed * self._period)
+                    message = CommandMessage(self._robot, time.time(), self._seq, dict(self._setpoint))
+                    self._seq += 1
+                    self._state.notify_all()
+                self._publisher.put(message.to_json())
+            except Exception:  # the stream is the arm's keep-alive: log and go on, once per outage
+                if not failing:
+                    log.exception("could not send a command on %s; retrying every tick",
+                                  protocol.command_key(self._robot))
+                failing = True
+            else:
+                if failing:
+                    log.info("sending commands on %s again", protocol.command_key(self._robot))
+                failing = False
+
+    def _no_readings(self) -> MoveError:
+        return MoveError(f"no encoder readings on {protocol.encoders_key(self._robot)} "
+                         "(is `fidex actuate` running?)")
 
     def command(self, targets: dict[str, float]) -> dict[str, float]:
-        self._publisher.put(CommandMessage(self._robot, time.time(), self._seq, dict(targets)).to_json())
-        self._seq += 1
-        return dict(targets)
+        """Set the goal (rad, command frame) of the named joints; the others keep theirs. A joint's
+        ramp starts from its latest reading. Waits up to timeout_s for a first reading."""
+        goal = {name: float(value) for name, value in targets.items()}
+        if not all(math.isfinite(value) for value in goal.values()):
+            raise ValueError(f"targets must be finite numbers of rad: {targets}")
+        if self._stop.is_set():
+            raise RuntimeError("this ZenohArm is closed")
+        with self._state:
+            reading = self._latest_reading()
+            unread = sorted(set(goal) - set(self._setpoint) - set(reading))
+            if unread:
+                raise MoveError(f"no reading of {', '.join(unread)} on {protocol.encoders_key(self._robot)}")
+            for name in goal:
+                self._setpoint.setdefault(name, reading[name])
+            self._goal.update(goal)
+        return goal
+
+    def reading(self) -> dict[str, float]:
+        """The latest encoder reading (rad, command frame); waits up to timeout_s for a first one."""
+        with self._state:
+            return dict(self._latest_reading())
+
+    def _latest_reading(self) -> dict[str, float]:
+        """Lock held."""
+        if not self._state.wait_for(lambda: self._readings, self._timeout):
+            raise self._no_readings()
+        return self._readings[0][1]
+
+    def _ramped(self) -> bool:
+        """The setpoint is at the goal (exactly: ramp_toward lands on it); lock held."""
+        return all(self._setpoint[name] == goal for name, goal in self._goal.items())
 
     def settle(self) -> bool:
-        """Wait until no reading moved more than the tolerance over the window; False on timeout."""
+        """Wait until the ramp has reached the goal, then until no reading moved more than the
+        tolerance over the window; False when that takes more than timeout_s after the ramp."""
+        with self._state:
+            # The ramp takes (farthest joint) / speed; twice that plus the timeout covers a slow thread.
+            farthest_rad = max((abs(goal - self._setpoint[name]) for name, goal in self._goal.items()), default=0.0)
+            ramped = self._state.wait_for(lambda: self._stop.is_set() or self._ramped(),
+                                          2 * farthest_rad / self._speed + self._timeout)
+            if not ramped or self._stop.is_set():
+                return False
         start = time.monotonic()
-        time.sleep(self._rest_window)  # let the command reach the servos first
+        time.sleep(self._rest_window)  # let the last step reach the servos first
         while time.monotonic() - start < self._timeout:
-            with self._lock:
+            with self._state:
                 recent = [positions for arrival, positions in self._readings
                           if arrival > time.monotonic() - self._rest_window]
             if len(recent) >= 2 and all(abs(a[name] - recent[0][name]) <= self._rest_tolerance
@@ -60,10 +168,17 @@ class ZenohArm:
                 return True
             time.sleep(0.02)
         if not self._readings:
-            raise MoveError(f"no encoder readings on {protocol.encoders_key(self._robot)} (is `fidex actuate` running?)")
+            raise self._no_readings()
         return False
 
     def close(self) -> None:
+        """Stop the stream (the actuator holds once its watchdog sees it stopped) and undeclare."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        with self._state:
+            self._state.notify_all()  # wake a settle waiting on the ramp
+        self._thread.join()
         self._subscriber.undeclare()
         self._publisher.undeclare()
 
@@ -100,11 +215,11 @@ class StateWatch:
         self._subscriber.undeclare()
 
 
-def estimator_offsets(session: zenoh.Session, robot: str, timeout_s: float = 5.0) -> dict[str, float]:
-    """The running estimator's encoder offsets (rad), from its `calibrate` queryable."""
+def estimator_calibration(session: zenoh.Session, robot: str, timeout_s: float = 5.0) -> OffsetsMessage:
+    """The running estimator's encoder offsets (rad) and what they rest on, from its `calibrate` queryable."""
     replies = list(session.get(protocol.calibrate_key(robot), timeout=timeout_s))
     if not replies:
         raise MoveError(f"no estimator answered on {protocol.calibrate_key(robot)} (is `fidex serve` running?)")
     if replies[0].ok is None:
         raise MoveError(f"the estimator says: {ErrorMessage.from_json(replies[0].err.payload.to_bytes()).error}")
-    return OffsetsMessage.from_json(replies[0].ok.payload.to_bytes()).offsets
+    return OffsetsMessage.from_json(replies[0].ok.payload.to_bytes())

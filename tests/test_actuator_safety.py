@@ -159,6 +159,27 @@ def test_offsets_are_checked_per_joint(limits):
     assert check_offsets([0.1], limits).accepted == {}
 
 
+def test_offsets_move_the_limits_into_the_encoders_frame(limits):
+    shifted = limits.in_calibrated_frame({"gripper": 0.8, "elbow_flex": -0.1})
+    assert shifted.lower["gripper"] == pytest.approx(limits.lower["gripper"] - 0.8)
+    assert shifted.upper["elbow_flex"] == pytest.approx(limits.upper["elbow_flex"] + 0.1)
+    assert shifted.lower["wrist_flex"] == limits.lower["wrist_flex"]
+    assert (shifted.max_step_rad, shifted.max_offset_rad) == (limits.max_step_rad, limits.max_offset_rad)
+    assert limits.in_calibrated_frame({}) == limits
+
+
+@settings(max_examples=1000, deadline=None)
+@given(offsets=st.dictionaries(joint_or_junk, anything, max_size=8),
+       targets=st.fixed_dictionaries({name: st.floats(-10.0, 10.0) for name in JOINTS}),
+       current=st.fixed_dictionaries({name: st.floats(-4.0, 4.0) for name in JOINTS}))
+def test_no_true_angle_outside_the_urdf_limits_is_ever_sent(limits, offsets, targets, current):
+    accepted = check_offsets(offsets, limits).accepted
+    command = safe_command(targets, current, limits.in_calibrated_frame(accepted), dt_s=0.05)
+    for name, value in command.sent.items():
+        true = value + accepted.get(name, 0.0)
+        assert limits.lower[name] - 1e-12 <= true <= limits.upper[name] + 1e-12
+
+
 @settings(max_examples=1000, deadline=None)
 @given(offsets=st.dictionaries(joint_or_junk, anything, max_size=8))
 def test_accepted_offsets_are_always_within_bounds(limits, offsets):

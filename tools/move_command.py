@@ -11,7 +11,7 @@ import zenoh
 
 from fidex_graph.robots import UnknownRobotError, load_robot
 from service.control import move
-from service.move_client import MoveError, StateWatch, ZenohArm, estimator_offsets
+from service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
 from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 
 EXAMPLES = """
@@ -59,7 +59,7 @@ def run(args) -> int:
                                                                                             args.timeout)
             try:
                 result = move(arm, watch.capture, watch.estimate, target,
-                              estimator_offsets(session, robot.name, args.timeout),
+                              estimator_calibration(session, robot.name, args.timeout).offsets,
                               tolerance_rad=np.radians(args.tolerance_deg), max_corrections=args.max_corrections)
             finally:
                 arm.close()

@@ -1,8 +1,9 @@
 """The actuator's safety envelope, as pure functions of plain values.
 
 Everything here is in the encoders' calibrated frame (rad; true angle = reading + offset) and in
-seconds on one monotonic clock the caller chooses. Nothing here raises on bad input from the wire:
-a bad command or offset comes back rejected with a reason, never sent.
+seconds on one monotonic clock the caller chooses. The joint limits are physical, true angles:
+`SafetyLimits.in_calibrated_frame(offsets)` moves them into that frame. Nothing here raises on
+bad input from the wire: a bad command or offset comes back rejected with a reason, never sent.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 from fidex_graph.robot_model import RobotModel
@@ -28,7 +29,7 @@ class SafetyConfigError(ValueError):
 class SafetyLimits:
     """Per-joint position bounds and per-command motion bounds, validated on construction."""
 
-    lower: Mapping[str, float]  # lowest target sent, per joint (rad, calibrated frame)
+    lower: Mapping[str, float]  # lowest target sent, per joint (rad, calibrated frame: see in_calibrated_frame)
     upper: Mapping[str, float]  # highest target sent, per joint (rad, calibrated frame)
     max_offset_rad: Mapping[str, float]  # largest |calibration offset| accepted, per joint (rad)
     max_step_rad: float = 0.15  # largest move of a target away from the present reading, one command (rad)
@@ -66,6 +67,14 @@ class SafetyLimits:
         offsets.update(max_offset_rad or {})
         return cls(dict(zip(model.joint_names, model.lower.tolist())),
                    dict(zip(model.joint_names, model.upper.tolist())), offsets, **motion)
+
+    def in_calibrated_frame(self, offsets: Mapping[str, float]) -> "SafetyLimits":
+        """These limits, read as true angles, for targets in the encoders' frame: each joint's bounds
+        minus its offset (true = reading + offset). Pass offsets check_offsets accepted; joints
+        without one keep their bounds."""
+        shift = {name: float(offsets.get(name, 0.0)) for name in self.lower}
+        return replace(self, lower={name: value - shift[name] for name, value in self.lower.items()},
+                       upper={name: value - shift[name] for name, value in self.upper.items()})
 
 
 @dataclass(frozen=True)

@@ -149,6 +149,15 @@ def _sample_camera_pose(rng: np.random.Generator, distance_range: tuple[float, f
     return _look_at(eye, target, base_up, roll)
 
 
+DEFAULT_FOCAL_PX = 900.0  # the scenes' camera at 1280x720...
+DEFAULT_DISTANCE_M = (0.45, 0.8)  # ...at these distances from the arm
+
+
+def scene_camera(width: int = 1280, height: int = 720) -> CameraIntrinsics:
+    """The scenes' default camera, at another image size with the focal length scaled by the width."""
+    return CameraIntrinsics.pinhole(DEFAULT_FOCAL_PX * width / 1280, width, height)
+
+
 def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None, *,
                  distance_range: tuple[float, float] = (0.45, 0.8),
                  elevation_deg_range: tuple[float, float] = (30.0, 65.0),
@@ -159,7 +168,7 @@ def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
     hide most boards still terminates. `upside_down` mounts the robot on a ceiling: the
     camera keeps its place relative to the robot but sees the world's up as up.
     """
-    camera = CameraIntrinsics.pinhole(900.0, 1280, 720) if camera is None else camera
+    camera = scene_camera() if camera is None else camera
     unknown = set(hidden_boards) - {board.name for board in robot.spec.boards}
     if unknown:
         raise SceneError(f"hidden_boards names unknown boards: {sorted(unknown)}")

@@ -1,18 +1,27 @@
-"""Where `fidex serve` gets its frames: an OpenCV VideoCapture or an in-process simulated arm."""
+"""Where `fidex serve` gets its frames: an OpenCV VideoCapture, an in-process simulated arm, or a
+camera publishing on Zenoh (`fidex sim`, or any program that speaks fidex.image/1)."""
 
 from __future__ import annotations
 
+import logging
 import os
+import threading
 import time
 from abc import ABC, abstractmethod
 
 import cv2
 import numpy as np
+import zenoh
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.camera import CameraError, CameraIntrinsics
 from fidex_graph.robots import Robot
+from service import protocol
+from service.protocol import CameraInfoMessage, ImageHeader, ProtocolError
 
 SIM_SOURCE = "sim"
+ZENOH_SOURCE = "zenoh"
+
+log = logging.getLogger(__name__)
 
 
 class SourceError(RuntimeError):
@@ -85,18 +94,14 @@ class SimSource(FrameSource):
     """An in-process simulated SO-100 (service.sim.sample_world), rendered at each read. Its physics
     advances by the wall time between reads (at most MAX_STEP_S), so the arm moves as commanded.
 
-    A `camera` with a shorter focal length than sample_world's default (900 px) brings the camera
-    closer in proportion, so the markers keep the pixel size they have in the default scenes."""
+    The camera's distance scales with its focal length (service.sim.sample_world_at_scale)."""
 
     MAX_STEP_S = 0.5
-    DEFAULT_FOCAL_PX = 900.0  # sample_world's camera, at DEFAULT_DISTANCE_M
-    DEFAULT_DISTANCE_M = (0.45, 0.8)
 
     def __init__(self, robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None):
-        from service.sim import sample_world  # MuJoCo is only needed for this source
+        from service.sim import sample_world_at_scale  # MuJoCo is only needed for this source
 
-        scale = 1.0 if camera is None else camera.camera_matrix[0, 0] / self.DEFAULT_FOCAL_PX
-        self.world = sample_world(robot, rng, camera, distance_range=tuple(d * scale for d in self.DEFAULT_DISTANCE_M))
+        self.world = sample_world_at_scale(robot, rng, camera)
         self.camera = self.world.camera
         self._last_read: float | None = None
 
@@ -111,10 +116,91 @@ class SimSource(FrameSource):
         self.world.close()
 
 
+class ZenohSource(FrameSource):
+    """Frames on `fidex/<robot>/camera/image` (raw BGR8 with an ImageHeader attachment), intrinsics
+    from the camera's `fidex/<robot>/camera/info` queryable unless `camera` is given.
+
+    read() returns the newest frame not yet read (older ones are dropped: the estimator wants the
+    present, not a backlog) and None once `stop` is set or the camera's liveliness token
+    `fidex/<robot>/alive/camera` has gone.
+    """
+
+    POLL_S = 0.1  # how often a waiting read() looks at `stop`
+
+    def __init__(self, session: zenoh.Session, robot: str, camera: CameraIntrinsics | None, stop: threading.Event,
+                 timeout_s: float = 10.0):
+        self._robot, self._stop = robot, stop
+        self._arrived = threading.Condition()
+        self._latest: np.ndarray | None = None
+        self._gone = False
+        self._problems = 0
+        self.camera = camera if camera is not None else self._query_camera(session, timeout_s)
+        self._subscriber = session.declare_subscriber(protocol.camera_image_key(robot), self._on_frame)
+        self._liveliness = session.liveliness().declare_subscriber(protocol.camera_alive_key(robot),
+                                                                   self._on_alive, history=True)
+
+    def _query_camera(self, session, timeout_s: float) -> CameraIntrinsics:
+        key = protocol.camera_info_key(self._robot)
+        deadline = time.monotonic() + timeout_s
+        while True:  # the camera may still be starting
+            replies = [r.ok for r in session.get(key, timeout=min(1.0, timeout_s)) if r.ok is not None]
+            if replies:
+                break
+            if time.monotonic() > deadline or self._stop.is_set():
+                raise SourceError(f"no camera answered on {key} within {timeout_s:g} s (is `fidex sim` running?)")
+            self._stop.wait(0.2)
+        try:
+            info = CameraInfoMessage.from_json(replies[0].payload.to_bytes())
+            return CameraIntrinsics(info.camera_matrix, info.distortion, info.width, info.height)
+        except (ProtocolError, CameraError) as err:
+            raise SourceError(f"the camera's intrinsics on {key}: {err}") from None
+
+    def _on_frame(self, sample) -> None:
+        try:
+            header = ImageHeader.from_json(sample.attachment.to_bytes() if sample.attachment else b"")
+            image = header.image(sample.payload.to_bytes())
+            if (header.width, header.height) != (self.camera.width, self.camera.height):
+                raise ProtocolError(f"a {header.width}x{header.height} frame from a camera calibrated at "
+                                    f"{self.camera.width}x{self.camera.height}")
+        except ProtocolError as err:
+            self._problems += 1
+            if self._problems in (1, 10, 100, 1000):
+                log.warning("dropped a frame on %s (%d so far): %s", protocol.camera_image_key(self._robot),
+                            self._problems, err)
+            return
+        with self._arrived:
+            self._latest = image
+            self._arrived.notify_all()
+
+    def _on_alive(self, sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._arrived:
+                self._gone = True
+                self._arrived.notify_all()
+
+    def read(self) -> np.ndarray | None:
+        with self._arrived:
+            while self._latest is None:
+                if self._gone or self._stop.is_set():
+                    return None
+                self._arrived.wait(self.POLL_S)
+            image, self._latest = self._latest, None
+        return image
+
+    def close(self) -> None:
+        self._liveliness.undeclare()
+        self._subscriber.undeclare()
+
+
 def open_source(spec: str, robot: Robot, camera: CameraIntrinsics | None, rng: np.random.Generator,
-                sim_camera: CameraIntrinsics | None = None) -> FrameSource:
-    """`sim` for the simulated world (its own intrinsics, `sim_camera` or sample_world's default),
-    anything else for OpenCV."""
+                sim_camera: CameraIntrinsics | None = None, session: zenoh.Session | None = None,
+                stop: threading.Event | None = None) -> FrameSource:
+    """`sim` for an in-process simulated world (its own intrinsics, `sim_camera` or sample_world's
+    default), `zenoh` for frames on the Zenoh `session` (until `stop`), anything else for OpenCV."""
     if spec == SIM_SOURCE:
         return SimSource(robot, rng, sim_camera)
+    if spec == ZENOH_SOURCE:
+        if session is None:
+            raise SourceError("the zenoh camera source needs a Zenoh session")
+        return ZenohSource(session, robot.name, camera, stop or threading.Event())
     return VideoSource(spec, camera)

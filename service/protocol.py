@@ -84,6 +84,39 @@ def calibrate_key(robot: str) -> str:
     return f"{_robot(robot)}/calibrate"
 
 
+def camera_image_key(robot: str) -> str:
+    """Camera frames over Zenoh: raw BGR8 pixels as the payload, an ImageHeader as the attachment."""
+    return f"{_robot(robot)}/camera/image"
+
+
+def camera_info_key(robot: str) -> str:
+    """Queryable of a camera publishing on camera_image_key: replies with its CameraInfoMessage."""
+    return f"{_robot(robot)}/camera/info"
+
+
+def camera_alive_key(robot: str) -> str:
+    """Liveliness token held while a camera publishes on camera_image_key."""
+    return f"{_robot(robot)}/alive/camera"
+
+
+# The simulated world's own keys (`fidex sim`): its servo bus and its ground truth. A real arm has neither.
+
+
+def sim_servos_key(robot: str) -> str:
+    """Published by the simulated world at its physics rate: EncoderMessage of its servos."""
+    return f"{_robot(robot)}/sim/servos"
+
+
+def sim_goal_key(robot: str) -> str:
+    """The simulated servos' goal positions, as the actuator's sim-world backend sends them: CommandMessage."""
+    return f"{_robot(robot)}/sim/goal"
+
+
+def sim_truth_key(robot: str) -> str:
+    """Queryable of the simulated world: replies with a SimTruthMessage."""
+    return f"{_robot(robot)}/sim/truth"
+
+
 # ------------------------------------------------------------------ decoding helpers
 
 
@@ -296,14 +329,111 @@ class ErrorMessage:
         return cls(_field(obj, "robot", str), _field(obj, "error", str))
 
 
+@dataclass(frozen=True)
+class ImageHeader:
+    """The attachment of a frame on camera_image_key; the payload is height x width x 3 bytes, BGR,
+    row-major, no padding."""
+
+    SCHEMA: ClassVar[str] = "fidex.image/1"
+    FORMAT: ClassVar[str] = "bgr8"
+    robot: str
+    stamp: float  # s, UNIX time the frame was captured
+    seq: int  # counts up from 0 per camera run
+    width: int  # px
+    height: int  # px
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
+                       "width": int(self.width), "height": int(self.height), "format": self.FORMAT})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "ImageHeader":
+        obj = _load(payload, cls.SCHEMA)
+        if obj.get("format") != cls.FORMAT:
+            raise ProtocolError(f"{cls.SCHEMA}: format must be {cls.FORMAT!r}, got {obj.get('format')!r}")
+        header = cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
+                     _field(obj, "width", int), _field(obj, "height", int))
+        if header.width <= 0 or header.height <= 0:
+            raise ProtocolError(f"{cls.SCHEMA}: width and height must be positive")
+        return header
+
+    def image(self, payload: bytes) -> np.ndarray:
+        """The frame's pixels (height, width, 3) uint8, checked against the header's size."""
+        if len(payload) != self.width * self.height * 3:
+            raise ProtocolError(f"{self.SCHEMA}: {len(payload)} bytes of pixels for a {self.width}x{self.height} "
+                                f"{self.FORMAT} image")
+        return np.frombuffer(payload, np.uint8).reshape(self.height, self.width, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraInfoMessage:
+    """A Zenoh camera's intrinsics, as in an OpenCV calibration YAML."""
+
+    SCHEMA: ClassVar[str] = "fidex.camera_info/1"
+    robot: str
+    width: int  # px
+    height: int  # px
+    camera_matrix: np.ndarray  # 3x3 K, px
+    distortion: np.ndarray  # OpenCV distortion coefficients, possibly empty
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "width": int(self.width),
+                       "height": int(self.height), "camera_matrix": np.asarray(self.camera_matrix, float).tolist(),
+                       "distortion": np.asarray(self.distortion, float).ravel().tolist()})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "CameraInfoMessage":
+        obj = _load(payload, cls.SCHEMA)
+        try:
+            k = np.array(_field(obj, "camera_matrix", list), float)
+            distortion = np.array(_field(obj, "distortion", list), float)
+        except (TypeError, ValueError):
+            raise ProtocolError(f"{cls.SCHEMA}: camera_matrix and distortion must hold numbers") from None
+        if k.shape != (3, 3) or distortion.ndim != 1:
+            raise ProtocolError(f"{cls.SCHEMA}: camera_matrix must be 3x3 and distortion a list")
+        return cls(_field(obj, "robot", str), _field(obj, "width", int), _field(obj, "height", int), k, distortion)
+
+
+@dataclass(frozen=True, eq=False)
+class SimTruthMessage:
+    """What the simulated world knows and an estimator must not: for demos and tests only."""
+
+    SCHEMA: ClassVar[str] = "fidex.sim_truth/1"
+    robot: str
+    stamp: float  # s, UNIX time of the answer
+    sim_time: float  # s, simulated time since the world started
+    joints: dict[str, float]  # rad, true link-side angles (URDF convention)
+    offsets: dict[str, float]  # rad, the servos' true calibration: true angle = reading + offset
+    base_T_camera: np.ndarray  # 4x4, m
+
+    def to_json(self) -> str:
+        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp),
+                       "sim_time": float(self.sim_time), "joints": _floats(self.joints),
+                       "offsets": _floats(self.offsets),
+                       "base_T_camera": np.asarray(self.base_T_camera, float).tolist()})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "SimTruthMessage":
+        obj = _load(payload, cls.SCHEMA)
+        return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))),
+                   float(_field(obj, "sim_time", (int, float))), _angles(obj, "joints"), _angles(obj, "offsets"),
+                   _pose(_field(obj, "base_T_camera", list), "base_T_camera"))
+
+
 MESSAGE_TYPES = {cls.SCHEMA: cls for cls in (StateMessage, OffsetsMessage, EncoderMessage, CommandMessage,
-                                              ErrorMessage)}
-Message = StateMessage | OffsetsMessage | EncoderMessage | CommandMessage | ErrorMessage
+                                              ErrorMessage, ImageHeader, CameraInfoMessage, SimTruthMessage)}
+Message = (StateMessage | OffsetsMessage | EncoderMessage | CommandMessage | ErrorMessage | ImageHeader
+           | CameraInfoMessage | SimTruthMessage)
 
 
 def encoding(message_type: type) -> zenoh.Encoding:
     """The Zenoh encoding a message kind travels with: application/json plus its schema id."""
     return zenoh.Encoding.APPLICATION_JSON.with_schema(message_type.SCHEMA)
+
+
+def image_encoding() -> zenoh.Encoding:
+    """The encoding of frames on camera_image_key: raw bytes, described by their ImageHeader attachment."""
+    return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(ImageHeader.SCHEMA)
 
 
 def decode(payload: bytes | str) -> Message:

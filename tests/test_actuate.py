@@ -21,7 +21,7 @@ from service.actuator.device import checked_targets
 from service.actuator_service import ActuatorService, ActuatorSettings
 from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
-from tools.actuate_command import SIM_CAMERA, SIM_DISTANCE_M
+from tools.actuate_command import SIM_IMAGE_SIZE
 
 TIMEOUT_S = 10.0
 
@@ -109,11 +109,12 @@ def test_encoders_arrive_at_50_hz_or_more_with_a_valid_schema(so100, limits, pee
 
 
 def test_a_command_moves_the_simulated_arm_in_bounded_steps(so100, limits, peers):
-    from service.sim import sample_world
+    from fidex_graph.synthetic import scene_camera
+    from service.sim import sample_world_at_scale
 
     service_side, client_side = peers
     send = commander(client_side)
-    with sample_world(so100, np.random.default_rng(0), SIM_CAMERA, distance_range=SIM_DISTANCE_M) as world, \
+    with sample_world_at_scale(so100, np.random.default_rng(0), scene_camera(*SIM_IMAGE_SIZE)) as world, \
             open_device("sim", so100, world=world) as arm:
         start = arm.read()
         target = {"elbow_flex": start["elbow_flex"] + 0.4, "wrist_flex": start["wrist_flex"] - 0.3}
@@ -192,20 +193,44 @@ def test_commands_wait_for_the_estimators_liveliness_token(so100, peers):
         token.undeclare()
 
 
-def test_offsets_within_bounds_are_kept_and_not_applied(so100, limits, peers):
+def test_offsets_place_the_limits_but_leave_readings_and_targets_alone(so100, limits, peers):
     service_side, client_side = peers
-    arm = RecordingArm(so100.model.joint_names, middle(so100))
+    lower = limits.lower["gripper"]
+    arm = RecordingArm(so100.model.joint_names, {**middle(so100), "gripper": lower + 0.01})
     publisher = client_side.declare_publisher(protocol.offsets_key("so100"), encoding=protocol.encoding(OffsetsMessage))
-    inbox = Inbox()
-    offsets = {"elbow_flex": 0.05, "shoulder_pan": 2.0}
+    send, inbox = commander(client_side), Inbox()
+    offsets = {"gripper": 0.8, "shoulder_pan": 2.0}  # the jaw homed 0.8 rad off; the pan's is refused
     with client_side.declare_subscriber(protocol.encoders_key("so100"), inbox), \
-            ActuatorService(service_side, so100, arm, limits) as service:
+            ActuatorService(service_side, so100, arm, limits) as service, Running(service):
+        def reaches(target, expected):  # the arm follows each sent target, so resending walks it there
+            return wait_until(lambda: send({"gripper": target})
+                              or (arm.sent and arm.sent[-1]["gripper"] == pytest.approx(expected)))
+
+        # Below the URDF's bound as a reading, inside it as a true angle once the offset is known.
+        assert reaches(lower - 0.05, lower)  # no offsets yet: the bound itself
         assert wait_until(lambda: publisher.put(OffsetsMessage("so100", 0.0, 0, offsets, {}, 1).to_json())
                           or service.offsets)
-        service.step()
-        reading = validate(inbox.wait_for(1)[-1], EncoderMessage)
-    assert service.offsets == {"elbow_flex": 0.05}
-    assert reading.positions == middle(so100)  # raw readings: the estimator applies the offsets
+        assert service.offsets == {"gripper": 0.8}
+        assert reaches(lower - 0.05, lower - 0.05)  # true: lower + 0.75
+        assert reaches(limits.upper["gripper"], limits.upper["gripper"] - 0.8)  # true: the upper bound itself
+        time.sleep(0.1)
+        reading = validate(inbox.samples[-1], EncoderMessage)
+    assert reading.positions == arm.positions  # raw readings: the estimator applies the offsets
+
+
+def test_an_actuator_started_late_asks_the_estimator_for_its_offsets(so100, limits, peers):
+    service_side, client_side = peers
+    offsets = OffsetsMessage("so100", 0.0, 3, {"elbow_flex": 0.05}, {"elbow_flex": 0.01}, 1)
+    answer = client_side.declare_queryable(protocol.calibrate_key("so100"),
+                                           lambda query: query.reply(query.key_expr, offsets.to_json()))
+    token = client_side.liveliness().declare_token(protocol.estimator_alive_key("so100"))
+    try:
+        with ActuatorService(service_side, so100, RecordingArm(so100.model.joint_names, middle(so100)),
+                             limits) as service:
+            assert wait_until(lambda: service.offsets == {"elbow_flex": 0.05})
+    finally:
+        token.undeclare()
+        answer.undeclare()
 
 
 def test_the_liveliness_token_is_held_while_running(so100, limits, peers):

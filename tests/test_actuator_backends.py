@@ -18,8 +18,8 @@ def write_calibration(path):
 
 
 def test_the_backends_are_listed_in_the_error(so100):
-    assert set(BACKENDS) == {"feetech", "lerobot", "sim"}
-    with pytest.raises(BackendError, match="unknown actuator backend 'dynamixel' .*feetech, lerobot, sim"):
+    assert set(BACKENDS) == {"feetech", "lerobot", "sim", "sim-world"}
+    with pytest.raises(BackendError, match="unknown actuator backend 'dynamixel' .*feetech, lerobot, sim, sim-world"):
         open_device("dynamixel", so100)
 
 

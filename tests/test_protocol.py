@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from service import protocol
-from service.protocol import (CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError,
-                              StateMessage)
+from service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ErrorMessage, ImageHeader,
+                              OffsetsMessage, ProtocolError, SimTruthMessage, StateMessage)
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 
@@ -45,6 +45,11 @@ MESSAGES = {
     "encoders": EncoderMessage("so100", 1.7e9 + 0.02, 1234, angles()),
     "command": CommandMessage("so100", 1.7e9, 5, {"elbow_flex": 1.2, "gripper": 0.4}),
     "error": ErrorMessage("so100", "no frame estimated yet"),
+    "image": ImageHeader("so100", 1.7e9 + 0.2, 9, 4, 2),
+    "camera info": CameraInfoMessage("so100", 1280, 720, np.array([[900, 0, 639.5], [0, 900, 359.5], [0, 0, 1.0]]),
+                                     np.array([0.1, -0.05, 0.0, 0.0])),
+    "camera info, no distortion": CameraInfoMessage("so100", 640, 360, np.eye(3), np.zeros(0)),
+    "sim truth": SimTruthMessage("so100", 1.7e9, 12.5, angles(), angles(0.01), pose(0.4)),
 }
 
 
@@ -56,6 +61,12 @@ def test_keys_are_the_documented_ones():
     assert protocol.estimator_alive_key("so100") == "fidex/so100/alive/estimator"
     assert protocol.actuator_alive_key("so100") == "fidex/so100/alive/actuator"
     assert protocol.alive_pattern("so100") == "fidex/so100/alive/*"
+    assert protocol.camera_image_key("so100") == "fidex/so100/camera/image"
+    assert protocol.camera_info_key("so100") == "fidex/so100/camera/info"
+    assert protocol.camera_alive_key("so100") == "fidex/so100/alive/camera"
+    assert protocol.sim_servos_key("so100") == "fidex/so100/sim/servos"
+    assert protocol.sim_goal_key("so100") == "fidex/so100/sim/goal"
+    assert protocol.sim_truth_key("so100") == "fidex/so100/sim/truth"
     assert protocol.latest_state_key("so100") == "fidex/so100/state/latest"
     assert protocol.calibrate_key("so100") == "fidex/so100/calibrate"
 
@@ -97,6 +108,19 @@ def test_state_decodes_to_arrays_and_joins_reasons():
 def test_encoding_names_json_and_the_schema():
     assert str(protocol.encoding(StateMessage)) == "application/json;fidex.state/1"
     assert str(protocol.encoding(EncoderMessage)) == "application/json;fidex.encoders/1"
+
+
+def test_images_travel_as_raw_bgr_bytes_checked_against_their_header():
+    assert str(protocol.image_encoding()) == "application/octet-stream;fidex.image/1"
+    header = ImageHeader("so100", 1.0, 0, 4, 2)
+    pixels = np.arange(24, dtype=np.uint8).reshape(2, 4, 3)
+    np.testing.assert_array_equal(header.image(pixels.tobytes()), pixels)
+    with pytest.raises(ProtocolError, match="23 bytes of pixels for a 4x2 bgr8 image"):
+        header.image(pixels.tobytes()[:-1])
+    obj = json.loads(header.to_json())
+    for broken, match in (({**obj, "format": "rgb8"}, "format"), ({**obj, "width": 0}, "positive")):
+        with pytest.raises(ProtocolError, match=match):
+            ImageHeader.from_json(json.dumps(broken))
 
 
 def test_schemas_reject_what_the_decoder_rejects():

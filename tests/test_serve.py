@@ -188,6 +188,8 @@ def run_fidex(*argv, timeout=60):
     (["--camera-source", "/no/such/video.mp4", "--uncalibrated"], "no such file"),
     (["--camera-source", "0"], "--camera CAMERA.yaml is required"),
     (["--camera-source", "sim", "--uncalibrated"], "own intrinsics"),
+    (["--camera-source", "zenoh", "--uncalibrated"], "tells its intrinsics"),
+    (["--camera-source", "sim", "--sim-resolution", "wide"], "expected WIDTHxHEIGHT"),
     (["--camera-source", "sim", "--cfg", "mode:client"], "not JSON5"),
 ])
 def test_bad_sources_and_options_fail_in_one_line(argv, message):

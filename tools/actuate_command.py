@@ -11,10 +11,10 @@ import threading
 import numpy as np
 import zenoh
 
-from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.synthetic import scene_camera
 from service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, open_device
 from service.actuator.lerobot_calibration import CalibrationError
 from service.actuator.safety import SafetyConfigError
@@ -22,13 +22,14 @@ from service.actuator_service import ActuatorService, ActuatorSettings
 from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 from tools.serve_command import stop_on_signals
 
-# The sim world is only read, never rendered, by the actuator: its camera is kept small and cheap.
-SIM_CAMERA = CameraIntrinsics.pinhole(225.0, 320, 180)
-SIM_DISTANCE_M = (0.45 / 4, 0.8 / 4)  # sample_world's range, scaled with the focal length (900 -> 225 px)
+# The private sim world is only read, never rendered, by the actuator: its camera is kept small and cheap.
+SIM_IMAGE_SIZE = (320, 180)
 
 EXAMPLES = """
 examples:
-  fidex actuate --backend sim                                   a simulated arm beside `fidex serve --camera-source sim`
+  fidex actuate --backend sim --no-estimator                    a private simulated arm (nothing renders it)
+  fidex actuate --backend sim-world -m client -e tcp/127.0.0.1:7447
+                                                                the servos of a running `fidex sim` world
   fidex actuate --backend feetech --port /dev/ttyACM0 --robot-id my_arm
   fidex actuate --backend feetech --port /dev/ttyACM0 --calibration my_arm.json -e tcp/192.168.1.10:7447
 
@@ -86,21 +87,23 @@ def run(args) -> int:
     restore = stop_on_signals(stop)
     try:
         with contextlib.ExitStack() as stack:
+            try:
+                session = stack.enter_context(zenoh.open(config))
+            except zenoh.ZError as err:
+                print(f"fidex actuate: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                return 1
             physics = None
             if args.backend == "sim":
                 world = stack.enter_context(_sim_world(robot, args.seed))
                 options["world"], physics = world, world.step
+            elif args.backend == "sim-world":
+                options["session"] = session
             try:
                 device = open_device(args.backend, robot, **options)
                 stack.enter_context(device)
             except (BackendError, CalibrationError, DeviceError) as err:
                 print(f"fidex actuate: {err}", file=sys.stderr)
                 return 2
-            try:
-                session = stack.enter_context(zenoh.open(config))
-            except zenoh.ZError as err:
-                print(f"fidex actuate: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
-                return 1
             try:
                 with ActuatorService(session, robot, device, limits, settings, physics=physics) as service:
                     service.run(stop)
@@ -120,6 +123,6 @@ def _device_options(args) -> dict:
 
 def _sim_world(robot, seed: int):
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from service.sim import sample_world  # MuJoCo is only needed for the sim backend
+    from service.sim import sample_world_at_scale  # MuJoCo is only needed for the sim backend
 
-    return sample_world(robot, np.random.default_rng(seed), SIM_CAMERA, distance_range=SIM_DISTANCE_M)
+    return sample_world_at_scale(robot, np.random.default_rng(seed), scene_camera(*SIM_IMAGE_SIZE))

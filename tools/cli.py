@@ -10,9 +10,11 @@ import argparse
 import logging
 import sys
 
-from tools import actuate_command, bench_command, calibrate_command, estimate_command, move_command, serve_command
+from tools import (actuate_command, bench_command, calibrate_command, demo_command, estimate_command, move_command,
+                   serve_command, sim_command)
 
-SUBCOMMANDS = (estimate_command, calibrate_command, bench_command, serve_command, actuate_command, move_command)
+SUBCOMMANDS = (demo_command, estimate_command, calibrate_command, bench_command, serve_command, actuate_command,
+               move_command, sim_command)
 
 
 def build_parser() -> argparse.ArgumentParser:

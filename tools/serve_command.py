@@ -17,17 +17,17 @@ from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.synthetic import scene_camera
 from service.estimator_service import EstimatorService, ServiceSettings
-from service.frame_sources import SIM_SOURCE, SourceError, open_source
+from service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
 from service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
 from service.zenoh_args import ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
-
-# The synthetic scenes' camera, scaled with --sim-resolution.
-SIM_FOCAL_PX_AT_1280 = 900.0
 
 EXAMPLES = f"""
 examples:
   fidex serve --camera-source sim -v                     a simulated SO-100, state on fidex/so100/state
+  fidex serve --camera-source zenoh -m client -e tcp/127.0.0.1:7447
+                                                         frames from `fidex sim` (or any fidex.image/1 camera)
   fidex serve --camera-source 0 --camera cam.yaml        the first webcam, calibrated
   fidex serve --camera-source rtsp://cam/stream --uncalibrated -e tcp/192.168.1.10:7447
   fidex serve --camera-source sim --ros2                 also sensor_msgs/JointState for rmw_zenoh
@@ -47,10 +47,12 @@ def add_parser(subparsers) -> None:
                     "calibration offsets (fidex/<robot>/offsets).",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--camera-source", required=True, metavar="SOURCE",
-                        help=f"OpenCV VideoCapture source (device index, video file or stream URL), or "
-                             f"'{SIM_SOURCE}' for an in-process simulated arm")
+                        help=f"OpenCV VideoCapture source (device index, video file or stream URL), "
+                             f"'{SIM_SOURCE}' for an in-process simulated arm, or '{ZENOH_SOURCE}' for frames on "
+                             "fidex/<robot>/camera/image")
     parser.add_argument("--camera", type=Path, metavar="CAMERA.yaml",
-                        help="OpenCV calibration YAML of the source (required unless --uncalibrated or sim)")
+                        help="OpenCV calibration YAML of the source (required unless --uncalibrated, sim or zenoh, "
+                             "whose camera tells its own)")
     parser.add_argument("--uncalibrated", action="store_true",
                         help="no intrinsics: estimate the focal length in every frame (frames are degraded)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
@@ -87,19 +89,19 @@ def run(args) -> int:
     restore = stop_on_signals(stop)
     try:
         try:
-            source = open_source(args.camera_source, robot, camera, np.random.default_rng(args.seed),
-                                 _sim_camera(args.sim_resolution))
-        except SourceError as err:
-            print(f"fidex serve: {err}", file=sys.stderr)
-            return 2
-        with source:
+            session = zenoh.open(config)
+        except zenoh.ZError as err:
+            print(f"fidex serve: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+            return 1
+        with session:
             try:
-                session = zenoh.open(config)
-            except zenoh.ZError as err:
-                print(f"fidex serve: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
-                return 1
-            with session, EstimatorService(session, robot, source, settings=settings,
-                                           refinement=args.refinement) as service:
+                source = open_source(args.camera_source, robot, camera, np.random.default_rng(args.seed),
+                                     _sim_camera(args.sim_resolution), session=session, stop=stop)
+            except SourceError as err:
+                print(f"fidex serve: {err}", file=sys.stderr)
+                return 2
+            with source, EstimatorService(session, robot, source, settings=settings,
+                                          refinement=args.refinement) as service:
                 try:
                     service.run(stop)
                 except CameraError as err:
@@ -114,7 +116,9 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
     sim = args.camera_source == SIM_SOURCE
     if sim and (args.camera or args.uncalibrated):
         raise ValueError("the sim source has its own intrinsics: drop --camera/--uncalibrated")
-    if not sim and not args.camera and not args.uncalibrated:
+    if args.camera_source == ZENOH_SOURCE and args.uncalibrated:
+        raise ValueError("a zenoh camera tells its intrinsics (or give --camera): drop --uncalibrated")
+    if not sim and args.camera_source != ZENOH_SOURCE and not args.camera and not args.uncalibrated:
         raise ValueError(f"--camera CAMERA.yaml is required for camera source {args.camera_source!r} "
                          "(or --uncalibrated to estimate the focal length)")
     if args.camera and args.uncalibrated:
@@ -135,12 +139,19 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
     return camera, settings
 
 
-def _sim_camera(resolution: str) -> CameraIntrinsics:
+def image_size(resolution: str, flag: str) -> tuple[int, int]:
+    """WIDTHxHEIGHT, as `flag` takes it, in px."""
     try:
         width, height = (int(v) for v in resolution.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--sim-resolution {resolution!r}: expected WIDTHxHEIGHT, e.g. 640x360") from None
-    return CameraIntrinsics.pinhole(SIM_FOCAL_PX_AT_1280 * width / 1280, width, height)
+        raise ValueError(f"{flag} {resolution!r}: expected WIDTHxHEIGHT, e.g. 640x360") from None
+    if width < 16 or height < 16:
+        raise ValueError(f"{flag} {resolution!r}: at least 16x16 px")
+    return width, height
+
+
+def _sim_camera(resolution: str) -> CameraIntrinsics:
+    return scene_camera(*image_size(resolution, "--sim-resolution"))
 
 
 def stop_on_signals(stop: threading.Event):

@@ -1,7 +1,7 @@
 """The SO-100 actuator's device layer: one interface over the servo bus, LeRobot and the simulator,
 and the pure safety envelope in front of it. See docs/actuator.md.
 
-Backends (service.actuator.feetech, .lerobot_backend, .sim_backend) are imported on demand by
+Backends (service.actuator.feetech, .lerobot_backend, .sim_backend, .sim_world_backend) are imported on demand by
 `open_device`, so importing this package needs neither a serial SDK nor LeRobot nor MuJoCo.
 """
 

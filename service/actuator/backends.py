@@ -4,7 +4,8 @@
   file at LeRobot's default place); baudrate; write_calibration (write the file into the servos);
   reply_timeout_ms.
 - lerobot: port; robot_id; calibration_dir.
-- sim: world (a service.sim.SimWorld).
+- sim: world (a service.sim.SimWorld, in this process).
+- sim-world: session (an open Zenoh session on which a `fidex sim` world runs); connect_timeout_s.
 """
 
 from __future__ import annotations
@@ -47,7 +48,14 @@ def _sim(robot: Robot, *, world) -> ArmDevice:
     return SimArm(world)
 
 
-BACKENDS: dict[str, Callable[..., ArmDevice]] = {"feetech": _feetech, "lerobot": _lerobot, "sim": _sim}
+def _sim_world(robot: Robot, *, session, connect_timeout_s: float = 10.0) -> ArmDevice:
+    from service.actuator.sim_world_backend import SimWorldArm
+
+    return SimWorldArm(session, robot.name, robot.model.joint_names, connect_timeout_s)
+
+
+BACKENDS: dict[str, Callable[..., ArmDevice]] = {"feetech": _feetech, "lerobot": _lerobot, "sim": _sim,
+                                                 "sim-world": _sim_world}
 
 
 def open_device(backend: str, robot: Robot, **options) -> ArmDevice:

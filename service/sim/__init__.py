@@ -6,6 +6,7 @@ synthetic scenes. See docs/simulation.md.
 
 from service.sim.faults import ArmFaults, ServoModel
 from service.sim.style import SceneStyle
-from service.sim.world import SimWorld, SimWorldError, sample_world
+from service.sim.world import SimWorld, SimWorldError, sample_world, sample_world_at_scale
 
-__all__ = ["ArmFaults", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world"]
+__all__ = ["ArmFaults", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world",
+           "sample_world_at_scale"]

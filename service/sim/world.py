@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from fidex_graph.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.robots import Robot  # noqa: E402
-from fidex_graph.synthetic import sample_scene, world_T_base  # noqa: E402
+from fidex_graph.synthetic import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
 from fidex_graph.transforms import invert  # noqa: E402
 from service.sim.camera import mujoco_camera_pose  # noqa: E402
 from service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
@@ -58,6 +58,7 @@ class SimWorld:
         self._model = self._sim.model
         self._data = mujoco.MjData(self._model)
         self._probe = mujoco.MjData(self._model)  # a second state for kinematic renders at other poses
+        self._captured = mujoco.MjData(self._model)  # a frozen copy of the state, for render_captured()
         start = np.clip(np.zeros(len(robot.model.joints)) if initial_angles is None else
                         np.asarray(initial_angles, float), robot.model.lower, robot.model.upper)
         self._data.qpos[self._sim.motor_qpos] = start
@@ -155,8 +156,20 @@ class SimWorld:
 
     def render(self) -> np.ndarray:
         """What the camera sees, through the style's blur and sensor noise: BGR uint8 (height, width, 3)."""
-        self._refresh(self._data)
-        bgr = np.ascontiguousarray(self._renderer.rgb(self._data, self._sim.main_camera, self._everything)[:, :, ::-1])
+        return self._render_camera(self._data)
+
+    def capture(self) -> None:
+        """Freeze the present state for render_captured(). Cheap (a copy of the state), so a caller
+        that steps the physics in another thread takes it under its lock and renders outside it."""
+        mujoco.mj_copyData(self._captured, self._model, self._data)
+
+    def render_captured(self) -> np.ndarray:
+        """render() of the state at the last capture(); the physics may move on meanwhile."""
+        return self._render_camera(self._captured)
+
+    def _render_camera(self, data: mujoco.MjData) -> np.ndarray:
+        self._refresh(data)
+        bgr = np.ascontiguousarray(self._renderer.rgb(data, self._sim.main_camera, self._everything)[:, :, ::-1])
         if self.style.blur_sigma_px > 0:
             bgr = cv2.GaussianBlur(bgr, (0, 0), self.style.blur_sigma_px)
         if self.style.noise_std > 0:
@@ -235,7 +248,7 @@ class SimWorld:
 
 def sample_world(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None, *,
                  upside_down: bool = False, faults: ArmFaults | None = None, style: SceneStyle | None = None,
-                 distance_range: tuple[float, float] = (0.45, 0.8),
+                 distance_range: tuple[float, float] = DEFAULT_DISTANCE_M,
                  elevation_deg_range: tuple[float, float] = (30.0, 65.0), settle_seconds: float = 3.0) -> SimWorld:
     """A seeded world like fidex_graph.synthetic's scenes, at rest.
 
@@ -252,3 +265,11 @@ def sample_world(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
     world.command(dict(zip(robot.model.joint_names, (scene.angles - world.faults.offsets_rad).tolist())))
     world.settle(settle_seconds)
     return world
+
+
+def sample_world_at_scale(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None,
+                          **options) -> SimWorld:
+    """sample_world with the camera's distance scaled by its focal length against DEFAULT_FOCAL_PX,
+    so the markers keep the pixel size they have in the default scenes at any image size."""
+    scale = 1.0 if camera is None else camera.camera_matrix[0, 0] / DEFAULT_FOCAL_PX
+    return sample_world(robot, rng, camera, distance_range=tuple(d * scale for d in DEFAULT_DISTANCE_M), **options)

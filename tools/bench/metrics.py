@@ -34,21 +34,27 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.count_nonzero(a & b) / union) if union else 1.0
 
 
+def end_effector_error(model: RobotModel, true_angles, angles) -> tuple[float, float]:
+    """(mm, deg): how far the end-effector point and the gripper frame's rotation at joint angles
+    `angles` (rad) are from those at `true_angles`."""
+    true_ee = model.link_poses(np.asarray(true_angles, float))[END_EFFECTOR_LINK]
+    ee = model.link_poses(np.asarray(angles, float))[END_EFFECTOR_LINK]
+    ee_offset = (ee[:3, :3] @ GRIPPER_P_END_EFFECTOR + ee[:3, 3]) - (true_ee[:3, :3] @ GRIPPER_P_END_EFFECTOR
+                                                                      + true_ee[:3, 3])
+    return float(np.linalg.norm(ee_offset) * 1e3), float(np.degrees(rotation_angle(true_ee[:3, :3].T @ ee[:3, :3])))
+
+
 def score(model: RobotModel, true_angles, true_base_T_camera, true_mask, angles, base_T_camera,
           estimate_mask, ms: float) -> FrameScore:
     if angles is None:
         nan = float("nan")
         return FrameScore(False, 0.0, nan, nan, nan, np.full(len(model.joints), np.nan), nan, nan, ms)
-    true_ee = model.link_poses(true_angles)[END_EFFECTOR_LINK]
-    ee = model.link_poses(angles)[END_EFFECTOR_LINK]
-    ee_offset = (ee[:3, :3] @ GRIPPER_P_END_EFFECTOR + ee[:3, 3]) - (true_ee[:3, :3] @ GRIPPER_P_END_EFFECTOR
-                                                                      + true_ee[:3, 3])
+    ee_mm, ee_deg = end_effector_error(model, true_angles, angles)
     camera = invert(true_base_T_camera) @ base_T_camera
     errors = np.asarray(angles) - true_angles
-    return FrameScore(True, mask_iou(true_mask, estimate_mask), float(np.linalg.norm(ee_offset) * 1e3),
-                      float(np.degrees(rotation_angle(true_ee[:3, :3].T @ ee[:3, :3]))),
-                      float(np.linalg.norm(errors)), errors, float(np.linalg.norm(camera[:3, 3]) * 1e3),
-                      float(np.degrees(rotation_angle(camera[:3, :3]))), ms)
+    return FrameScore(True, mask_iou(true_mask, estimate_mask), ee_mm, ee_deg, float(np.linalg.norm(errors)), errors,
+                      float(np.linalg.norm(camera[:3, 3]) * 1e3), float(np.degrees(rotation_angle(camera[:3, :3]))),
+                      ms)
 
 
 def failed(frame_score: FrameScore, observable: np.ndarray) -> bool:

@@ -1,0 +1,152 @@
+"""The simulated world as a process of its own (`fidex sim`): one SimWorld shared over Zenoh.
+
+Separate processes then see one arm, as they would a real one: the actuator's `sim-world`
+backend drives its servos, `fidex serve --camera-source zenoh` watches its camera, and a demo or
+test asks it for the truth.
+
+- Physics runs in real time in a thread of its own: every 1 / physics_hz s of wall time it
+  advances the world by the wall time elapsed (at most MAX_STEP_S, so a stall does not become a
+  jump) and publishes the servo readings (EncoderMessage, calibrated frame) on
+  `fidex/<robot>/sim/servos`. Goals (CommandMessage) on `fidex/<robot>/sim/goal` go straight to
+  the servos: this is the bus, the actuator in front of it owns the safety envelope.
+- The camera runs in the caller's thread (where the world's OpenGL context lives) at up to
+  `fps`: it freezes the state under the physics lock, renders outside it, and publishes raw
+  BGR8 frames on `fidex/<robot>/camera/image` with an ImageHeader attachment, holding the
+  liveliness token `fidex/<robot>/alive/camera`; `fidex/<robot>/camera/info` answers its
+  intrinsics and `fidex/<robot>/sim/truth` the true angles, offsets and camera pose.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+
+import zenoh
+
+from service import protocol
+from service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ImageHeader, ProtocolError,
+                              SimTruthMessage)
+from service.sim.world import SimWorld, SimWorldError
+
+log = logging.getLogger(__name__)
+
+MAX_STEP_S = 0.1  # the most simulated time one physics tick catches up
+
+
+class SimWorldService:
+    """`world` on an open Zenoh session; drive it with run(stop_event). The caller keeps both."""
+
+    def __init__(self, session: zenoh.Session, world: SimWorld, *, fps: float | None = 10.0,
+                 physics_hz: float = 100.0):
+        if fps is not None and fps <= 0 or physics_hz <= 0:
+            raise ValueError("fps and physics_hz must be positive")
+        self.world = world
+        self.fps, self.physics_hz = fps, physics_hz
+        self.frames = 0
+        self._name = world.robot.name
+        self._lock = threading.Lock()  # the world's physics state: stepped, commanded, captured, read
+        self._servo_seq = 0
+        camera = world.camera
+        self._info = CameraInfoMessage(self._name, camera.width, camera.height, camera.camera_matrix,
+                                       camera.distortion).to_json()
+        name = self._name
+        with contextlib.ExitStack() as declared:
+            def declare(entity):
+                declared.callback(entity.undeclare)
+                return entity
+
+            self._servos = declare(session.declare_publisher(
+                protocol.sim_servos_key(name), encoding=protocol.encoding(EncoderMessage), express=True,
+                congestion_control=zenoh.CongestionControl.DROP))
+            # A slow subscriber loses frames rather than stalling the world.
+            self._images = declare(session.declare_publisher(
+                protocol.camera_image_key(name), encoding=protocol.image_encoding(),
+                congestion_control=zenoh.CongestionControl.DROP))
+            declare(session.declare_subscriber(protocol.sim_goal_key(name), self._on_goal))
+            declare(session.declare_queryable(protocol.camera_info_key(name), self._answer_info, complete=True))
+            declare(session.declare_queryable(protocol.sim_truth_key(name), self._answer_truth, complete=True))
+            declare(session.liveliness().declare_token(protocol.camera_alive_key(name)))
+            self._declared = declared.pop_all()
+        log.info("simulated %s up: camera %dx%d on %s, servos on %s at %g Hz", name, camera.width, camera.height,
+                 protocol.camera_image_key(name), protocol.sim_servos_key(name), physics_hz)
+
+    # -------------------------------------------------------------- physics thread
+
+    def _physics(self, stop: threading.Event) -> None:
+        period = 1.0 / self.physics_hz
+        last = time.perf_counter()
+        behind_logged = False
+        while not stop.wait(period):
+            now = time.perf_counter()
+            elapsed, last = now - last, now
+            if elapsed > MAX_STEP_S and not behind_logged:
+                log.warning("physics fell %.0f ms behind real time; it catches up at most %.0f ms per tick",
+                            elapsed * 1e3, MAX_STEP_S * 1e3)
+                behind_logged = True
+            with self._lock:
+                self.world.step(min(elapsed, MAX_STEP_S))
+                readings = self.world.encoder_readings()
+            self._servos.put(EncoderMessage(self._name, time.time(), self._servo_seq, readings).to_json())
+            self._servo_seq += 1
+
+    def _on_goal(self, sample: zenoh.Sample) -> None:
+        try:
+            goal = CommandMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            log.warning("ignored a goal: %s", err)
+            return
+        if goal.robot != self._name:
+            log.warning("ignored goal %d for robot %r (this is %r)", goal.seq, goal.robot, self._name)
+            return
+        try:
+            with self._lock:
+                self.world.command(goal.targets)
+        except SimWorldError as err:
+            log.warning("ignored goal %d: %s", goal.seq, err)
+
+    # -------------------------------------------------------------- queryables
+
+    def _answer_info(self, query: zenoh.Query) -> None:
+        query.reply(protocol.camera_info_key(self._name), self._info, encoding=protocol.encoding(CameraInfoMessage))
+
+    def _answer_truth(self, query: zenoh.Query) -> None:
+        with self._lock:
+            world = self.world
+            names = world.robot.model.joint_names
+            truth = SimTruthMessage(self._name, time.time(), world.time, dict(zip(names, world.link_angles().tolist())),
+                                    world.true_offsets, world.base_T_camera)
+        query.reply(protocol.sim_truth_key(self._name), truth.to_json(), encoding=protocol.encoding(SimTruthMessage))
+
+    # -------------------------------------------------------------- camera, in the caller's thread
+
+    def run(self, stop: threading.Event) -> int:
+        """Run the physics and the camera until `stop` is set; the number of frames published."""
+        physics = threading.Thread(target=self._physics, args=(stop,), name="sim-physics", daemon=True)
+        physics.start()
+        period = 1.0 / self.fps if self.fps else 0.0
+        due = time.perf_counter()
+        try:
+            while not stop.wait(max(0.0, due - time.perf_counter())):
+                due = max(due + period, time.perf_counter())
+                with self._lock:
+                    self.world.capture()
+                    stamp = time.time()
+                image = self.world.render_captured()
+                header = ImageHeader(self._name, stamp, self.frames, image.shape[1], image.shape[0])
+                self._images.put(image.tobytes(), attachment=header.to_json())
+                self.frames += 1
+        finally:
+            stop.set()
+            physics.join()
+        return self.frames
+
+    def close(self) -> None:
+        self._declared.close()
+
+    def __enter__(self) -> "SimWorldService":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,147 @@
+"""`fidex demo` end to end: the world, the actuator and the estimator as real processes on a real
+Zenoh router, the arm moved three ways, scored against the simulation's truth; and its shutdown."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from service import protocol
+from service.protocol import EncoderMessage, OffsetsMessage, StateMessage
+from tools.demo.overlay import crop_around, tile_strip
+from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
+
+
+def demo(out, endpoint, *extra):
+    return subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--headless", "--out", str(out),
+                             "-l", endpoint, *extra], cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def pids(stderr: str) -> list[int]:
+    return [int(p) for p in re.findall(r"\(pid (\d+)\)", stderr)]
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_delta_refinement_beats_the_naive_move_and_outsiders_see_every_key(tmp_path):
+    endpoint = free_endpoint()
+    process = demo(tmp_path, endpoint, "--targets", "1")
+    try:
+        everything, states = Inbox(), Inbox()
+        deadline = time.monotonic() + 60
+        while True:  # a program from outside, as a client of the demo's router
+            try:
+                session = zenoh.open(config("-m", "client", "-e", endpoint))
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline and process.poll() is None, "the demo's router never came up"
+                time.sleep(0.2)
+        with session, session.declare_subscriber("fidex/so100/**", everything), \
+                session.declare_subscriber(protocol.state_key("so100"), states):
+            validate(states.wait_for(1, timeout=60)[0], StateMessage)
+            alive = {str(r.ok.key_expr) for r in session.liveliness().get(protocol.alive_pattern("so100"), timeout=5)}
+            assert alive == {protocol.estimator_alive_key("so100"), protocol.actuator_alive_key("so100"),
+                             protocol.camera_alive_key("so100")}
+            for key, kind in ((protocol.calibrate_key("so100"), OffsetsMessage),
+                              (protocol.latest_state_key("so100"), StateMessage)):
+                validate(list(session.get(key, timeout=5))[0].ok, kind)
+            deadline = time.monotonic() + 60
+            wanted = {protocol.encoders_key("so100"), protocol.command_key("so100"), protocol.state_key("so100"),
+                      protocol.camera_image_key("so100")}
+            while not wanted <= {str(s.key_expr) for s in list(everything.samples)}:
+                assert time.monotonic() < deadline, "keys never seen from outside"
+                time.sleep(0.2)
+            validate(next(s for s in everything.samples if str(s.key_expr) == protocol.encoders_key("so100")),
+                     EncoderMessage)
+        stdout, stderr = process.communicate(timeout=240)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0, stderr
+    assert "services stopped (estimator exit 0, actuator exit 0, world exit 0)" in stderr
+    assert all(gone(pid) for pid in pids(stderr))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stopped"] is None
+    ways = {o["way"]: o for o in summary["outcomes"]}
+    assert list(ways) == ["naive", "calibrated", "calibrated + delta"]
+    assert ways["calibrated + delta"]["ee_trans_mm"] < ways["naive"]["ee_trans_mm"]
+    assert ways["calibrated + delta"]["ee_trans_mm"] < ways["calibrated"]["ee_trans_mm"]
+    assert "| calibrated + delta | 1 |" in stdout and (tmp_path / "demo.png").stat().st_size > 10_000
+    assert not (tmp_path / "live.png").exists()  # --headless
+    assert {p.name for p in (tmp_path / "logs").iterdir()} == {"world.log", "actuator.log", "estimator.log"}
+
+
+def test_seconds_bound_the_run(tmp_path):
+    started = time.monotonic()
+    process = demo(tmp_path, free_endpoint(), "--targets", "3", "--seconds", "6")
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr
+    assert "stopping: --seconds 6 reached" in stderr
+    assert time.monotonic() - started < 6 + 30  # the move under way, then the services' shutdown
+    assert json.loads((tmp_path / "summary.json").read_text())["stopped"] == "--seconds 6 reached"
+
+
+def test_ctrl_c_stops_every_process_and_keeps_what_was_done(tmp_path):
+    process = demo(tmp_path, free_endpoint(), "--targets", "3")
+    try:
+        deadline = time.monotonic() + 60
+        lines = []
+        while not any("estimator calibrated" in line for line in lines):
+            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
+            lines.append(process.stderr.readline())
+        process.send_signal(signal.SIGINT)
+        stdout, rest = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    stderr = "".join(lines) + rest
+    assert process.returncode == 130, stderr
+    assert "stopping: interrupted" in stderr and "Traceback" not in stderr
+    assert len(pids(stderr)) == 3 and all(gone(pid) for pid in pids(stderr))
+    assert json.loads((tmp_path / "summary.json").read_text())["stopped"] == "interrupted"
+
+
+def test_a_busy_endpoint_is_one_line_not_a_traceback(tmp_path):
+    endpoint = free_endpoint()
+    with zenoh.open(config("-l", endpoint)):
+        process = demo(tmp_path, endpoint)
+        _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 1
+    assert stderr.startswith("fidex demo: cannot open the Zenoh router on") and len(stderr.splitlines()) == 1
+
+
+@pytest.mark.parametrize("command, argv, message", [
+    ("demo", ["--targets", "0"], "--targets must be >= 1"),
+    ("demo", ["--seconds", "-5"], "--seconds and --fps positive"),
+    ("sim", ["--resolution", "8x8"], "at least 16x16"),
+    ("sim", ["--physics-rate", "20"], "at least 50 Hz"),
+])
+def test_bad_options_are_one_line(tmp_path, command, argv, message):
+    result = subprocess.run([sys.executable, "-m", "tools.cli", command, *argv, "-l", free_endpoint()], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.strip() == result.stderr.strip().splitlines()[0] and message in result.stderr, result.stderr
+    assert not (tmp_path / "fidex-demo").exists()  # nothing started, nothing written
+
+
+def test_crops_keep_the_aspect_and_stay_inside_the_image():
+    image = np.zeros((720, 1280, 3), np.uint8)
+    crop = crop_around(image, np.array([[1200.0, 700.0], [1270.0, 715.0]]))
+    assert crop.shape[0] > 0 and abs(crop.shape[1] / crop.shape[0] - 1280 / 720) < 0.05
+    assert tile_strip([[crop, crop], [crop]]).shape == (2 * round(crop.shape[0] * 480 / crop.shape[1]), 960, 3)

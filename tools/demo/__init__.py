@@ -1,0 +1,1 @@
+"""`fidex demo`: its child processes, targets, run and pictures."""

@@ -1,0 +1,91 @@
+"""`fidex sim`: the simulated SO-100 as its own process, its camera and servos on Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import threading
+
+import numpy as np
+import zenoh
+
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.synthetic import scene_camera
+from service.zenoh_args import add_zenoh_arguments, describe_error, zenoh_config
+from tools.serve_command import image_size, stop_on_signals
+
+DEFAULT_SEED = 16  # a world whose camera sees all six boards (as `fidex estimate --demo`'s)
+
+EXAMPLES = """
+examples:
+  fidex sim                                   the world, listening on tcp/127.0.0.1:7447
+  fidex actuate --backend sim-world           its servos behind the actuator's safety envelope
+  fidex serve --camera-source zenoh -l tcp/127.0.0.1:7448 -e tcp/127.0.0.1:7447
+                                              the estimator watching its camera
+  fidex sim --seed 3 --resolution 640x360 --fps 15
+
+One world (a seed fixes its faults, scene and start pose) shared by every process: frames on
+fidex/<robot>/camera/image (raw BGR8, docs/protocol.md), intrinsics from fidex/<robot>/camera/info,
+the servo bus on fidex/<robot>/sim/servos and fidex/<robot>/sim/goal, and the ground truth from
+fidex/<robot>/sim/truth. Physics runs in real time. Ctrl-C or SIGTERM stops it.
+"""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "sim", help="run the simulated arm as a process: camera frames and a servo bus on Zenoh",
+        description="Simulate the SO-100 with its faults in real time and put its camera and servos on Zenoh, "
+                    "so `fidex serve` and `fidex actuate` in other processes share one arm.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="world seed (default: %(default)s)")
+    parser.add_argument("--resolution", default="1280x720", metavar="WxH",
+                        help="image size; the focal length and the camera distance scale with the width "
+                             "(default: %(default)s)")
+    parser.add_argument("--fps", type=float, default=10.0,
+                        help="frame-rate cap (default: %(default)s; rendering 1280x720 on the CPU takes ~0.17 s)")
+    parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
+                        help="physics ticks and servo readings per second (default: %(default)s)")
+    add_zenoh_arguments(parser)
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    try:
+        robot = load_robot(args.robot)
+        camera = scene_camera(*image_size(args.resolution, "--resolution"))
+        if args.fps <= 0 or args.physics_rate < 50:
+            raise ValueError("--fps must be positive and --physics-rate at least 50 Hz (the encoders' rate)")
+        config = zenoh_config(args)
+    except (ValueError, UnknownRobotError, SpecError, RobotModelError) as err:
+        print(f"fidex sim: {err}", file=sys.stderr)
+        return 2
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from service.sim import sample_world_at_scale  # MuJoCo only when the world runs
+    from service.sim.render import SimRenderError
+    from service.sim_world_service import SimWorldService
+
+    stop = threading.Event()
+    restore = stop_on_signals(stop)
+    try:
+        try:
+            world = sample_world_at_scale(robot, np.random.default_rng(args.seed), camera)
+        except SimRenderError as err:
+            print(f"fidex sim: {err}", file=sys.stderr)
+            return 1
+        with world:
+            try:
+                session = zenoh.open(config)
+            except zenoh.ZError as err:
+                print(f"fidex sim: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                return 1
+            with session, SimWorldService(session, world, fps=args.fps, physics_hz=args.physics_rate) as service:
+                frames = service.run(stop)
+        logging.getLogger(__name__).info("simulated %s stopped after %d frames", robot.name, frames)
+        return 0
+    finally:
+        restore()

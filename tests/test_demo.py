@@ -14,8 +14,9 @@ import pytest
 import zenoh
 
 from service import protocol
-from service.protocol import EncoderMessage, OffsetsMessage, StateMessage
+from service.protocol import EncoderMessage, OffsetsMessage, SimTruthMessage, StateMessage
 from tools.demo.overlay import crop_around, tile_strip
+from tools.demo.processes import Children
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
 
 
@@ -145,3 +146,39 @@ def test_crops_keep_the_aspect_and_stay_inside_the_image():
     crop = crop_around(image, np.array([[1200.0, 700.0], [1270.0, 715.0]]))
     assert crop.shape[0] > 0 and abs(crop.shape[1] / crop.shape[0] - 1280 / 720) < 0.05
     assert tile_strip([[crop, crop], [crop]]).shape == (2 * round(crop.shape[0] * 480 / crop.shape[1]), 960, 3)
+
+
+def test_fidex_move_brings_the_shared_simulated_arm_to_a_target(tmp_path):
+    """`fidex move` as a user runs it, against `fidex sim`, `fidex actuate` and `fidex serve`."""
+    endpoint = free_endpoint()
+    router = zenoh.Config()
+    router.insert_json5("mode", '"router"')
+    router.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    router.insert_json5("scouting/multicast/enabled", "false")
+    client = ["-m", "client", "-e", endpoint]
+    children = Children(tmp_path)
+    with zenoh.open(router) as session:
+        try:
+            children.start("world", ["sim", *client])
+            children.start("actuator", ["actuate", "--backend", "sim-world", *client])
+            children.start("estimator", ["serve", "--camera-source", "zenoh", *client])
+            deadline = time.monotonic() + 60
+            while not [r for r in session.get(protocol.calibrate_key("so100"), timeout=1.0) if r.ok is not None]:
+                children.check()
+                assert time.monotonic() < deadline, "the estimator never calibrated"
+            truth = SimTruthMessage.from_json(list(session.get(protocol.sim_truth_key("so100"), timeout=5))[0].ok
+                                              .payload.to_bytes())
+            target = {"elbow_flex": truth.joints["elbow_flex"] - np.radians(8),
+                      "wrist_flex": truth.joints["wrist_flex"] + np.radians(5)}
+            moved = subprocess.run([sys.executable, "-m", "tools.cli", "move", json.dumps(target), "--tolerance-deg",
+                                    "0.3", *client], cwd=REPO, capture_output=True, text=True, timeout=120)
+            assert moved.returncode == 0, moved.stdout + moved.stderr
+            assert moved.stdout.splitlines()[0].startswith("move: max error")
+            assert moved.stdout.strip().endswith("within tolerance")
+            after = SimTruthMessage.from_json(list(session.get(protocol.sim_truth_key("so100"), timeout=5))[0].ok
+                                              .payload.to_bytes())
+        finally:
+            codes = children.stop()
+    assert codes == {"estimator": 0, "actuator": 0, "world": 0}
+    for name, angle in target.items():  # the truth, not the estimate: within the tolerance and the play
+        assert abs(after.joints[name] - angle) < np.radians(0.5), name

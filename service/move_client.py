@@ -19,7 +19,7 @@ import zenoh
 
 from fidex_graph.estimator import FrameEstimate
 from service import protocol
-from service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
+from service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
 
 log = logging.getLogger(__name__)
 
@@ -217,9 +217,13 @@ class StateWatch:
 
 def estimator_calibration(session: zenoh.Session, robot: str, timeout_s: float = 5.0) -> OffsetsMessage:
     """The running estimator's encoder offsets (rad) and what they rest on, from its `calibrate` queryable."""
-    replies = list(session.get(protocol.calibrate_key(robot), timeout=timeout_s))
+    key = protocol.calibrate_key(robot)
+    replies = list(session.get(key, timeout=timeout_s))
     if not replies:
-        raise MoveError(f"no estimator answered on {protocol.calibrate_key(robot)} (is `fidex serve` running?)")
-    if replies[0].ok is None:
-        raise MoveError(f"the estimator says: {ErrorMessage.from_json(replies[0].err.payload.to_bytes()).error}")
-    return OffsetsMessage.from_json(replies[0].ok.payload.to_bytes())
+        raise MoveError(f"no estimator answered on {key} within {timeout_s:g} s (is `fidex serve` running?)")
+    try:
+        if replies[0].ok is None:
+            raise MoveError(f"the estimator says: {ErrorMessage.from_json(replies[0].err.payload.to_bytes()).error}")
+        return OffsetsMessage.from_json(replies[0].ok.payload.to_bytes())
+    except ProtocolError as err:
+        raise MoveError(f"malformed reply on {key}: {err}") from None

@@ -242,17 +242,22 @@ class OffsetsMessage:
     offsets: dict[str, float]  # rad
     offset_sigmas: dict[str, float]  # rad, 1 sigma
     frames: int  # images with encoder readings fused into this estimate
+    observed_joints: list[str] | None = None  # joints some image informed; None: the sender does not say
 
     def to_json(self) -> str:
         return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
                        "offsets": _floats(self.offsets), "offset_sigmas": _floats(self.offset_sigmas),
-                       "frames": int(self.frames)})
+                       "frames": int(self.frames),
+                       "observed_joints": None if self.observed_joints is None else list(self.observed_joints)})
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> "OffsetsMessage":
         obj = _load(payload, cls.SCHEMA)
+        observed = obj.get("observed_joints")
+        if observed is not None and not (isinstance(observed, list) and all(isinstance(n, str) for n in observed)):
+            raise ProtocolError(f"{cls.SCHEMA}: 'observed_joints' must be a list of joint names")
         return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
-                   _angles(obj, "offsets"), _angles(obj, "offset_sigmas"), _field(obj, "frames", int))
+                   _angles(obj, "offsets"), _angles(obj, "offset_sigmas"), _field(obj, "frames", int), observed)
 
 
 @dataclass(frozen=True, eq=False)

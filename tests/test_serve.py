@@ -19,6 +19,7 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.config import EstimatorConfig
 from service import protocol
 from service.estimator_service import EstimatorService, ServiceSettings
 from service.frame_sources import FrameSource, SimSource, SourceError, VideoSource
@@ -105,6 +106,10 @@ def test_encoders_at_50_hz_are_used_and_offsets_estimated(so100, sim, peers):
     assert 0 <= state.encoder_latency_ms < 100
     published = [validate(s, OffsetsMessage) for s in offsets.wait_for(1)]
     assert published and published[-1].frames >= 1
+    prior = dict(zip(so100.model.joint_names, EstimatorConfig().offset_prior_sigma_rad))
+    # Observed: the joints whose sigma some image brought below the prior's.
+    assert set(published[-1].observed_joints) == {name for name, sigma in published[-1].offset_sigmas.items()
+                                                  if sigma < 0.99 * prior[name]} != set()
     true_offsets = sim.world.true_offsets
     for name, sigma in published[-1].offset_sigmas.items():
         if sigma < 0.05:  # a joint the camera sees: its offset is pinned near the truth

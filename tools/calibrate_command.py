@@ -21,7 +21,7 @@ from fidex_graph.robots import Robot, UnknownRobotError, load_robot
 from service import protocol
 from service.actuator import SafetyLimits, check_offsets
 from service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
-from service.protocol import ErrorMessage, OffsetsMessage, ProtocolError
+from service.move_client import MoveError, estimator_calibration
 from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 from tools.estimate_command import InputError, read_encoders
 
@@ -141,24 +141,17 @@ def live_offsets(args, robot: Robot) -> list[JointOffset]:
     key = protocol.calibrate_key(robot.name)
     try:
         with zenoh.open(zenoh_config(args)) as session:
-            replies = list(session.get(key, timeout=args.timeout))
+            message = estimator_calibration(session, robot.name, args.timeout)
     except zenoh.ZError as err:
         raise LiveError(f"cannot open the Zenoh session: {describe_error(err)}") from None
-    if not replies:
-        raise LiveError(f"no estimator answered on {key} within {args.timeout:g} s (is `fidex serve` running?)")
-    reply = replies[0]
-    try:
-        if reply.ok is None:
-            raise LiveError(f"the estimator says: {ErrorMessage.from_json(reply.err.payload.to_bytes()).error}")
-        message = OffsetsMessage.from_json(reply.ok.payload.to_bytes())
-    except ProtocolError as err:
-        raise LiveError(f"malformed reply on {key}: {err}") from None
+    except MoveError as err:
+        raise LiveError(str(err)) from None
     if set(message.offsets) != set(robot.model.joint_names) or set(message.offset_sigmas) != set(message.offsets):
         raise LiveError(f"the reply on {key} names joints {sorted(message.offsets)}; {robot.name} has "
                         f"{sorted(robot.model.joint_names)}")
-    # The offsets message does not say which joints its frames observed.
-    return [JointOffset(name, message.offsets[name], message.offset_sigmas[name], None)
-            for name in robot.model.joint_names]
+    observed = None if message.observed_joints is None else set(message.observed_joints)
+    return [JointOffset(name, message.offsets[name], message.offset_sigmas[name],
+                        None if observed is None else name in observed) for name in robot.model.joint_names]
 
 
 # ------------------------------------------------------------------ output

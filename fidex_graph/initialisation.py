@@ -206,10 +206,14 @@ def _reach_all(model: RobotModel, joints: list[int], link: str, base_p_goal: np.
 
 
 def _distinct(rows: np.ndarray, joints: list[int]) -> list[np.ndarray]:
+    """The rows, in order, that differ from every row kept before them by more than
+    BRANCH_SEPARATION_RAD in some joint of `joints`."""
     out: list[np.ndarray] = []
+    kept = np.empty((0, len(joints)))  # the kept rows' `joints`, for one comparison against them all
     for row in rows:
-        if all(np.max(np.abs(row[joints] - kept[joints])) > BRANCH_SEPARATION_RAD for kept in out):
+        if np.all(np.max(np.abs(kept - row[joints]), axis=1, initial=0.0) > BRANCH_SEPARATION_RAD):
             out.append(row.copy())
+            kept = np.vstack([kept, row[joints]])
     return out
 
 

@@ -1,9 +1,10 @@
 """Zenoh's own command-line flags, shared by every fidex program that opens a session.
 
 The flags are those of Zenoh's examples: -m/--mode, -e/--connect, -l/--listen, -c/--config,
---cfg KEY:VALUE and --no-multicast-scouting. Without a config file a program is a peer that
-listens on tcp/127.0.0.1:7447 (or the endpoints its caller chooses) with multicast scouting
-off, so nothing leaves the machine unless asked to.
+--cfg KEY:VALUE and --no-multicast-scouting. Without a config file a program is a peer (or what
+its caller chooses: `fidex demo` is a router) that listens on tcp/127.0.0.1:7447 (or the
+endpoints its caller chooses) with multicast scouting off, so nothing leaves the machine unless
+asked to.
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ class ZenohConfigError(ValueError):
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...] = DEFAULT_LISTEN,
-                        connect: tuple[str, ...] = ()) -> None:
-    """Add Zenoh's flags to `parser`. `listen` and `connect` are the endpoints used when neither
-    the flags nor a config file name any: a second program on the same host would pass
-    listen=() and connect=DEFAULT_LISTEN, since two sessions cannot listen on one port."""
+                        connect: tuple[str, ...] = (), mode: str = "peer") -> None:
+    """Add Zenoh's flags to `parser`. `listen`, `connect` and `mode` are what is used when neither
+    the flags nor a config file say: a second program on the same host would pass listen=()
+    and connect=DEFAULT_LISTEN, since two sessions cannot listen on one port."""
     group = parser.add_argument_group("zenoh", "session options (as in Zenoh's examples)")
-    group.add_argument("-m", "--mode", choices=MODES, help="session mode (default: peer)")
+    group.add_argument("-m", "--mode", choices=MODES, help=f"session mode (default: {mode})")
     group.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", default=[],
                        help="endpoint to connect to, e.g. tcp/192.168.1.2:7447 (repeatable)"
                             + (f"; default {', '.join(connect)}" if connect else ""))
@@ -40,7 +41,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...]
                             "(repeatable)")
     group.add_argument("--no-multicast-scouting", action="store_true",
                        help="disable multicast scouting (already off unless a config file turns it on)")
-    parser.set_defaults(zenoh_default_listen=list(listen), zenoh_default_connect=list(connect))
+    parser.set_defaults(zenoh_default_listen=list(listen), zenoh_default_connect=list(connect),
+                        zenoh_default_mode=mode)
 
 
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
@@ -50,10 +52,12 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     else:
         config = zenoh.Config()
         _insert(config, "scouting/multicast/enabled", "false")
-        if (args.mode or "peer") != "client" and not args.listen:
+        if (args.mode or args.zenoh_default_mode) != "client" and not args.listen:
             _insert(config, "listen/endpoints", json.dumps(args.zenoh_default_listen))
         if not args.connect and args.zenoh_default_connect:
             _insert(config, "connect/endpoints", json.dumps(args.zenoh_default_connect))
+        if not args.mode:
+            _insert(config, "mode", json.dumps(args.zenoh_default_mode))
     if args.mode:
         _insert(config, "mode", json.dumps(args.mode))
     if args.connect:

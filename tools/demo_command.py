@@ -64,7 +64,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--resolution", default="1280x720", metavar="WxH",
                         help="camera image size (default: %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="camera frame-rate cap (default: %(default)s)")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, mode="router")  # the services connect to it as clients
     parser.set_defaults(run=run)
 
 
@@ -74,8 +74,6 @@ def run(args) -> int:
         if args.targets < 1 or (args.seconds is not None and args.seconds <= 0) or args.fps <= 0:
             raise ValueError("--targets must be >= 1, --seconds and --fps positive")
         config = zenoh_config(args)
-        if not args.mode:
-            config.insert_json5("mode", '"router"')
         endpoint = _local_endpoint((args.listen or DEFAULT_LISTEN)[0])
         args.out.mkdir(parents=True, exist_ok=True)
     except (ValueError, UnknownRobotError, ZenohConfigError, OSError) as err:

@@ -95,13 +95,11 @@ class Observer:
                 raise DemoError(f"no camera frame on {protocol.camera_image_key(self._robot)} for {WAIT_S:g} s")
             return self._frame[1]
 
-    def state_after(self, stamp: float, condition: Callable[[StateMessage], bool] = lambda state: True,
-                    timeout_s: float = WAIT_S) -> StateMessage:
-        """The first state stamped after `stamp` (UNIX s) that meets `condition`."""
+    def state_after(self, stamp: float) -> StateMessage:
+        """The first state stamped after `stamp` (UNIX s)."""
         with self._arrived:
-            if not self._arrived.wait_for(lambda: self._state is not None and self._state.stamp > stamp
-                                          and condition(self._state), timeout_s):
-                raise DemoError(f"no state on {protocol.state_key(self._robot)} for {timeout_s:g} s")
+            if not self._arrived.wait_for(lambda: self._state is not None and self._state.stamp > stamp, WAIT_S):
+                raise DemoError(f"no state on {protocol.state_key(self._robot)} for {WAIT_S:g} s")
             return self._state
 
     def truth(self) -> SimTruthMessage:
@@ -140,8 +138,7 @@ class DemoRun:
         outcomes = []
 
         self._go(start_command)
-        self._arm.command(goal)
-        self._arm.settle()
+        self._go(goal)
         look = self._at_rest(target, "naive")
         outcomes.append(self._outcome(index, "naive", target, look, 0))
         report(outcomes[-1])

@@ -17,6 +17,7 @@ from fidex_graph.camera import CameraError, CameraIntrinsics
 from fidex_graph.robots import Robot
 from service import protocol
 from service.protocol import CameraInfoMessage, ImageHeader, ProtocolError
+from service.sim_loading import SimUnavailable, load_sim
 
 SIM_SOURCE = "sim"
 ZENOH_SOURCE = "zenoh"
@@ -99,9 +100,10 @@ class SimSource(FrameSource):
     MAX_STEP_S = 0.5
 
     def __init__(self, robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None):
-        from service.sim import sample_world_at_scale  # MuJoCo is only needed for this source
-
-        self.world = sample_world_at_scale(robot, rng, camera)
+        try:  # MuJoCo is only needed for this source
+            self.world = load_sim().sample_world_at_scale(robot, rng, camera)
+        except SimUnavailable as err:
+            raise SourceError(f"camera source {SIM_SOURCE!r}: {err}") from None
         self.camera = self.world.camera
         self._last_read: float | None = None
 

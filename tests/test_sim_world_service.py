@@ -2,6 +2,9 @@
 source, the actuator's sim-world backend and the truth queryable, over real loopback sessions."""
 
 import json
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -14,7 +17,7 @@ from service import protocol
 from service.actuator import DeviceError, open_device
 from service.frame_sources import SourceError, ZenohSource
 from service.protocol import CameraInfoMessage, EncoderMessage, ImageHeader, SimTruthMessage
-from zenoh_helpers import Inbox, validate
+from zenoh_helpers import REPO, Inbox, free_endpoint, validate
 
 SEED = 16
 SIZE = (320, 180)  # small frames: rendering is the slow part
@@ -128,3 +131,14 @@ def test_the_zenoh_source_says_when_no_camera_answers(peers):
     _, client = peers
     with pytest.raises(SourceError, match="no camera answered on fidex/so100/camera/info"):
         ZenohSource(client, "so100", None, threading.Event(), timeout_s=0.5)
+
+
+@pytest.mark.parametrize("argv", [["sim", "-l"], ["estimate", "--demo"], ["serve", "--camera-source", "sim", "-l"],
+                                  ["actuate", "--backend", "sim", "--no-estimator", "-e"]])
+def test_a_machine_where_mujoco_cannot_load_gets_one_line(argv):
+    endpoint = [free_endpoint()] if argv[-1] in ("-l", "-e") else []
+    result = subprocess.run([sys.executable, "-m", "tools.cli", *argv, *endpoint], cwd=REPO, capture_output=True,
+                            text=True, timeout=60, env={**os.environ, "MUJOCO_GL": "no-such-backend"})
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot load MuJoCo" in lines[0] and "libegl1" in lines[0], result.stderr

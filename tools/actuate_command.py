@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import sys
 import threading
 
@@ -19,6 +18,7 @@ from service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, 
 from service.actuator.lerobot_calibration import CalibrationError
 from service.actuator.safety import SafetyConfigError
 from service.actuator_service import ActuatorService, ActuatorSettings
+from service.sim_loading import SimUnavailable, load_sim
 from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 from tools.serve_command import stop_on_signals
 
@@ -94,7 +94,11 @@ def run(args) -> int:
                 return 1
             physics = None
             if args.backend == "sim":
-                world = stack.enter_context(_sim_world(robot, args.seed))
+                try:
+                    world = stack.enter_context(_sim_world(robot, args.seed))
+                except SimUnavailable as err:
+                    print(f"fidex actuate: {err}", file=sys.stderr)
+                    return 1
                 options["world"], physics = world, world.step
             elif args.backend == "sim-world":
                 options["session"] = session
@@ -122,7 +126,4 @@ def _device_options(args) -> dict:
 
 
 def _sim_world(robot, seed: int):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from service.sim import sample_world_at_scale  # MuJoCo is only needed for the sim backend
-
-    return sample_world_at_scale(robot, np.random.default_rng(seed), scene_camera(*SIM_IMAGE_SIZE))
+    return load_sim().sample_world_at_scale(robot, np.random.default_rng(seed), scene_camera(*SIM_IMAGE_SIZE))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
+from service.sim_loading import SimUnavailable, load_sim
 
 EXAMPLES = """
 examples:
@@ -123,11 +123,13 @@ def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
 
 def run_demo(robot, config: EstimatorConfig, args) -> int:
     """Render the simulated arm (seeded faults and pose), estimate it, and compare with the truth."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from service.sim.world import sample_world
-
+    try:
+        world = load_sim().sample_world(robot, np.random.default_rng(args.seed))
+    except SimUnavailable as err:
+        print(f"fidex estimate: {err}", file=sys.stderr)
+        return 1
     names = robot.model.joint_names
-    with sample_world(robot, np.random.default_rng(args.seed)) as world:
+    with world:
         image, readings = world.render(), world.encoder_readings()
         true_angles, true_offsets = world.link_angles(), world.faults.offsets_rad
         true_base_T_camera, camera = world.base_T_camera, world.camera

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import threading
 
@@ -15,6 +14,7 @@ from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
+from service.sim_loading import SimUnavailable, load_sim
 from service.zenoh_args import add_zenoh_arguments, describe_error, zenoh_config
 from tools.serve_command import image_size, stop_on_signals
 
@@ -64,19 +64,15 @@ def run(args) -> int:
     except (ValueError, UnknownRobotError, SpecError, RobotModelError) as err:
         print(f"fidex sim: {err}", file=sys.stderr)
         return 2
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from service.sim import sample_world_at_scale  # MuJoCo only when the world runs
-    from service.sim.render import SimRenderError
-    from service.sim_world_service import SimWorldService
-
     stop = threading.Event()
     restore = stop_on_signals(stop)
     try:
         try:
-            world = sample_world_at_scale(robot, np.random.default_rng(args.seed), camera)
-        except SimRenderError as err:
+            world = load_sim().sample_world_at_scale(robot, np.random.default_rng(args.seed), camera)
+        except SimUnavailable as err:
             print(f"fidex sim: {err}", file=sys.stderr)
             return 1
+        from service.sim_world_service import SimWorldService  # with MuJoCo, now loaded
         with world:
             try:
                 session = zenoh.open(config)

@@ -16,10 +16,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render on the CPU through
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from service.sim_loading import HEADLESS_HINT, SimUnavailable  # noqa: E402
+
 MAX_SCENE_GEOMS = 1000  # an SO-100 scene draws ~25 geoms
 
 
-class SimRenderError(RuntimeError):
+class SimRenderError(SimUnavailable):
     """No OpenGL context could be made, or the image does not fit the model's framebuffer."""
 
 
@@ -38,8 +40,8 @@ def _gl_context(width: int, height: int):
     except (ImportError, RuntimeError, OSError) as err:
         if isinstance(err, SimRenderError):
             raise
-        raise SimRenderError(f"cannot open an OpenGL context with MUJOCO_GL={backend!r} ({err}); headless "
-                             f"machines need the Debian packages libegl1 and libgl1-mesa-dri") from err
+        raise SimRenderError(f"cannot open an OpenGL context with MUJOCO_GL={backend!r} ({err}); "
+                             f"{HEADLESS_HINT}") from err
 
 
 class OffscreenRenderer:

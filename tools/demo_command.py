@@ -141,10 +141,10 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
         demo = DemoRun(robot, arm, watch, observer, camera, check)
 
         def report(outcome: Outcome) -> None:
+            delta = outcome.way == "calibrated + delta"
             say(f"target {outcome.target}/{len(targets)}  {outcome.way:<18} end effector {outcome.ee_trans_mm:5.1f} mm "
                 f"{outcome.ee_rot_deg:4.1f} deg, worst joint {outcome.max_joint_deg:4.1f} deg"
-                + (f" ({outcome.corrections} correction{'s' if outcome.corrections > 1 else ''})"
-                   if outcome.corrections else ""))
+                + (f" ({outcome.corrections} correction{'s' if outcome.corrections != 1 else ''})" if delta else ""))
             if not args.headless:
                 _write_png(args.out / "live.png", outcome.image)
 

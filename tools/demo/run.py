@@ -123,8 +123,9 @@ class _Look:
 
 
 class DemoRun:
-    """Targets reached every way of WAYS, one Outcome each; `check` is called between steps and
-    raises DemoStopped (or anything else) to end the run."""
+    """Targets reached every way of WAYS, one Outcome each (and one per correction on the way,
+    reported but not kept); `check` is called between steps and raises DemoStopped (or anything
+    else) to end the run."""
 
     def __init__(self, robot: Robot, arm: ZenohArm, watch: StateWatch, observer: Observer, camera: CameraIntrinsics,
                  check: Callable[[], None]):
@@ -146,15 +147,20 @@ class DemoRun:
         self._go(start_command)
         looks: list[_Look] = []
 
-        def capture() -> float:  # once per step, at rest: the truth and the picture too
-            looks.append(self._at_rest(target, "calibrated" if not looks else f"delta {len(looks)}"))
+        def capture() -> float:  # once per step, at rest: the truth and the picture too, reported as they come
+            step = len(looks)
+            looks.append(self._at_rest(target, "calibrated" if step == 0 else f"delta {step}"))
+            if step == 0:
+                outcomes.append(self._outcome(index, "calibrated", target, looks[0], 0))
+                report(outcomes[-1])
+            else:  # progress only: the run keeps the last one
+                report(self._outcome(index, f"correction {step}", target, looks[-1], step))
             return self._watch.capture()
 
         result = move(self._arm, capture, self._watch.estimate, goal, offsets,
                       tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
-        for way, look in (("calibrated", looks[0]), ("calibrated + delta", looks[-1])):
-            outcomes.append(self._outcome(index, way, target, look, len(result.steps) - 1 if "delta" in way else 0))
-            report(outcomes[-1])
+        outcomes.append(self._outcome(index, "calibrated + delta", target, looks[-1], len(result.steps) - 1))
+        report(outcomes[-1])
         return outcomes
 
     def _go(self, command: dict[str, float]) -> None:

@@ -59,7 +59,11 @@ def test_delta_refinement_beats_the_naive_move_and_outsiders_see_every_key(tmp_p
                              protocol.camera_alive_key("so100")}
             for key, kind in ((protocol.calibrate_key("so100"), OffsetsMessage),
                               (protocol.latest_state_key("so100"), StateMessage)):
-                validate(list(session.get(key, timeout=5))[0].ok, kind)
+                deadline = time.monotonic() + 30  # calibrate errs until a frame had encoder readings
+                while not (replies := [r.ok for r in session.get(key, timeout=5) if r.ok is not None]):
+                    assert time.monotonic() < deadline, f"no answer on {key}"
+                    time.sleep(0.2)
+                validate(replies[0], kind)
             deadline = time.monotonic() + 60
             wanted = {protocol.encoders_key("so100"), protocol.command_key("so100"), protocol.state_key("so100"),
                       protocol.camera_image_key("so100")}

@@ -184,5 +184,5 @@ def test_fidex_move_brings_the_shared_simulated_arm_to_a_target(tmp_path):
         finally:
             codes = children.stop()
     assert codes == {"estimator": 0, "actuator": 0, "world": 0}
-    for name, angle in target.items():  # the truth, not the estimate: within the tolerance and the play
-        assert abs(after.joints[name] - angle) < np.radians(0.5), name
+    for name, angle in target.items():  # the truth: the 0.3 deg tolerance plus ~3 sigma of the estimate's error
+        assert abs(after.joints[name] - angle) < np.radians(0.6), name

@@ -26,6 +26,17 @@ def demo(out, endpoint, *extra):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def stop(process):
+    """The demo stopped as a user would (it then stops its services), killed only if that fails."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.communicate()
+
+
 def pids(stderr: str) -> list[int]:
     return [int(p) for p in re.findall(r"\(pid (\d+)\)", stderr)]
 
@@ -74,9 +85,7 @@ def test_delta_refinement_beats_the_naive_move_and_outsiders_see_every_key(tmp_p
                      EncoderMessage)
         stdout, stderr = process.communicate(timeout=240)
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+        stop(process)
     assert process.returncode == 0, stderr
     assert "services stopped (estimator exit 0, actuator exit 0, world exit 0)" in stderr
     assert all(gone(pid) for pid in pids(stderr))
@@ -112,14 +121,29 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_done(tmp_path):
         process.send_signal(signal.SIGINT)
         stdout, rest = process.communicate(timeout=60)
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+        stop(process)
     stderr = "".join(lines) + rest
     assert process.returncode == 130, stderr
     assert "stopping: interrupted" in stderr and "Traceback" not in stderr
     assert len(pids(stderr)) == 3 and all(gone(pid) for pid in pids(stderr))
     assert json.loads((tmp_path / "summary.json").read_text())["stopped"] == "interrupted"
+
+
+def test_killing_the_demo_stops_its_services_too(tmp_path):
+    process = demo(tmp_path, free_endpoint(), "--targets", "3")
+    try:
+        lines = []
+        while len(pids("".join(lines))) < 3:
+            assert process.poll() is None, "".join(lines)
+            lines.append(process.stderr.readline())
+        process.kill()  # SIGKILL: the demo cannot stop anything itself
+        process.wait()
+        deadline = time.monotonic() + 20
+        while not all(gone(pid) for pid in pids("".join(lines))):
+            assert time.monotonic() < deadline, "services outlived the demo"
+            time.sleep(0.1)
+    finally:
+        stop(process)
 
 
 def test_a_busy_endpoint_is_one_line_not_a_traceback(tmp_path):

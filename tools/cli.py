@@ -12,6 +12,7 @@ import sys
 
 from tools import (actuate_command, bench_command, calibrate_command, demo_command, estimate_command, move_command,
                    serve_command, sim_command)
+from tools.parent_watch import exit_with_parent
 
 SUBCOMMANDS = (demo_command, estimate_command, calibrate_command, bench_command, serve_command, actuate_command,
                move_command, sim_command)
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    exit_with_parent()
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -2,7 +2,9 @@
 
 Each child runs in a session of its own (a Ctrl-C at the terminal reaches only the demo, which
 then stops the children in order), logs to a file in the output folder, and is stopped with
-SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
+SIGINT, then SIGTERM, then SIGKILL, each after a grace period. Should the demo itself die
+without stopping them (SIGKILL), each child gets SIGTERM from the kernel
+(tools.parent_watch) rather than running on as an orphan.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from tools.parent_watch import EXIT_WITH_PARENT
 
 GRACE_S = 5.0  # per signal, before the next harder one
 
@@ -48,7 +52,8 @@ class Children:
         self._log_dir.mkdir(parents=True, exist_ok=True)
         child = Child(name, fidex_args[0], [sys.executable, "-m", "tools.cli", "-v", *fidex_args],
                       self._log_dir / f"{name}.log")
-        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1",
+               EXIT_WITH_PARENT: str(os.getpid())}
         with open(child.log_path, "w") as log:
             child.process = subprocess.Popen(child.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                              env=env, start_new_session=True)

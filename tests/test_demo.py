@@ -107,7 +107,10 @@ def test_seconds_bound_the_run(tmp_path):
     assert process.returncode == 0, stderr
     assert "stopping: --seconds 6 reached" in stderr
     assert time.monotonic() - started < 6 + 30  # the move under way, then the services' shutdown
-    assert json.loads((tmp_path / "summary.json").read_text())["stopped"] == "--seconds 6 reached"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stopped"] == "--seconds 6 reached"
+    ways = [o["way"] for o in summary["outcomes"]]  # whatever was done, in order, even half a target
+    assert ways == ["naive", "calibrated", "calibrated + delta"][:len(ways)]
 
 
 def test_ctrl_c_stops_every_process_and_keeps_what_was_done(tmp_path):

@@ -149,7 +149,7 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
                 _write_png(args.out / "live.png", outcome.image)
 
         for index, target in enumerate(targets, 1):
-            outcomes += demo.reach(index, target, start_command, calibration.offsets, report)
+            demo.reach(index, target, start_command, calibration.offsets, report, outcomes)
             _write_results(args, outcomes, None)
     except DemoStopped as why:
         stopped = str(why)

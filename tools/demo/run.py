@@ -132,11 +132,12 @@ class DemoRun:
         self.robot, self._arm, self._watch, self._observer = robot, arm, watch, observer
         self._camera, self._check = camera, check
 
-    def reach(self, index: int, target: np.ndarray, start_command: dict[str, float],
-              offsets: dict[str, float], report: Callable[[Outcome], None]) -> list[Outcome]:
+    def reach(self, index: int, target: np.ndarray, start_command: dict[str, float], offsets: dict[str, float],
+              report: Callable[[Outcome], None], outcomes: list[Outcome]) -> None:
+        """Reach `target` every way, appending each Outcome to `outcomes` as it comes: a run
+        stopped halfway keeps the ways already done."""
         names = self.robot.model.joint_names
         goal = dict(zip(names, target.tolist()))
-        outcomes = []
 
         self._go(start_command)
         self._go(goal)
@@ -161,7 +162,6 @@ class DemoRun:
                       tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
         outcomes.append(self._outcome(index, "calibrated + delta", target, looks[-1], len(result.steps) - 1))
         report(outcomes[-1])
-        return outcomes
 
     def _go(self, command: dict[str, float]) -> None:
         self._check()

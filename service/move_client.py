@@ -41,6 +41,11 @@ def ramp_toward(setpoint: Mapping[str, float], goal: Mapping[str, float], max_st
     return stepped
 
 
+# At rest means no reading moved more than this: two STS3215 ticks (2 pi / 4096 = 1.53 mrad each),
+# so a reading flickering between two ticks still counts as still.
+REST_TOLERANCE_RAD = 3e-3
+
+
 class ZenohArm:
     """A control.Plant: a setpoint streamed out at `rate_hz`, encoder readings in.
 
@@ -50,7 +55,7 @@ class ZenohArm:
     `speed_rad_s`, and keeps sending the goal once there, until close().
     """
 
-    def __init__(self, session: zenoh.Session, robot: str, *, rest_tolerance_rad: float = 1e-3,
+    def __init__(self, session: zenoh.Session, robot: str, *, rest_tolerance_rad: float = REST_TOLERANCE_RAD,
                  rest_window_s: float = 0.3, timeout_s: float = 5.0, rate_hz: float = 20.0,
                  speed_rad_s: float = 0.5):
         # rate_hz: at 20 Hz the actuator lets each command move a target min(0.15 rad, 1.5 rad/s * 0.05 s)

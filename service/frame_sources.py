@@ -16,7 +16,7 @@ import zenoh
 from fidex_graph.camera import CameraError, CameraIntrinsics
 from fidex_graph.robots import Robot
 from service import protocol
-from service.protocol import CameraInfoMessage, ImageHeader, ProtocolError
+from service.protocol import CameraInfoMessage, ProtocolError
 from service.sim_loading import SimUnavailable, load_sim
 
 SIM_SOURCE = "sim"
@@ -118,6 +118,20 @@ class SimSource(FrameSource):
         self.world.close()
 
 
+def camera_info(session: zenoh.Session, robot: str, timeout_s: float = 1.0) -> CameraIntrinsics | None:
+    """The intrinsics a Zenoh camera answers on `fidex/<robot>/camera/info`; None when none answers
+    within `timeout_s`, SourceError when the answer is malformed."""
+    key = protocol.camera_info_key(robot)
+    replies = [r.ok for r in session.get(key, timeout=timeout_s) if r.ok is not None]
+    if not replies:
+        return None
+    try:
+        info = CameraInfoMessage.from_json(replies[0].payload.to_bytes())
+        return CameraIntrinsics(info.camera_matrix, info.distortion, info.width, info.height)
+    except (ProtocolError, CameraError) as err:
+        raise SourceError(f"the camera's intrinsics on {key}: {err}") from None
+
+
 class ZenohSource(FrameSource):
     """Frames on `fidex/<robot>/camera/image` (raw BGR8 with an ImageHeader attachment), intrinsics
     from the camera's `fidex/<robot>/camera/info` queryable unless `camera` is given.
@@ -141,26 +155,18 @@ class ZenohSource(FrameSource):
         self._liveliness = session.liveliness().declare_subscriber(protocol.camera_alive_key(robot),
                                                                    self._on_alive, history=True)
 
-    def _query_camera(self, session, timeout_s: float) -> CameraIntrinsics:
-        key = protocol.camera_info_key(self._robot)
+    def _query_camera(self, session: zenoh.Session, timeout_s: float) -> CameraIntrinsics:
         deadline = time.monotonic() + timeout_s
-        while True:  # the camera may still be starting
-            replies = [r.ok for r in session.get(key, timeout=min(1.0, timeout_s)) if r.ok is not None]
-            if replies:
-                break
+        while (camera := camera_info(session, self._robot, min(1.0, timeout_s))) is None:  # it may be starting
             if time.monotonic() > deadline or self._stop.is_set():
-                raise SourceError(f"no camera answered on {key} within {timeout_s:g} s (is `fidex sim` running?)")
+                raise SourceError(f"no camera answered on {protocol.camera_info_key(self._robot)} within "
+                                  f"{timeout_s:g} s (is `fidex sim` running?)")
             self._stop.wait(0.2)
-        try:
-            info = CameraInfoMessage.from_json(replies[0].payload.to_bytes())
-            return CameraIntrinsics(info.camera_matrix, info.distortion, info.width, info.height)
-        except (ProtocolError, CameraError) as err:
-            raise SourceError(f"the camera's intrinsics on {key}: {err}") from None
+        return camera
 
     def _on_frame(self, sample) -> None:
         try:
-            header = ImageHeader.from_json(sample.attachment.to_bytes() if sample.attachment else b"")
-            image = header.image(sample.payload.to_bytes())
+            header, image = protocol.received_frame(sample)
             if (header.width, header.height) != (self.camera.width, self.camera.height):
                 raise ProtocolError(f"a {header.width}x{header.height} frame from a camera calibrated at "
                                     f"{self.camera.width}x{self.camera.height}")

@@ -436,6 +436,12 @@ def encoding(message_type: type) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_JSON.with_schema(message_type.SCHEMA)
 
 
+def received_frame(sample: zenoh.Sample) -> tuple[ImageHeader, np.ndarray]:
+    """A sample of camera_image_key as its header (the attachment) and its pixels; ProtocolError if either is off."""
+    header = ImageHeader.from_json(sample.attachment.to_bytes() if sample.attachment else b"")
+    return header, header.image(sample.payload.to_bytes())
+
+
 def image_encoding() -> zenoh.Encoding:
     """The encoding of frames on camera_image_key: raw bytes, described by their ImageHeader attachment."""
     return zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(ImageHeader.SCHEMA)

@@ -23,6 +23,10 @@ class ZenohConfigError(ValueError):
     """The Zenoh flags or config file do not make a valid configuration."""
 
 
+class ZenohSessionError(RuntimeError):
+    """A valid configuration that no session could be opened with (a port in use, no router there)."""
+
+
 def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...] = DEFAULT_LISTEN,
                         connect: tuple[str, ...] = (), mode: str = "peer") -> None:
     """Add Zenoh's flags to `parser`. `listen`, `connect` and `mode` are what is used when neither
@@ -72,6 +76,14 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
             raise ZenohConfigError(f"--cfg {entry!r}: expected KEY:VALUE, e.g. mode:\"client\"")
         _insert(config, key, value, f"--cfg {entry}")
     return config
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """zenoh.open, failing with one readable line."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        raise ZenohSessionError(f"cannot open the Zenoh session: {describe_error(err)}") from None
 
 
 def describe_error(err: Exception) -> str:

@@ -8,7 +8,6 @@ import sys
 import threading
 
 import numpy as np
-import zenoh
 
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
@@ -19,8 +18,9 @@ from service.actuator.lerobot_calibration import CalibrationError
 from service.actuator.safety import SafetyConfigError
 from service.actuator_service import ActuatorService, ActuatorSettings
 from service.sim_loading import SimUnavailable, load_sim
-from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
-from tools.serve_command import stop_on_signals
+from service.zenoh_args import (DEFAULT_LISTEN, ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session,
+                               zenoh_config)
+from tools.cli_shell import stop_on_signals
 
 # The private sim world is only read, never rendered, by the actuator: its camera is kept small and cheap.
 SIM_IMAGE_SIZE = (320, 180)
@@ -88,9 +88,9 @@ def run(args) -> int:
     try:
         with contextlib.ExitStack() as stack:
             try:
-                session = stack.enter_context(zenoh.open(config))
-            except zenoh.ZError as err:
-                print(f"fidex actuate: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                session = stack.enter_context(open_session(config))
+            except ZenohSessionError as err:
+                print(f"fidex actuate: {err}", file=sys.stderr)
                 return 1
             physics = None
             if args.backend == "sim":

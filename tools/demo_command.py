@@ -15,17 +15,15 @@ import cv2
 import numpy as np
 import zenoh
 
-from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.robots import UnknownRobotError, load_robot
-from service import protocol
+from service.frame_sources import SourceError, camera_info
 from service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
-from service.protocol import CameraInfoMessage
 from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from tools.cli_shell import stop_on_signals
 from tools.demo.overlay import tile_strip
 from tools.demo.processes import ChildFailed, Children
 from tools.demo.run import DemoError, DemoRun, DemoStopped, Observer, Outcome, summary_rows
 from tools.demo.targets import pick_targets
-from tools.serve_command import stop_on_signals
 from tools.sim_command import DEFAULT_SEED
 
 STARTUP_S = 120.0  # the services have this long to come up
@@ -125,7 +123,7 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
     stopped = None
     arm = watch = observer = None
     try:
-        camera = _wait(lambda: _camera(session, robot.name), check, "the world's camera")
+        camera = _wait(lambda: camera_info(session, robot.name), check, "the world's camera")
         say(f"world up: camera {camera.width}x{camera.height}")
         arm, watch = ZenohArm(session, robot.name), StateWatch(session, robot.name)
         observer = Observer(session, robot.name)
@@ -154,7 +152,7 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
     except DemoStopped as why:
         stopped = str(why)
         say(f"stopping: {stopped}")
-    except (ChildFailed, DemoError, MoveError, ValueError) as err:
+    except (ChildFailed, DemoError, MoveError, SourceError, ValueError) as err:
         print(f"fidex demo: {err}", file=sys.stderr)
         _write_results(args, outcomes, f"failed: {err}")
         return 1
@@ -182,14 +180,6 @@ def _wait(attempt, check, what: str):
             return got
         time.sleep(0.2)
     raise DemoError(f"{what} did not come up within {STARTUP_S:g} s (see the logs)")
-
-
-def _camera(session: zenoh.Session, robot: str) -> CameraIntrinsics | None:
-    replies = [r.ok for r in session.get(protocol.camera_info_key(robot), timeout=1.0) if r.ok is not None]
-    if not replies:
-        return None
-    info = CameraInfoMessage.from_json(replies[0].payload.to_bytes())
-    return CameraIntrinsics(info.camera_matrix, info.distortion, info.width, info.height)
 
 
 def _calibrated(session: zenoh.Session, robot: str):

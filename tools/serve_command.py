@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
 from fidex_graph.detection import REFINEMENTS
@@ -21,7 +19,8 @@ from fidex_graph.synthetic import scene_camera
 from service.estimator_service import EstimatorService, ServiceSettings
 from service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
 from service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
-from service.zenoh_args import ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from service.zenoh_args import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
+from tools.cli_shell import image_size, stop_on_signals
 
 EXAMPLES = f"""
 examples:
@@ -89,9 +88,9 @@ def run(args) -> int:
     restore = stop_on_signals(stop)
     try:
         try:
-            session = zenoh.open(config)
-        except zenoh.ZError as err:
-            print(f"fidex serve: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+            session = open_session(config)
+        except ZenohSessionError as err:
+            print(f"fidex serve: {err}", file=sys.stderr)
             return 1
         with session:
             try:
@@ -139,30 +138,5 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
     return camera, settings
 
 
-def image_size(resolution: str, flag: str) -> tuple[int, int]:
-    """WIDTHxHEIGHT, as `flag` takes it, in px."""
-    try:
-        width, height = (int(v) for v in resolution.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"{flag} {resolution!r}: expected WIDTHxHEIGHT, e.g. 640x360") from None
-    if width < 16 or height < 16:
-        raise ValueError(f"{flag} {resolution!r}: at least 16x16 px")
-    return width, height
-
-
 def _sim_camera(resolution: str) -> CameraIntrinsics:
     return scene_camera(*image_size(resolution, "--sim-resolution"))
-
-
-def stop_on_signals(stop: threading.Event):
-    """Ctrl-C and SIGTERM set `stop`; a second Ctrl-C interrupts at once. Returns the undo."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def handle(signum, frame):
-        if stop.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        stop.set()
-
-    previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
-    return lambda: [signal.signal(s, h) for s, h in previous.items()]

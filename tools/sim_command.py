@@ -8,15 +8,14 @@ import sys
 import threading
 
 import numpy as np
-import zenoh
 
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
 from service.sim_loading import SimUnavailable, load_sim
-from service.zenoh_args import add_zenoh_arguments, describe_error, zenoh_config
-from tools.serve_command import image_size, stop_on_signals
+from service.zenoh_args import ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
+from tools.cli_shell import image_size, stop_on_signals
 
 DEFAULT_SEED = 16  # a world whose camera sees all six boards (as `fidex estimate --demo`'s)
 
@@ -75,9 +74,9 @@ def run(args) -> int:
         from service.sim_world_service import SimWorldService  # with MuJoCo, now loaded
         with world:
             try:
-                session = zenoh.open(config)
-            except zenoh.ZError as err:
-                print(f"fidex sim: cannot open the Zenoh session: {describe_error(err)}", file=sys.stderr)
+                session = open_session(config)
+            except ZenohSessionError as err:
+                print(f"fidex sim: {err}", file=sys.stderr)
                 return 1
             with session, SimWorldService(session, world, fps=args.fps, physics_hz=args.physics_rate) as service:
                 frames = service.run(stop)

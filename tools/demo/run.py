@@ -25,7 +25,7 @@ from fidex_graph.robots import Robot
 from service import protocol
 from service.control import move
 from service.move_client import StateWatch, ZenohArm
-from service.protocol import ImageHeader, ProtocolError, SimTruthMessage, StateMessage
+from service.protocol import ProtocolError, SimTruthMessage, StateMessage
 from tools.bench.metrics import end_effector_error
 from tools.demo.overlay import overlay
 
@@ -74,8 +74,7 @@ class Observer:
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         try:
-            header = ImageHeader.from_json(sample.attachment.to_bytes() if sample.attachment else b"")
-            image = header.image(sample.payload.to_bytes())
+            header, image = protocol.received_frame(sample)
         except ProtocolError:
             return
         with self._arrived:

@@ -205,7 +205,7 @@ class ActuatorService:
             if alive:
                 self._watchdog.estimate_received(self._clock())
         log.info("estimator %s", "up" if alive else "gone")
-        if alive:  # not in Zenoh's callback thread: a get from there would wait on itself
+        if alive:  # a blocking get has no place in Zenoh's callback thread
             threading.Thread(target=self._fetch_offsets, name="fetch offsets", daemon=True).start()
 
     # -------------------------------------------------------------- lifetime

@@ -23,7 +23,7 @@ class Robot:
 
 
 def robots_root() -> Path:
-    return Path(str(importlib.resources.files("robots")))
+    return Path(str(importlib.resources.files("fidex.robots")))
 
 
 def available_robots() -> list[str]:

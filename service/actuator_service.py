@@ -31,9 +31,9 @@ from dataclasses import dataclass
 import zenoh
 
 from fidex_graph.robots import Robot
-from service import protocol
-from service.actuator import ArmDevice, DeviceError, SafetyLimits, Watchdog, check_offsets, safe_command
-from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, ProtocolError
+from fidex.service import protocol
+from fidex.service.actuator import ArmDevice, DeviceError, SafetyLimits, Watchdog, check_offsets, safe_command
+from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, ProtocolError
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Moving the arm to a target with fidex in the loop: calibrate, then delta refinement.
 
-Two frames of joint angles (rad, dicts keyed by joint name), as in service.actuator.device:
+Two frames of joint angles (rad, dicts keyed by joint name), as in fidex.service.actuator.device:
 
 - command frame: the encoders' calibrated frame, what a plant's `command` takes. The link
   lands at command + true offset, up to gear play, sag and the servo's compliance.

@@ -27,11 +27,11 @@ import zenoh
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robots import Robot
-from service import protocol
-from service.frame_sources import FrameSource
-from service.offset_tracker import OffsetTracker
-from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
-from service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
+from fidex.service import protocol
+from fidex.service.frame_sources import FrameSource
+from fidex.service.offset_tracker import OffsetTracker
+from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
+from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
 
 log = logging.getLogger(__name__)
 

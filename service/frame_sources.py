@@ -15,9 +15,9 @@ import zenoh
 
 from fidex_graph.camera import CameraError, CameraIntrinsics
 from fidex_graph.robots import Robot
-from service import protocol
-from service.protocol import CameraInfoMessage, ProtocolError
-from service.sim_loading import SimUnavailable, load_sim
+from fidex.service import protocol
+from fidex.service.protocol import CameraInfoMessage, ProtocolError
+from fidex.service.sim_loading import SimUnavailable, load_sim
 
 SIM_SOURCE = "sim"
 ZENOH_SOURCE = "zenoh"
@@ -92,10 +92,10 @@ class VideoSource(FrameSource):
 
 
 class SimSource(FrameSource):
-    """An in-process simulated SO-100 (service.sim.sample_world), rendered at each read. Its physics
+    """An in-process simulated SO-100 (fidex.service.sim.sample_world), rendered at each read. Its physics
     advances by the wall time between reads (at most MAX_STEP_S), so the arm moves as commanded.
 
-    The camera's distance scales with its focal length (service.sim.sample_world_at_scale)."""
+    The camera's distance scales with its focal length (fidex.service.sim.sample_world_at_scale)."""
 
     MAX_STEP_S = 0.5
 

@@ -1,4 +1,4 @@
-"""`fidex move` over Zenoh: the control loop of service.control driving a running actuator and
+"""`fidex move` over Zenoh: the control loop of fidex.service.control driving a running actuator and
 reading a running estimator.
 
 The plant streams a setpoint on `fidex/<robot>/command`, ramped toward each commanded goal, and
@@ -18,8 +18,8 @@ from collections.abc import Mapping
 import zenoh
 
 from fidex_graph.estimator import FrameEstimate
-from service import protocol
-from service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
+from fidex.service import protocol
+from fidex.service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""The encoder offsets the estimator keeps across frames (service.estimator_service)."""
+"""The encoder offsets the estimator keeps across frames (fidex.service.estimator_service)."""
 
 from __future__ import annotations
 

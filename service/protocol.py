@@ -461,4 +461,4 @@ def decode(payload: bytes | str) -> Message:
 def json_schema(message_type: type) -> dict:
     """The JSON Schema of one message kind, read from service/schemas/."""
     kind = message_type.SCHEMA.split(".", 1)[1].split("/", 1)[0]
-    return json.loads(importlib.resources.files("service").joinpath("schemas", f"{kind}.json").read_text())
+    return json.loads(importlib.resources.files("fidex.service").joinpath("schemas", f"{kind}.json").read_text())

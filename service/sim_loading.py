@@ -16,11 +16,11 @@ class SimUnavailable(RuntimeError):
 
 
 def load_sim():
-    """The service.sim package (rendering headless through EGL unless MUJOCO_GL says otherwise),
+    """The fidex.service.sim package (rendering headless through EGL unless MUJOCO_GL says otherwise),
     or SimUnavailable saying why MuJoCo would not load."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
-        import service.sim as sim
+        import fidex.service.sim as sim
     except (ImportError, OSError, RuntimeError) as err:
         raise SimUnavailable(f"cannot load MuJoCo ({' '.join(str(err).split())}); {HEADLESS_HINT}") from None
     return sim

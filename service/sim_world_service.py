@@ -25,10 +25,10 @@ import time
 
 import zenoh
 
-from service import protocol
-from service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ImageHeader, ProtocolError,
+from fidex.service import protocol
+from fidex.service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ImageHeader, ProtocolError,
                               SimTruthMessage)
-from service.sim.world import SimWorld, SimWorldError
+from fidex.service.sim.world import SimWorld, SimWorldError
 
 log = logging.getLogger(__name__)
 

@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from service import protocol
-from service.actuator import ArmDevice, SafetyLimits, open_device
-from service.actuator.device import checked_targets
-from service.actuator_service import ActuatorService, ActuatorSettings
-from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage
+from fidex.service import protocol
+from fidex.service.actuator import ArmDevice, SafetyLimits, open_device
+from fidex.service.actuator.device import checked_targets
+from fidex.service.actuator_service import ActuatorService, ActuatorSettings
+from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
-from tools.actuate_command import SIM_IMAGE_SIZE
+from fidex.tools.actuate_command import SIM_IMAGE_SIZE
 
 TIMEOUT_S = 10.0
 
@@ -110,7 +110,7 @@ def test_encoders_arrive_at_50_hz_or_more_with_a_valid_schema(so100, limits, pee
 
 def test_a_command_moves_the_simulated_arm_in_bounded_steps(so100, limits, peers):
     from fidex_graph.synthetic import scene_camera
-    from service.sim import sample_world_at_scale
+    from fidex.service.sim import sample_world_at_scale
 
     service_side, client_side = peers
     send = commander(client_side)
@@ -148,7 +148,7 @@ def test_bad_commands_never_reach_the_device(so100, limits, peers, caplog, targe
         assert wait_until(lambda: send({"elbow_flex": middle(so100)["elbow_flex"] + 0.01}) or arm.sent)
         time.sleep(0.2)  # the probes still in flight
         good = len(arm.sent)
-        with caplog.at_level("WARNING", logger="service.actuator_service"):
+        with caplog.at_level("WARNING", logger="fidex.service.actuator_service"):
             send(targets, robot)
             assert wait_until(lambda: any("rejected command" in r.message for r in caplog.records))
         assert len(arm.sent) == good
@@ -170,7 +170,7 @@ def test_stale_commands_hold_the_position(so100, peers, caplog):
     limits = SafetyLimits.from_model(so100.model, command_stale_after_s=0.2, estimate_stale_after_s=float("inf"))
     arm = RecordingArm(so100.model.joint_names, middle(so100))
     send = commander(client_side)
-    with caplog.at_level("WARNING", logger="service.actuator_service"), \
+    with caplog.at_level("WARNING", logger="fidex.service.actuator_service"), \
             ActuatorService(service_side, so100, arm, limits) as service, Running(service):
         assert wait_until(lambda: send({"elbow_flex": middle(so100)["elbow_flex"] + 0.1}) or arm.sent)
         assert wait_until(lambda: len(arm.sent[-1]) == len(so100.model.joint_names))
@@ -253,7 +253,7 @@ def test_fidex_actuate_sim_publishes_and_stops_cleanly_on_sigterm():
         with session.declare_subscriber(protocol.encoders_key("so100"), encoders), \
                 session.liveliness().declare_subscriber(protocol.alive_pattern("so100"), alive):
             process = subprocess.Popen(
-                [sys.executable, "-m", "tools.cli", "actuate", "--backend", "sim", "--no-estimator", "-e", endpoint],
+                [sys.executable, "-m", "fidex.tools.cli", "actuate", "--backend", "sim", "--no-estimator", "-e", endpoint],
                 cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
             try:
                 assert encoders.wait_for(10, timeout=60), "fidex actuate published no readings"

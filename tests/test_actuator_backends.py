@@ -4,10 +4,10 @@ import json
 
 import pytest
 
-from service.actuator import BACKENDS, BackendError, open_device
-from service.actuator.feetech import FeetechArm
-from service.actuator.lerobot_backend import LeRobotUnavailableError
-from service.actuator.lerobot_calibration import SO100_MOTOR_IDS
+from fidex.service.actuator import BACKENDS, BackendError, open_device
+from fidex.service.actuator.feetech import FeetechArm
+from fidex.service.actuator.lerobot_backend import LeRobotUnavailableError
+from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS
 
 
 def write_calibration(path):

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from service.actuator.lerobot_calibration import (SO100_MOTOR_IDS, CalibrationError, MotorCalibration,
+from fidex.service.actuator.lerobot_calibration import (SO100_MOTOR_IDS, CalibrationError, MotorCalibration,
                                                   apply_offsets, calibration_path, calibration_root,
                                                   check_motor_map, load_calibration, rad_to_ticks,
                                                   save_calibration, ticks_to_rad)

@@ -11,9 +11,9 @@ import math
 import pytest
 import serial
 
-from service.actuator.device import DeviceError
-from service.actuator.feetech import FeetechArm, FeetechError, decode_sign_magnitude, encode_sign_magnitude
-from service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
+from fidex.service.actuator.device import DeviceError
+from fidex.service.actuator.feetech import FeetechArm, FeetechError, decode_sign_magnitude, encode_sign_magnitude
+from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
 from servo_bus_emulator import (GOAL_POSITION, HOMING_OFFSET, MAX_LIMIT, MIN_LIMIT, PING, SYNC_READ,
                                       SYNC_WRITE, EmulatedServo, ServoBusEmulator, packet)
 

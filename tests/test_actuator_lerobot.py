@@ -10,10 +10,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from service.actuator.device import DeviceError
-from service.actuator.lerobot_backend import (LeRobotArm, LeRobotUnavailableError, lerobot_to_rad, rad_to_lerobot,
+from fidex.service.actuator.device import DeviceError
+from fidex.service.actuator.lerobot_backend import (LeRobotArm, LeRobotUnavailableError, lerobot_to_rad, rad_to_lerobot,
                                               so_follower_arm)
-from service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
+from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
 
 RANGES = {"shoulder_pan": (758, 3292), "shoulder_lift": (822, 3140), "elbow_flex": (850, 3080),
           "wrist_flex": (870, 3210), "wrist_roll": (0, 4095), "gripper": (2025, 3495)}

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.actuator.safety import (ARM_MAX_OFFSET_RAD, GRIPPER_MAX_OFFSET_RAD, SafetyConfigError, SafetyLimits,
+from fidex.service.actuator.safety import (ARM_MAX_OFFSET_RAD, GRIPPER_MAX_OFFSET_RAD, SafetyConfigError, SafetyLimits,
                                      Watchdog, check_offsets, safe_command)
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")

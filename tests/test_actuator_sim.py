@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from fidex_graph.camera import CameraIntrinsics
-from service.actuator.device import DeviceError
-from service.actuator.safety import SafetyLimits, safe_command
-from service.actuator.sim_backend import SimArm
-from service.sim import ArmFaults, SceneStyle, SimWorld
+from fidex.service.actuator.device import DeviceError
+from fidex.service.actuator.safety import SafetyLimits, safe_command
+from fidex.service.actuator.sim_backend import SimArm
+from fidex.service.sim import ArmFaults, SceneStyle, SimWorld
 
 SMALL_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
 
@@ -63,7 +63,7 @@ def test_sim_arm_refuses_use_when_not_connected_and_bad_targets(world):
 
 
 def test_open_device_builds_a_sim_arm(world, so100):
-    from service.actuator import open_device
+    from fidex.service.actuator import open_device
 
     arm = open_device("sim", so100, world=world)
     assert isinstance(arm, SimArm) and arm.world is world

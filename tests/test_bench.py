@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tools.bench.metrics import failed, mask_iou, score
+from fidex.tools.bench.metrics import failed, mask_iou, score
 
 STATE_KEYS = {"method", "mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
               "ms_per_frame", "fail_rate", "frames"}
@@ -45,9 +45,9 @@ def test_scores_of_a_perfect_and_an_off_estimate(so100):
 
 
 def test_a_tiny_run_writes_every_output(so100, tmp_path: Path):
-    from tools.bench.methods import Methods
-    from tools.bench.report import write_plots, write_report, write_results
-    from tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+    from fidex.tools.bench.methods import Methods
+    from fidex.tools.bench.report import write_plots, write_report, write_results
+    from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
 
     size = BenchSize(worlds=1, poses_per_world=3, robustness_frames=1, hand_eye_worlds=1)
     methods = Methods(so100)
@@ -77,7 +77,7 @@ def test_a_tiny_run_writes_every_output(so100, tmp_path: Path):
 
 
 def test_latency_of_the_services_on_loopback(so100):
-    from tools.bench.latency import latency
+    from fidex.tools.bench.latency import latency
 
     measured = latency(so100, 0, 3, lambda *args: None)
     assert measured["frames"] == 3 and measured["frames_with_encoders"] >= 1

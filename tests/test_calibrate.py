@@ -13,11 +13,11 @@ import pytest
 import zenoh
 
 from fidex_graph.camera import save_camera_yaml
-from service import protocol
-from service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
-from service.protocol import ErrorMessage, OffsetsMessage
+from fidex.service import protocol
+from fidex.service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
+from fidex.service.protocol import ErrorMessage, OffsetsMessage
 from zenoh_helpers import config, free_endpoint
-from tools import calibrate_command
+from fidex.tools import calibrate_command
 
 SEED = 16  # `fidex estimate --demo`'s scene: five boards in view
 
@@ -32,7 +32,7 @@ def fidex_calibrate(*argv):
 @pytest.fixture(scope="module")
 def scene(so100, tmp_path_factory):
     """(image, camera.yaml, encoders.json, true offsets in rad) of one simulated view."""
-    from service.sim import sample_world
+    from fidex.service.sim import sample_world
 
     folder = tmp_path_factory.mktemp("scene")
     with sample_world(so100, np.random.default_rng(SEED)) as world:

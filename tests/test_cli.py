@@ -10,7 +10,7 @@ import pytest
 
 from fidex_graph.camera import save_camera_yaml
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
-from tools.cli import main
+from fidex.tools.cli import main
 
 REQUIRED_KEYS = {"image", "status", "reason", "joints", "joint_sigmas", "base_T_camera", "boards", "solve_ms",
                  "total_ms", "camera_matrix"}
@@ -105,10 +105,10 @@ def test_bad_yaml_and_bad_encoders(capsys, scene_files, tmp_path):
 
 
 def test_demo_and_console_script():
-    done = subprocess.run([sys.executable, "-m", "tools.cli", "estimate", "--demo"], capture_output=True, text=True,
+    done = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--demo"], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
     row = json.loads(done.stdout)
     assert row["status"] == "ok" and "camera position error" in done.stderr
-    helped = subprocess.run([sys.executable, "-m", "tools.cli", "estimate", "--help"], capture_output=True, text=True)
+    helped = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--help"], capture_output=True, text=True)
     assert helped.returncode == 0 and "--encoders" in helped.stdout and "examples:" in helped.stdout

@@ -1,10 +1,10 @@
-"""service.control's delta refinement on a fake plant with known faults, and the bench's control table."""
+"""fidex.service.control's delta refinement on a fake plant with known faults, and the bench's control table."""
 
 import numpy as np
 import pytest
 
 from fidex_graph.estimator import FAILED, OK, FrameEstimate
-from service.control import (APPROACH_RAD, approach_point, calibrated_command, delta_refinement_step, move,
+from fidex.service.control import (APPROACH_RAD, approach_point, calibrated_command, delta_refinement_step, move,
                              observed_joints)
 
 NAMES = ("pan", "lift", "jaw")
@@ -128,7 +128,7 @@ def test_rejects_bad_settings():
 
 
 def test_delta_refinement_beats_both_open_loop_moves_in_simulation(so100):
-    from tools.bench.control import CONTROL_METHODS, control
+    from fidex.tools.bench.control import CONTROL_METHODS, control
 
     rows = {row["method"]: row for row in control(so100, 0, 1, 1, lambda *args: None)}
     assert tuple(rows) == CONTROL_METHODS

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from service import protocol
-from service.protocol import EncoderMessage, OffsetsMessage, SimTruthMessage, StateMessage
-from tools.demo.overlay import crop_around, tile_strip
-from tools.demo.processes import Children
+from fidex.service import protocol
+from fidex.service.protocol import EncoderMessage, OffsetsMessage, SimTruthMessage, StateMessage
+from fidex.tools.demo.overlay import crop_around, tile_strip
+from fidex.tools.demo.processes import Children
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
 
 
 def demo(out, endpoint, *extra):
-    return subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--headless", "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "fidex.tools.cli", "demo", "--headless", "--out", str(out),
                              "-l", endpoint, *extra], cwd=REPO, env={**os.environ, "MUJOCO_GL": "egl"},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -165,7 +165,7 @@ def test_a_busy_endpoint_is_one_line_not_a_traceback(tmp_path):
     ("sim", ["--physics-rate", "20"], "at least 50 Hz"),
 ])
 def test_bad_options_are_one_line(tmp_path, command, argv, message):
-    result = subprocess.run([sys.executable, "-m", "tools.cli", command, *argv, "-l", free_endpoint()], cwd=tmp_path,
+    result = subprocess.run([sys.executable, "-m", "fidex.tools.cli", command, *argv, "-l", free_endpoint()], cwd=tmp_path,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert result.stderr.strip() == result.stderr.strip().splitlines()[0] and message in result.stderr, result.stderr
@@ -201,7 +201,7 @@ def test_fidex_move_brings_the_shared_simulated_arm_to_a_target(tmp_path):
                                               .payload.to_bytes())
             target = {"elbow_flex": truth.joints["elbow_flex"] - np.radians(8),
                       "wrist_flex": truth.joints["wrist_flex"] + np.radians(5)}
-            moved = subprocess.run([sys.executable, "-m", "tools.cli", "move", json.dumps(target), "--tolerance-deg",
+            moved = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "move", json.dumps(target), "--tolerance-deg",
                                     "0.3", *client], cwd=REPO, capture_output=True, text=True, timeout=120)
             assert moved.returncode == 0, moved.stdout + moved.stderr
             assert moved.stdout.splitlines()[0].startswith("move: max error")

@@ -11,7 +11,7 @@ import pytest
 
 from fidex_graph import synthetic
 from fidex_graph.detection import detect_markers, make_detector
-from tools.measure_detector import UpscaledDetector
+from fidex.tools.measure_detector import UpscaledDetector
 
 SEEDS = range(6)
 

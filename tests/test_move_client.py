@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from service import protocol
-from service.actuator.safety import SafetyLimits, Watchdog, safe_command
-from service.control import move
-from service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration, ramp_toward
-from service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, StateMessage
+from fidex.service import protocol
+from fidex.service.actuator.safety import SafetyLimits, Watchdog, safe_command
+from fidex.service.control import move
+from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration, ramp_toward
+from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, StateMessage
 
 JOINTS = ("shoulder_pan", "elbow_flex")
 TRUE_OFFSETS = {"shoulder_pan": 0.05, "elbow_flex": -0.04}
@@ -24,7 +24,7 @@ class FakeServices:
     """An actuator (readings out at 50 Hz) inside the real actuator's envelope, and an estimator
     (true angles out at 20 Hz).
 
-    As service.actuator_service does: each command goes through safe_command against the present
+    As fidex.service.actuator_service does: each command goes through safe_command against the present
     reading, with dt the time since the previous command sent (command_stale_after_s after a hold),
     and the watchdog makes the arm hold its reading once commands stop.
     """
@@ -222,7 +222,7 @@ def test_a_failing_publish_is_logged_and_the_stream_goes_on(peers, limits, caplo
     arm = ZenohArm(client_side, "so100", speed_rad_s=1.0)
     arm._publisher = _FlakyPublisher(arm._publisher, failures=3)
     try:
-        with caplog.at_level(logging.INFO, logger="service.move_client"):
+        with caplog.at_level(logging.INFO, logger="fidex.service.move_client"):
             arm.command({"shoulder_pan": 0.3})
             assert arm.settle()
     finally:
@@ -234,7 +234,7 @@ def test_a_failing_publish_is_logged_and_the_stream_goes_on(peers, limits, caplo
 
 
 def test_fidex_move_reports_bad_targets_and_absent_services_in_one_line(capsys):
-    from tools.cli import main
+    from fidex.tools.cli import main
     for argv, message in ((["{not json"], "not JSON"), (['{"tail": 1}'], "unknown joints"),
                           (['{"elbow_flex": 1}', "-e", "tcp/127.0.0.1:1", "--timeout", "0.5"], "no ")):
         code = main(["move", *argv])

@@ -8,8 +8,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from service import protocol
-from service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ErrorMessage, ImageHeader,
+from fidex.service import protocol
+from fidex.service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ErrorMessage, ImageHeader,
                               OffsetsMessage, ProtocolError, SimTruthMessage, StateMessage)
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")

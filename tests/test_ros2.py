@@ -11,9 +11,9 @@ import zenoh
 import zenoh.ext
 from rosbags.typesys import Stores, get_typestore
 
-from service.ros2 import (JOINT_STATE_TYPE_HASH, JointStatePublisher, encode_joint_state, rmw_attachment,
+from fidex.service.ros2 import (JOINT_STATE_TYPE_HASH, JointStatePublisher, encode_joint_state, rmw_attachment,
                           topic_key)
-from service.zenoh_args import add_zenoh_arguments, zenoh_config
+from fidex.service.zenoh_args import add_zenoh_arguments, zenoh_config
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

@@ -20,11 +20,11 @@ from rosbags.typesys import Stores, get_typestore
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
-from service import protocol
-from service.estimator_service import EstimatorService, ServiceSettings
-from service.frame_sources import FrameSource, SimSource, SourceError, VideoSource
-from service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
-from service.ros2 import topic_key
+from fidex.service import protocol
+from fidex.service.estimator_service import EstimatorService, ServiceSettings
+from fidex.service.frame_sources import FrameSource, SimSource, SourceError, VideoSource
+from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
+from fidex.service.ros2 import topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
 
 SIM_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
@@ -185,7 +185,7 @@ def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):
 
 
 def run_fidex(*argv, timeout=60):
-    return subprocess.run([sys.executable, "-m", "tools.cli", *argv], cwd=REPO, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "fidex.tools.cli", *argv], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, "MUJOCO_GL": "egl"})
 
 
@@ -206,7 +206,7 @@ def test_bad_sources_and_options_fail_in_one_line(argv, message):
 
 def test_fidex_serve_publishes_and_stops_cleanly_on_sigterm():
     endpoint = free_endpoint()
-    process = subprocess.Popen([sys.executable, "-m", "tools.cli", "serve", "--camera-source", "sim",
+    process = subprocess.Popen([sys.executable, "-m", "fidex.tools.cli", "serve", "--camera-source", "sim",
                                 "--sim-resolution", "320x180", "-l", endpoint], cwd=REPO,
                                env={**os.environ, "MUJOCO_GL": "egl"}, stderr=subprocess.PIPE, text=True)
     try:

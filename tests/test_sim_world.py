@@ -18,11 +18,11 @@ from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.synthetic import Scene, project_corners
 from fidex_graph.transforms import invert
-from service.sim import ArmFaults, SceneStyle, ServoModel, SimWorld, SimWorldError, sample_world
-from service.sim.camera import SimCameraError, fovy_deg
-from service.sim.faults import quantise
-from service.sim.mjcf import mass_properties
-from service.sim.textures import board_texture
+from fidex.service.sim import ArmFaults, SceneStyle, ServoModel, SimWorld, SimWorldError, sample_world
+from fidex.service.sim.camera import SimCameraError, fovy_deg
+from fidex.service.sim.faults import quantise
+from fidex.service.sim.mjcf import mass_properties
+from fidex.service.sim.textures import board_texture
 
 SMALL_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
 FULL_CAMERA = CameraIntrinsics.pinhole(900.0, 1280, 720)

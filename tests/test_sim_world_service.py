@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from fidex_graph.synthetic import scene_camera
-from service import protocol
-from service.actuator import DeviceError, open_device
-from service.frame_sources import SourceError, ZenohSource
-from service.protocol import CameraInfoMessage, EncoderMessage, ImageHeader, SimTruthMessage
+from fidex.service import protocol
+from fidex.service.actuator import DeviceError, open_device
+from fidex.service.frame_sources import SourceError, ZenohSource
+from fidex.service.protocol import CameraInfoMessage, EncoderMessage, ImageHeader, SimTruthMessage
 from zenoh_helpers import REPO, Inbox, free_endpoint, validate
 
 SEED = 16
@@ -37,8 +37,8 @@ class WorldThread:
             raise self.error
 
     def _run(self, robot, session):
-        from service.sim import sample_world_at_scale
-        from service.sim_world_service import SimWorldService
+        from fidex.service.sim import sample_world_at_scale
+        from fidex.service.sim_world_service import SimWorldService
 
         try:
             with sample_world_at_scale(robot, np.random.default_rng(SEED), scene_camera(*SIZE)) as world, \
@@ -137,7 +137,7 @@ def test_the_zenoh_source_says_when_no_camera_answers(peers):
                                   ["actuate", "--backend", "sim", "--no-estimator", "-e"]])
 def test_a_machine_where_mujoco_cannot_load_gets_one_line(argv):
     endpoint = [free_endpoint()] if argv[-1] in ("-l", "-e") else []
-    result = subprocess.run([sys.executable, "-m", "tools.cli", *argv, *endpoint], cwd=REPO, capture_output=True,
+    result = subprocess.run([sys.executable, "-m", "fidex.tools.cli", *argv, *endpoint], cwd=REPO, capture_output=True,
                             text=True, timeout=60, env={**os.environ, "MUJOCO_GL": "no-such-backend"})
     assert result.returncode != 0
     lines = result.stderr.strip().splitlines()

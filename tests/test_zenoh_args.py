@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, zenoh_config
+from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, zenoh_config
 
 
 def configured(*argv, **defaults):

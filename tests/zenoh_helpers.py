@@ -9,8 +9,8 @@ from pathlib import Path
 import jsonschema
 import zenoh
 
-from service import protocol
-from service.zenoh_args import add_zenoh_arguments, zenoh_config
+from fidex.service import protocol
+from fidex.service.zenoh_args import add_zenoh_arguments, zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 10.0

@@ -13,14 +13,14 @@ from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
-from service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, open_device
-from service.actuator.lerobot_calibration import CalibrationError
-from service.actuator.safety import SafetyConfigError
-from service.actuator_service import ActuatorService, ActuatorSettings
-from service.sim_loading import SimUnavailable, load_sim
-from service.zenoh_args import (DEFAULT_LISTEN, ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session,
+from fidex.service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, open_device
+from fidex.service.actuator.lerobot_calibration import CalibrationError
+from fidex.service.actuator.safety import SafetyConfigError
+from fidex.service.actuator_service import ActuatorService, ActuatorSettings
+from fidex.service.sim_loading import SimUnavailable, load_sim
+from fidex.service.zenoh_args import (DEFAULT_LISTEN, ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session,
                                zenoh_config)
-from tools.cli_shell import stop_on_signals
+from fidex.tools.cli_shell import stop_on_signals
 
 # The private sim world is only read, never rendered, by the actuator: its camera is kept small and cheap.
 SIM_IMAGE_SIZE = (320, 180)

@@ -34,11 +34,11 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from fidex_graph.robots import load_robot
-    from tools.bench.control import control
-    from tools.bench.latency import latency
-    from tools.bench.methods import Methods
-    from tools.bench.report import write_plots, write_report, write_results
-    from tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+    from fidex.tools.bench.control import control
+    from fidex.tools.bench.latency import latency
+    from fidex.tools.bench.methods import Methods
+    from fidex.tools.bench.report import write_plots, write_report, write_results
+    from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
 
     try:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
 
-    python -m tools.bench_estimator [--scenes N] [--seed S] [--out results.json]
+    python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
 camera 0.45-0.8 m away looking down 30-65 deg). Joint errors are taken over the joints the
@@ -174,7 +174,7 @@ def markdown(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.bench_estimator", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m fidex.tools.bench_estimator", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=200, help="rendered scenes (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene sequence (default: %(default)s)")

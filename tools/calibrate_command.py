@@ -18,12 +18,12 @@ from fidex_graph.exoskeleton import SpecError
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import Robot, UnknownRobotError, load_robot
-from service import protocol
-from service.actuator import SafetyLimits, check_offsets
-from service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
-from service.move_client import MoveError, estimator_calibration
-from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
-from tools.estimate_command import InputError, read_encoders
+from fidex.service import protocol
+from fidex.service.actuator import SafetyLimits, check_offsets
+from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
+from fidex.service.move_client import MoveError, estimator_calibration
+from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from fidex.tools.estimate_command import InputError, read_encoders
 
 EXAMPLES = """
 examples:

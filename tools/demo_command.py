@@ -16,15 +16,15 @@ import numpy as np
 import zenoh
 
 from fidex_graph.robots import UnknownRobotError, load_robot
-from service.frame_sources import SourceError, camera_info
-from service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
-from service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
-from tools.cli_shell import stop_on_signals
-from tools.demo.overlay import tile_strip
-from tools.demo.processes import ChildFailed, Children
-from tools.demo.run import DemoError, DemoRun, DemoStopped, Observer, Outcome, summary_rows
-from tools.demo.targets import pick_targets
-from tools.sim_command import DEFAULT_SEED
+from fidex.service.frame_sources import SourceError, camera_info
+from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
+from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from fidex.tools.cli_shell import stop_on_signals
+from fidex.tools.demo.overlay import tile_strip
+from fidex.tools.demo.processes import ChildFailed, Children
+from fidex.tools.demo.run import DemoError, DemoRun, DemoStopped, Observer, Outcome, summary_rows
+from fidex.tools.demo.targets import pick_targets
+from fidex.tools.sim_command import DEFAULT_SEED
 
 STARTUP_S = 120.0  # the services have this long to come up
 

@@ -18,7 +18,7 @@ from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
-from service.sim_loading import SimUnavailable, load_sim
+from fidex.service.sim_loading import SimUnavailable, load_sim
 
 EXAMPLES = """
 examples:

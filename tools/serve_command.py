@@ -16,11 +16,11 @@ from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
-from service.estimator_service import EstimatorService, ServiceSettings
-from service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
-from service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
-from service.zenoh_args import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
-from tools.cli_shell import image_size, stop_on_signals
+from fidex.service.estimator_service import EstimatorService, ServiceSettings
+from fidex.service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
+from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
+from fidex.service.zenoh_args import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
+from fidex.tools.cli_shell import image_size, stop_on_signals
 
 EXAMPLES = f"""
 examples:

@@ -13,9 +13,9 @@ from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
-from service.sim_loading import SimUnavailable, load_sim
-from service.zenoh_args import ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
-from tools.cli_shell import image_size, stop_on_signals
+from fidex.service.sim_loading import SimUnavailable, load_sim
+from fidex.service.zenoh_args import ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
+from fidex.tools.cli_shell import image_size, stop_on_signals
 
 DEFAULT_SEED = 16  # a world whose camera sees all six boards (as `fidex estimate --demo`'s)
 
@@ -71,7 +71,7 @@ def run(args) -> int:
         except SimUnavailable as err:
             print(f"fidex sim: {err}", file=sys.stderr)
             return 1
-        from service.sim_world_service import SimWorldService  # with MuJoCo, now loaded
+        from fidex.service.sim_world_service import SimWorldService  # with MuJoCo, now loaded
         with world:
             try:
                 session = open_session(config)

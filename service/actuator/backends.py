@@ -4,7 +4,7 @@
   file at LeRobot's default place); baudrate; write_calibration (write the file into the servos);
   reply_timeout_ms.
 - lerobot: port; robot_id; calibration_dir.
-- sim: world (a service.sim.SimWorld, in this process).
+- sim: world (a fidex.service.sim.SimWorld, in this process).
 - sim-world: session (an open Zenoh session on which a `fidex sim` world runs); connect_timeout_s.
 """
 
@@ -15,8 +15,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from fidex_graph.robots import Robot
-from service.actuator.device import ArmDevice
-from service.actuator.lerobot_calibration import calibration_path, load_calibration
+from fidex.service.actuator.device import ArmDevice
+from fidex.service.actuator.lerobot_calibration import calibration_path, load_calibration
 
 
 class BackendError(ValueError):
@@ -26,7 +26,7 @@ class BackendError(ValueError):
 def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, robot_id: str | None = None,
              baudrate: int | None = None, write_calibration: bool = False,
              reply_timeout_ms: float | None = None) -> ArmDevice:
-    from service.actuator.feetech import DEFAULT_BAUDRATE, DEFAULT_REPLY_TIMEOUT_MS, FeetechArm
+    from fidex.service.actuator.feetech import DEFAULT_BAUDRATE, DEFAULT_REPLY_TIMEOUT_MS, FeetechArm
 
     if (calibration is None) == (robot_id is None):
         raise BackendError("feetech: give exactly one of calibration (a file) and robot_id (LeRobot's robot id)")
@@ -37,19 +37,19 @@ def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, 
 
 
 def _lerobot(robot: Robot, *, port: str, robot_id: str, calibration_dir: str | Path | None = None) -> ArmDevice:
-    from service.actuator.lerobot_backend import so_follower_arm
+    from fidex.service.actuator.lerobot_backend import so_follower_arm
 
     return so_follower_arm(port, robot_id, None if calibration_dir is None else Path(calibration_dir))
 
 
 def _sim(robot: Robot, *, world) -> ArmDevice:
-    from service.actuator.sim_backend import SimArm
+    from fidex.service.actuator.sim_backend import SimArm
 
     return SimArm(world)
 
 
 def _sim_world(robot: Robot, *, session, connect_timeout_s: float = 10.0) -> ArmDevice:
-    from service.actuator.sim_world_backend import SimWorldArm
+    from fidex.service.actuator.sim_world_backend import SimWorldArm
 
     return SimWorldArm(session, robot.name, robot.model.joint_names, connect_timeout_s)
 

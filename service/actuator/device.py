@@ -20,7 +20,7 @@ class DeviceError(RuntimeError):
 class ArmDevice(abc.ABC):
     """An arm behind connect / read / send / disconnect; use it as a context manager.
 
-    Backends do not apply fidex's safety envelope (service.actuator.safety does, before `send`);
+    Backends do not apply fidex's safety envelope (fidex.service.actuator.safety does, before `send`);
     they only clamp to what the hardware itself accepts and report what they actually sent.
     """
 

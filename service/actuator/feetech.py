@@ -24,8 +24,8 @@ from collections.abc import Mapping
 import scservo_sdk as scs
 import serial
 
-from service.actuator.device import ArmDevice, DeviceError, checked_targets
-from service.actuator.lerobot_calibration import (
+from fidex.service.actuator.device import ArmDevice, DeviceError, checked_targets
+from fidex.service.actuator.lerobot_calibration import (
     Calibration, MotorCalibration, check_motor_map, rad_to_ticks, ticks_to_rad)
 
 STS3215_MODEL = 777

@@ -16,8 +16,8 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
-from service.actuator.device import ArmDevice, DeviceError, checked_targets
-from service.actuator.lerobot_calibration import (
+from fidex.service.actuator.device import ArmDevice, DeviceError, checked_targets
+from fidex.service.actuator.lerobot_calibration import (
     Calibration, MotorCalibration, check_motor_map, rad_to_present, ticks_to_rad)
 
 DEGREES = "degrees"  # LeRobot MotorNormMode values

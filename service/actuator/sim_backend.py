@@ -1,4 +1,4 @@
-"""SimArm: the simulated SO-100 (service.sim.SimWorld) behind the device interface.
+"""SimArm: the simulated SO-100 (fidex.service.sim.SimWorld) behind the device interface.
 
 Thin on purpose: the world already speaks the calibrated frame (its readings are
 quantise(motor) - true offset, its commands drive the motor to target + true offset). The caller
@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from service.actuator.device import ArmDevice, DeviceError, checked_targets
-from service.sim.world import SimWorld
+from fidex.service.actuator.device import ArmDevice, DeviceError, checked_targets
+from fidex.service.sim.world import SimWorld
 
 
 class SimArm(ArmDevice):

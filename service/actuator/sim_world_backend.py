@@ -1,4 +1,4 @@
-"""SimWorldArm: the servos of a running `fidex sim` world (service.sim_world_service), over Zenoh.
+"""SimWorldArm: the servos of a running `fidex sim` world (fidex.service.sim_world_service), over Zenoh.
 
 The world's bus: readings arrive on `fidex/<robot>/sim/servos` at its physics rate and `send`
 puts the goals on `fidex/<robot>/sim/goal`, both in the servos' calibrated frame as a SimArm's.
@@ -13,9 +13,9 @@ from collections.abc import Mapping
 
 import zenoh
 
-from service import protocol
-from service.actuator.device import ArmDevice, DeviceError, checked_targets
-from service.protocol import CommandMessage, EncoderMessage, ProtocolError
+from fidex.service import protocol
+from fidex.service.actuator.device import ArmDevice, DeviceError, checked_targets
+from fidex.service.protocol import CommandMessage, EncoderMessage, ProtocolError
 
 
 class SimWorldArm(ArmDevice):

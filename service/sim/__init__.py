@@ -4,9 +4,9 @@
 synthetic scenes. See docs/simulation.md.
 """
 
-from service.sim.faults import ArmFaults, ServoModel
-from service.sim.style import SceneStyle
-from service.sim.world import SimWorld, SimWorldError, sample_world, sample_world_at_scale
+from fidex.service.sim.faults import ArmFaults, ServoModel
+from fidex.service.sim.style import SceneStyle
+from fidex.service.sim.world import SimWorld, SimWorldError, sample_world, sample_world_at_scale
 
 __all__ = ["ArmFaults", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world",
            "sample_world_at_scale"]

@@ -40,10 +40,10 @@ from fidex_graph.exoskeleton import BoardSpec  # noqa: E402
 from fidex_graph.meshes import MeshError, resolve_mesh_filename  # noqa: E402
 from fidex_graph.robot_model import Joint  # noqa: E402
 from fidex_graph.robots import Robot  # noqa: E402
-from service.sim.camera import fovy_deg  # noqa: E402
-from service.sim.faults import ArmFaults, FaultError, ServoModel  # noqa: E402
-from service.sim.style import SceneStyle  # noqa: E402
-from service.sim.textures import board_texture, png_bytes, table_texture  # noqa: E402
+from fidex.service.sim.camera import fovy_deg  # noqa: E402
+from fidex.service.sim.faults import ArmFaults, FaultError, ServoModel  # noqa: E402
+from fidex.service.sim.style import SceneStyle  # noqa: E402
+from fidex.service.sim.textures import board_texture, png_bytes, table_texture  # noqa: E402
 
 TIMESTEP_S = 0.001  # physics step: at 2 ms the stiff play (PLAY_SOLREF) made some links hunt between its stops
 # The play's end stops and friction: stiff and critically damped. With MuJoCo's default softness a

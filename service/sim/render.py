@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render on the CPU through
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from service.sim_loading import HEADLESS_HINT, SimUnavailable  # noqa: E402
+from fidex.service.sim_loading import HEADLESS_HINT, SimUnavailable  # noqa: E402
 
 MAX_SCENE_GEOMS = 1000  # an SO-100 scene draws ~25 geoms
 

@@ -22,11 +22,11 @@ from fidex_graph.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.robots import Robot  # noqa: E402
 from fidex_graph.synthetic import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
 from fidex_graph.transforms import invert  # noqa: E402
-from service.sim.camera import mujoco_camera_pose  # noqa: E402
-from service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
-from service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model  # noqa: E402
-from service.sim.render import OffscreenRenderer  # noqa: E402
-from service.sim.style import SceneStyle  # noqa: E402
+from fidex.service.sim.camera import mujoco_camera_pose  # noqa: E402
+from fidex.service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
+from fidex.service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model  # noqa: E402
+from fidex.service.sim.render import OffscreenRenderer  # noqa: E402
+from fidex.service.sim.style import SceneStyle  # noqa: E402
 
 SETTLE_CHUNK_S = 0.05  # settle() checks for rest this often (simulated time)
 

@@ -5,8 +5,8 @@ for each target, drawn with its camera like fidex_graph.synthetic's scenes so th
 seen, the arm starts from that same start pose for every method:
 
 - naive_move: the target angles sent as they are;
-- ours_no_delta: target - the calibrated offsets (service.control.calibrated_command);
-- ours_delta: the same, then up to CORRECTIONS delta-refinement steps (service.control.move).
+- ours_no_delta: target - the calibrated offsets (fidex.service.control.calibrated_command);
+- ours_delta: the same, then up to CORRECTIONS delta-refinement steps (fidex.service.control.move).
 
 Scores compare the true final pose with the target: end-effector error and the IoU of the
 robot's masks at the two poses, from the target's camera.
@@ -22,9 +22,9 @@ from fidex_graph.estimator import FrameEstimate
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robots import Robot
 from fidex_graph.synthetic import sample_scene
-from service.control import move, observed_joints
-from service.sim.world import SimWorld
-from tools.bench.metrics import FrameScore, score
+from fidex.service.control import move, observed_joints
+from fidex.service.sim.world import SimWorld
+from fidex.tools.bench.metrics import FrameScore, score
 
 CONTROL_METHODS = ("naive_move", "ours_no_delta", "ours_delta")
 CORRECTIONS = 3
@@ -33,7 +33,7 @@ TOLERANCE_RAD = np.radians(0.1)
 
 @dataclass
 class _Recorder:
-    """A SimWorld as service.control's plant; `capture` (once per step, at rest) also keeps the true
+    """A SimWorld as fidex.service.control's plant; `capture` (once per step, at rest) also keeps the true
     link angles (rad)."""
 
     world: SimWorld

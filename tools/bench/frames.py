@@ -16,7 +16,7 @@ from fidex_graph.board_observation import BoardObservation, group_by_board
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.robots import Robot
 from fidex_graph.synthetic import LOOK_AT_BASE_M, sample_scene
-from service.sim.world import SimWorld
+from fidex.service.sim.world import SimWorld
 
 
 @dataclass

@@ -16,13 +16,13 @@ import numpy as np
 import zenoh
 
 from fidex_graph.robots import Robot
-from service import protocol
-from service.actuator import SafetyLimits
-from service.actuator.sim_backend import SimArm
-from service.actuator_service import ActuatorService, ActuatorSettings
-from service.estimator_service import EstimatorService
-from service.frame_sources import SimSource
-from service.protocol import StateMessage
+from fidex.service import protocol
+from fidex.service.actuator import SafetyLimits
+from fidex.service.actuator.sim_backend import SimArm
+from fidex.service.actuator_service import ActuatorService, ActuatorSettings
+from fidex.service.estimator_service import EstimatorService
+from fidex.service.frame_sources import SimSource
+from fidex.service.protocol import StateMessage
 
 ENCODER_RATE_HZ = 100.0
 

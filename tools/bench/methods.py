@@ -18,7 +18,7 @@ from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.robots import Robot
 from fidex_graph.transforms import invert
-from tools.bench.frames import SimFrame
+from fidex.tools.bench.frames import SimFrame
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.bench.control import CORRECTIONS
-from tools.bench.run import StateResults
+from fidex.tools.bench.control import CORRECTIONS
+from fidex.tools.bench.run import StateResults
 
 # The paper's real-arm numbers, for orientation only (a real SO-100, not this simulation).
 PAPER = {

@@ -14,10 +14,10 @@ from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.robots import Robot
 from fidex_graph.synthetic import sample_scene
 from fidex_graph.transforms import invert, make_transform, rotation_angle
-from service.sim.world import SimWorld
-from tools.bench.frames import SimFrame, simulated_frames
-from tools.bench.methods import Methods
-from tools.bench.metrics import FrameScore, failed, score
+from fidex.service.sim.world import SimWorld
+from fidex.tools.bench.frames import SimFrame, simulated_frames
+from fidex.tools.bench.methods import Methods
+from fidex.tools.bench.metrics import FrameScore, failed, score
 
 OBSERVABLE_BOUND_DEG = 1.0  # a joint is observable when its Cramér-Rao bound is under this
 BASE_MARKERS = 4  # state-estimation views show at least this many base-board markers

@@ -9,7 +9,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.projection import project
 from fidex_graph.transforms import invert, transform_points
-from tools.bench.metrics import END_EFFECTOR_LINK, GRIPPER_P_END_EFFECTOR
+from fidex.tools.bench.metrics import END_EFFECTOR_LINK, GRIPPER_P_END_EFFECTOR
 
 TARGET_BGR = (60, 220, 60)  # green: where the arm was asked to go
 ESTIMATE_BGR = (230, 60, 230)  # magenta: where fidex sees it

@@ -4,7 +4,7 @@ Each child runs in a session of its own (a Ctrl-C at the terminal reaches only t
 then stops the children in order), logs to a file in the output folder, and is stopped with
 SIGINT, then SIGTERM, then SIGKILL, each after a grace period. Should the demo itself die
 without stopping them (SIGKILL), each child gets SIGTERM from the kernel
-(tools.parent_watch) rather than running on as an orphan.
+(fidex.tools.parent_watch) rather than running on as an orphan.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from tools.parent_watch import EXIT_WITH_PARENT
+from fidex.tools.parent_watch import EXIT_WITH_PARENT
 
 GRACE_S = 5.0  # per signal, before the next harder one
 
@@ -50,7 +50,7 @@ class Children:
 
     def start(self, name: str, fidex_args: list[str]) -> Child:
         self._log_dir.mkdir(parents=True, exist_ok=True)
-        child = Child(name, fidex_args[0], [sys.executable, "-m", "tools.cli", "-v", *fidex_args],
+        child = Child(name, fidex_args[0], [sys.executable, "-m", "fidex.tools.cli", "-v", *fidex_args],
                       self._log_dir / f"{name}.log")
         env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1",
                EXIT_WITH_PARENT: str(os.getpid())}

@@ -2,12 +2,12 @@
 against the simulated world's truth.
 
 - naive: the target sent as it is, trusting the encoders' calibration;
-- calibrated: target - the estimator's offsets (service.control.calibrated_command);
-- calibrated + delta: the same move, then delta refinement (service.control.move) until every
+- calibrated: target - the estimator's offsets (fidex.service.control.calibrated_command);
+- calibrated + delta: the same move, then delta refinement (fidex.service.control.move) until every
   observed joint is within TOLERANCE_RAD or CORRECTIONS corrections are spent.
 
 Every way leaves from the start pose, so the gears' play starts alike. The arm moves through
-service.move_client.ZenohArm, exactly as `fidex move` drives it.
+fidex.service.move_client.ZenohArm, exactly as `fidex move` drives it.
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ import zenoh
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.robots import Robot
-from service import protocol
-from service.control import move
-from service.move_client import StateWatch, ZenohArm
-from service.protocol import ProtocolError, SimTruthMessage, StateMessage
-from tools.bench.metrics import end_effector_error
-from tools.demo.overlay import overlay
+from fidex.service import protocol
+from fidex.service.control import move
+from fidex.service.move_client import StateWatch, ZenohArm
+from fidex.service.protocol import ProtocolError, SimTruthMessage, StateMessage
+from fidex.tools.bench.metrics import end_effector_error
+from fidex.tools.demo.overlay import overlay
 
 WAYS = ("naive", "calibrated", "calibrated + delta")
 CORRECTIONS = 3

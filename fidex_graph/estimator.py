@@ -17,16 +17,15 @@ import gtsam
 import numpy as np
 
 from fidex_graph import keys
-from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses, refined_pose
+from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.factors import (KinematicsCache, PosePriorSetup, huber_whitened_norm, corner_setup, make_corner_factor,
-                                 make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.focal import focal_from_boards
+from fidex_graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
+                                     add_joint_priors, add_marker_factor, add_shift_prior, dimension)
 from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
-                                        link_hypotheses, pose_mismatch)
+                                        link_hypotheses)
 from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert
 
 log = logging.getLogger(__name__)
 
@@ -60,16 +59,32 @@ class FrameEstimate:
     iterations: int = 0
     solve_ms: float = 0.0  # Levenberg-Marquardt alone, summed over every starting point tried
     estimate_ms: float = 0.0  # board observations to this estimate: PnP, initialisation, solves, covariance
+    # Set by the trackers (fidex_graph.tracker, fidex_graph.batch); a lone image leaves them at their defaults.
+    smoothed: bool = False  # the estimate rests on other frames too
+    lag_s: float | None = None  # the fixed-lag smoother's history (s); None for one image or a whole recording
+    predicted: bool = False  # no board was seen: the motion model (and the encoders) carried the frame
+    play: dict[str, float] | None = None  # rad, half the gear's free travel: true = reading + offset - play * side
+    play_sigmas: dict[str, float] | None = None
 
 
 @dataclass(frozen=True)
 class _Problem:
     model: RobotModel
     config: EstimatorConfig
-    observations: list[BoardObservation]
-    camera_matrix: np.ndarray
-    estimate_focal: bool
+    image: ImageData
     encoders: np.ndarray | None
+
+    @property
+    def observations(self) -> list[BoardObservation]:
+        return self.image.observations
+
+    @property
+    def formulation(self):
+        return FORMULATIONS[self.config.formulation]
+
+    def keys(self) -> FrameKeys:
+        return FrameKeys.of_frame(len(self.model.joints), shift=self.formulation.models_shift(self.config),
+                                  focal=self.image.estimate_focal)
 
 
 def estimate_frame(model: RobotModel, observations: list[BoardObservation], camera: CameraIntrinsics | None,
@@ -83,11 +98,11 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     start = time.perf_counter()
     width, height = image_size
     reasons: list[str] = []
-    encoder_vector = _encoder_vector(model, encoders)
+    readings = encoder_vector(model, encoders)
     if not observations:
         return FrameEstimate(FAILED, ["no boards detected"], estimate_ms=_ms(start))
     seen_links = {o.board.link for o in observations}
-    if encoder_vector is None and len(seen_links) == 1 and model.root not in seen_links:
+    if readings is None and len(seen_links) == 1 and model.root not in seen_links:
         return FrameEstimate(FAILED, [f"only one link seen ({next(iter(seen_links))}) without encoders: "
                                       "camera and joints cannot be separated"],
                              boards=[o.board.name for o in observations], estimate_ms=_ms(start))
@@ -96,15 +111,13 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         focal = focal_from_boards(observations, width, height) or float(max(width, height))
         camera_matrix = CameraIntrinsics.pinhole(focal, width, height).camera_matrix
         reasons.append("intrinsics unknown: focal length estimated from the boards")
-        if config.formulation != "corners":
-            reasons.append("pose priors cannot refine the focal length: corner factors used")
+        if not FORMULATIONS[config.formulation].refines_focal:
+            reasons.append(f"{config.formulation} cannot refine the focal length: corner factors used")
             config = replace(config, formulation="corners")
     else:
         camera_matrix = camera.camera_matrix
-    problem = _Problem(model, config, observations, camera_matrix, estimate_focal, encoder_vector)
-
-    hypotheses = [(o, board_pose_hypotheses(o, camera_matrix)) for o in observations]
-    guesses = _initial_guesses(problem, hypotheses)
+    problem = _problem(model, config, observations, camera_matrix, estimate_focal, readings)
+    guesses = _initial_guesses(problem)
     if not guesses:
         return FrameEstimate(FAILED, reasons + [f"no board shows {MIN_PNP_MARKERS} or more markers: nothing to place "
                                                 "the camera from"], boards=[o.board.name for o in observations],
@@ -115,21 +128,20 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         if solutions and not guess.label.startswith("branch") and (
                 min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
             continue
-        solutions.append(_solve(problem, hypotheses, guess))
+        solutions.append(_solve(problem, guess))
     best = min(solutions, key=lambda s: s.error)
     rivals = [s for s in solutions if s is not best and s.error - best.error < AMBIGUITY_ERROR
               and np.max(np.abs(s.angles() - best.angles())) > AMBIGUITY_SEPARATION_RAD]
     # Markers far off the solution are wrong detections: drop them and solve again from there.
-    outliers = best.outlier_markers(config.outlier_threshold, config.huber_k) \
-        if config.formulation == "corners" else set()
+    outliers = best.marker.outlier_markers(best.values, config.outlier_threshold, config.huber_k) \
+        if problem.formulation.finds_outlier_markers else set()
     rejected = []
     # Many markers off at once means a wrong solution, not wrong detections.
     if outliers and len(outliers) <= MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in observations):
         rejected = sorted(outliers)
         kept = [o2 for o in observations if (o2 := o.without(outliers)) is not None]
-        problem = _Problem(model, config, kept, problem.camera_matrix, estimate_focal, encoder_vector)
-        hypotheses = [(o, board_pose_hypotheses(o, camera_matrix)) for o in kept]
-        solutions.append(best := _solve(problem, hypotheses, best.as_guess()))
+        problem = _problem(model, config, kept, camera_matrix, estimate_focal, readings)
+        solutions.append(best := _solve(problem, best.as_guess()))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)
     estimate.estimate_ms = _ms(start)
@@ -140,7 +152,8 @@ def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-def _encoder_vector(model: RobotModel, encoders: dict[str, float] | None) -> np.ndarray | None:
+def encoder_vector(model: RobotModel, encoders: dict[str, float] | None) -> np.ndarray | None:
+    """Readings (rad) by joint name as a vector in model order; ValueError when they do not fit the model."""
     if encoders is None:
         return None
     unknown = set(encoders) - set(model.joint_names)
@@ -159,12 +172,17 @@ def _neutral_angles(model: RobotModel) -> np.ndarray:
     return np.clip(np.zeros(len(model.joints)), model.lower, model.upper)
 
 
-def _initial_guesses(problem: _Problem, hypotheses) -> list[InitialGuess]:
-    model = problem.model
-    observed = link_hypotheses(hypotheses)
+def _problem(model, config, observations, camera_matrix, estimate_focal, encoders) -> _Problem:
+    hypotheses = tuple(board_pose_hypotheses(o, camera_matrix) for o in observations)
+    return _Problem(model, config, ImageData(list(observations), camera_matrix, estimate_focal, hypotheses), encoders)
+
+
+def _initial_guesses(problem: _Problem) -> list[InitialGuess]:
+    model, image = problem.model, problem.image
+    observed = link_hypotheses(list(zip(image.observations, image.hypotheses)))
     prior = problem.encoders if problem.encoders is not None else _neutral_angles(model)
-    weak = [o for o, _ in hypotheses if len(o.marker_ids) < WEAK_BOARD_MARKERS]
-    guesses = kinematic_guesses(model, observed, prior, weak, problem.camera_matrix)
+    weak = [o for o in image.observations if len(o.marker_ids) < WEAK_BOARD_MARKERS]
+    guesses = kinematic_guesses(model, observed, prior, weak, image.camera_matrix)
     if problem.encoders is not None and guesses:
         # The readings themselves: from there a least-squares fit found no wrong minimum (FACTS.md).
         anchor = guesses[0]
@@ -176,78 +194,48 @@ def _initial_guesses(problem: _Problem, hypotheses) -> list[InitialGuess]:
 class _Solution:
     values: gtsam.Values
     graph: gtsam.NonlinearFactorGraph
-    marker_factors: list[tuple[list[BoardObservation], gtsam.CustomFactor]]  # observations in residual order
+    frame_keys: FrameKeys
+    marker: MarkerFactor
     error: float  # the whole graph's at the solution
     marker_chi2: float  # sum of squared whitened marker residuals (robust cost x 2) at the solution
-    marker_rows: int
     iterations: int
     converged: bool
-    model: RobotModel
     lm_ms: float
 
     @property
     def rms_sigmas(self) -> float:
-        return float(np.sqrt(self.marker_chi2 / self.marker_rows))
+        return float(np.sqrt(self.marker_chi2 / self.marker.rows))
 
     def angles(self) -> np.ndarray:
-        return np.array([self.values.atDouble(keys.joint_key(j)) for j in range(len(self.model.joints))])
+        return np.array([self.values.atDouble(k) for k in self.frame_keys.joints])
 
     def as_guess(self) -> InitialGuess:
-        return InitialGuess(self.values.atPose3(keys.camera_key()).matrix(), self.angles(), self.error, "previous")
-
-    def outlier_markers(self, threshold: float, huber_k: float) -> set[int]:
-        """Markers whose whitened residual norm exceeds `threshold` sigmas."""
-        out = set()
-        for observations, factor in self.marker_factors:
-            marker_ids = np.array([i for o in observations for i in o.marker_ids])
-            norms = np.linalg.norm(factor.unwhitenedError(self.values).reshape(len(marker_ids), -1), axis=1)
-            out.update(marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
-        return out
+        return InitialGuess(self.values.atPose3(self.frame_keys.camera).matrix(), self.angles(), self.error, "previous")
 
 
-def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
+def _solve(problem: _Problem, guess: InitialGuess) -> _Solution:
+    """Initialise, add the image's factors, solve by Levenberg-Marquardt."""
     model, config = problem.model, problem.config
+    frame_keys = problem.keys()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    cache = KinematicsCache(model)
-    values.insert(keys.camera_key(), gtsam.Pose3(guess.base_T_camera))
-    for j, angle in enumerate(guess.angles):
-        values.insert(keys.joint_key(j), float(np.clip(angle, model.lower[j], model.upper[j])))
-        graph.add(gtsam.PriorFactorDouble(keys.joint_key(j), 0.0,
-                                          gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)))
-    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad))
+    values.insert(frame_keys.camera, gtsam.Pose3(guess.base_T_camera))
+    for key, angle, lower, upper in zip(frame_keys.joints, guess.angles, model.lower, model.upper):
+        values.insert(key, float(np.clip(angle, lower, upper)))
+    if frame_keys.focal is not None:
+        values.insert(frame_keys.focal, float(problem.image.camera_matrix[0, 0]))
+    if frame_keys.shift is not None:
+        values.insert(frame_keys.shift, 0.0)
+    add_joint_priors(graph, model, frame_keys.joints, config)
     if problem.encoders is not None:
-        _add_encoder_factors(graph, values, problem, guess)
-    if problem.estimate_focal:
-        values.insert(keys.focal_key(), float(problem.camera_matrix[0, 0]))
-    use_shift = config.formulation == "corners" and config.model_corner_shift
-    if use_shift:
-        values.insert(keys.shift_key(), 0.0)
-        graph.add(gtsam.PriorFactorDouble(keys.shift_key(), 0.0,
-                                          gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
-    marker_factors = []
-    if config.formulation == "corners":
-        observations = [o for o, _ in hypotheses]
-        setup = corner_setup(model, observations, sigma_px=config.marker_corner_sigma_px,
-                             recovered_sigma_scale=config.recovered_corner_sigma_scale,
-                             huber_k=config.huber_k, camera_matrix=problem.camera_matrix,
-                             estimate_focal=problem.estimate_focal, model_shift=use_shift)
-        marker_factors.append((observations, make_corner_factor(model, cache, setup)))
-    else:
-        camera_T_base = invert(guess.base_T_camera)
-        guess_poses = model.link_poses(guess.angles)
-        setups = []
-        for observation, board_hypotheses in hypotheses:
-            board = observation.board
-            predicted = camera_T_base @ guess_poses[board.link] @ board.link_T_board
-            chosen = min(board_hypotheses, key=lambda h: pose_mismatch(h.camera_T_board, predicted))
-            measured, covariance = refined_pose(observation, chosen.camera_T_board, problem.camera_matrix,
-                                                config.marker_corner_sigma_px)
-            setups.append(PosePriorSetup(board.link, board.link_T_board, measured,
-                                         np.linalg.cholesky(np.linalg.inv(covariance)).T, config.huber_k))
-        marker_factors.append(([o for o, _ in hypotheses], make_pose_prior_factor(model, cache, setups)))
-    for _, factor in marker_factors:
-        graph.add(factor)
+        offset_keys = tuple(keys.offset_key(j) for j in range(len(model.joints)))
+        for key, angle, reading in zip(offset_keys, guess.angles, problem.encoders):
+            values.insert(key, float(angle - reading))
+        add_encoder_factors(graph, frame_keys.joints, offset_keys, problem.encoders, config)
+    marker = add_marker_factor(graph, model, problem.image, frame_keys, config, guess.base_T_camera, guess.angles,
+                               config.formulation)
+    if frame_keys.shift is not None:
+        add_shift_prior(graph, frame_keys.shift, config)
 
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iterations)
@@ -261,41 +249,26 @@ def _solve(problem: _Problem, hypotheses, guess: InitialGuess) -> _Solution:
     result = optimizer.optimize()
     lm_ms = _ms(start)
     iterations = optimizer.iterations()
-    marker_chi2 = 2 * sum(f.error(result) for _, f in marker_factors)
-    rows = sum(f.dim() for _, f in marker_factors)
-    return _Solution(result, graph, marker_factors, optimizer.error(), marker_chi2, rows, iterations,
-                     iterations < config.max_iterations, model, lm_ms)
-
-
-def _add_encoder_factors(graph, values, problem: _Problem, guess: InitialGuess) -> None:
-    config = problem.config
-    if len(config.offset_prior_sigma_rad) != len(problem.model.joints):
-        raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
-    encoder_noise = gtsam.noiseModel.Isotropic.Sigma(1, config.encoder_sigma_rad)
-    for j, reading in enumerate(problem.encoders):
-        values.insert(keys.offset_key(j), float(guess.angles[j] - reading))
-        # error = (angle - offset) - reading
-        graph.add(gtsam.BetweenFactorDouble(keys.offset_key(j), keys.joint_key(j), float(reading), encoder_noise))
-        graph.add(gtsam.PriorFactorDouble(keys.offset_key(j), float(config.offset_prior_mean_rad[j]),
-                                          gtsam.noiseModel.Isotropic.Sigma(1, config.offset_prior_sigma_rad[j])))
+    return _Solution(result, graph, frame_keys, marker, optimizer.error(), marker.chi2(result), iterations,
+                     iterations < config.max_iterations, lm_ms)
 
 
 def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int],
             rivals: list[_Solution]) -> FrameEstimate:
-    model, config, values = problem.model, problem.config, solution.values
+    model, config, values, frame_keys = problem.model, problem.config, solution.values, solution.frame_keys
     names = model.joint_names
-    angles = np.array([values.atDouble(keys.joint_key(j)) for j in range(len(names))])
-    base_T_camera = values.atPose3(keys.camera_key()).matrix()
+    angles = solution.angles()
+    base_T_camera = values.atPose3(frame_keys.camera).matrix()
     if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(base_T_camera))):
         return FrameEstimate(FAILED, reasons + ["solver diverged"], iterations=solution.iterations)
-    free = 6 + len(names) + problem.estimate_focal + (config.formulation == "corners" and config.model_corner_shift)
-    variance_factor = solution.marker_chi2 / max(solution.marker_rows - free, 1)
+    free = 6 + len(names) + (frame_keys.focal is not None) + (frame_keys.shift is not None)
+    variance_factor = solution.marker_chi2 / max(solution.marker.rows - free, 1)
     inflation = max(1.0, variance_factor)
     covariance = _Covariance(solution.graph, values, inflation)
     if not covariance.ok:
         return FrameEstimate(FAILED, reasons + ["covariance not computable: information matrix singular"],
                              iterations=solution.iterations)
-    sigmas = np.array([covariance.sigma(keys.joint_key(j)) for j in range(len(names))])
+    sigmas = np.array([covariance.sigma(k) for k in frame_keys.joints])
     if rivals:
         # Two branches fit equally: report the spread of the two-mode mixture, not one mode's sigma.
         spread = np.max([np.abs(r.angles() - angles) for r in rivals], axis=0)
@@ -307,25 +280,25 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
         joints=dict(zip(names, angles.tolist())),
         joint_sigmas=dict(zip(names, sigmas.tolist())),
         base_T_camera=base_T_camera,
-        camera_covariance=covariance.block(keys.camera_key()),
-        camera_matrix=problem.camera_matrix.copy(),
+        camera_covariance=covariance.block(frame_keys.camera),
+        camera_matrix=problem.image.camera_matrix.copy(),
         boards=[o.board.name for o in problem.observations],
         rejected_markers=rejected,
         variance_factor=float(variance_factor),
         iterations=solution.iterations,
     )
-    if problem.estimate_focal:
-        focal = values.atDouble(keys.focal_key())
+    if frame_keys.focal is not None:
+        focal = values.atDouble(frame_keys.focal)
         estimate.camera_matrix[0, 0] = estimate.camera_matrix[1, 1] = focal
-        estimate.focal_sigma_px = covariance.sigma(keys.focal_key())
-    if config.formulation == "corners" and config.model_corner_shift:
-        estimate.corner_shift_px = values.atDouble(keys.shift_key())
-    if config.formulation == "corners":
+        estimate.focal_sigma_px = covariance.sigma(frame_keys.focal)
+    if frame_keys.shift is not None:
+        estimate.corner_shift_px = values.atDouble(frame_keys.shift)
+    if solution.marker.block_rows == 8:  # corner residuals are in pixels over the corner sigma
         estimate.residual_rms_px = solution.rms_sigmas * config.marker_corner_sigma_px
     if problem.encoders is not None:
-        offsets = np.array([values.atDouble(keys.offset_key(j)) for j in range(len(names))])
-        estimate.offsets = dict(zip(names, offsets.tolist()))
-        estimate.offset_sigmas = {name: covariance.sigma(keys.offset_key(j)) for j, name in enumerate(names)}
+        offset_keys = [keys.offset_key(j) for j in range(len(names))]
+        estimate.offsets = dict(zip(names, [values.atDouble(k) for k in offset_keys]))
+        estimate.offset_sigmas = {name: covariance.sigma(k) for name, k in zip(names, offset_keys)}
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate
 
@@ -342,9 +315,8 @@ class _Covariance:
         self._slices, offset = {}, 0
         for key in values.keys():
             ordering.push_back(key)
-            dim = 6 if key == keys.camera_key() else 1
-            self._slices[key] = slice(offset, offset + dim)
-            offset += dim
+            self._slices[key] = slice(offset, offset + dimension(key))
+            offset += dimension(key)
         information, _ = graph.linearize(values).hessian(ordering)
         with np.errstate(all="ignore"):
             self._covariance = np.linalg.pinv(information, hermitian=True) * inflation

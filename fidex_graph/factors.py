@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.projection import normalized, project, project_with_jacobian
 from fidex_graph.robot_model import Kinematics, RobotModel
@@ -23,7 +22,7 @@ from fidex_graph.transforms import invert, skew_many, so3_log_many, so3_right_ja
 
 
 class KinematicsCache:
-    """Forward kinematics of the current joint values, for the marker factor of one graph.
+    """Forward kinematics of one frame's joint values, for that frame's marker factor.
 
     LM evaluates the error at an accepted step and then linearises at the same Values, and the
     covariance and outlier checks revisit the solution: FK runs once per distinct angle vector.
@@ -31,15 +30,15 @@ class KinematicsCache:
 
     def __init__(self, model: RobotModel):
         self.model = model
-        self._keys = [keys.joint_key(j) for j in range(len(model.joints))]
-        self._angles: tuple[float, ...] | None = None
+        self._angles: bytes | None = None
         self._kinematics: Kinematics | None = None
 
-    def at(self, values: gtsam.Values) -> Kinematics:
-        angles = tuple(values.atDouble(k) for k in self._keys)
-        if angles != self._angles:
-            self._kinematics = self.model.kinematics(np.array(angles))
-            self._angles = angles
+    def at(self, angles: np.ndarray) -> Kinematics:
+        """Forward kinematics at `angles` (rad, model order)."""
+        signature = np.ascontiguousarray(angles, float).tobytes()
+        if signature != self._angles:
+            self._kinematics = self.model.kinematics(np.asarray(angles, float))
+            self._angles = signature
         return self._kinematics
 
 
@@ -67,25 +66,37 @@ def huber_whitened_norm(rescaled_norm, k: float):
     return np.where(rescaled_norm <= k, rescaled_norm, (rescaled_norm**2 + k * k) / (2 * k))
 
 
-def _robust_callback(residual_function, keys_in_order: list[int], k: float):
+def _robust_callback(read, residual_function, widths: list[int], k: float):
     """A CustomFactor error function with per-block Huber weighting, as gtsam's Robust model does it.
 
     Evaluating the error returns blocks whose squared norm is the Huber cost; linearising returns
-    the IRLS-weighted blocks and Jacobians. `residual_function(values, want_jacobians)` gives
-    whitened blocks (n, m) and, when asked, Jacobians (n, m, d) in `keys_in_order` order.
+    the IRLS-weighted blocks and Jacobians. `read(values)` gives the factor's inputs as a tuple of
+    arrays; `residual_function(inputs, want_jacobians)` gives whitened blocks (n, m) and, when
+    asked, Jacobians (n, m, d) whose columns are the factor's keys in order, `widths` columns each
+    (a key's tangent dimension).
+
+    The last linearisation is kept: iSAM2 relinearises every factor of the window in a batch step,
+    but at the same linearisation point for all variables it did not move, so most of those calls
+    repeat the previous one exactly.
     """
+    last: dict[str, tuple] = {}
+
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        inputs = read(values)
+        signature = b"".join(np.ascontiguousarray(x, float).tobytes() for x in inputs)
         if jacobians is None:
-            return huber_loss_blocks(residual_function(values, False)[0], k).ravel()
-        blocks, block_jacobians = residual_function(values, True)
-        blocks, block_jacobians = huber_weighted_blocks(blocks, block_jacobians, k)
-        stacked = block_jacobians.reshape(blocks.size, -1)
-        column = 0
-        for i, key in enumerate(keys_in_order):
-            width = 6 if key == keys.camera_key() else 1
-            jacobians[i] = stacked[:, column:column + width]
-            column += width
-        return blocks.ravel()
+            return huber_loss_blocks(residual_function(inputs, False)[0], k).ravel()
+        if last.get("signature") != signature:
+            blocks, block_jacobians = residual_function(inputs, True)
+            blocks, block_jacobians = huber_weighted_blocks(blocks, block_jacobians, k)
+            stacked = block_jacobians.reshape(blocks.size, -1)
+            bounds = np.cumsum([0, *widths])
+            last["signature"] = signature
+            last["result"] = (blocks.ravel(), [stacked[:, a:b] for a, b in zip(bounds[:-1], bounds[1:])])
+        residual, columns = last["result"]
+        for i, column in enumerate(columns):
+            jacobians[i] = column
+        return residual
 
     return error
 
@@ -130,22 +141,13 @@ def corner_setup(model: RobotModel, observations: list[BoardObservation], sigma_
                              pixels, inward, sigmas, **kwargs)
 
 
-def corner_keys(model: RobotModel, setup: CornerFactorSetup) -> list[int]:
-    out = [keys.camera_key()] + [keys.joint_key(j) for j in range(len(model.joints))]
-    if setup.estimate_focal:
-        out.append(keys.focal_key())
-    if setup.model_shift:
-        out.append(keys.shift_key())
-    return out
-
-
 def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinematics: Kinematics,
                     focal: float | None, shift: float, want_jacobians: bool):
     """Whitened corner residuals, one block per marker (n, 8), and their Jacobians (n, 8, d).
 
     The predicted corner is the projected one moved `shift` px towards its marker's centre.
-    Jacobian columns follow corner_keys: camera pose tangent (6), one per joint, then focal and
-    shift when present.
+    Jacobian columns: camera pose tangent (6), one per joint, then focal and shift when present
+    (FrameKeys.marker_keys' order).
     """
     camera_matrix = setup.camera_matrix.copy()
     if focal is not None:
@@ -197,17 +199,27 @@ def _project_derivative(d_pixel: np.ndarray, d_point: np.ndarray) -> np.ndarray:
     return np.stack([row_u, row_v], axis=1)
 
 
-def make_corner_factor(model: RobotModel, cache: KinematicsCache, setup: CornerFactorSetup) -> gtsam.CustomFactor:
-    factor_keys = corner_keys(model, setup)
+def make_corner_factor(cache: KinematicsCache, setup: CornerFactorSetup, camera: int, joints: tuple[int, ...],
+                       focal: int | None = None, shift: int | None = None) -> gtsam.CustomFactor:
+    """The image's corner factor on the camera pose, its joint angles and, when the setup asks for
+    them, the focal length and the corner shift (keys as given)."""
+    if setup.estimate_focal != (focal is not None) or setup.model_shift != (shift is not None):
+        raise ValueError("the corner setup and the focal/shift keys disagree")
+    factor_keys = [camera, *joints] + ([focal] if focal is not None else []) + ([shift] if shift is not None else [])
+    widths = [6] + [1] * (len(factor_keys) - 1)
 
-    def residual(values: gtsam.Values, want_jacobians: bool):
-        focal = values.atDouble(keys.focal_key()) if setup.estimate_focal else None
-        shift = values.atDouble(keys.shift_key()) if setup.model_shift else 0.0
-        return corner_residual(setup, values.atPose3(keys.camera_key()).matrix(), cache.at(values),
-                               focal, shift, want_jacobians)
+    def read(values: gtsam.Values):
+        return (values.atPose3(camera).matrix(), np.array([values.atDouble(key) for key in joints]),
+                np.array([values.atDouble(key) for key in factor_keys[1 + len(joints):]]))
+
+    def residual(inputs, want_jacobians: bool):
+        base_T_camera, angles, extra = inputs
+        focal_value = extra[0] if focal is not None else None
+        shift_value = extra[-1] if shift is not None else 0.0
+        return corner_residual(setup, base_T_camera, cache.at(angles), focal_value, shift_value, want_jacobians)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * len(setup.pixels)), factor_keys,
-                              _robust_callback(residual, factor_keys, setup.huber_k))
+                              _robust_callback(read, residual, widths, setup.huber_k))
 
 
 @dataclass(frozen=True)
@@ -254,17 +266,21 @@ def pose_prior_residuals(setups: list[PosePriorSetup], base_T_camera: np.ndarray
     return residual, information @ jacobian
 
 
-def make_pose_prior_factor(model: RobotModel, cache: KinematicsCache, setups: list[PosePriorSetup]) -> gtsam.CustomFactor:
+def make_pose_prior_factor(cache: KinematicsCache, setups: list[PosePriorSetup], camera: int,
+                           joints: tuple[int, ...]) -> gtsam.CustomFactor:
     """Every board's pose prior in one factor, each board robust on its own (one block per board)."""
-    factor_keys = [keys.camera_key()] + [keys.joint_key(j) for j in range(len(model.joints))]
-    depends = np.array([model.depends_on(setup.link) for setup in setups])
+    factor_keys = [camera, *joints]
+    depends = np.array([cache.model.depends_on(setup.link) for setup in setups])
 
-    def residual(values: gtsam.Values, want_jacobians: bool):
-        return pose_prior_residuals(setups, values.atPose3(keys.camera_key()).matrix(), cache.at(values), depends,
-                                    want_jacobians)
+    def read(values: gtsam.Values):
+        return values.atPose3(camera).matrix(), np.array([values.atDouble(key) for key in joints])
+
+    def residual(inputs, want_jacobians: bool):
+        base_T_camera, angles = inputs
+        return pose_prior_residuals(setups, base_T_camera, cache.at(angles), depends, want_jacobians)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(6 * len(setups)), factor_keys,
-                              _robust_callback(residual, factor_keys, setups[0].huber_k))
+                              _robust_callback(read, residual, [6] + [1] * len(joints), setups[0].huber_k))
 
 
 def joint_limit_residual(angles: np.ndarray, lower: np.ndarray, upper: np.ndarray, sigma: float):
@@ -274,9 +290,10 @@ def joint_limit_residual(angles: np.ndarray, lower: np.ndarray, upper: np.ndarra
     return value, (below | above) / sigma
 
 
-def make_joint_limit_factor(lower: np.ndarray, upper: np.ndarray, sigma: float) -> gtsam.CustomFactor:
-    """Soft limits on every joint in one factor: one Python callback instead of one per joint."""
-    joint_keys = [keys.joint_key(j) for j in range(len(lower))]
+def make_joint_limit_factor(lower: np.ndarray, upper: np.ndarray, sigma: float,
+                            joint_keys: tuple[int, ...]) -> gtsam.CustomFactor:
+    """Soft limits on every joint of one frame in one factor: one Python callback instead of one per joint."""
+    joint_keys = list(joint_keys)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         value, slope = joint_limit_residual(np.array([values.atDouble(k) for k in joint_keys]), lower, upper, sigma)

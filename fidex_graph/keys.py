@@ -1,39 +1,61 @@
-"""GTSAM keys of the per-frame graph.
+"""GTSAM keys of the estimation graphs: one image's, and a recording's.
 
-| letter | variable | type |
-|---|---|---|
-| c | base_T_camera, the camera pose in the robot base frame | Pose3 |
-| q | joint angle j (rad), model order | double |
-| o | encoder offset j (rad): true angle = reading + offset | double |
-| f | focal length (px), only when the intrinsics are unknown | double |
-| s | inward corner shift of the detector (px), one per image | double |
+| letter | variable | type | index |
+|---|---|---|---|
+| c | base_T_camera, the camera pose in the robot base frame | Pose3 | camera segment (0 for one image) |
+| q | joint angle j (rad), model order | double | frame * MAX_JOINTS + j |
+| v | joint velocity j (rad/s), constant-velocity motion only | double | frame * MAX_JOINTS + j |
+| o | encoder offset j (rad): true angle = reading + offset | double | segment * MAX_JOINTS + j |
+| p | gear play j (rad): half the free travel between motor and link | double | segment * MAX_JOINTS + j |
+| f | focal length (px), only when the intrinsics are unknown | double | 0 |
+| s | inward corner shift of the detector (px) | double | frame |
+
+One image is frame 0 and segment 0 throughout, so `q3` is joint 3 of that image; in a
+recording `q1203` is frame 12's joint 3. A segment is a stretch of frames sharing one value
+of a slowly changing variable (the camera, the offsets, the play).
 """
 
 from __future__ import annotations
 
 import gtsam
 
-
-def camera_key() -> int:
-    return gtsam.symbol("c", 0)
+MAX_JOINTS = 100  # joints per robot the frame-major indices leave room for
 
 
-def joint_key(j: int) -> int:
-    return gtsam.symbol("q", j)
+def _indexed(letter: str, index: int, j: int) -> int:
+    if not 0 <= j < MAX_JOINTS:
+        raise ValueError(f"joint index {j} outside 0..{MAX_JOINTS - 1}")
+    return gtsam.symbol(letter, index * MAX_JOINTS + j)
 
 
-def offset_key(j: int) -> int:
-    return gtsam.symbol("o", j)
+def camera_key(segment: int = 0) -> int:
+    return gtsam.symbol("c", segment)
+
+
+def joint_key(j: int, frame: int = 0) -> int:
+    return _indexed("q", frame, j)
+
+
+def velocity_key(j: int, frame: int) -> int:
+    return _indexed("v", frame, j)
+
+
+def offset_key(j: int, segment: int = 0) -> int:
+    return _indexed("o", segment, j)
+
+
+def play_key(j: int, segment: int = 0) -> int:
+    return _indexed("p", segment, j)
 
 
 def focal_key() -> int:
     return gtsam.symbol("f", 0)
 
 
-def shift_key() -> int:
-    return gtsam.symbol("s", 0)
+def shift_key(frame: int = 0) -> int:
+    return gtsam.symbol("s", frame)
 
 
 def key_name(key: int) -> str:
-    """Human-readable key for error messages, e.g. 'q3'."""
+    """Human-readable key for error messages, e.g. 'q1203'."""
     return gtsam.DefaultKeyFormatter(key)

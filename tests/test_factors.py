@@ -143,6 +143,7 @@ def test_gtsam_factors_match_residual_functions(so100):
     """The CustomFactor wrappers feed GTSAM the same error and Jacobian shapes (a wrong shape segfaults)."""
     rng = np.random.default_rng(5)
     model = so100.model
+    joint_keys = tuple(keys.joint_key(j) for j in range(6))
     cache = KinematicsCache(model)
     angles = rng.uniform(-0.5, 0.5, size=6)
     board = so100.spec.board("gripper")
@@ -155,10 +156,10 @@ def test_gtsam_factors_match_residual_functions(so100):
     setup = corner_setup(model, [observation_for(board)], sigma_px=0.5, huber_k=4.5,
                          camera_matrix=np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
                          estimate_focal=False, model_shift=True)
-    corner = make_corner_factor(model, cache, setup)
-    prior = make_pose_prior_factor(model, cache, [PosePriorSetup("gripper", board.link_T_board,
-                                                                 random_pose(rng, 0.3), np.eye(6), 4.1)])
-    limit = make_joint_limit_factor(np.full(6, -0.1), np.full(6, 0.1), 1e-3)
+    corner = make_corner_factor(cache, setup, keys.camera_key(), joint_keys, shift=keys.shift_key())
+    prior = make_pose_prior_factor(cache, [PosePriorSetup("gripper", board.link_T_board, random_pose(rng, 0.3),
+                                                          np.eye(6), 4.1)], keys.camera_key(), joint_keys)
+    limit = make_joint_limit_factor(np.full(6, -0.1), np.full(6, 0.1), 1e-3, joint_keys)
     for factor, rows in ((corner, 32), (prior, 6), (limit, 6)):
         linear = factor.linearize(values)
         a, b = linear.jacobian()

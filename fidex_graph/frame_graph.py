@@ -1,0 +1,176 @@
+"""What one image contributes to a graph: the seam the per-frame, fixed-lag and batch solves share.
+
+A caller decides which variables an image's factors act on (`FrameKeys`: the camera pose may be
+the session's one pose or this frame's own; the corner shift this frame's own) and adds the
+image's factors with `add_marker_factor` (and `add_shift_prior`), `add_joint_priors` and, with encoder
+readings and a per-frame calibration, `add_encoder_factors`. The per-frame estimator (fidex_graph.estimator)
+then solves one image; the tracker and the batch smoother tie many images together with their
+own motion and calibration factors (fidex_graph.temporal_factors).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fidex_graph import keys
+from fidex_graph.board_observation import BoardObservation, PoseHypothesis, refined_pose
+from fidex_graph.config import EstimatorConfig
+from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
+                                 make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
+from fidex_graph.initialisation import pose_mismatch
+from fidex_graph.robot_model import RobotModel
+from fidex_graph.transforms import invert
+
+# Tangent dimension of each kind of variable (keys module's letters); every other kind is a double.
+DIMENSIONS = {"c": 6}
+
+
+def dimension(key: int) -> int:
+    """The tangent dimension of the variable behind `key`."""
+    return DIMENSIONS.get(chr(gtsam.Symbol(key).chr()), 1)
+
+
+@dataclass(frozen=True)
+class FrameKeys:
+    """The variables one image's factors act on."""
+
+    camera: int  # base_T_camera
+    joints: tuple[int, ...]  # one angle per joint, model order
+    shift: int | None = None  # the detector's inward corner shift, when modelled
+    focal: int | None = None  # the focal length, when the intrinsics are unknown
+
+    @classmethod
+    def of_frame(cls, joint_count: int, frame: int = 0, camera_segment: int = 0, *, shift: bool = True,
+                 focal: bool = False) -> "FrameKeys":
+        return cls(keys.camera_key(camera_segment), tuple(keys.joint_key(j, frame) for j in range(joint_count)),
+                   keys.shift_key(frame) if shift else None, keys.focal_key() if focal else None)
+
+
+@dataclass(frozen=True)
+class ImageData:
+    """One image's measurements, as every formulation needs them."""
+
+    observations: list[BoardObservation]
+    camera_matrix: np.ndarray  # K used for the undistorted corners; its focal length is the initial one if estimated
+    estimate_focal: bool = False
+    hypotheses: tuple[list[PoseHypothesis], ...] = ()  # per observation, IPPE poses (pose-prior formulation)
+
+
+@dataclass
+class MarkerFactor:
+    """An image's marker factor and the observations its residual blocks come from, in order."""
+
+    factor: gtsam.CustomFactor
+    observations: list[BoardObservation]
+    block_rows: int  # residual rows per block: 8 per marker (corners) or 6 per board (pose priors)
+
+    def chi2(self, values: gtsam.Values) -> float:
+        """Sum of squared whitened residuals under the robust loss (2 x the factor's error)."""
+        return 2.0 * self.factor.error(values)
+
+    @property
+    def rows(self) -> int:
+        return self.factor.dim()
+
+    def outlier_markers(self, values: gtsam.Values, threshold: float, huber_k: float) -> set[int]:
+        """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
+        marker_ids = np.array([i for o in self.observations for i in o.marker_ids])
+        norms = np.linalg.norm(self.factor.unwhitenedError(values).reshape(len(marker_ids), -1), axis=1)
+        return set(marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
+
+
+class CornerFormulation:
+    """Every detected corner reprojected through the chain: the per-marker robust factor."""
+
+    name = "corners"
+    refines_focal = True
+    finds_outlier_markers = True
+
+    def models_shift(self, config: EstimatorConfig) -> bool:
+        return config.model_corner_shift
+
+    def factor(self, model: RobotModel, cache: KinematicsCache, image: ImageData, frame_keys: FrameKeys,
+               config: EstimatorConfig, guess_base_T_camera: np.ndarray, guess_angles: np.ndarray) -> MarkerFactor:
+        setup = corner_setup(model, image.observations, sigma_px=config.marker_corner_sigma_px,
+                             recovered_sigma_scale=config.recovered_corner_sigma_scale, huber_k=config.huber_k,
+                             camera_matrix=image.camera_matrix, estimate_focal=image.estimate_focal,
+                             model_shift=frame_keys.shift is not None)
+        factor = make_corner_factor(cache, setup, frame_keys.camera, frame_keys.joints, frame_keys.focal,
+                                    frame_keys.shift)
+        return MarkerFactor(factor, list(image.observations), 8)
+
+
+class PosePriorFormulation:
+    """One PnP pose per board as a measurement of the chain, the released reference code's way of
+    seeing the boards; the IPPE solution is chosen against the starting point's prediction."""
+
+    name = "pose_priors"
+    refines_focal = False
+    finds_outlier_markers = False
+
+    def models_shift(self, config: EstimatorConfig) -> bool:
+        return False
+
+    def factor(self, model: RobotModel, cache: KinematicsCache, image: ImageData, frame_keys: FrameKeys,
+               config: EstimatorConfig, guess_base_T_camera: np.ndarray, guess_angles: np.ndarray) -> MarkerFactor:
+        camera_T_base = invert(guess_base_T_camera)
+        guess_poses = model.link_poses(guess_angles)
+        setups = []
+        for observation, board_hypotheses in zip(image.observations, image.hypotheses):
+            board = observation.board
+            predicted = camera_T_base @ guess_poses[board.link] @ board.link_T_board
+            chosen = min(board_hypotheses, key=lambda h: pose_mismatch(h.camera_T_board, predicted))
+            measured, covariance = refined_pose(observation, chosen.camera_T_board, image.camera_matrix,
+                                                config.marker_corner_sigma_px)
+            setups.append(PosePriorSetup(board.link, board.link_T_board, measured,
+                                         np.linalg.cholesky(np.linalg.inv(covariance)).T, config.huber_k))
+        factor = make_pose_prior_factor(cache, setups, frame_keys.camera, frame_keys.joints)
+        return MarkerFactor(factor, list(image.observations), 6)
+
+
+FORMULATIONS = {f.name: f for f in (CornerFormulation(), PosePriorFormulation())}
+
+
+def add_marker_factor(graph: gtsam.NonlinearFactorGraph, model: RobotModel, image: ImageData,
+                      frame_keys: FrameKeys, config: EstimatorConfig, guess_base_T_camera: np.ndarray | None = None,
+                      guess_angles: np.ndarray | None = None, formulation: str = "corners") -> MarkerFactor:
+    """The image's marker factor, added to `graph`.
+
+    The guess matters only to the pose-prior formulation, which picks each board's IPPE pose by it.
+    """
+    cache = KinematicsCache(model)
+    marker = FORMULATIONS[formulation].factor(model, cache, image, frame_keys, config, guess_base_T_camera,
+                                              guess_angles)
+    graph.add(marker.factor)
+    return marker
+
+
+def add_shift_prior(graph: gtsam.NonlinearFactorGraph, shift_key: int, config: EstimatorConfig) -> None:
+    """The prior of one image's inward corner shift."""
+    graph.add(gtsam.PriorFactorDouble(shift_key, 0.0,
+                                      gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
+
+
+def add_joint_priors(graph: gtsam.NonlinearFactorGraph, model: RobotModel, joint_keys: tuple[int, ...],
+                     config: EstimatorConfig) -> None:
+    """One frame's soft joint limits, and weak priors that keep joints nothing observes defined."""
+    weak = gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)
+    for key in joint_keys:
+        graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
+    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, joint_keys))
+
+
+def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int, ...],
+                        offset_keys: tuple[int, ...], readings: np.ndarray, config: EstimatorConfig) -> None:
+    """One image's readings with its own offsets: angle - offset = reading, within the encoder sigma
+    (which covers the gear play), and the offsets' prior."""
+    if len(config.offset_prior_sigma_rad) != len(joint_keys):
+        raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.encoder_sigma_rad)
+    for j, (joint, offset, reading) in enumerate(zip(joint_keys, offset_keys, readings)):
+        graph.add(gtsam.BetweenFactorDouble(offset, joint, float(reading), noise))  # (angle - offset) - reading
+        graph.add(gtsam.PriorFactorDouble(offset, float(config.offset_prior_mean_rad[j]),
+                                          gtsam.noiseModel.Isotropic.Sigma(1, config.offset_prior_sigma_rad[j])))

@@ -53,3 +53,65 @@ class EstimatorConfig:
                 raise ValueError(f"{name} must be positive")
         if any(s <= 0 for s in self.offset_prior_sigma_rad):
             raise ValueError("offset_prior_sigma_rad must be positive")
+
+
+CAMERA_MOTIONS = ("static", "moving")
+MOTION_MODELS = ("random_walk", "constant_velocity")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The temporal model of the trackers (fidex_graph.tracker, fidex_graph.batch); the per-image
+    factors keep EstimatorConfig's sigmas. Rates are per second, random walks per sqrt(second)."""
+
+    # `static`: one camera pose for the session (a camera beside a robot), allowed a slow random walk;
+    # `moving`: one pose per frame, tied to the previous one by the camera's speed.
+    camera_motion: str = "static"
+    # The fixed-lag smoother keeps this much history (s) before marginalising it.
+    lag_s: float = 0.5
+    # `random_walk`: each angle moves from the last frame within speed x dt; `constant_velocity`:
+    # angle and velocity per joint, white-noise acceleration (docs/tracking.md says which and why).
+    motion_model: str = "random_walk"
+    # Random walk: the fastest a joint turns (rad/s); the SO-100 URDF's velocity limit is 6 rad/s.
+    joint_speed_rad_s: float = 6.0
+    # Constant velocity: power spectral density of the joints' acceleration (rad^2/s^3).
+    acceleration_psd: float = 20.0
+    # Static camera drift (rad and m per sqrt(s)); a bump is detected and re-estimated instead.
+    camera_walk_rad: float = 1e-4
+    camera_walk_m: float = 1e-4
+    # Moving camera: how fast it may turn (rad/s) and travel (m/s) between frames.
+    camera_speed_rad_s: float = 1.0
+    camera_speed_m_s: float = 0.5
+    # Offsets and play drift (rad per sqrt(s)): they change by re-homing or wear, not frame to frame.
+    calibration_walk_rad: float = 1e-4
+    # Shared variables (static camera, offsets, play) start a new segment this often (s): the random walk's step.
+    segment_s: float = 1.0
+    # Gear play, half the free travel (rad): the STS3215's spec says <= 0.5 deg, measured ~1 deg free play.
+    play_prior_rad: float = float(np.radians(0.5))
+    play_prior_sigma_rad: float = float(np.radians(0.5))
+    # Keeps the play >= 0 (rad): a negative play would swap the stops' names.
+    play_floor_sigma_rad: float = 1e-4
+    # A reading at a stop: half a tick of quantisation and the link's settling (rad).
+    encoder_sigma_rad: float = 0.002
+    # Huber threshold on a reading's whitened residual: a link crossing its play is up to 2 b off a stop.
+    encoder_huber_k: float = 2.0
+    # A gap between frames longer than this (s) re-initialises the joints.
+    max_gap_s: float = 1.0
+    # A frame whose corners fit worse than this (RMS, sigmas) is solved alone to tell a bump or a
+    # lost track from bad detections.
+    refit_rms_sigmas: float = 2.0
+    # The lone solve's camera this far from the tracked one (Mahalanobis, its own covariance) is a bump.
+    bump_mahalanobis: float = 5.0
+
+    def __post_init__(self):
+        if self.camera_motion not in CAMERA_MOTIONS:
+            raise ValueError(f"camera_motion must be one of {CAMERA_MOTIONS}, not {self.camera_motion!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model must be one of {MOTION_MODELS}, not {self.motion_model!r}")
+        positive = ("lag_s", "joint_speed_rad_s", "acceleration_psd", "camera_walk_rad", "camera_walk_m",
+                    "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
+                    "play_prior_sigma_rad", "play_floor_sigma_rad", "encoder_sigma_rad", "encoder_huber_k",
+                    "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive")

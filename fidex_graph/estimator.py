@@ -22,7 +22,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.focal import focal_from_boards
 from fidex_graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
-                                     add_joint_priors, add_marker_factor, add_shift_prior, dimension)
+                                     add_joint_priors, add_marker_factor, add_shift_prior)
 from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
                                         link_hypotheses)
 from fidex_graph.robot_model import RobotModel
@@ -184,10 +184,24 @@ def _initial_guesses(problem: _Problem) -> list[InitialGuess]:
     weak = [o for o in image.observations if len(o.marker_ids) < WEAK_BOARD_MARKERS]
     guesses = kinematic_guesses(model, observed, prior, weak, image.camera_matrix)
     if problem.encoders is not None and guesses:
+        # A joint whose range reaches the +-pi seam looks the same on both sides of it: start on
+        # the side the reading is on, or the offset takes up the turn.
+        expected = problem.encoders + np.asarray(problem.config.offset_prior_mean_rad)
+        guesses = [replace(g, angles=nearest_turn(model, g.angles, expected)) for g in guesses]
         # The readings themselves: from there a least-squares fit found no wrong minimum (FACTS.md).
         anchor = guesses[0]
         guesses.insert(1, InitialGuess(anchor.base_T_camera, problem.encoders.copy(), np.inf, "encoders"))
     return guesses
+
+
+def nearest_turn(model: RobotModel, angles: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """Each angle (rad) as whichever of its turns +-2 pi, brought within the joint's limits, lies
+    nearest `expected` (rad). A pose just across the seam from the limit starts at the limit."""
+    out = np.array(angles, float)
+    for shift in (2 * np.pi, -2 * np.pi):
+        moved = np.clip(out + shift, model.lower, model.upper)
+        out = np.where(np.abs(moved - expected) < np.abs(out - expected), moved, out)
+    return out
 
 
 @dataclass
@@ -257,7 +271,8 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
             rivals: list[_Solution]) -> FrameEstimate:
     model, config, values, frame_keys = problem.model, problem.config, solution.values, solution.frame_keys
     names = model.joint_names
-    angles = solution.angles()
+    # Without readings nothing tells the two sides of a +-pi seam apart: report the one within the limits.
+    angles = solution.angles() if problem.encoders is not None else model.within_limits(solution.angles())
     base_T_camera = values.atPose3(frame_keys.camera).matrix()
     if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(base_T_camera))):
         return FrameEstimate(FAILED, reasons + ["solver diverged"], iterations=solution.iterations)
@@ -271,7 +286,7 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
     sigmas = np.array([covariance.sigma(k) for k in frame_keys.joints])
     if rivals:
         # Two branches fit equally: report the spread of the two-mode mixture, not one mode's sigma.
-        spread = np.max([np.abs(r.angles() - angles) for r in rivals], axis=0)
+        spread = np.max([np.abs(r.angles() - solution.angles()) for r in rivals], axis=0)
         sigmas = np.sqrt(sigmas**2 + (spread / 2) ** 2)
         differing = [f"{n} {np.degrees(d):.1f} deg" for n, d in zip(names, spread) if d > AMBIGUITY_SEPARATION_RAD]
         reasons = reasons + [f"ambiguous: another kinematic branch fits as well ({', '.join(differing)} apart)"]
@@ -315,8 +330,8 @@ class _Covariance:
         self._slices, offset = {}, 0
         for key in values.keys():
             ordering.push_back(key)
-            self._slices[key] = slice(offset, offset + dimension(key))
-            offset += dimension(key)
+            self._slices[key] = slice(offset, offset + keys.dimension(key))
+            offset += keys.dimension(key)
         information, _ = graph.linearize(values).hessian(ordering)
         with np.errstate(all="ignore"):
             self._covariance = np.linalg.pinv(information, hermitian=True) * inflation

@@ -24,15 +24,6 @@ from fidex_graph.initialisation import pose_mismatch
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import invert
 
-# Tangent dimension of each kind of variable (keys module's letters); every other kind is a double.
-DIMENSIONS = {"c": 6}
-
-
-def dimension(key: int) -> int:
-    """The tangent dimension of the variable behind `key`."""
-    return DIMENSIONS.get(chr(gtsam.Symbol(key).chr()), 1)
-
-
 @dataclass(frozen=True)
 class FrameKeys:
     """The variables one image's factors act on."""

@@ -20,6 +20,8 @@ from __future__ import annotations
 import gtsam
 
 MAX_JOINTS = 100  # joints per robot the frame-major indices leave room for
+# Tangent dimension of each kind of variable; every kind not listed is a double.
+DIMENSIONS = {"c": 6}
 
 
 def _indexed(letter: str, index: int, j: int) -> int:
@@ -56,6 +58,10 @@ def shift_key(frame: int = 0) -> int:
     return gtsam.symbol("s", frame)
 
 
-def key_name(key: int) -> str:
-    """Human-readable key for error messages, e.g. 'q1203'."""
-    return gtsam.DefaultKeyFormatter(key)
+def dimension(key: int) -> int:
+    """The tangent dimension of the variable behind `key`."""
+    return DIMENSIONS.get(chr(gtsam.Symbol(key).chr()), 1)
+
+
+def is_pose(key: int) -> bool:
+    return dimension(key) == 6

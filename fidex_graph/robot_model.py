@@ -138,6 +138,17 @@ class RobotModel:
             poses[joint.child] = poses[joint.parent] @ parent_T_child
         return poses
 
+    def within_limits(self, angles: np.ndarray) -> np.ndarray:
+        """`angles` (rad) with each one outside its limits replaced by the same turn +-2 pi where
+        that lies inside: a solve near the +-pi seam of a joint that reaches it can land on the
+        far side, the same pose, just past the limit (the limits are soft in the graphs)."""
+        angles = np.array(angles, float)
+        for shift in (2 * np.pi, -2 * np.pi):
+            outside = (angles < self.lower) | (angles > self.upper)
+            moved = angles + shift
+            angles = np.where(outside & (moved >= self.lower) & (moved <= self.upper), moved, angles)
+        return angles
+
     def depends_on(self, link: str) -> np.ndarray:
         """(n,) bool: which joints move `link`."""
         return self._depends[link]

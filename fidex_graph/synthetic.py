@@ -106,7 +106,7 @@ def is_above_mount(robot: Robot, angles: np.ndarray) -> bool:
     return bool(np.all(_base_p_keypoints(robot, angles)[:, 2] > 0.0))
 
 
-def _sample_angles(robot: Robot, rng: np.random.Generator) -> np.ndarray:
+def sample_angles(robot: Robot, rng: np.random.Generator) -> np.ndarray:
     """Joint angles (rad) uniform in the working range, resampled until the arm is above its mount."""
     lower, upper = working_range(robot)
     for _ in range(MAX_SAMPLING_ATTEMPTS):
@@ -173,7 +173,7 @@ def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
     if unknown:
         raise SceneError(f"hidden_boards names unknown boards: {sorted(unknown)}")
     for _ in range(MAX_SAMPLING_ATTEMPTS):
-        angles = _sample_angles(robot, rng)
+        angles = sample_angles(robot, rng)
         base_T_camera = _sample_camera_pose(rng, distance_range, elevation_deg_range, upside_down)
         scene = Scene(angles, base_T_camera, camera, tuple(hidden_boards))
         if len(facing_boards(robot, scene)) >= MIN_FACING_BOARDS:

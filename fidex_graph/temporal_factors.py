@@ -1,0 +1,129 @@
+"""Factors that tie the frames of a recording together: servo readings with gear play, and motion.
+
+The gear play. Each joint's encoder reads the motor; the link it carries sits anywhere within
++-b of it (b: half the free travel), and rests against the stop on the side the motor drives
+it: a loaded link on its gravity side whatever the motion, an unloaded one on the side of its
+acceleration, crossing the play in between (measured in the simulated arm, docs/tracking.md).
+With `side` +1 when the motor drives the link towards positive angles,
+
+    link = reading + offset - b * side,   i.e.   reading = angle - offset + b * side.
+
+Which side a frame is on is not known in advance, and a model of it would need the arm's masses
+and accelerations, so the factor chooses it: a max-mixture (Olson & Agarwal, "Inference on
+networks of mixtures for robust robot mapping", 2012) of the two stops, linearised at the one
+the reading fits best, with a Huber loss for frames whose link is crossing the play. Two equal
+components cannot settle into a state that explains both stops by one mode; once the offset
+sits between the stops, each frame picks its own. A stop's width is the reading's own sigma
+widened by what is not yet known of the play and the offset when the factor is made, so that
+early frames, taken while the calibration is still vague, carry little weight. With b free
+(kept >= 0, or the stops swap names) and one offset shared by many frames, frames on both sides
+separate b from the offset; frames all on one side leave only offset - b * side known, and the
+priors split it, with sigmas that say so.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fidex_graph import keys
+from fidex_graph.factors import huber_loss_blocks, huber_weighted_blocks
+
+
+def encoder_play_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray, readings: np.ndarray,
+                          sigma_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each joint's reading against the stop it fits best: whitened residuals (n,) of the reading
+    predicted at that stop minus the reading, their derivatives with respect to (angle, offset,
+    play) (n, 3), and the side chosen (n,), +1 or -1. `sigma_rad` (n,) is each stop's width."""
+    base = angles - offsets - readings
+    side = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lies nearer the reading
+    residual = (base + plays * side) / sigma_rad
+    jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side], axis=1) / sigma_rad[:, None]
+    return residual, jacobian, side
+
+
+def make_encoder_play_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sigma_rad: np.ndarray,
+                             huber_k: float) -> gtsam.CustomFactor:
+    """One frame's readings against its angles, the shared offsets and the shared play: one factor,
+    robust per joint."""
+    n = len(joint_keys)
+    readings = np.asarray(readings, float)
+    sigma_rad = np.asarray(sigma_rad, float)
+    factor_keys = [*joint_keys, *offset_keys, *play_keys]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        angles = np.array([values.atDouble(k) for k in joint_keys])
+        offsets = np.array([values.atDouble(k) for k in offset_keys])
+        plays = np.array([values.atDouble(k) for k in play_keys])
+        residual, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma_rad)
+        if jacobians is None:
+            return huber_loss_blocks(residual[:, None], huber_k).ravel()
+        dense = np.zeros((n, 1, 3))
+        dense[:, 0, :] = jacobian
+        weighted, weighted_jacobian = huber_weighted_blocks(residual[:, None], dense, huber_k)
+        for variable in range(3):
+            for j in range(n):
+                column = np.zeros((n, 1))
+                column[j, 0] = weighted_jacobian[j, 0, variable]
+                jacobians[variable * n + j] = column
+        return weighted.ravel()
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), factor_keys, error)
+
+
+def white_acceleration_covariance(dt: float, acceleration_psd: float) -> np.ndarray:
+    """2x2 covariance of (angle, velocity) after `dt` s of white-noise acceleration with power
+    spectral density `acceleration_psd` (rad^2/s^3): q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
+    return acceleration_psd * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+
+
+def constant_velocity_residual(previous: np.ndarray, current: np.ndarray, dt: float,
+                               sqrt_information: np.ndarray) -> np.ndarray:
+    """Whitened (2,) error of (angle, velocity) pairs of one joint from one frame to the next:
+    the current pair against the previous one carried `dt` s at constant velocity."""
+    predicted = np.array([previous[0] + dt * previous[1], previous[1]])
+    return sqrt_information @ (current - predicted)
+
+
+def make_constant_velocity_factor(previous_keys: tuple[int, int], current_keys: tuple[int, int], dt: float,
+                                  acceleration_psd: float) -> gtsam.CustomFactor:
+    """(angle, velocity) of one joint at one frame against the next's, for a white-noise acceleration."""
+    sqrt_information = np.linalg.cholesky(np.linalg.inv(white_acceleration_covariance(dt, acceleration_psd))).T
+    d_previous = -sqrt_information @ np.array([[1.0, dt], [0.0, 1.0]])
+    factor_keys = [*previous_keys, *current_keys]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        previous = np.array([values.atDouble(k) for k in previous_keys])
+        current = np.array([values.atDouble(k) for k in current_keys])
+        if jacobians is not None:
+            jacobians[0], jacobians[1] = d_previous[:, 0:1], d_previous[:, 1:2]
+            jacobians[2], jacobians[3] = sqrt_information[:, 0:1], sqrt_information[:, 1:2]
+        return constant_velocity_residual(previous, current, dt, sqrt_information)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), factor_keys, error)
+
+
+def make_state_prior_factor(prior_keys, means: gtsam.Values, covariance: np.ndarray) -> gtsam.CustomFactor:
+    """A joint Gaussian prior on poses and scalars: the local coordinates of each variable at
+    `means` (Pose3: Logmap(mean^-1 x), right perturbation; a scalar: x - mean), stacked in key
+    order, with `covariance` over them. What a condensed window keeps of its history."""
+    prior_keys = list(prior_keys)
+    sqrt_information = np.linalg.cholesky(np.linalg.inv(0.5 * (covariance + covariance.T))).T
+    bounds = np.cumsum([0] + [keys.dimension(k) for k in prior_keys])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        local, derivatives = [], []
+        for key in prior_keys:
+            if keys.is_pose(key):
+                xi = gtsam.Pose3.Logmap(means.atPose3(key).between(values.atPose3(key)))
+                local.append(xi)
+                derivatives.append(gtsam.Pose3.LogmapDerivative(xi))
+            else:
+                local.append(np.array([values.atDouble(key) - means.atDouble(key)]))
+                derivatives.append(np.ones((1, 1)))
+        if jacobians is not None:
+            for i, derivative in enumerate(derivatives):
+                jacobians[i] = sqrt_information[:, bounds[i]:bounds[i + 1]] @ derivative
+        return sqrt_information @ np.concatenate(local)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(int(bounds[-1])), prior_keys, error)

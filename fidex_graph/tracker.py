@@ -1,0 +1,481 @@
+"""The fixed-lag tracker: every frame's state from the frames up to it, one iSAM2 update a frame.
+
+Per frame t the graph gains the frame's joint angles (and velocities with the constant-velocity
+model), its corner shift, its marker factor (fidex_graph.frame_graph: the same factors as one
+image's), soft joint limits, a motion factor from frame t-1 and, with readings, an encoder factor
+with the gear play (fidex_graph.temporal_factors). Shared by the frames: the camera pose
+(`static`: one pose per segment of TrackerConfig.segment_s tied by a slow random walk; `moving`:
+one per frame), the encoder offsets and the play (one value per segment, random walk), and the
+focal length when the intrinsics are unknown. A WindowSmoother (iSAM2 eliminating in time
+order) holds the frames of the last TrackerConfig.lag_s at most: then the window is condensed
+into a prior on what the frames to come depend on (the newest frame and the shared variables),
+which keeps the cost of an update flat (plain iSAM2 grows without bound because the shared
+variables tie every frame together).
+
+A new frame starts from the prediction. Markers far off the updated fit are wrong detections
+and leave the graph. A frame whose corners still fit badly is solved alone
+(fidex_graph.estimator): if the lone solution fits and puts the camera elsewhere, the camera
+was bumped; if it fits otherwise, the track was lost; either way the smoother restarts from
+the lone solution, keeping what it knew of everything else (the camera too, unless bumped). The
+first frame, and the first after a gap longer than TrackerConfig.max_gap_s, start the same way.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from fidex_graph import keys
+from fidex_graph.board_observation import BoardObservation
+from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_vector, estimate_frame
+from fidex_graph.factors import make_joint_limit_factor
+from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.robot_model import RobotModel
+from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
+                                          make_state_prior_factor)
+from fidex_graph.window_smoother import WindowSmoother
+
+# A variable is relinearised when its estimate moves this far from where its factors were linearised
+# (rad, m or px); below it the linearisation error is far under the corner noise.
+RELINEARIZE_THRESHOLD = 1e-3
+# The lone solve is trusted over the track when its corners fit within this (RMS, sigmas).
+LONE_FIT_RMS_SIGMAS = 2.0
+# Many markers off at once means a wrong state, not wrong detections (as in the per-frame solve).
+MAX_REJECTED_SHARE = 0.2
+# At a (re)start the lone solve's camera covariance is widened by this: its corners enter the smoother too.
+START_CAMERA_VARIANCE_SCALE = 100.0
+PREDICTED_REASON = "no boards seen: predicted from the motion model"
+BUMP_REASON = "camera moved: its pose re-estimated from this frame"
+LOST_REASON = "track lost: re-initialised from this frame"
+
+
+@dataclass(frozen=True)
+class TrackedFrame:
+    """What the tracker is given for one frame."""
+
+    stamp: float  # s, the image's capture time
+    observations: list[BoardObservation]
+    readings: dict[str, float] | None = None  # rad, true = reading + offset - play * side
+
+
+@dataclass
+class _Carried:
+    """What a restart keeps of the track before it."""
+
+    base_T_camera: np.ndarray | None = None
+    camera_covariance: np.ndarray | None = None  # 6x6, Pose3 tangent
+    calibration_mean: np.ndarray | None = None  # offsets then plays (2n,), rad
+    calibration_covariance: np.ndarray | None = None  # (2n, 2n)
+    focal: float | None = None  # px
+
+
+class FixedLagTracker:
+    """Feed it frames in time order with `update`; each returns that frame's causal estimate.
+
+    `camera` None means uncalibrated: the focal length is one more shared variable (principal
+    point at the image centre, no distortion).
+    """
+
+    def __init__(self, model: RobotModel, camera: CameraIntrinsics | None, image_size: tuple[int, int],
+                 config: EstimatorConfig = EstimatorConfig(), tracking: TrackerConfig = TrackerConfig()):
+        self.model = model
+        self.camera = camera
+        self.image_size = image_size
+        self.config = config
+        self.tracking = tracking
+        self._n = len(model.joints)
+        self._window: WindowSmoother | None = None  # None when not tracking
+        self._frame = -1  # key index of the last frame added; never reused, so restarts need no cleanup
+        self._carried = _Carried()
+
+    # -------------------------------------------------------------- public
+
+    @property
+    def tracking_now(self) -> bool:
+        return self._window is not None
+
+    def predict(self, stamp: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(base_T_camera, angles) the track expects at `stamp` (s), or None when not tracking."""
+        if self._window is None:
+            return None
+        return self._camera_estimate(), self._predicted_angles(stamp)
+
+    def update(self, frame: TrackedFrame) -> FrameEstimate:
+        start = time.perf_counter()
+        readings = encoder_vector(self.model, frame.readings)
+        if self._window is not None and frame.stamp - self._last_stamp > self.tracking.max_gap_s:
+            self._stop(keep_camera=True)
+        estimate = self._start(frame, readings, []) if self._window is None else self._track(frame, readings)
+        estimate.estimate_ms = (time.perf_counter() - start) * 1e3
+        return estimate
+
+    # -------------------------------------------------------------- starting
+
+    def _start(self, frame: TrackedFrame, readings: np.ndarray | None, reasons: list[str]) -> FrameEstimate:
+        """Start the smoother at this frame from its lone solution, with priors on what was carried over."""
+        lone = self._lone_estimate(frame, readings)
+        if lone.status == FAILED:
+            return lone
+        carried = self._carried
+        if self.tracking.camera_motion == "static" and carried.base_T_camera is not None:
+            base_T_camera, camera_covariance = carried.base_T_camera, carried.camera_covariance
+        else:
+            base_T_camera, camera_covariance = lone.base_T_camera, lone.camera_covariance * START_CAMERA_VARIANCE_SCALE
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
+        params.relinearizeSkip = 1
+        self._window = WindowSmoother(params)
+        self._frame += 1
+        t = self._frame
+        self._camera_segment = self._calibration_segment = t
+        self._segment_start = frame.stamp
+        self._has_calibration = False
+        self._track_length = 0
+        self._velocity = np.zeros(self._n)
+        self._calibration_variance = None if carried.calibration_mean is None else \
+            np.diag(carried.calibration_covariance)[:self._n] + np.diag(carried.calibration_covariance)[self._n:]
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
+        factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
+                                           gtsam.noiseModel.Gaussian.Covariance(_regularised(camera_covariance))))
+        weak = gtsam.noiseModel.Isotropic.Sigma(1, self.config.weak_joint_prior_sigma_rad)
+        for key in self._joint_keys(t):
+            factors.add(gtsam.PriorFactorDouble(key, 0.0, weak))
+        if self.tracking.motion_model == "constant_velocity":
+            still = gtsam.noiseModel.Isotropic.Sigma(1, self.tracking.joint_speed_rad_s)
+            for j in range(self._n):
+                values.insert(keys.velocity_key(j, t), 0.0)
+                factors.add(gtsam.PriorFactorDouble(keys.velocity_key(j, t), 0.0, still))
+        if self._estimate_focal:
+            focal = carried.focal or float(lone.camera_matrix[0, 0])
+            values.insert(keys.focal_key(), focal)
+            factors.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(
+                1, 10 * (lone.focal_sigma_px or focal))))
+        if readings is not None or carried.calibration_mean is not None:
+            self._add_calibration(factors, values, t)
+        angles = np.array([lone.joints[n] for n in self.model.joint_names])
+        marker_index = self._add_frame(factors, values, t, frame, readings, angles, lone.corner_shift_px or 0.0)
+        self._update(factors, values, frame.stamp)
+        self._last_shift = lone.corner_shift_px or 0.0
+        kept = [r for r in lone.reasons if r.startswith("ambiguous")]
+        return self._report(frame, t, reasons + kept, marker_index is not None)
+
+    def _add_calibration(self, factors, values, t: int) -> None:
+        """Offsets and play of segment t with their prior: what was carried over, else the configured one."""
+        offset_keys, play_keys = self._offset_keys(t), self._play_keys(t)
+        carried = self._carried
+        if carried.calibration_mean is not None:
+            mean, covariance = carried.calibration_mean, carried.calibration_covariance
+        else:
+            mean = np.concatenate([self.config.offset_prior_mean_rad, np.full(self._n, self.tracking.play_prior_rad)])
+            covariance = np.diag(np.concatenate([self.config.offset_prior_sigma_rad,
+                                                 np.full(self._n, self.tracking.play_prior_sigma_rad)]) ** 2)
+        prior_means = gtsam.Values()
+        for key, value in zip((*offset_keys, *play_keys), mean):
+            values.insert(key, float(value))
+            prior_means.insert(key, float(value))
+        factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, _regularised(covariance)))
+        self._add_play_floor(factors, play_keys)
+        self._calibration_segment = t
+        self._has_calibration = True
+
+    def _add_play_floor(self, factors, play_keys) -> None:
+        factors.add(make_joint_limit_factor(np.zeros(self._n), np.full(self._n, np.inf),
+                                            self.tracking.play_floor_sigma_rad, play_keys))
+
+    def _lone_estimate(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
+        """The frame solved on its own, its offsets' prior the calibration carried over, if any."""
+        config, carried = self.config, self._carried
+        if readings is not None and carried.calibration_mean is not None:
+            mean, variance = carried.calibration_mean, np.diag(carried.calibration_covariance)
+            # One frame sees offset - play * side: the play widens what it knows of the offset.
+            sigmas = np.sqrt(variance[:self._n] + variance[self._n:] + mean[self._n:] ** 2)
+            config = replace(config, offset_prior_mean_rad=tuple(mean[:self._n].tolist()),
+                             offset_prior_sigma_rad=tuple(sigmas.tolist()))
+        return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings, config)
+
+    def _stop(self, keep_camera: bool) -> None:
+        """Stop the smoother, carrying over the calibration (and the camera when `keep_camera`)."""
+        window, carried = self._window, self._carried
+        if keep_camera:
+            carried.base_T_camera = self._camera_estimate()
+            carried.camera_covariance = window.isam.marginalCovariance(keys.camera_key(self._camera_segment))
+        else:
+            carried.base_T_camera = carried.camera_covariance = None
+        if self._estimate_focal:
+            carried.focal = window.estimate(keys.focal_key())
+        if self._has_calibration:
+            calibration = list(self._calibration_keys(self._calibration_segment))
+            carried.calibration_mean = np.array([window.estimate(k) for k in calibration])
+            carried.calibration_covariance = window.joint_covariance(calibration)
+        self._window = None
+
+    # -------------------------------------------------------------- tracking
+
+    def _track(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
+        self._frame += 1
+        t = self._frame
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        dt = max(frame.stamp - self._last_stamp, 1e-6)
+        predicted = self._predicted_angles(frame.stamp)
+        self._add_motion(factors, values, t, dt)
+        self._renew_shared(factors, values, frame.stamp, dt, t, readings is not None)
+        marker_index = self._add_frame(factors, values, t, frame, readings, predicted, self._last_shift)
+        self._update(factors, values, frame.stamp)
+        reasons: list[str] = []
+        self._rejected: list[int] = []
+        if marker_index is not None:
+            marker = self._reject_outliers(frame, t, self._marker, self._window.new_factor_index(marker_index))
+            rms = np.sqrt(marker.chi2(self._values_of(marker)) / marker.rows)
+            if rms > self.tracking.refit_rms_sigmas:
+                lone = self._lone_estimate(frame, readings)
+                if lone.status != FAILED and lone.residual_rms_px is not None and \
+                        lone.residual_rms_px / self.config.marker_corner_sigma_px <= LONE_FIT_RMS_SIGMAS:
+                    bumped = self.tracking.camera_motion == "static" and self._camera_moved(lone)
+                    self._stop(keep_camera=not bumped)
+                    return self._start(frame, readings, [BUMP_REASON if bumped else LOST_REASON])
+                reasons.append(f"corner residuals {rms:.1f} sigma RMS, and the frame alone fits no better")
+        estimate = self._report(frame, t, reasons, marker_index is not None)
+        if frame.stamp - self._window.started_at >= self.tracking.lag_s:
+            self._window = self._window.condensed(self._carried_forward(t))
+        return estimate
+
+    def _add_motion(self, factors, values, t: int, dt: float) -> None:
+        tracking = self.tracking
+        if tracking.motion_model == "random_walk":
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, tracking.joint_speed_rad_s * dt)
+            for j in range(self._n):
+                factors.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
+            return
+        for j in range(self._n):
+            values.insert(keys.velocity_key(j, t), float(self._velocity[j]))
+            factors.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
+                                                      (keys.joint_key(j, t), keys.velocity_key(j, t)), dt,
+                                                      tracking.acceleration_psd))
+
+    def _renew_shared(self, factors, values, stamp: float, dt: float, t: int, has_readings: bool) -> None:
+        """The moving camera's pose of frame t; the calibration at the first reading; and a new segment
+        of the slowly walking shared variables when the current one is older than TrackerConfig.segment_s."""
+        tracking = self.tracking
+        if tracking.camera_motion == "moving":
+            sigmas = np.concatenate([np.full(3, tracking.camera_speed_rad_s * dt), np.full(3, tracking.camera_speed_m_s * dt)])
+            self._new_camera_segment(factors, values, t, sigmas)
+        if has_readings and not self._has_calibration:
+            self._add_calibration(factors, values, t)
+        elapsed = stamp - self._segment_start
+        if elapsed < tracking.segment_s:
+            return
+        self._segment_start = stamp
+        if tracking.camera_motion == "static":
+            self._new_camera_segment(factors, values, t, np.sqrt(elapsed) * np.array(
+                [tracking.camera_walk_rad] * 3 + [tracking.camera_walk_m] * 3))
+        if self._has_calibration and self._calibration_segment != t:
+            walk = gtsam.noiseModel.Isotropic.Sigma(1, tracking.calibration_walk_rad * np.sqrt(elapsed))
+            old, new = self._calibration_keys(self._calibration_segment), self._calibration_keys(t)
+            for before, after in zip(old, new):
+                values.insert(after, self._window.estimate(before))
+                factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
+            self._add_play_floor(factors, self._play_keys(t))
+            self._calibration_segment = t
+
+    def _new_camera_segment(self, factors, values, t: int, sigmas: np.ndarray) -> None:
+        previous = keys.camera_key(self._camera_segment)
+        values.insert(keys.camera_key(t), gtsam.Pose3(self._camera_estimate()))
+        factors.add(gtsam.BetweenFactorPose3(previous, keys.camera_key(t), gtsam.Pose3(),
+                                             gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        self._camera_segment = t
+
+    def _add_frame(self, factors, values, t: int, frame: TrackedFrame, readings, angles: np.ndarray,
+                   shift: float) -> int | None:
+        """Frame t's variables (at `angles`) and factors; the marker factor's position among `factors`."""
+        model, config = self.model, self.config
+        joint_keys = self._joint_keys(t)
+        for key, angle, lower, upper in zip(joint_keys, angles, model.lower, model.upper):
+            values.insert(key, float(np.clip(angle, lower, upper)))
+        factors.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, joint_keys))
+        marker_index = None
+        if frame.observations:
+            frame_keys = self._frame_keys(t)
+            if frame_keys.shift is not None:
+                values.insert(frame_keys.shift, float(shift))
+                add_shift_prior(factors, frame_keys.shift, config)
+            marker_index = factors.size()
+            self._marker = add_marker_factor(factors, model, self._image(frame.observations), frame_keys, config)
+        if readings is not None:
+            factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(self._calibration_segment),
+                                                 self._play_keys(self._calibration_segment), readings,
+                                                 self._stop_sigmas(), self.tracking.encoder_huber_k))
+        return marker_index
+
+    def _stop_sigmas(self) -> np.ndarray:
+        """Per joint, the width of a stop: the reading's sigma and what is not yet known of the
+        offset and the play, from the last estimate."""
+        tracking = self.tracking
+        if self._calibration_variance is None:
+            unknown = np.square(self.config.offset_prior_sigma_rad) + tracking.play_prior_sigma_rad**2
+        else:
+            unknown = self._calibration_variance
+        return np.sqrt(tracking.encoder_sigma_rad**2 + unknown)
+
+    def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
+        """One smoother update and one more iteration; the shared variables stay at the tree's root."""
+        self._window.update(factors, values, stamp, tuple(self._shared_keys()), list(remove))
+        self._window.iterate()
+        self._last_stamp = stamp
+
+    def _carried_forward(self, t: int) -> list[int]:
+        """What the frames after t depend on: frame t's angles (and velocities) and the shared variables."""
+        kept = list(self._joint_keys(t))
+        if self.tracking.motion_model == "constant_velocity":
+            kept += [keys.velocity_key(j, t) for j in range(self._n)]
+        return kept + self._shared_keys()
+
+    def _reject_outliers(self, frame: TrackedFrame, t: int, marker: MarkerFactor, index: int) -> MarkerFactor:
+        """Markers far off the updated fit are wrong detections: the frame's marker factor without them.
+
+        Not when many are off at once, nor when most of one board's are: a board off as a whole
+        means its link's angles are wrong (the fit then shows it), not its detections.
+        """
+        config = self.config
+        outliers = marker.outlier_markers(self._values_of(marker), config.outlier_threshold, config.huber_k)
+        if not outliers or len(outliers) > MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in marker.observations):
+            return marker
+        if any(sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in marker.observations):
+            return marker
+        kept = [o2 for o in marker.observations if (o2 := o.without(outliers)) is not None]
+        replacement = gtsam.NonlinearFactorGraph()
+        marker = add_marker_factor(replacement, self.model, self._image(kept), self._frame_keys(t), config)
+        self._update(replacement, gtsam.Values(), frame.stamp, [index])
+        self._rejected = sorted(outliers)
+        return marker
+
+    def _camera_moved(self, lone: FrameEstimate) -> bool:
+        """Whether the lone solve's camera is further from the track's than their covariances allow."""
+        tracked = gtsam.Pose3(self._camera_estimate())
+        difference = gtsam.Pose3.Logmap(tracked.inverse() * gtsam.Pose3(lone.base_T_camera))
+        covariance = lone.camera_covariance + self._window.isam.marginalCovariance(keys.camera_key(self._camera_segment))
+        distance = float(np.sqrt(difference @ np.linalg.solve(_regularised(covariance), difference)))
+        return distance > self.tracking.bump_mahalanobis
+
+    # -------------------------------------------------------------- reading the state
+
+    def _report(self, frame: TrackedFrame, t: int, reasons: list[str], seen: bool) -> FrameEstimate:
+        smoother, names = self._window.isam, self.model.joint_names
+        joint_keys = self._joint_keys(t)
+        angles = np.array([smoother.calculateEstimateDouble(k) for k in joint_keys])
+        sigmas = np.array([_sigma(smoother, k) for k in joint_keys])
+        if self.tracking.motion_model == "constant_velocity":
+            self._velocity = np.array([smoother.calculateEstimateDouble(keys.velocity_key(j, t))
+                                       for j in range(self._n)])
+        elif self._track_length:
+            self._velocity = (angles - self._last_angles) / max(frame.stamp - self._last_angle_stamp, 1e-6)
+        self._last_angles, self._last_angle_stamp = angles, frame.stamp
+        self._track_length += 1
+        camera_matrix = self._image([]).camera_matrix.copy()
+        estimate = FrameEstimate(OK, list(reasons), joints=dict(zip(names, angles.tolist())),
+                                 joint_sigmas=dict(zip(names, sigmas.tolist())),
+                                 base_T_camera=self._camera_estimate(),
+                                 camera_covariance=smoother.marginalCovariance(keys.camera_key(self._camera_segment)),
+                                 camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
+                                 rejected_markers=list(getattr(self, "_rejected", [])), smoothed=True,
+                                 lag_s=self.tracking.lag_s, predicted=not seen)
+        if self._estimate_focal:
+            camera_matrix[0, 0] = camera_matrix[1, 1] = smoother.calculateEstimateDouble(keys.focal_key())
+            estimate.focal_sigma_px = _sigma(smoother, keys.focal_key())
+        if seen and self.config.model_corner_shift:
+            self._last_shift = estimate.corner_shift_px = smoother.calculateEstimateDouble(keys.shift_key(t))
+        if self._has_calibration:
+            segment = self._calibration_segment
+            offset_keys, play_keys = self._offset_keys(segment), self._play_keys(segment)
+            estimate.offsets = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in offset_keys]))
+            estimate.offset_sigmas = dict(zip(names, [_sigma(smoother, k) for k in offset_keys]))
+            estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
+            estimate.play_sigmas = dict(zip(names, [_sigma(smoother, k) for k in play_keys]))
+            self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
+                np.square(list(estimate.play_sigmas.values()))
+        self._judge(estimate, angles, sigmas)
+        return estimate
+
+    def _judge(self, estimate: FrameEstimate, angles: np.ndarray, sigmas: np.ndarray) -> None:
+        model, config = self.model, self.config
+        if estimate.predicted:
+            estimate.reasons.insert(0, PREDICTED_REASON)
+        if self._estimate_focal:
+            estimate.reasons.append("intrinsics unknown: focal length estimated from the boards")
+        unobserved = [n for n, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
+        if unobserved:
+            source = "encoder + offset prior" if self._has_calibration else "the motion model"
+            estimate.reasons.append(f"unobserved joints {', '.join(unobserved)} (constrained by {source})")
+        estimate.unobserved_joints = unobserved
+        at_limit = [n for n, a, lo, hi in zip(model.joint_names, angles, model.lower, model.upper)
+                    if a < lo + config.at_limit_margin_rad or a > hi - config.at_limit_margin_rad]
+        if at_limit:
+            estimate.reasons.append(f"joints at a limit: {', '.join(at_limit)}")
+        if estimate.reasons:
+            estimate.status = DEGRADED
+
+    def _predicted_angles(self, stamp: float) -> np.ndarray:
+        return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),
+                       self.model.lower, self.model.upper)
+
+    def _camera_estimate(self) -> np.ndarray:
+        return self._window.estimate(keys.camera_key(self._camera_segment)).matrix()
+
+    def _values_of(self, marker: MarkerFactor) -> gtsam.Values:
+        """The smoother's estimate of the marker factor's variables."""
+        values = gtsam.Values()
+        for key in marker.factor.keys():
+            values.insert(key, self._window.estimate(key))
+        return values
+
+    # -------------------------------------------------------------- keys
+
+    @property
+    def _estimate_focal(self) -> bool:
+        return self.camera is None
+
+    def _image(self, observations: list[BoardObservation]) -> ImageData:
+        if self.camera is not None:
+            return ImageData(observations, self.camera.camera_matrix)
+        focal = self._carried.focal or float(max(self.image_size))
+        return ImageData(observations, CameraIntrinsics.pinhole(focal, *self.image_size).camera_matrix, True)
+
+    def _frame_keys(self, t: int) -> FrameKeys:
+        return FrameKeys(keys.camera_key(self._camera_segment), self._joint_keys(t),
+                         keys.shift_key(t) if self.config.model_corner_shift else None,
+                         keys.focal_key() if self._estimate_focal else None)
+
+    def _joint_keys(self, t: int) -> tuple[int, ...]:
+        return tuple(keys.joint_key(j, t) for j in range(self._n))
+
+    def _offset_keys(self, segment: int) -> tuple[int, ...]:
+        return tuple(keys.offset_key(j, segment) for j in range(self._n))
+
+    def _play_keys(self, segment: int) -> tuple[int, ...]:
+        return tuple(keys.play_key(j, segment) for j in range(self._n))
+
+    def _calibration_keys(self, segment: int) -> tuple[int, ...]:
+        return (*self._offset_keys(segment), *self._play_keys(segment))
+
+    def _shared_keys(self) -> list[int]:
+        out = [keys.camera_key(self._camera_segment)]
+        if self._estimate_focal:
+            out.append(keys.focal_key())
+        if self._has_calibration:
+            out += self._calibration_keys(self._calibration_segment)
+        return out
+
+
+def _sigma(smoother: gtsam.ISAM2, key: int) -> float:
+    return float(np.sqrt(max(smoother.marginalCovariance(key)[0, 0], 0.0)))
+
+
+def _regularised(covariance: np.ndarray) -> np.ndarray:
+    """A covariance made safely positive definite for a noise model (symmetrised, tiny ridge)."""
+    covariance = 0.5 * (covariance + covariance.T)
+    return covariance + 1e-12 * np.eye(len(covariance))

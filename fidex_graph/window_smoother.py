@@ -1,0 +1,105 @@
+"""A windowed smoother on iSAM2 whose elimination follows time, so an update stays local.
+
+gtsam's IncrementalFixedLagSmoother orders every variable in one group (only those about to be
+marginalised go first), and with variables shared by every frame (a static camera, the encoder
+offsets) COLAMD then builds a Bayes tree whose root holds most of the window: every update
+re-eliminates and relinearises everything, and each marginal covariance costs milliseconds
+(measured: 4-5x the cost of an update here, docs/tracking.md). Here each variable is grouped by
+the frame that made it and the shared variables come last, so the tree is a chain from the
+oldest frame to a root holding the newest frame and the shared variables: a new frame touches
+only the root, and the marginals the tracker reports every frame are read off the root.
+
+History leaves the window by condensation rather than by iSAM2's marginalizeLeaves, which
+breaks when the junction tree has merged two frames into one clique (it climbs to the parent
+and leaves the child's keys behind, then segfaults). `condensed` starts a new iSAM2 from the
+joint marginal of the variables kept, the newest frame and the shared ones: all that the
+causal estimate of the frames to come needs, summarised as one Gaussian prior.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fidex_graph import keys
+from fidex_graph.temporal_factors import make_state_prior_factor
+
+
+class WindowSmoother:
+    """iSAM2 over the frames since it was started or condensed."""
+
+    def __init__(self, params: gtsam.ISAM2Params):
+        self.params = params
+        self.isam = gtsam.ISAM2(params)
+        self._made_at: dict[int, float] = {}  # key -> stamp of the update that added it
+        self.started_at: float | None = None  # stamp of the first update
+        self.result: gtsam.ISAM2Result | None = None
+
+    def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float,
+               shared: tuple[int, ...] = (), remove: list[int] = ()) -> None:
+        """Add `factors` and the new `values`, made at `stamp` (s); `shared` are the long-lived
+        variables, kept at the root."""
+        if self.started_at is None:
+            self.started_at = stamp
+        new = set(values.keys())
+        for key in new:
+            self._made_at[key] = stamp
+        groups, top = self._groups(set(shared))
+        self.result = self.isam.update(factors, values, list(remove), groups, None, self._reeliminated(new, top))
+
+    def iterate(self) -> None:
+        """One more Gauss-Newton step: a new frame starts from its prediction, and one step from
+        there leaves it short of the minimum (the next step relinearises what moved)."""
+        self.isam.update()
+
+    def new_factor_index(self, position: int) -> int:
+        """The smoother's index of the factor at `position` in the last update's new factors."""
+        return int(self.result.getNewFactorsIndices()[position])
+
+    def estimate(self, key: int):
+        """The current estimate of a variable: a gtsam.Pose3 for a camera, else a float."""
+        return self.isam.calculateEstimatePose3(key) if keys.is_pose(key) else self.isam.calculateEstimateDouble(key)
+
+    def joint_covariance(self, kept: list[int]) -> np.ndarray:
+        """The joint marginal covariance of `kept`, blocks in that order (tangent spaces)."""
+        ordered = gtsam.KeyVector()
+        for key in kept:
+            ordered.append(key)
+        joint = self.isam.jointMarginalCovariance(ordered)
+        return np.block([[joint.at(a, b) for b in kept] for a in kept])
+
+    def condensed(self, kept: list[int]) -> "WindowSmoother":
+        """A new smoother holding only `kept` (which should be the root's variables: the newest
+        frame and the shared ones), with their joint marginal here as its prior."""
+        values = gtsam.Values()
+        for key in kept:
+            values.insert(key, self.estimate(key))
+        prior = gtsam.NonlinearFactorGraph()
+        prior.add(make_state_prior_factor(kept, values, self.joint_covariance(kept)))
+        fresh = WindowSmoother(self.params)
+        fresh.update(prior, values, max(self._made_at.values()), ())
+        return fresh
+
+    def _groups(self, shared: set[int]) -> tuple[gtsam.KeyGroupMap, int]:
+        """Elimination groups: one per stamp in time order, the shared variables last; and that
+        last label."""
+        stamps = sorted({made for key, made in self._made_at.items() if key not in shared})
+        rank = {s: i for i, s in enumerate(stamps)}
+        top = len(stamps)
+        groups = gtsam.KeyGroupMap()
+        for key, made in self._made_at.items():
+            groups.insert2(key, top if key in shared else rank[made])
+        return groups, top
+
+    def _reeliminated(self, new: set[int], top: int) -> gtsam.KeyList:
+        """The newest variables already in the tree, enough of them that with the new ones more
+        variables are ordered than there are group labels (ccolamd requires labels below the
+        count, and an update orders only what it re-eliminates). In a tree built in time order
+        these sit at its top, so re-eliminating them costs little and keeps that order."""
+        existing = sorted((key for key in self._made_at if key not in new), key=self._made_at.__getitem__,
+                          reverse=True)
+        count = min(len(existing), max(0, top + 1 - len(new)))
+        keys = gtsam.KeyList()
+        for key in existing[:count]:
+            keys.push_back(key)
+        return keys

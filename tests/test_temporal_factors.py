@@ -1,0 +1,110 @@
+"""The temporal factors against central differences and hand-computed cases."""
+
+import gtsam
+import numpy as np
+
+from fidex_graph.temporal_factors import (constant_velocity_residual, encoder_play_residual,
+                                          make_constant_velocity_factor, make_encoder_play_factor,
+                                          make_state_prior_factor, white_acceleration_covariance)
+
+STEP = 1e-7
+
+
+def test_each_reading_takes_the_stop_nearest_it():
+    play = np.array([0.01, 0.01, 0.01])
+    angles = np.array([0.5, 0.5, 0.5])
+    # Readings at the +b stop side (link behind a motor driving it up), at the other, and in between.
+    readings = angles - 0.2 + np.array([0.01, -0.01, 0.002])
+    residual, _, side = encoder_play_residual(angles, np.full(3, 0.2), play, readings, np.full(3, 0.002))
+    np.testing.assert_array_equal(side, [1, -1, 1])
+    np.testing.assert_allclose(residual, [0.0, 0.0, (0.01 - 0.002) / 0.002], atol=1e-9)
+
+
+def test_encoder_play_jacobian_matches_central_differences():
+    rng = np.random.default_rng(3)
+    angles, offsets = rng.normal(size=4), rng.normal(scale=0.05, size=4)
+    plays = np.full(4, 0.008)
+    readings = angles - offsets + plays * np.array([1, -1, 1, -1]) + rng.normal(scale=0.001, size=4)
+    sigma = np.full(4, 0.003)
+    _, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma)
+    for variable in range(3):
+        for j in range(4):
+            args = [angles.copy(), offsets.copy(), plays.copy()]
+            args[variable][j] += STEP
+            up = encoder_play_residual(*args, readings, sigma)[0]
+            args[variable][j] -= 2 * STEP
+            down = encoder_play_residual(*args, readings, sigma)[0]
+            numeric = (up - down) / (2 * STEP)
+            expected = np.zeros(4)
+            expected[j] = jacobian[j, variable]
+            np.testing.assert_allclose(numeric, expected, atol=1e-5)
+
+
+def test_encoder_play_factor_is_huber_robust_per_joint():
+    keys = [gtsam.symbol(c, j) for c in "qop" for j in range(2)]
+    values = gtsam.Values()
+    for key, value in zip(keys, [0.3, -0.2, 0.01, 0.0, 0.005, 0.005]):
+        values.insert(key, value)
+    readings = np.array([0.3 - 0.01 + 0.005, -0.2 - 0.0 + 0.05])  # joint 0 at a stop, joint 1 far off
+    factor = make_encoder_play_factor(keys[:2], keys[2:4], keys[4:], readings, np.full(2, 0.002), 2.0)
+    residual, _, _ = encoder_play_residual(np.array([0.3, -0.2]), np.array([0.01, 0.0]), np.full(2, 0.005),
+                                           readings, np.full(2, 0.002))
+    norms = np.abs(residual)
+    huber = np.where(norms <= 2.0, norms**2 / 2, 2.0 * norms - 2.0)
+    assert np.isclose(factor.error(values), huber.sum())
+    jacobian, _ = factor.linearize(values).jacobian()
+    assert jacobian.shape == (2, 6) and np.all(np.isfinite(jacobian))
+
+
+def test_constant_velocity_factor_jacobians_and_covariance():
+    dt, psd = 1 / 30, 20.0
+    keys = [gtsam.symbol("q", 0), gtsam.symbol("v", 0), gtsam.symbol("q", 1), gtsam.symbol("v", 1)]
+    factor = make_constant_velocity_factor((keys[0], keys[1]), (keys[2], keys[3]), dt, psd)
+    values = gtsam.Values()
+    point = np.array([0.2, 1.0, 0.24, 1.1])
+    for key, value in zip(keys, point):
+        values.insert(key, float(value))
+    sqrt_information = np.linalg.cholesky(np.linalg.inv(white_acceleration_covariance(dt, psd))).T
+    numeric = np.zeros((2, 4))
+    for i in range(4):
+        up, down = point.copy(), point.copy()
+        up[i] += STEP
+        down[i] -= STEP
+        numeric[:, i] = (constant_velocity_residual(up[:2], up[2:], dt, sqrt_information)
+                         - constant_velocity_residual(down[:2], down[2:], dt, sqrt_information)) / (2 * STEP)
+    jacobian, _ = factor.linearize(values).jacobian()
+    np.testing.assert_allclose(jacobian, numeric, atol=1e-4)
+    # Whitening makes the residual's covariance the identity: its information is the inverse covariance.
+    np.testing.assert_allclose(jacobian[:, 2:].T @ jacobian[:, 2:],
+                               np.linalg.inv(white_acceleration_covariance(dt, psd)), rtol=1e-9)
+
+
+def test_state_prior_is_the_mahalanobis_distance_in_local_coordinates():
+    rng = np.random.default_rng(8)
+    keys = [gtsam.symbol("c", 0), gtsam.symbol("o", 0), gtsam.symbol("o", 1)]
+    mean_pose = gtsam.Pose3(gtsam.Pose3.Expmap(rng.normal(size=6)))
+    means = gtsam.Values()
+    means.insert(keys[0], mean_pose)
+    means.insert(keys[1], 0.1)
+    means.insert(keys[2], -0.2)
+    root = rng.normal(size=(8, 8))
+    covariance = root @ root.T / 8 + 0.1 * np.eye(8)
+    factor = make_state_prior_factor(keys, means, covariance)
+    xi = rng.normal(scale=0.1, size=6)
+    values = gtsam.Values()
+    values.insert(keys[0], mean_pose.retract(xi))
+    values.insert(keys[1], 0.15)
+    values.insert(keys[2], -0.3)
+    local = np.concatenate([xi, [0.05, -0.1]])
+    assert np.isclose(factor.error(values), 0.5 * local @ np.linalg.solve(covariance, local))
+    # The pose block's Jacobian against a central difference along the right perturbation.
+    jacobian = factor.linearize(values).jacobian()[0][:, :6]
+    numeric = np.zeros((8, 6))
+    for i in range(6):
+        step = np.zeros(6)
+        step[i] = 1e-6
+        for sign in (1, -1):
+            moved = gtsam.Values(values)
+            moved.update(keys[0], values.atPose3(keys[0]).retract(sign * step))
+            numeric[:, i] += sign * factor.unwhitenedError(moved) / 2e-6
+    np.testing.assert_allclose(jacobian, numeric, atol=1e-5)

@@ -7,11 +7,15 @@ undistorted once on the way in, so the estimator works with an ideal pinhole mod
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+
+MAX_IMAGE_SIDE_PX = 65535  # larger than any camera; bounds what a camera file may claim
 
 
 class CameraError(ValueError):
@@ -55,31 +59,61 @@ class CameraIntrinsics:
 
 
 def load_camera_yaml(path: Path) -> CameraIntrinsics:
+    """Intrinsics from an OpenCV calibration YAML; CameraError naming the file for anything else."""
     path = Path(path)
     if not path.is_file():
         raise CameraError(f"{path}: no such camera file")
     try:
+        # A YAML syntax error reaches Python as SystemError (OpenCV raises inside the constructor).
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as err:
-        raise CameraError(f"{path}: not an OpenCV YAML file ({err.err})") from None
+    except (cv2.error, SystemError) as err:
+        raise CameraError(f"{path}: not an OpenCV YAML file ({_first_line(err)})") from None
     try:
         if not storage.isOpened():
             raise CameraError(f"{path}: not an OpenCV YAML file")
-        matrix = storage.getNode("camera_matrix").mat()
-        distortion = storage.getNode("distortion_coefficients").mat()
-        width = storage.getNode("image_width").real()
-        height = storage.getNode("image_height").real()
+        matrix = _matrix(storage, "camera_matrix", path)
+        if matrix is None:
+            raise CameraError(f"{path}: no camera_matrix")
+        distortion = _matrix(storage, "distortion_coefficients", path)
+        width = _size(storage, "image_width", path)
+        height = _size(storage, "image_height", path)
     finally:
         storage.release()
-    if matrix is None:
-        raise CameraError(f"{path}: no camera_matrix")
-    if not width or not height:
-        raise CameraError(f"{path}: no image_width/image_height")
     distortion = np.zeros(0) if distortion is None else distortion.reshape(-1).astype(float)
     try:
-        return CameraIntrinsics(matrix.astype(float), distortion, int(width), int(height))
+        return CameraIntrinsics(matrix.astype(float), distortion, width, height)
     except CameraError as err:
         raise CameraError(f"{path}: {err}") from None
+
+
+def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | None:
+    """An OpenCV matrix node, or None when absent; CameraError when it is there but not a matrix."""
+    node = storage.getNode(name)
+    if node.empty() or node.isNone():
+        return None
+    try:
+        matrix = node.mat()
+    except (cv2.error, SystemError) as err:
+        raise CameraError(f"{path}: {name} is not an OpenCV matrix ({_first_line(err)})") from None
+    if matrix is None:
+        raise CameraError(f"{path}: {name} is not an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
+    return matrix
+
+
+def _size(storage: cv2.FileStorage, name: str, path: Path) -> int:
+    node = storage.getNode(name)
+    value = node.real() if node.isInt() or node.isReal() else None
+    if value is None or not (np.isfinite(value) and value == int(value) and 0 < value <= MAX_IMAGE_SIDE_PX):
+        raise CameraError(f"{path}: {name} must be a whole number of pixels, 1..{MAX_IMAGE_SIDE_PX}")
+    return int(value)
+
+
+def _first_line(err: Exception) -> str:
+    """OpenCV's reason in one line, without its source location (a SystemError carries the cv2.error)."""
+    cause = err.__cause__ if isinstance(err.__cause__, cv2.error) else err
+    text = " ".join(str(cause).split())
+    text = re.sub(r"^OpenCV\([^)]*\) \S+:\d+: error: \(-?\d+:([^)]*)\) ", r"\1: ", text)
+    return text or type(err).__name__
 
 
 def save_camera_yaml(path: Path, camera: CameraIntrinsics) -> None:

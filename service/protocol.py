@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.resources
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -120,21 +121,56 @@ def sim_truth_key(robot: str) -> str:
 # ------------------------------------------------------------------ decoding helpers
 
 
+# No fidex message comes near this (a state is ~3 KB); a bigger payload is refused unread.
+MAX_JSON_BYTES = 1 << 20
+# Integers beyond int64 are not portable JSON (and Python's would overflow float conversion).
+_INT_LIMIT = 1 << 63
+
+
 def _refuse_constant(name: str):
     raise ProtocolError(f"{name} is not JSON (the protocol sends finite numbers only)")
 
 
-def _load(payload: bytes | str, schema: str) -> dict:
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # 1e400 parses as inf
+        raise ProtocolError(f"{text[:20]} is beyond a double (the protocol sends finite numbers only)")
+    return value
+
+
+def _bounded_int(text: str) -> int:
+    if len(text) > 20 or abs(value := int(text)) >= _INT_LIMIT:
+        raise ProtocolError(f"integer {text[:20]}... is beyond int64")
+    return value
+
+
+def _parse(payload: bytes | str):
+    """Any JSON value, refusing NaN, infinities, integers beyond int64, oversized and over-deep payloads."""
+    if len(payload) > MAX_JSON_BYTES:
+        raise ProtocolError(f"{len(payload)} bytes: larger than any fidex message ({MAX_JSON_BYTES} bytes at most)")
     try:
         # Python's parser would take NaN and Infinity; other languages' would not, nor should we.
-        obj = json.loads(payload, parse_constant=_refuse_constant)
+        return json.loads(payload, parse_constant=_refuse_constant, parse_float=_finite_float,
+                          parse_int=_bounded_int)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ProtocolError(f"not UTF-8 JSON: {err}") from None
+    except RecursionError:
+        raise ProtocolError("nested deeper than Python's stack: not a fidex message") from None
+
+
+def _load(payload: bytes | str, schema: str) -> dict:
+    obj = _parse(payload)
     if not isinstance(obj, dict):
         raise ProtocolError("payload is not a JSON object")
     if obj.get("schema") != schema:
-        raise ProtocolError(f"expected schema {schema!r}, got {obj.get('schema')!r}")
+        raise ProtocolError(f"expected schema {schema!r}, got {_short(obj.get('schema'))}")
     return obj
+
+
+def _short(value) -> str:
+    """A value for an error message, cut to one short line."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _field(obj: dict, name: str, kinds: type | tuple[type, ...]):
@@ -152,6 +188,13 @@ def _angles(obj: dict, name: str) -> dict[str, float]:
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value.values()):
         raise ProtocolError(f"{obj['schema']}: {name!r} must map names to numbers")
     return {k: float(v) for k, v in value.items()}
+
+
+def _names(obj: dict, name: str, default: list[str] | None = None) -> list[str]:
+    value = obj.get(name, default) if default is not None else _field(obj, name, list)
+    if not isinstance(value, list) or not all(isinstance(n, str) for n in value):
+        raise ProtocolError(f"{obj['schema']}: {name!r} must be a list of strings")
+    return list(value)
 
 
 def _optional_angles(obj: dict, name: str) -> dict[str, float] | None:
@@ -226,7 +269,7 @@ class CommandMessage:
     def from_json(cls, payload: bytes | str) -> "CommandMessage":
         obj = _load(payload, cls.SCHEMA)
         if obj.get("frame") != cls.FRAME:
-            raise ProtocolError(f"{cls.SCHEMA}: frame must be {cls.FRAME!r}, got {obj.get('frame')!r}")
+            raise ProtocolError(f"{cls.SCHEMA}: frame must be {cls.FRAME!r}, got {_short(obj.get('frame'))}")
         return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
                    _angles(obj, "targets"))
 
@@ -309,12 +352,12 @@ class StateMessage:
         return cls(
             _field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
             float(_field(obj, "frame_latency_ms", (int, float))), _field(obj, "status", str),
-            list(_field(obj, "reasons", list)), _angles(obj, "joints"), _angles(obj, "joint_sigmas"),
+            _names(obj, "reasons"), _angles(obj, "joints"), _angles(obj, "joint_sigmas"),
             None if camera is None else _pose(camera, "base_T_camera"),
             {link: _pose(pose, f"base_T_link[{link!r}]") for link, pose in links.items()},
             _optional_angles(obj, "offsets"), _optional_angles(obj, "offset_sigmas"),
             _optional_number(obj, "encoder_age_ms"), _optional_number(obj, "encoder_latency_ms"),
-            list(obj.get("unobserved_joints", [])), list(obj.get("boards", [])))
+            _names(obj, "unobserved_joints", []), _names(obj, "boards", []))
 
 
 @dataclass(frozen=True)
@@ -355,7 +398,7 @@ class ImageHeader:
     def from_json(cls, payload: bytes | str) -> "ImageHeader":
         obj = _load(payload, cls.SCHEMA)
         if obj.get("format") != cls.FORMAT:
-            raise ProtocolError(f"{cls.SCHEMA}: format must be {cls.FORMAT!r}, got {obj.get('format')!r}")
+            raise ProtocolError(f"{cls.SCHEMA}: format must be {cls.FORMAT!r}, got {_short(obj.get('format'))}")
         header = cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
                      _field(obj, "width", int), _field(obj, "height", int))
         if header.width <= 0 or header.height <= 0:
@@ -449,12 +492,10 @@ def image_encoding() -> zenoh.Encoding:
 
 def decode(payload: bytes | str) -> Message:
     """Any fidex message, by the `schema` it names."""
-    try:
-        schema = json.loads(payload).get("schema")
-    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        raise ProtocolError("not a JSON object") from None
-    if schema not in MESSAGE_TYPES:
-        raise ProtocolError(f"unknown schema {schema!r}")
+    obj = _parse(payload)
+    schema = obj.get("schema") if isinstance(obj, dict) else None
+    if not isinstance(schema, str) or schema not in MESSAGE_TYPES:
+        raise ProtocolError(f"unknown schema {_short(schema)}")
     return MESSAGE_TYPES[schema].from_json(payload)
 
 

@@ -10,11 +10,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import zenoh
 
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.exoskeleton import SpecError
+from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import Robot, UnknownRobotError, load_robot
@@ -126,9 +126,10 @@ def image_offsets(args, robot: Robot) -> list[JointOffset]:
     if set(readings) != set(robot.model.joint_names):
         raise CalibrateError(f"{args.encoders} names {sorted(readings)}; {robot.name} has "
                              f"{sorted(robot.model.joint_names)}")
-    image = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-    if image is None:
-        raise CalibrateError(f"cannot read image {args.image}")
+    try:
+        image = read_image(args.image)
+    except ImageError as err:
+        raise CalibrateError(str(err)) from None
     estimate = FramePipeline(robot, camera).process(image, readings).estimate
     if estimate.offsets is None:
         raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import math
+
 import cv2
 import numpy as np
 
@@ -14,6 +16,7 @@ from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.config import FORMULATIONS, EstimatorConfig
 from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
+from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
@@ -85,9 +88,10 @@ def run(args) -> int:
     pipeline = FramePipeline(robot, camera, config, args.refinement)
     failures = 0
     for index, path in enumerate(args.images):
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            print(f"fidex estimate: cannot read image {path}", file=sys.stderr)
+        try:
+            image = read_image(path)
+        except ImageError as err:
+            print(f"fidex estimate: {err}", file=sys.stderr)
             failures += 1
             continue
         try:
@@ -104,21 +108,35 @@ def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
     """One readings dict per image from a .json (shared) or .jsonl (per image) file."""
     try:
         text = path.read_text()
-    except OSError as err:
-        raise InputError(f"cannot read encoder file {path}: {err.strerror}") from None
-    try:
-        if path.suffix == ".jsonl":
-            rows = [json.loads(line) for line in text.splitlines() if line.strip()]
-            if image_count and len(rows) != image_count:
-                raise InputError(f"{path} has {len(rows)} readings for {image_count} images")
-        else:
-            rows = [json.loads(text)] * max(image_count, 1)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
-    for row in rows:
-        if not isinstance(row, dict) or not all(isinstance(v, (int, float)) for v in row.values()):
-            raise InputError(f"{path}: each reading must be an object {{joint: radians}}")
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"cannot read encoder file {path}: {getattr(err, 'strerror', None) or err}") from None
+    if path.suffix == ".jsonl":
+        rows = [_reading(line, path, number) for number, line in enumerate(text.splitlines(), 1) if line.strip()]
+        if image_count and len(rows) != image_count:
+            raise InputError(f"{path} has {len(rows)} readings for {image_count} images")
+    else:
+        rows = [_reading(text, path, None)] * max(image_count, 1)
     return rows
+
+
+def _reading(text: str, path: Path, line: int | None) -> dict[str, float]:
+    """One {joint: radians} object; InputError naming the file (and line) for anything else."""
+    where = f"{path}" + (f" line {line}" if line is not None else "")
+    try:
+        row = json.loads(text, parse_constant=lambda name: math.nan)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{where}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    except (ValueError, RecursionError):  # an integer of thousands of digits; nesting deeper than Python's stack
+        raise InputError(f"{where}: not a JSON object of joint angles") from None
+    if not isinstance(row, dict) or not all(_finite(v) for v in row.values()):
+        raise InputError(f"{where}: each reading must be an object {{joint: radians}} of finite numbers")
+    return {name: float(value) for name, value in row.items()}
+
+
+def _finite(value) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    return abs(value) < 1e300 if isinstance(value, int) else math.isfinite(value)
 
 
 def run_demo(robot, config: EstimatorConfig, args) -> int:

@@ -88,10 +88,10 @@ def load_camera_yaml(path: Path) -> CameraIntrinsics:
 
 def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | None:
     """An OpenCV matrix node, or None when absent; CameraError when it is there but not a matrix."""
-    node = storage.getNode(name)
-    if node.empty() or node.isNone():
-        return None
     try:
+        node = storage.getNode(name)  # asserts when the document's root is not a map
+        if node.empty() or node.isNone():
+            return None
         matrix = node.mat()
     except (cv2.error, SystemError) as err:
         raise CameraError(f"{path}: {name} is not an OpenCV matrix ({_first_line(err)})") from None
@@ -101,7 +101,7 @@ def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | Non
 
 
 def _size(storage: cv2.FileStorage, name: str, path: Path) -> int:
-    node = storage.getNode(name)
+    node = storage.getNode(name)  # the root is a map: _matrix read camera_matrix from it
     value = node.real() if node.isInt() or node.isReal() else None
     if value is None or not (np.isfinite(value) and value == int(value) and 0 < value <= MAX_IMAGE_SIDE_PX):
         raise CameraError(f"{path}: {name} must be a whole number of pixels, 1..{MAX_IMAGE_SIDE_PX}")

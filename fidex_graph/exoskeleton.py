@@ -9,6 +9,7 @@ in docs/exoskeleton.md.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,8 @@ from fidex_graph.transforms import transform_from_xyz_rpy, transform_points
 
 # The published boards are cut with a 2.5 mm margin around the marker grid.
 DEFAULT_MARGIN_M = 0.0025
+# No printed board has more markers a side than this (the largest dictionaries have 1000 ids).
+MAX_GRID_SIDE = 32
 
 
 class SpecError(ValueError):
@@ -102,8 +105,8 @@ def load_spec(path: Path, links: tuple[str, ...]) -> ExoskeletonSpec:
     """Read and validate exoskeleton.toml against the robot's link names."""
     try:
         data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise SpecError(f"{path}: {err}") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:
+        raise SpecError(f"{path}: {err or type(err).__name__}") from None
     return parse_spec(data, links, source=str(path))
 
 
@@ -113,9 +116,10 @@ def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec") -> Exos
             or not hasattr(cv2.aruco, dictionary_name):
         raise SpecError(f"{source}: dictionary {dictionary_name!r} is not an OpenCV predefined dictionary")
     dictionary_size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary_name)).bytesList.shape[0]
-    boards = []
-    for entry in data.get("boards", []):
-        boards.append(_parse_board(entry, source))
+    entries = data.get("boards", [])
+    if not isinstance(entries, list) or not all(isinstance(entry, dict) for entry in entries):
+        raise SpecError(f"{source}: boards must be [[boards]] tables")
+    boards = [_parse_board(entry, source) for entry in entries]
     if not boards:
         raise SpecError(f"{source}: no [[boards]]")
     _validate(boards, links, dictionary_size, source)
@@ -128,23 +132,51 @@ def _parse_board(entry: dict, source: str) -> BoardSpec:
     missing = [key for key in required if key not in entry]
     if missing:
         raise SpecError(f"{source}: board {name!r} lacks {', '.join(missing)}")
+    where = f"{source}: board {name!r}"
+    if not isinstance(name, str) or not isinstance(entry["link"], str):
+        raise SpecError(f"{where}: name and link must be strings")
+    rows, cols = _whole(entry, "rows", where), _whole(entry, "cols", where)
+    ids = entry["ids"]
+    if not isinstance(ids, (list, tuple)) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+        raise SpecError(f"{where}: ids must be a list of integers")
+    marker_length, separation = _length(entry, "marker_length", where), _length(entry, "marker_separation", where)
+    xyz, rpy = _triple(entry, "xyz", where), _triple(entry, "rpy", where)
+    grid = max(rows, cols) * (marker_length + separation) - separation
+    outline = _length(entry, "outline", where) if "outline" in entry else grid + 2 * DEFAULT_MARGIN_M
     try:
-        rows, cols = int(entry["rows"]), int(entry["cols"])
-        marker_length = float(entry["marker_length"])
-        separation = float(entry["marker_separation"])
-        xyz, rpy = np.array(entry["xyz"], float), np.array(entry["rpy"], float)
-        ids = tuple(int(i) for i in entry["ids"])
-        grid = max(rows, cols) * (marker_length + separation) - separation
-        outline = float(entry.get("outline", grid + 2 * DEFAULT_MARGIN_M))
-    except (TypeError, ValueError) as err:
-        raise SpecError(f"{source}: board {name!r}: {err}") from None
-    if xyz.shape != (3,) or rpy.shape != (3,):
-        raise SpecError(f"{source}: board {name!r}: xyz and rpy need three numbers each")
-    try:
-        return BoardSpec(name, str(entry["link"]), rows, cols, marker_length, separation, ids,
+        return BoardSpec(name, entry["link"], rows, cols, marker_length, separation, tuple(ids),
                          transform_from_xyz_rpy(xyz, rpy), outline)
     except SpecError as err:
         raise SpecError(f"{source}: {err}") from None
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _whole(entry: dict, key: str, where: str) -> int:
+    value = entry[key]
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise SpecError(f"{where}: {key} must be a whole number")
+    if value < 1:
+        raise SpecError(f"{where}: rows and cols must be positive")
+    if value > MAX_GRID_SIDE:
+        raise SpecError(f"{where}: {key} {value} is more markers a side than any board has ({MAX_GRID_SIDE})")
+    return value
+
+
+def _length(entry: dict, key: str, where: str) -> float:
+    value = entry[key]
+    if not (_number(value) and 0 <= value <= 10):
+        raise SpecError(f"{where}: {key} must be a length in metres, 0..10")
+    return float(value)
+
+
+def _triple(entry: dict, key: str, where: str) -> np.ndarray:
+    value = entry[key]
+    if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(_number(v) for v in value)):
+        raise SpecError(f"{where}: xyz and rpy need three numbers each, finite ({key} does not)")
+    return np.array(value, float)
 
 
 def _validate(boards: list[BoardSpec], links: tuple[str, ...], dictionary_size: int, source: str) -> None:

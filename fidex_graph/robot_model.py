@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import yourdfpy
+from lxml import etree
 
 from fidex_graph.transforms import axis_angle_to_matrix, skew, transform_points
 
@@ -57,6 +58,24 @@ class Kinematics:
         return np.concatenate([self.base_axes, np.cross(self.base_origins, self.base_axes)], axis=1)
 
 
+def _load_urdf(path: Path) -> yourdfpy.URDF:
+    """yourdfpy's URDF, or RobotModelError with one line.
+
+    The XML is parsed strictly first: given malformed XML, yourdfpy logs errors and retries with a
+    recovering parser that can yield a half-read robot.
+    """
+    try:
+        etree.parse(str(path), etree.XMLParser(resolve_entities=False, no_network=True))
+    except (OSError, etree.XMLSyntaxError) as err:
+        raise RobotModelError(f"{path}: not a URDF (XML: {' '.join(str(err).split())})") from None
+    try:
+        with np.errstate(all="ignore"):  # non-finite origins are refused by the caller, not warned about
+            return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+    except Exception as err:  # yourdfpy raises whatever its element parsers hit (KeyError, TypeError, ValueError...)
+        raise RobotModelError(f"{path}: not a URDF yourdfpy can read ({type(err).__name__}: "
+                              f"{' '.join(str(err).split())[:200]})") from None
+
+
 class RobotModel:
     """A tree of revolute joints rooted at one link; angles are indexed in `joints` order."""
 
@@ -74,7 +93,7 @@ class RobotModel:
 
     @classmethod
     def from_urdf(cls, path: Path) -> "RobotModel":
-        urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
+        urdf = _load_urdf(Path(path))
         by_child = {}
         for joint in urdf.robot.joints:
             if joint.type not in ("revolute", "continuous"):
@@ -92,15 +111,23 @@ class RobotModel:
                 if joint.parent == parent:
                     ordered.append(joint)
                     frontier.append(joint.child)
+        if not ordered:
+            raise RobotModelError(f"{path}: no revolute joints")
         joints = []
         for joint in ordered:
             origin = np.eye(4) if joint.origin is None else np.array(joint.origin, float)
             axis = np.array(joint.axis, float)
-            axis /= np.linalg.norm(axis)
             limit = joint.limit
             lower = -np.inf if limit is None or limit.lower is None else float(limit.lower)
             upper = np.inf if limit is None or limit.upper is None else float(limit.upper)
-            joints.append(Joint(joint.name, joint.parent, joint.child, origin, axis, lower, upper))
+            if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):
+                raise RobotModelError(f"{path}: joint {joint.name!r} has a non-finite origin")
+            if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
+                raise RobotModelError(f"{path}: joint {joint.name!r} needs a finite, non-zero axis")
+            if np.isnan(lower) or np.isnan(upper) or not lower <= upper:
+                raise RobotModelError(f"{path}: joint {joint.name!r} has limits {lower}..{upper}: lower must be <= upper")
+            joints.append(Joint(joint.name, joint.parent, joint.child, origin, axis / np.linalg.norm(axis), lower,
+                                upper))
         return cls(urdf.robot.name, roots[0], tuple(joints))
 
     def _path_to(self, link: str) -> tuple[int, ...]:

@@ -156,7 +156,7 @@ def test_outline_key_and_default():
     ([board_entry("bare", rpy=[0, 0])], "board 'bare': xyz and rpy need three numbers"),
     ([board_entry("empty", rows=0, ids=[])], "board 'empty': rows and cols must be positive"),
     ([board_entry("dot", marker_length=0.0)], "board 'dot': marker_length must be > 0"),
-    ([board_entry("wordy", outline="big")], "board 'wordy': could not convert string to float"),
+    ([board_entry("wordy", outline="big")], "board 'wordy': outline must be a length in metres"),
     ([{k: v for k, v in board_entry("partial").items() if k != "ids"}], "board 'partial' lacks ids"),
     ([board_entry("twin"), board_entry("twin", link="base", first_id=9)], "two boards are named 'twin'"),
     ([board_entry("flat"), board_entry("shifted", first_id=9, xyz=(0.03, 0.01, 0))],

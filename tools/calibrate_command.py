@@ -184,6 +184,8 @@ def read_motor_map(path: Path, robot: Robot) -> dict[str, int]:
         raise CalibrateError(f"cannot read motor map {path}: {err.strerror}") from None
     except json.JSONDecodeError as err:
         raise CalibrateError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    except (ValueError, RecursionError):  # undecodable text, integers of thousands of digits, deep nesting
+        raise CalibrateError(f"{path}: not a JSON object of joints to +1 or -1") from None
     if not isinstance(signs, dict) or not all(name in robot.model.joint_names and sign in (1, -1)
                                               and not isinstance(sign, bool) for name, sign in signs.items()):
         raise CalibrateError(f"{path}: expected an object of {robot.name}'s joints to +1 or -1")

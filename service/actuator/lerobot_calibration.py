@@ -172,8 +172,8 @@ def load_calibration(path: Path) -> Calibration:
         raw = json.loads(path.read_text())
     except FileNotFoundError:
         raise CalibrationError(f"{path}: no such calibration file (calibrate the arm with LeRobot first)") from None
-    except (OSError, json.JSONDecodeError) as error:
-        raise CalibrationError(f"{path}: cannot read calibration: {error}") from None
+    except (OSError, ValueError, RecursionError) as error:  # ValueError: undecodable text, bad JSON, huge ints
+        raise CalibrationError(f"{path}: cannot read calibration: {error or type(error).__name__}") from None
     if not isinstance(raw, dict) or not raw:
         raise CalibrationError(f"{path}: expected a JSON object of motors")
     out = {}

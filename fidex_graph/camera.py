@@ -87,17 +87,31 @@ def load_camera_yaml(path: Path) -> CameraIntrinsics:
 
 
 def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | None:
-    """An OpenCV matrix node, or None when absent; CameraError when it is there but not a matrix."""
+    """An !!opencv-matrix node read field by field, or None when absent; CameraError when malformed.
+
+    Not FileNode.mat(): OpenCV 5.1 corrupts its heap (abort, "double free") on a matrix node
+    without `cols`, found by fuzzing (docs/reliability.md).
+    """
     try:
         node = storage.getNode(name)  # asserts when the document's root is not a map
         if node.empty() or node.isNone():
             return None
-        matrix = node.mat()
-    except (cv2.error, SystemError) as err:
+        if not node.isMap():
+            raise CameraError(f"{path}: {name} is not an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
+        rows, cols, dt, data = (node.getNode(key) for key in ("rows", "cols", "dt", "data"))
+        shape = [int(n.real()) if n.isInt() else -1 for n in (rows, cols)]
+        if min(shape) < 1 or max(shape) > 64:
+            raise CameraError(f"{path}: {name} needs whole rows and cols, 1..64")
+        if not dt.isString() or dt.string().strip() not in ("d", "f", "i", "u", "s", "c", "w"):
+            raise CameraError(f"{path}: {name} dt must name one channel of numbers (d, f, i, ...)")
+        if not data.isSeq() or data.size() != shape[0] * shape[1]:
+            raise CameraError(f"{path}: {name} needs rows x cols = {shape[0] * shape[1]} numbers in data")
+        elements = [data.at(i) for i in range(data.size())]
+        if not all(e.isInt() or e.isReal() for e in elements):
+            raise CameraError(f"{path}: {name} data must hold numbers only")
+        return np.array([e.real() for e in elements], float).reshape(shape)
+    except cv2.error as err:
         raise CameraError(f"{path}: {name} is not an OpenCV matrix ({_first_line(err)})") from None
-    if matrix is None:
-        raise CameraError(f"{path}: {name} is not an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
-    return matrix
 
 
 def _size(storage: cv2.FileStorage, name: str, path: Path) -> int:

@@ -97,3 +97,12 @@ def test_the_estimator_drops_a_10000_deep_encoder_message_with_one_line_and_keep
         _, stderr = serve.communicate(timeout=60)
     assert "Traceback" not in stderr and "RecursionError" not in stderr, stderr
     assert len([line for line in stderr.splitlines() if "malformed encoder message" in line]) == 1, stderr
+
+
+def test_a_matrix_without_cols_is_refused_not_handed_to_opencv(tmp_path):
+    """Found by atheris: OpenCV 5.1's FileNode.mat() corrupts the heap (abort) on this node."""
+    path = tmp_path / "camera.yaml"
+    path.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 360\ncamera_matrix: !!opencv-matrix\n"
+                    "   rows: 3\n   c$ols: 3\n   dt: d\n   data: [ 450., 0., 319.5, 0., 0.1, -0.05, 0., 0., 0. ]\n")
+    with pytest.raises(CameraError, match="camera_matrix needs whole rows and cols"):
+        load_camera_yaml(path)

@@ -413,8 +413,12 @@ def run_hypothesis(target: Target, cases: int, scratch: Path, seed: int | None =
     one()
 
 
-def run_atheris(target: Target, seconds: int) -> int:
-    """libFuzzer on one target for `seconds`, growing tests/fuzz_corpus/<name>/; returns its exit code."""
+def run_atheris(target: Target, seconds: int) -> None:
+    """libFuzzer on one target for `seconds`, growing tests/fuzz_corpus/<name>/; exits when done.
+
+    Call it from a process that imported this module under atheris.instrument_imports
+    (fidex.tools.fuzz_atheris), so libFuzzer sees the parsers' coverage.
+    """
     import atheris
 
     folder = CORPUS / target.name
@@ -431,7 +435,6 @@ def run_atheris(target: Target, seconds: int) -> int:
     atheris.Setup([sys.argv[0], str(folder), f"-max_total_time={seconds}", "-max_len=65536", "-rss_limit_mb=4096",
                    f"-artifact_prefix={tempfile.gettempdir()}/fidex-fuzz-{target.name}-"], one)
     atheris.Fuzz()
-    return 0
 
 
 def _table(chosen: list[Target], seconds: dict[str, float]) -> str:
@@ -464,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
         if len(chosen) != 1:
             print("fuzz_inputs: --atheris runs one --target at a time", file=sys.stderr)
             return 2
-        return run_atheris(chosen[0], args.atheris)
+        # A fresh interpreter that imports the parsers instrumented for coverage.
+        os.execv(sys.executable, [sys.executable, "-m", "fidex.tools.fuzz_atheris", chosen[0].name, str(args.atheris)])
     scratch = Path(tempfile.mkdtemp(prefix="fidex-fuzz-"))
     seconds = {}
     for target in chosen:

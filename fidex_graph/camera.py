@@ -110,7 +110,7 @@ def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | Non
         if not all(e.isInt() or e.isReal() for e in elements):
             raise CameraError(f"{path}: {name} data must hold numbers only")
         return np.array([e.real() for e in elements], float).reshape(shape)
-    except cv2.error as err:
+    except (cv2.error, UnicodeDecodeError) as err:  # strings in the file need not be UTF-8
         raise CameraError(f"{path}: {name} is not an OpenCV matrix ({_first_line(err)})") from None
 
 

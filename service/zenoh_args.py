@@ -1,10 +1,12 @@
 """Zenoh's own command-line flags, shared by every fidex program that opens a session.
 
 The flags are those of Zenoh's examples: -m/--mode, -e/--connect, -l/--listen, -c/--config,
---cfg KEY:VALUE and --no-multicast-scouting. Without a config file a program is a peer (or what
-its caller chooses: `fidex demo` is a router) that listens on tcp/127.0.0.1:7447 (or the
-endpoints its caller chooses) with multicast scouting off, so nothing leaves the machine unless
-asked to.
+--cfg KEY:VALUE and --no-multicast-scouting, and fidex's --secure DIR. Without a config file a
+program is a peer (or what its caller chooses: `fidex demo` is a router) that listens on
+tcp/127.0.0.1:7447 (or the endpoints its caller chooses) with multicast scouting off, so nothing
+leaves the machine unless asked to. With --secure DIR the same defaults speak TLS (tls/...), every
+link is mutually authenticated with the program's certificate from DIR, and a session that
+listens enforces the access-control list (fidex.service.secure).
 """
 
 from __future__ import annotations
@@ -12,8 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import re
+from pathlib import Path
 
 import zenoh
+
+from fidex.service.secure import SecureConfigError, apply_secure
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 MODES = ("peer", "client", "router")
@@ -28,10 +33,11 @@ class ZenohSessionError(RuntimeError):
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...] = DEFAULT_LISTEN,
-                        connect: tuple[str, ...] = (), mode: str = "peer") -> None:
+                        connect: tuple[str, ...] = (), mode: str = "peer", identity: str = "observer") -> None:
     """Add Zenoh's flags to `parser`. `listen`, `connect` and `mode` are what is used when neither
     the flags nor a config file say: a second program on the same host would pass listen=()
-    and connect=DEFAULT_LISTEN, since two sessions cannot listen on one port."""
+    and connect=DEFAULT_LISTEN, since two sessions cannot listen on one port. `identity` is the
+    certificate the program presents under --secure (fidex.service.secure.IDENTITIES)."""
     group = parser.add_argument_group("zenoh", "session options (as in Zenoh's examples)")
     group.add_argument("-m", "--mode", choices=MODES, help=f"session mode (default: {mode})")
     group.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", default=[],
@@ -45,8 +51,23 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, listen: tuple[str, ...]
                             "(repeatable)")
     group.add_argument("--no-multicast-scouting", action="store_true",
                        help="disable multicast scouting (already off unless a config file turns it on)")
+    group.add_argument("--secure", metavar="DIR", type=Path,
+                       help="mutual TLS on every link with the certificates `fidex certs DIR` made, and the "
+                            "access-control list where this program listens; default endpoints become tls/ "
+                            "(docs/protocol.md, Secured deployment)")
+    group.add_argument("--identity", default=identity, metavar="NAME",
+                       help=f"which certificate of DIR to present (default: {identity})")
     parser.set_defaults(zenoh_default_listen=list(listen), zenoh_default_connect=list(connect),
                         zenoh_default_mode=mode)
+
+
+def default_listen(args: argparse.Namespace) -> list[str]:
+    """Where the program listens when no flag says: its caller's default, tls/ under --secure."""
+    return [_secured(e) if args.secure else e for e in args.zenoh_default_listen]
+
+
+def _secured(endpoint: str) -> str:
+    return "tls/" + endpoint.split("/", 1)[1] if endpoint.startswith("tcp/") else endpoint
 
 
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
@@ -57,9 +78,10 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         config = zenoh.Config()
         _insert(config, "scouting/multicast/enabled", "false")
         if (args.mode or args.zenoh_default_mode) != "client" and not args.listen:
-            _insert(config, "listen/endpoints", json.dumps(args.zenoh_default_listen))
+            _insert(config, "listen/endpoints", json.dumps(default_listen(args)))
         if not args.connect and args.zenoh_default_connect:
-            _insert(config, "connect/endpoints", json.dumps(args.zenoh_default_connect))
+            connect = [_secured(e) if args.secure else e for e in args.zenoh_default_connect]
+            _insert(config, "connect/endpoints", json.dumps(connect))
         if not args.mode:
             _insert(config, "mode", json.dumps(args.zenoh_default_mode))
     if args.mode:
@@ -75,6 +97,11 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         if not sep or not key or not value:
             raise ZenohConfigError(f"--cfg {entry!r}: expected KEY:VALUE, e.g. mode:\"client\"")
         _insert(config, key, value, f"--cfg {entry}")
+    if args.secure is not None:
+        try:
+            apply_secure(config, args.secure, args.identity, lambda key, value: _insert(config, key, value))
+        except SecureConfigError as err:
+            raise ZenohConfigError(str(err)) from None
     return config
 
 

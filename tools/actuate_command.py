@@ -66,7 +66,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--no-estimator", action="store_true",
                         help="let commands through without a running estimator")
     parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
-    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="actuator")
     parser.set_defaults(run=run)
 
 

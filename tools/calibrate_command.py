@@ -80,7 +80,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
-    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="observer")
     parser.set_defaults(run=run)
 
 

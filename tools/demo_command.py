@@ -18,7 +18,7 @@ import zenoh
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex.service.frame_sources import SourceError, camera_info
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
-from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from fidex.service.zenoh_args import ZenohConfigError, add_zenoh_arguments, default_listen, describe_error, zenoh_config
 from fidex.tools.cli_shell import stop_on_signals
 from fidex.tools.demo.overlay import tile_strip
 from fidex.tools.demo.processes import ChildFailed, Children
@@ -62,7 +62,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--resolution", default="1280x720", metavar="WxH",
                         help="camera image size (default: %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="camera frame-rate cap (default: %(default)s)")
-    add_zenoh_arguments(parser, mode="router")  # the services connect to it as clients
+    add_zenoh_arguments(parser, mode="router", identity="commander")  # the services connect to it as clients
     parser.set_defaults(run=run)
 
 
@@ -72,7 +72,7 @@ def run(args) -> int:
         if args.targets < 1 or (args.seconds is not None and args.seconds <= 0) or args.fps <= 0:
             raise ValueError("--targets must be >= 1, --seconds and --fps positive")
         config = zenoh_config(args)
-        endpoint = _local_endpoint((args.listen or DEFAULT_LISTEN)[0])
+        endpoint = _local_endpoint((args.listen or default_listen(args))[0])
         args.out.mkdir(parents=True, exist_ok=True)
     except (ValueError, UnknownRobotError, ZenohConfigError, OSError) as err:
         print(f"fidex demo: {err}", file=sys.stderr)
@@ -111,7 +111,7 @@ def run(args) -> int:
 
 
 def _demo(args, robot, session, endpoint, children, check, say) -> int:
-    client = ["-m", "client", "-e", endpoint]
+    client = ["-m", "client", "-e", endpoint] + (["--secure", str(args.secure.resolve())] if args.secure else [])
     say(f"Zenoh router on {endpoint}; logs in {args.out / 'logs'}")
     for name, fidex_args in (("world", ["sim", "--seed", str(args.seed), "--resolution", args.resolution,
                                         "--fps", str(args.fps)]),

@@ -38,7 +38,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--max-corrections", type=int, default=3, help="refinement steps (default: %(default)s)")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
                         help="wait this long for readings, states and answers (default: %(default)s)")
-    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="commander")
     parser.set_defaults(run=run)
 
 

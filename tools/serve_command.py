@@ -72,7 +72,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--ros2-domain", type=int, help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
     parser.add_argument("--ros2-type-hash", default=JOINT_STATE_TYPE_HASH,
                         help="type hash in the key (default: Jazzy's RIHS01 of JointState)")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, identity="estimator")
     parser.set_defaults(run=run)
 
 

@@ -49,7 +49,7 @@ def add_parser(subparsers) -> None:
                         help="frame-rate cap (default: %(default)s; rendering 1280x720 on the CPU takes ~0.17 s)")
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, identity="world")
     parser.set_defaults(run=run)
 
 

@@ -76,6 +76,7 @@ class ActuatorService:
         self._last_sent_s: float | None = None
         self._estimator_alive = False
         self._holding = True  # connect() leaves the servos holding their present position
+        self._device_error: str | None = None  # why the last read failed; None while the device answers
         self.offsets: dict[str, float] = {}  # rad, the latest accepted estimator offsets, per joint
         with self._lock:
             self._reading = device.read()
@@ -95,15 +96,29 @@ class ActuatorService:
 
     # -------------------------------------------------------------- the read loop
 
-    def step(self) -> EncoderMessage:
-        """Advance the physics (sim), read the servos, publish the reading, hold if the watchdog says so."""
+    def step(self) -> EncoderMessage | None:
+        """Advance the physics (sim), read the servos, publish the reading, hold if the watchdog says so.
+
+        A device that fails to read (a bus unplugged, a simulated world restarting) is said once and
+        retried every step; nothing is published and no command passes meanwhile (None is returned),
+        and the arm is held where it is as soon as the device answers again.
+        """
         with self._lock:
             now = self._clock()
             if self._physics is not None and self._last_step_s is not None:
                 self._physics(now - self._last_step_s)
             self._last_step_s = now
             stamp = time.time()
-            self._reading = self._device.read()
+            try:
+                self._reading = self._device.read()
+            except DeviceError as err:
+                if self._device_error is None:
+                    log.error("the device stopped answering (%s): no readings, no commands until it does", err)
+                self._device_error = str(err)
+                return None
+            if self._device_error is not None:
+                self._device_error = None
+                self._hold("the device answers again: holding position", logging.WARNING)
             message = EncoderMessage(self.robot.name, stamp, self._seq, self._reading)
             self._seq += 1
             if self._estimator_alive:
@@ -121,13 +136,17 @@ class ActuatorService:
         done = 0
         while not stop_event.wait(max(0.0, due - time.perf_counter())):
             due = max(due + period, time.perf_counter() - period)  # after a stall, catch up by one step, not more
-            self.step()
-            done += 1
+            done += self.step() is not None
         return done
 
     def _hold(self, why: str, level: int = logging.WARNING) -> None:
         """Send the latest reading as every joint's target (lock held)."""
-        self._device.send(self._reading)
+        try:
+            self._device.send(self._reading)
+        except DeviceError as err:  # the next step reads again, and holds once the device answers
+            log.error("could not hold position: %s", err)
+            self._device_error = str(err)
+            return
         self._holding = True
         self._last_sent_s = None
         log.log(level, "%s", why)
@@ -150,6 +169,8 @@ class ActuatorService:
             if self._estimator_alive:
                 self._watchdog.estimate_received(now)
             reasons = self._watchdog.hold_reasons(now)
+            if self._device_error is not None:
+                reasons.append(f"the device is not answering ({self._device_error})")
             if reasons:
                 log.warning("rejected command %d: holding (%s)", command.seq, "; ".join(reasons))
                 return
@@ -217,6 +238,8 @@ class ActuatorService:
                 self._reading = self._device.read()
                 self._hold(f"actuator for {self.robot.name} stopping after {self._seq} readings: "
                            "holding position", logging.INFO)
+        except DeviceError as err:
+            log.warning("actuator for %s stopping; could not hold position: %s", self.robot.name, err)
         finally:
             self._declared.close()
 

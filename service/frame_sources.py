@@ -4,7 +4,9 @@ camera publishing on Zenoh (`fidex sim`, or any program that speaks fidex.image/
 from __future__ import annotations
 
 import logging
+import math
 import os
+import re
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -137,19 +139,24 @@ class ZenohSource(FrameSource):
     from the camera's `fidex/<robot>/camera/info` queryable unless `camera` is given.
 
     read() returns the newest frame not yet read (older ones are dropped: the estimator wants the
-    present, not a backlog) and None once `stop` is set or the camera's liveliness token
-    `fidex/<robot>/alive/camera` has gone.
+    present, not a backlog) and None once `stop` is set. A camera whose liveliness token
+    `fidex/<robot>/alive/camera` goes, or whose frames stop for STALL_S, is logged and waited
+    for. A frame stamped no later than the last one taken is dropped as stale (a replay, or a
+    late duplicate), so no state is ever made from it.
     """
 
     POLL_S = 0.1  # how often a waiting read() looks at `stop`
+    STALL_S = 2.0  # say so when no frame has come for this long
 
     def __init__(self, session: zenoh.Session, robot: str, camera: CameraIntrinsics | None, stop: threading.Event,
                  timeout_s: float = 10.0):
         self._robot, self._stop = robot, stop
         self._arrived = threading.Condition()
         self._latest: np.ndarray | None = None
+        self._last_stamp = -math.inf  # capture stamp of the newest frame taken (UNIX s)
         self._gone = False
         self._problems = 0
+        self._problem_kinds: set[str] = set()
         self.camera = camera if camera is not None else self._query_camera(session, timeout_s)
         self._subscriber = session.declare_subscriber(protocol.camera_image_key(robot), self._on_frame)
         self._liveliness = session.liveliness().declare_subscriber(protocol.camera_alive_key(robot),
@@ -170,29 +177,42 @@ class ZenohSource(FrameSource):
             if (header.width, header.height) != (self.camera.width, self.camera.height):
                 raise ProtocolError(f"a {header.width}x{header.height} frame from a camera calibrated at "
                                     f"{self.camera.width}x{self.camera.height}")
+            with self._arrived:
+                if header.stamp <= self._last_stamp:
+                    raise ProtocolError(f"a stale frame (seq {header.seq}, stamped {self._last_stamp - header.stamp:.3f} s "
+                                        "before the last one taken)")
+                self._last_stamp = header.stamp
+                self._latest = image
+                self._arrived.notify_all()
         except ProtocolError as err:
             self._problems += 1
-            if self._problems in (1, 10, 100, 1000):
+            kind = re.sub(r"\d+", "#", str(err))[:60]  # one line per kind of problem, and every tenfold count
+            first = kind not in self._problem_kinds and len(self._problem_kinds) < 20
+            self._problem_kinds.add(kind)
+            if first or self._problems in (10, 100, 1000) or self._problems % 10_000 == 0:
                 log.warning("dropped a frame on %s (%d so far): %s", protocol.camera_image_key(self._robot),
                             self._problems, err)
-            return
-        with self._arrived:
-            self._latest = image
-            self._arrived.notify_all()
 
     def _on_alive(self, sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            with self._arrived:
-                self._gone = True
-                self._arrived.notify_all()
+        with self._arrived:
+            self._gone = sample.kind == zenoh.SampleKind.DELETE
+            self._arrived.notify_all()
+        log.log(logging.WARNING if self._gone else logging.INFO, "the camera on %s %s",
+                protocol.camera_image_key(self._robot), "has gone: waiting for it" if self._gone else "is up")
 
     def read(self) -> np.ndarray | None:
+        waited_since, said = time.monotonic(), False
         with self._arrived:
             while self._latest is None:
-                if self._gone or self._stop.is_set():
+                if self._stop.is_set():
                     return None
+                if not said and not self._gone and time.monotonic() - waited_since > self.STALL_S:
+                    log.warning("no frame on %s for %.0f s", protocol.camera_image_key(self._robot), self.STALL_S)
+                    said = True
                 self._arrived.wait(self.POLL_S)
             image, self._latest = self._latest, None
+        if said:
+            log.warning("frames on %s again", protocol.camera_image_key(self._robot))
         return image
 
     def close(self) -> None:

@@ -63,8 +63,9 @@ def world(so100, peers):
     running.close()
 
 
-def test_frames_arrive_with_the_cameras_intrinsics_and_end_when_the_camera_goes(so100, peers, world):
-    _, client = peers
+def test_frames_arrive_with_the_cameras_intrinsics_and_the_source_waits_out_a_camera_restart(so100, peers, world,
+                                                                                               caplog):
+    service_side, client = peers
     stop = threading.Event()
     source = ZenohSource(client, "so100", None, stop)
     try:
@@ -76,8 +77,18 @@ def test_frames_arrive_with_the_cameras_intrinsics_and_end_when_the_camera_goes(
         assert 20 < first.mean() < 235  # a rendered scene, neither black nor blank
         world.close()
         deadline = time.monotonic() + 10
-        while source.read() is not None:  # frames already on their way, then the end
+        while "has gone" not in caplog.text:  # the frames already on their way, then the camera is said gone
             assert time.monotonic() < deadline, "the source did not notice the camera had gone"
+            threading.Timer(0.5, stop.set).start()
+            source.read()
+            stop.clear()
+        again = WorldThread(so100, service_side)  # a camera back on the same key: the same source reads on
+        try:
+            assert source.read().shape == first.shape
+        finally:
+            again.close()
+        threading.Timer(0.5, stop.set).start()
+        assert source.read() is None or source.read() is None  # a frame in flight at most, then the stop
     finally:
         source.close()
 

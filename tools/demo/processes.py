@@ -68,6 +68,13 @@ class Children:
                 raise ChildFailed(f"`fidex {child.command}` ({child.name}) exited with code {code}; "
                                   f"its log {child.log_path} ends:\n{child.tail()}")
 
+    def kill(self, name: str) -> int:
+        """SIGKILL one child (a fault, as a crash or a power cut would be) and forget it; its exit code."""
+        child = next(c for c in self.children if c.name == name)
+        child.process.kill()
+        self.children.remove(child)
+        return child.process.wait()
+
     def stop(self) -> dict[str, int]:
         """Stop every child, newest first; exit codes by name (negative: killed by that signal)."""
         codes = {}

@@ -82,7 +82,11 @@ class ZenohArm:
         self._thread.start()
 
     def _on_encoders(self, sample: zenoh.Sample) -> None:
-        message = EncoderMessage.from_json(sample.payload.to_bytes())
+        try:
+            message = EncoderMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            drop_once(protocol.encoders_key(self._robot), err)
+            return
         with self._state:
             self._readings.insert(0, (time.monotonic(), message.positions))
             del self._readings[200:]
@@ -198,8 +202,13 @@ class StateWatch:
         self._subscriber = session.declare_subscriber(protocol.state_key(robot), self._on_state)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            state = StateMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            drop_once(protocol.state_key(self._robot), err)
+            return
         with self._arrived:
-            self._latest = StateMessage.from_json(sample.payload.to_bytes())
+            self._latest = state
             self._arrived.notify_all()
 
     @staticmethod
@@ -218,6 +227,16 @@ class StateWatch:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+_dropped: set[str] = set()
+
+
+def drop_once(key: str, err: ProtocolError) -> None:
+    """Log a malformed sample on `key` once per key (a sender that is wrong once is wrong at 50 Hz)."""
+    if key not in _dropped:
+        _dropped.add(key)
+        log.warning("ignoring malformed samples on %s (%s)", key, err)
 
 
 def estimator_calibration(session: zenoh.Session, robot: str, timeout_s: float = 5.0) -> OffsetsMessage:

@@ -10,6 +10,7 @@ liveliness change, so tests can check behaviour and tools/soak.py can measure re
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -28,6 +29,7 @@ from fidex_graph.robots import Robot, load_robot
 from fidex.service import protocol
 from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.protocol import CommandMessage, ImageHeader, ProtocolError, SimTruthMessage, StateMessage
+from fidex.service.zenoh_args import add_zenoh_arguments, zenoh_config
 from fidex.tools.demo.processes import Children
 
 ROLES = ("world", "actuator", "estimator", "commander")
@@ -94,7 +96,7 @@ class Recorder:
 def _decode(name: str, sample: zenoh.Sample):
     if name == "state":
         state = StateMessage.from_json(sample.payload.to_bytes())
-        return state.seq, state.stamp
+        return state.seq, state.stamp, time.time()
     if name in ("command", "goal"):
         return CommandMessage.from_json(sample.payload.to_bytes()).targets
     if name == "frame":
@@ -107,18 +109,17 @@ class Deployment:
     """The four processes on a router of this process; use as a context manager."""
 
     def __init__(self, out: Path, *, resolution: str = "640x360", fps: float = 5.0, seed: int = 16,
-                 robot: str = "so100"):
+                 robot: str = "so100", secure: Path | None = None):
         self.out = Path(out)
         self.robot: Robot = load_robot(robot)
-        self.endpoint = _free_endpoint()
-        config = zenoh.Config()
-        for key, value in (("mode", '"router"'), ("listen/endpoints", json.dumps([self.endpoint])),
-                           ("scouting/multicast/enabled", "false")):
-            config.insert_json5(key, value)
-        self.session = zenoh.open(config)
+        self.endpoint = _free_endpoint().replace("tcp/", "tls/" if secure else "tcp/")
+        secured = ["--secure", str(Path(secure).resolve())] if secure else []
+        parser = argparse.ArgumentParser()
+        add_zenoh_arguments(parser, identity="commander")  # the hub, as fidex demo's router is
+        self.session = zenoh.open(zenoh_config(parser.parse_args(["-m", "router", "-l", self.endpoint, *secured])))
         self.recorder = Recorder(self.session, self.robot.name)
         self.children = Children(self.out / "logs")
-        self._client = ["-m", "client", "-e", self.endpoint]
+        self._client = ["-m", "client", "-e", self.endpoint, *secured]
         self._args = {"world": ["sim", "--seed", str(seed), "--resolution", resolution, "--fps", str(fps)],
                       "actuator": ["actuate", "--backend", "sim-world"],
                       "estimator": ["serve", "--camera-source", "zenoh"]}
@@ -126,6 +127,11 @@ class Deployment:
         self.current: dict[str, str] = {}  # role -> the child name of its current run
         self.commander = Commander(self)
         self.limits = SafetyLimits.from_model(self.robot.model)
+
+    @property
+    def client_flags(self) -> list[str]:
+        """The Zenoh flags a process connecting to the hub takes."""
+        return list(self._client)
 
     def start(self, role: str) -> float:
         """Start (or start again) one role; the time.monotonic at which it was started."""
@@ -193,11 +199,12 @@ class Deployment:
         return sizes
 
     def goals_beyond_limits(self) -> int:
-        """Goals on the servo bus outside the joint limits widened by the largest offset accepted."""
+        """Goals on the servo bus outside the joint limits widened by the largest offset accepted (samples
+        that are no command at all, such as injected garbage, are not goals)."""
         lower, upper, slack = self.limits.lower, self.limits.upper, self.limits.max_offset_rad
         beyond = 0
         for goal in self.recorder["goal"].values:
-            if goal is None or any(not lower[n] - slack[n] - 1e-9 <= v <= upper[n] + slack[n] + 1e-9
+            if goal is not None and any(not lower[n] - slack[n] - 1e-9 <= v <= upper[n] + slack[n] + 1e-9
                                    for n, v in goal.items()):
                 beyond += 1
         return beyond
@@ -253,7 +260,7 @@ class Commander:
                 with open(log_path, "a") as log:
                     self._process = subprocess.Popen(
                         [sys.executable, "-m", "fidex.tools.cli", "move", json.dumps(target), "--tolerance-deg",
-                         "0.5", "--max-corrections", "2", "-m", "client", "-e", self._deployment.endpoint],
+                         "0.5", "--max-corrections", "2", *self._deployment.client_flags],
                         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
             code = self._process.wait()

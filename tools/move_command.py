@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 import numpy as np
@@ -83,11 +84,14 @@ def _target(text: str, degrees: bool, joints: tuple[str, ...]) -> dict[str, floa
         target = json.loads(text)
     except json.JSONDecodeError as err:
         raise ValueError(f"target is not JSON: {err.msg}") from None
+    except RecursionError:
+        raise ValueError("target is not a JSON object {joint: angle}") from None
     if not isinstance(target, dict) or not target:
         raise ValueError("target must be a JSON object {joint: angle}")
     unknown = sorted(set(target) - set(joints))
     if unknown:
         raise ValueError(f"unknown joints {unknown} (the robot has {', '.join(joints)})")
-    if not all(isinstance(v, (int, float)) and np.isfinite(v) for v in target.values()):
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < 1e6 and math.isfinite(v)
+               for v in target.values()):  # abs first: an integer beyond a double has no float
         raise ValueError("target angles must be finite numbers")
     return {name: float(np.radians(v) if degrees else v) for name, v in target.items()}

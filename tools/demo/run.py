@@ -24,7 +24,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.robots import Robot
 from fidex.service import protocol
 from fidex.service.control import move
-from fidex.service.move_client import StateWatch, ZenohArm
+from fidex.service.move_client import StateWatch, ZenohArm, drop_once
 from fidex.service.protocol import ProtocolError, SimTruthMessage, StateMessage
 from fidex.tools.bench.metrics import end_effector_error
 from fidex.tools.demo.overlay import overlay
@@ -82,7 +82,11 @@ class Observer:
             self._arrived.notify_all()
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        state = StateMessage.from_json(sample.payload.to_bytes())
+        try:
+            state = StateMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            drop_once(protocol.state_key(self._robot), err)
+            return
         with self._arrived:
             self._state = state
             self._arrived.notify_all()

@@ -7,11 +7,15 @@ undistorted once on the way in, so the estimator works with an ideal pinhole mod
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+
+MAX_IMAGE_SIDE_PX = 65535  # larger than any camera; bounds what a camera file may claim
 
 
 class CameraError(ValueError):
@@ -55,31 +59,75 @@ class CameraIntrinsics:
 
 
 def load_camera_yaml(path: Path) -> CameraIntrinsics:
+    """Intrinsics from an OpenCV calibration YAML; CameraError naming the file for anything else."""
     path = Path(path)
     if not path.is_file():
         raise CameraError(f"{path}: no such camera file")
     try:
+        # A YAML syntax error reaches Python as SystemError (OpenCV raises inside the constructor).
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as err:
-        raise CameraError(f"{path}: not an OpenCV YAML file ({err.err})") from None
+    except (cv2.error, SystemError) as err:
+        raise CameraError(f"{path}: not an OpenCV YAML file ({_first_line(err)})") from None
     try:
         if not storage.isOpened():
             raise CameraError(f"{path}: not an OpenCV YAML file")
-        matrix = storage.getNode("camera_matrix").mat()
-        distortion = storage.getNode("distortion_coefficients").mat()
-        width = storage.getNode("image_width").real()
-        height = storage.getNode("image_height").real()
+        matrix = _matrix(storage, "camera_matrix", path)
+        if matrix is None:
+            raise CameraError(f"{path}: no camera_matrix")
+        distortion = _matrix(storage, "distortion_coefficients", path)
+        width = _size(storage, "image_width", path)
+        height = _size(storage, "image_height", path)
     finally:
         storage.release()
-    if matrix is None:
-        raise CameraError(f"{path}: no camera_matrix")
-    if not width or not height:
-        raise CameraError(f"{path}: no image_width/image_height")
     distortion = np.zeros(0) if distortion is None else distortion.reshape(-1).astype(float)
     try:
-        return CameraIntrinsics(matrix.astype(float), distortion, int(width), int(height))
+        return CameraIntrinsics(matrix.astype(float), distortion, width, height)
     except CameraError as err:
         raise CameraError(f"{path}: {err}") from None
+
+
+def _matrix(storage: cv2.FileStorage, name: str, path: Path) -> np.ndarray | None:
+    """An !!opencv-matrix node read field by field, or None when absent; CameraError when malformed.
+
+    Not FileNode.mat(): OpenCV 5.1 corrupts its heap (abort, "double free") on a matrix node
+    without `cols`, found by fuzzing (docs/reliability.md).
+    """
+    try:
+        node = storage.getNode(name)  # asserts when the document's root is not a map
+        if node.empty() or node.isNone():
+            return None
+        if not node.isMap():
+            raise CameraError(f"{path}: {name} is not an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
+        rows, cols, dt, data = (node.getNode(key) for key in ("rows", "cols", "dt", "data"))
+        shape = [int(n.real()) if n.isInt() else -1 for n in (rows, cols)]
+        if min(shape) < 1 or max(shape) > 64:
+            raise CameraError(f"{path}: {name} needs whole rows and cols, 1..64")
+        if not dt.isString() or dt.string().strip() not in ("d", "f", "i", "u", "s", "c", "w"):
+            raise CameraError(f"{path}: {name} dt must name one channel of numbers (d, f, i, ...)")
+        if not data.isSeq() or data.size() != shape[0] * shape[1]:
+            raise CameraError(f"{path}: {name} needs rows x cols = {shape[0] * shape[1]} numbers in data")
+        elements = [data.at(i) for i in range(data.size())]
+        if not all(e.isInt() or e.isReal() for e in elements):
+            raise CameraError(f"{path}: {name} data must hold numbers only")
+        return np.array([e.real() for e in elements], float).reshape(shape)
+    except (cv2.error, UnicodeDecodeError) as err:  # strings in the file need not be UTF-8
+        raise CameraError(f"{path}: {name} is not an OpenCV matrix ({_first_line(err)})") from None
+
+
+def _size(storage: cv2.FileStorage, name: str, path: Path) -> int:
+    node = storage.getNode(name)  # the root is a map: _matrix read camera_matrix from it
+    value = node.real() if node.isInt() or node.isReal() else None
+    if value is None or not (np.isfinite(value) and value == int(value) and 0 < value <= MAX_IMAGE_SIDE_PX):
+        raise CameraError(f"{path}: {name} must be a whole number of pixels, 1..{MAX_IMAGE_SIDE_PX}")
+    return int(value)
+
+
+def _first_line(err: Exception) -> str:
+    """OpenCV's reason in one line, without its source location (a SystemError carries the cv2.error)."""
+    cause = err.__cause__ if isinstance(err.__cause__, cv2.error) else err
+    text = " ".join(str(cause).split())
+    text = re.sub(r"^OpenCV\([^)]*\) \S+:\d+: error: \(-?\d+:([^)]*)\) ", r"\1: ", text)
+    return text or type(err).__name__
 
 
 def save_camera_yaml(path: Path, camera: CameraIntrinsics) -> None:

@@ -10,11 +10,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import zenoh
 
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.exoskeleton import SpecError
+from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import Robot, UnknownRobotError, load_robot
@@ -80,7 +80,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
-    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN)
+    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="observer")
     parser.set_defaults(run=run)
 
 
@@ -126,9 +126,10 @@ def image_offsets(args, robot: Robot) -> list[JointOffset]:
     if set(readings) != set(robot.model.joint_names):
         raise CalibrateError(f"{args.encoders} names {sorted(readings)}; {robot.name} has "
                              f"{sorted(robot.model.joint_names)}")
-    image = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-    if image is None:
-        raise CalibrateError(f"cannot read image {args.image}")
+    try:
+        image = read_image(args.image)
+    except ImageError as err:
+        raise CalibrateError(str(err)) from None
     estimate = FramePipeline(robot, camera).process(image, readings).estimate
     if estimate.offsets is None:
         raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")
@@ -183,6 +184,8 @@ def read_motor_map(path: Path, robot: Robot) -> dict[str, int]:
         raise CalibrateError(f"cannot read motor map {path}: {err.strerror}") from None
     except json.JSONDecodeError as err:
         raise CalibrateError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
+    except (ValueError, RecursionError):  # undecodable text, integers of thousands of digits, deep nesting
+        raise CalibrateError(f"{path}: not a JSON object of joints to +1 or -1") from None
     if not isinstance(signs, dict) or not all(name in robot.model.joint_names and sign in (1, -1)
                                               and not isinstance(sign, bool) for name, sign in signs.items()):
         raise CalibrateError(f"{path}: expected an object of {robot.name}'s joints to +1 or -1")

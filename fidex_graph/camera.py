@@ -2,7 +2,8 @@
 
 The YAML holds `camera_matrix` (3x3), `distortion_coefficients` (OpenCV order), `image_width`
 and `image_height`, as OpenCV's calibration samples write them. Detected corners are
-undistorted once on the way in, so the estimator works with an ideal pinhole model.
+undistorted once on the way in, so the estimator works with an ideal pinhole model;
+`project` goes the other way, for predictions of where something appears in the image.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from fidex_graph.projection import project
 
 
 MAX_IMAGE_SIDE_PX = 65535  # larger than any camera; bounds what a camera file may claim
@@ -45,6 +48,16 @@ class CameraIntrinsics:
     @property
     def has_distortion(self) -> bool:
         return bool(np.any(self.distortion != 0))
+
+    def project(self, camera_p: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) in this camera's image, distortion included, of camera-frame points (N, 3, m)
+        in front of it."""
+        camera_p = np.asarray(camera_p, float)
+        if not self.has_distortion or len(camera_p) == 0:
+            return project(self.camera_matrix, camera_p)
+        pixels, _ = cv2.projectPoints(camera_p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.camera_matrix,
+                                      self.distortion)
+        return pixels.reshape(-1, 2)
 
     def undistort(self, pixels: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) as an ideal pinhole camera with the same K would have seen them."""

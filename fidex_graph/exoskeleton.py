@@ -66,13 +66,13 @@ class BoardSpec:
 
     def marker_corners(self) -> np.ndarray:
         """Board-frame corners (n_markers, 4, 3) in id order, OpenCV corner order (m)."""
+        row, col = np.divmod(np.arange(len(self.ids)), self.cols)
+        left = -self.grid_width / 2 + col * self.pitch
+        top = self.grid_height / 2 - row * self.pitch
+        right, bottom = left + self.marker_length, top - self.marker_length
         out = np.zeros((len(self.ids), 4, 3))
-        for k in range(len(self.ids)):
-            row, col = divmod(k, self.cols)
-            left = -self.grid_width / 2 + col * self.pitch
-            top = self.grid_height / 2 - row * self.pitch
-            right, bottom = left + self.marker_length, top - self.marker_length
-            out[k, :, :2] = [(left, top), (right, top), (right, bottom), (left, bottom)]
+        out[:, :, 0] = np.stack([left, right, right, left], axis=1)
+        out[:, :, 1] = np.stack([top, top, bottom, bottom], axis=1)
         return out
 
     def outline_corners(self) -> np.ndarray:

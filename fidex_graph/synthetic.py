@@ -24,11 +24,13 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
+from fidex_graph import board_visibility
+from fidex_graph.board_visibility import board_marker_pixels, cos_view_angle, faces_camera
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.exoskeleton import BoardSpec
 from fidex_graph.projection import project
 from fidex_graph.robots import Robot
-from fidex_graph.transforms import axis_angle_to_matrix, invert, make_transform, transform_points
+from fidex_graph.transforms import axis_angle_to_matrix, make_transform, transform_points
 
 # Joint ranges (rad) an SO-100 plausibly works in, narrower than its URDF limits; joints not
 # listed here are sampled within their URDF limits.
@@ -44,7 +46,6 @@ LOOK_AT_BASE_M = np.array([0.0, -0.15, 0.12])  # nominal look-at point, near the
 LOOK_AT_JITTER_M = 0.03  # the look-at point moves uniformly within +-this per base axis
 AZIMUTH_FROM_FRONT_DEG = 100.0  # camera azimuth within +-this of the arm's front (base -y)
 ROLL_JITTER_DEG = 5.0  # camera roll about its optical axis within +-this
-MAX_FACING_ANGLE_DEG = 80.0  # a board faces the camera when its +z is closer than this to the ray
 MIN_FACING_BOARDS = 3
 MAX_SAMPLING_ATTEMPTS = 10_000
 NEAR_PLANE_M = 0.02  # boards with a corner nearer than this to the camera plane are not drawn
@@ -200,54 +201,19 @@ def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np
 
 def camera_T_boards(robot: Robot, scene: Scene) -> dict[str, np.ndarray]:
     """Every board's pose (4x4, m) in the camera frame, by board name."""
-    camera_T_base = invert(scene.base_T_camera)
-    poses = robot.model.link_poses(scene.angles)
-    return {board.name: camera_T_base @ poses[board.link] @ board.link_T_board for board in robot.spec.boards}
-
-
-def _cos_view_angle(camera_T_board: np.ndarray) -> float:
-    """Cosine of the angle between the board's +z and the ray from its centre to the camera."""
-    to_camera = -camera_T_board[:3, 3]
-    return float(camera_T_board[:3, 2] @ to_camera / np.linalg.norm(to_camera))
-
-
-def faces_camera(camera_T_board: np.ndarray) -> bool:
-    """Whether the printed face is turned to the camera by less than MAX_FACING_ANGLE_DEG."""
-    return _cos_view_angle(camera_T_board) > np.cos(np.radians(MAX_FACING_ANGLE_DEG))
-
-
-def _inside_image(pixels: np.ndarray, camera: CameraIntrinsics) -> bool:
-    """Whether all pixels (N, 2) lie within the image's extent [-0.5, size - 0.5]."""
-    u, v = pixels[:, 0], pixels[:, 1]
-    return bool(np.all((u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)))
-
-
-def _board_marker_pixels(board: BoardSpec, camera_T_board: np.ndarray,
-                         camera: CameraIntrinsics) -> dict[int, np.ndarray]:
-    """Marker id -> (4, 2) ideal pixels for the board's markers in front of the camera and fully in the image.
-
-    Ignores whether the board faces the camera.
-    """
-    out = {}
-    for marker_id, board_p_corners in zip(board.ids, board.marker_corners()):
-        camera_p = transform_points(camera_T_board, board_p_corners)
-        if np.any(camera_p[:, 2] <= 0.0):
-            continue
-        pixels = project(camera.camera_matrix, camera_p)
-        if _inside_image(pixels, camera):
-            out[marker_id] = pixels
-    return out
+    return board_visibility.camera_T_boards(robot.spec, robot.model, scene.base_T_camera, scene.angles)
 
 
 def facing_boards(robot: Robot, scene: Scene) -> tuple[str, ...]:
     """Boards (hidden or not) that face the camera with at least one marker fully in the image."""
     poses = camera_T_boards(robot, scene)
     return tuple(board.name for board in robot.spec.boards
-                 if faces_camera(poses[board.name]) and _board_marker_pixels(board, poses[board.name], scene.camera))
+                 if faces_camera(poses[board.name]) and board_marker_pixels(board, poses[board.name], scene.camera))
 
 
 def project_corners(robot: Robot, scene: Scene) -> dict[int, np.ndarray]:
-    """Ground truth: marker id -> (4, 2) ideal pixel corners (OpenCV corner order) of every visible marker.
+    """Ground truth: marker id -> (4, 2) pixel corners (OpenCV corner order, through the camera's
+    distortion; the scenes' cameras have none) of every visible marker.
 
     Visible: on a board that faces the camera and is not hidden, in front of the camera and
     fully inside the image. Occlusion by other boards is not modelled here.
@@ -256,7 +222,7 @@ def project_corners(robot: Robot, scene: Scene) -> dict[int, np.ndarray]:
     out = {}
     for board in robot.spec.boards:
         if board.name not in scene.hidden_boards and faces_camera(poses[board.name]):
-            out.update(_board_marker_pixels(board, poses[board.name], scene.camera))
+            out.update(board_marker_pixels(board, poses[board.name], scene.camera))
     return out
 
 
@@ -429,7 +395,7 @@ def render_scene(robot: Robot, scene: Scene, rng: np.random.Generator, *, blur_s
              if board.name not in scene.hidden_boards and faces_camera(poses[board.name])]
     drawn.sort(key=lambda board: -np.linalg.norm(poses[board.name][:3, 3]))
     for board in drawn:
-        paper_bgr, ink_bgr = _board_levels(_cos_view_angle(poses[board.name]), exposure, rng)
+        paper_bgr, ink_bgr = _board_levels(cos_view_angle(poses[board.name]), exposure, rng)
         raster = rasterize_board(board, poses[board.name], camera, robot.spec.dictionary, supersample)
         if raster is not None:
             _composite(image, raster, paper_bgr, ink_bgr)

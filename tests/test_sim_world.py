@@ -67,7 +67,8 @@ def posed(so100):
     world = SimWorld(so100, rng, FULL_CAMERA, looking_at(ALL_BOARDS_EYE, ALL_BOARDS_LOOK_AT), faults=faults,
                      style=style, initial_angles=ALL_BOARDS_ANGLES)
     hold(world, ALL_BOARDS_ANGLES)
-    renders = {"image": world.render(), "segmentation": world.render_segmentation(), "depth": world.render_depth()}
+    renders = {"image": world.render(), "segmentation": world.render_segmentation(), "depth": world.render_depth(),
+               "boards": world.render_boards_seen()}
     yield world, renders
     world.close()
 
@@ -224,6 +225,25 @@ def test_segmentation_labels_the_robot_and_nothing_else(posed):
         row, col = centre_pixel(camera_T_board)
         if abs(depth[row, col] - camera_T_board[2, 3]) < 0.002:  # the board's own surface is seen there
             assert labels[row, col] == world.robot.model.links.index(world.robot.spec.board(board_name).link)
+
+
+def test_boards_seen_name_each_board_where_its_own_surface_is_seen(posed):
+    world, renders = posed
+    boards, labels, depth = renders["boards"], renders["segmentation"], renders["depth"]
+    spec, links = world.robot.spec, world.robot.model.links
+    assert boards.dtype == np.int32 and boards.shape == (720, 1280)
+    assert set(np.unique(boards)) == set(range(-1, len(spec.boards)))
+    for index, board in enumerate(spec.boards):  # a board's pixels are its link's in the segmentation
+        assert np.all(labels[boards == index] == links.index(board.link))
+    checked = 0
+    for index, (board_name, camera_T_board) in enumerate(camera_T_boards(world).items()):
+        row, col = centre_pixel(camera_T_board)
+        if abs(depth[row, col] - camera_T_board[2, 3]) < 0.002:
+            assert boards[row, col] == index, board_name
+            checked += 1
+    assert checked >= 5
+    links_only = (labels >= 0) & (boards < 0)  # link meshes, not boards
+    assert links_only.sum() > 1000
 
 
 def test_robot_mask_at_the_true_state_reproduces_the_segmentation(posed):

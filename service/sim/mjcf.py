@@ -81,6 +81,7 @@ class SimModel:
     motor_qpos: np.ndarray  # (n_joints,) qpos address of each motor hinge
     play_qpos: np.ndarray  # (n_joints,) qpos address of each play hinge, -1 without play
     geom_link: np.ndarray  # (ngeom,) link index each geom belongs to, -1 for the scene
+    geom_board: np.ndarray  # (ngeom,) index in spec.boards of the board each geom is, -1 for other geoms
     main_camera: int  # camera id the world renders through
     probe_camera: int  # camera id for renders at other poses (robot masks)
 
@@ -228,11 +229,16 @@ def _add_mesh_geom(body: ElementTree.Element, asset: ElementTree.Element, assets
                            material="servo" if _is_servo(visual) else "part")
 
 
+def board_geom_name(board: BoardSpec) -> str:
+    """The geom (and its mesh, texture and material) that is `board`."""
+    return f"board/{board.name}"
+
+
 def _add_board(body: ElementTree.Element, asset: ElementTree.Element, assets: dict[str, bytes], board: BoardSpec,
                dictionary: cv2.aruco.Dictionary, style: SceneStyle) -> None:
     """The board as a slab BOARD_THICKNESS_M thick behind its printed face (board z = 0)."""
     texture = board_texture(board, dictionary, style.ink_level)
-    name = f"board/{board.name}"
+    name = board_geom_name(board)
     assets[_file(name, "png")] = png_bytes(texture.image)
     ElementTree.SubElement(asset, "texture", name=name, type="2d", file=_file(name, "png"))
     ElementTree.SubElement(asset, "material", name=name, texture=name, rgba=_f(*style.paper_rgb, 1.0),
@@ -304,7 +310,10 @@ def _index(model: mujoco.MjModel, robot: Robot, world_T_base: np.ndarray) -> Sim
     body_link[link_bodies] = np.arange(len(links))
     geom_link = body_link[model.geom_bodyid]
     geom_link[model.geom_group == SURFACE_GROUP] = -1
-    return SimModel(model, world_T_base, link_bodies, motor_qpos, play_qpos, geom_link,
+    geom_board = np.full(model.ngeom, -1)
+    for index, board in enumerate(robot.spec.boards):
+        geom_board[model.geom(board_geom_name(board)).id] = index
+    return SimModel(model, world_T_base, link_bodies, motor_qpos, play_qpos, geom_link, geom_board,
                     model.camera(MAIN_CAMERA).id, model.camera(PROBE_CAMERA).id)
 
 

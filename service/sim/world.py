@@ -188,6 +188,13 @@ class SimWorld:
         self._refresh(self._data)
         return self._links_seen(self._data, self._sim.main_camera, self._everything)
 
+    def render_boards_seen(self) -> np.ndarray:
+        """int32 (height, width): the board index (robot.spec.boards order) seen at each pixel, or -1
+        where a link, the table or the background is seen: what of each board is not occluded."""
+        self._refresh(self._data)
+        geoms = self._renderer.geom_ids(self._data, self._sim.main_camera, self._everything)
+        return np.where(geoms >= 0, self._sim.geom_board[np.maximum(geoms, 0)], -1).astype(np.int32)
+
     def render_robot_mask_at(self, angles: np.ndarray, base_T_camera: np.ndarray) -> np.ndarray:
         """bool (height, width): where the robot alone (links and boards, nothing else in the scene)
         would appear at link angles `angles` (rad, no play) from camera pose `base_T_camera`."""

@@ -81,6 +81,7 @@ class MarkerDetector:
     """An ArUco detector for one exoskeleton's dictionary, optionally recovering board markers."""
 
     def __init__(self, spec: ExoskeletonSpec, parameters: cv2.aruco.DetectorParameters, recover: bool = True):
+        self.spec = spec
         refine = cv2.aruco.RefineParameters(RECOVERY_MAX_CORNER_DISTANCE_PX, RECOVERY_ERROR_CORRECTION_RATE, True)
         self._aruco = cv2.aruco.ArucoDetector(spec.dictionary, parameters, refine)
         # Only the layout in the board plane matters: recovery maps it by a homography.

@@ -27,8 +27,9 @@ tools/measure_guided_detection.py; docs/detector.md has the tables and the comma
    found ids: no other id can come out, and a code 5 bits off is still 6 bits from any other
    code of DICT_6X6_250 in any rotation (11 apart).
 4. A detection counts only when every corner lies within `max_corner_offset` (half) of the
-   marker's predicted side from its prediction: a neighbouring marker sits one pitch (1.1 sides)
-   away, and the right marker read a quarter turn off moves every corner a full side.
+   marker's predicted side from its prediction, along each of the marker's side directions: a
+   neighbouring marker sits one pitch (1.1 sides) away along one of them, and the right marker
+   read a quarter turn off moves every corner a full side.
 5. Board recovery runs in the crop as in the first pass (refineDetectedMarkers with the board's
    layout): what it adds keeps unrefined corners and is flagged `recovered` (its corners are as
    noisy as the first pass's recovered ones).
@@ -57,8 +58,9 @@ from fidex_graph.robot_model import RobotModel
 
 # OpenCV drops candidates within 3 px of the image border (DetectorParameters.minDistanceToBorder).
 EDGE_MARGIN_PX = 3.0
-# Boards seen further off face-on are not searched: guided detection found 10-20 % of the visible
-# markers at 65-70 deg and none beyond (docs/detector.md); searching them only costs time.
+# Boards seen further off face-on are not searched: guided detection found 13-17 % of the visible
+# markers at 65-70 deg and 1 % beyond; searching up to 80 deg added 0.4 points of recall, 2 false
+# ids in 40 scenes and 13 % more time (docs/detector.md).
 GUIDED_MAX_VIEW_ANGLE_DEG = 70.0
 # The first pass's threshold windows (3, 5, 7 px) times about the upscale, and 5 correctable bits.
 GUIDED_PARAMETERS: dict[str, float | int | bool] = {
@@ -79,7 +81,7 @@ class GuidedSettings:
     sharpen_sigma_px: float = 1.0  # the blur it subtracts (image px), about the renders' blur
     parameters: dict = field(default_factory=lambda: dict(GUIDED_PARAMETERS))  # cv2.aruco.DetectorParameters
     # Every corner of a guided detection within this fraction of the marker's predicted side of its
-    # prediction (the module docstring, step 4).
+    # prediction, along each side direction (the module docstring, step 4).
     max_corner_offset: float = 0.5
     recover: bool = True  # board recovery in each crop (step 5)
     follow_found: bool = True  # move a board's predictions with its first-pass markers (step 1)
@@ -174,13 +176,12 @@ def _search_board(spec: ExoskeletonSpec, board: BoardSpec, image: np.ndarray, pr
     """New detections of the board's `predicted` markers, and the inward-shift gaps measured on
     re-detections of its `board_found` ones."""
     corners = np.array(list(predicted.values()))  # (n, 4, 2)
-    tolerance = dict(zip(predicted, settings.max_corner_offset * _sides(corners).mean(axis=1)))
     points = corners.reshape(-1, 2)
     if board_found and settings.match_inward_shift:
         centre = points.mean(axis=0)
         nearest = min(board_found.values(), key=lambda c: np.linalg.norm(c.mean(axis=0) - centre))
         points = np.concatenate([points, nearest])
-    crop = _Crop.around(image, points, max(tolerance.values()) + CROP_BORDER_PX, settings)
+    crop = _Crop.around(image, points, settings.max_corner_offset * _sides(corners).max() + CROP_BORDER_PX, settings)
     if crop is None:
         return [], []
     search_ids = list(predicted) + [i for i, c in board_found.items() if crop.contains(c)]
@@ -204,7 +205,7 @@ def _search_board(spec: ExoskeletonSpec, board: BoardSpec, image: np.ndarray, pr
         if marker_id in board_found:
             if index < refined:
                 gaps += _inward_gap(pixels, board_found[marker_id])
-        elif np.all(np.linalg.norm(pixels - predicted[marker_id], axis=1) <= tolerance[marker_id]) \
+        elif _near_prediction(pixels, predicted[marker_id], settings.max_corner_offset) \
                 and all(d.marker_id != marker_id for d in new):
             new.append(MarkerDetection(marker_id, pixels, recovered=index >= refined))
     return new, gaps
@@ -283,6 +284,20 @@ def _sub_board(board: BoardSpec, marker_ids: list[int], dictionary: cv2.aruco.Di
     corners = board.marker_corners()
     return cv2.aruco.Board([corners[index[i]].astype(np.float32) for i in marker_ids], dictionary,
                            np.arange(len(marker_ids)))
+
+
+def _near_prediction(pixels: np.ndarray, predicted: np.ndarray, fraction: float) -> bool:
+    """Whether every corner of `pixels` (4, 2) lies within `fraction` of the predicted marker's side
+    of its predicted corner, along each of the marker's two side directions in the image.
+
+    Measured along the marker's own sides, not as a distance, so that a marker seen obliquely,
+    whose neighbour across its short sides is close in the image, still keeps that neighbour
+    1.1 sides away.
+    """
+    across = 0.5 * (predicted[1] - predicted[0] + predicted[2] - predicted[3])  # along the top and bottom sides
+    down = 0.5 * (predicted[3] - predicted[0] + predicted[2] - predicted[1])  # along the left and right sides
+    in_sides = np.linalg.solve(np.stack([across, down], axis=1), (pixels - predicted).T)  # (2, 4), side lengths
+    return bool(np.all(np.abs(in_sides) <= fraction))
 
 
 def _sides(corners: np.ndarray) -> np.ndarray:

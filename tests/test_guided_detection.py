@@ -15,7 +15,8 @@ from fidex_graph import synthetic
 from fidex_graph.board_visibility import MAX_FACING_ANGLE_DEG, cos_view_angle, faces_camera
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
-from fidex_graph.guided_detection import EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, expected_markers, guided_detect
+from fidex_graph.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, _near_prediction,
+                                          expected_markers, guided_detect)
 from fidex_graph.transforms import invert
 
 MIN_GUIDED = 15
@@ -76,7 +77,8 @@ def test_expected_markers_project_through_the_lens_distortion(so100):
                                               DISTORTED.distortion)
                 pixels = pixels.reshape(4, 2)
                 in_front = np.all((camera_T_board[:3, :3] @ board_p.T)[2] + camera_T_board[2, 3] > 0)
-                inside = np.all((pixels >= EDGE_MARGIN_PX - 0.5) & (pixels <= np.array([1280, 720]) - 0.5 - EDGE_MARGIN_PX))
+                inside = np.all((pixels >= EDGE_MARGIN_PX - 0.5)
+                                & (pixels <= np.array([1280, 720]) - 0.5 - EDGE_MARGIN_PX))
                 if in_front and inside and faces_camera(camera_T_board, GUIDED_MAX_VIEW_ANGLE_DEG):
                     wanted.add(marker_id)
                     np.testing.assert_allclose(expected[marker_id], pixels, atol=1e-6)
@@ -206,3 +208,15 @@ def test_without_a_found_marker_in_any_crop_the_shift_is_matched_on_another(so10
     guided = [d for d in guided_detect(detector, image, elsewhere, found) if not d.recovered]
     assert len(guided) >= 10
     assert abs(inward_shift(guided, truth) - inward_shift(first, truth)) < 0.25
+
+
+def test_an_oblique_marker_keeps_its_neighbour_out_even_across_its_short_sides():
+    """Seen 75 deg off face-on a marker is a sliver: its neighbour across the short sides is closer
+    in the image than half the marker's mean side, yet must not pass for it."""
+    marker = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 5.0], [0.0, 5.0]])  # 20 px wide, 5 px tall
+    neighbour_below = marker + (0.0, 5.5)  # one pitch (1.1 sides) down
+    assert np.linalg.norm(neighbour_below - marker, axis=1).max() < 0.5 * 12.5  # a distance gate would pass it
+    assert not _near_prediction(neighbour_below, marker, 0.5)
+    assert not _near_prediction(marker + (22.0, 0.0), marker, 0.5)
+    assert not _near_prediction(np.roll(marker, 1, axis=0), marker, 0.5)  # a quarter turn
+    assert _near_prediction(marker + (9.0, 2.0), marker, 0.5)  # under half a side along each

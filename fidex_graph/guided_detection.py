@@ -12,6 +12,10 @@ and `found + extra` goes to `group_by_board`. Keyword options: `max_view_angle_d
 `margin_px` of expected_markers, `settings` (GuidedSettings) of guided_detect. Pure
 numpy/OpenCV, no I/O.
 
+On 80 MuJoCo scenes with a tracker-like prediction (joints 0.5 deg, camera 2 mm and 0.1 deg
+off) it raised the share of visible markers found from 62-66 % to 84-85 % (88-94 % of those
+within 65 deg of face-on), with no false id and corners as accurate as the first pass's.
+
 Each board with missing markers is searched once (every step measured on MuJoCo renders with
 tools/measure_guided_detection.py; docs/detector.md has the tables and the command):
 
@@ -22,10 +26,10 @@ tools/measure_guided_detection.py; docs/detector.md has the tables and the comma
    `max_corner_offset` of a marker side plus CROP_BORDER_PX around them. It is sharpened (an
    unsharp mask about as wide as the image's blur) and enlarged 3x (bicubic): blur closes the
    ~2 px gaps between small markers, so most missed markers never become a candidate quad.
-3. OpenCV's detector runs on it with the first pass's settings scaled to the enlarged crop and
-   error correction of 5 bits instead of 3, with a dictionary of only the board's missing and
-   found ids: no other id can come out, and a code 5 bits off is still 6 bits from any other
-   code of DICT_6X6_250 in any rotation (11 apart).
+3. OpenCV's detector runs on it with the first pass's settings, threshold windows of 7, 13 and
+   19 px for the enlarged crop, and error correction of 5 bits instead of 3, with a dictionary
+   of only the board's missing and found ids: no other id can come out, and a code 5 bits off
+   is still 6 bits from any other code of DICT_6X6_250 in any rotation (11 apart).
 4. A detection counts only when every corner lies within `max_corner_offset` (half) of the
    marker's predicted side from its prediction, along each of the marker's side directions: a
    neighbouring marker sits one pitch (1.1 sides) away along one of them, and the right marker
@@ -58,9 +62,9 @@ from fidex_graph.robot_model import RobotModel
 
 # OpenCV drops candidates within 3 px of the image border (DetectorParameters.minDistanceToBorder).
 EDGE_MARGIN_PX = 3.0
-# Boards seen further off face-on are not searched: guided detection found 13-17 % of the visible
-# markers at 65-70 deg and 1 % beyond; searching up to 80 deg added 0.4 points of recall, 2 false
-# ids in 40 scenes and 13 % more time (docs/detector.md).
+# Boards seen further off face-on are not searched: guided detection found 11-17 % of the visible
+# markers at 65-70 deg and 1 % beyond, and searching up to 80 deg added 0.3 points of recall, 10 %
+# more time and 2 markers whose corners were 3-4.6 px off (a board 77 deg off face-on; docs/detector.md).
 GUIDED_MAX_VIEW_ANGLE_DEG = 70.0
 # The first pass's threshold windows (3, 5, 7 px) times about the upscale, and 5 correctable bits.
 GUIDED_PARAMETERS: dict[str, float | int | bool] = {
@@ -118,7 +122,8 @@ def expected_markers(spec: ExoskeletonSpec, model: RobotModel, camera: CameraInt
 
 
 def guided_detect(detector: MarkerDetector, image: np.ndarray, expected: dict[int, np.ndarray],
-                  found: list[MarkerDetection], *, settings: GuidedSettings = GuidedSettings()) -> list[MarkerDetection]:
+                  found: list[MarkerDetection], *,
+                  settings: GuidedSettings = GuidedSettings()) -> list[MarkerDetection]:
     """The markers of `expected` (id -> predicted (4, 2) corners, image px) that `found` lacks and a
     search around their predictions finds: full-image px, at most one per id.
 
@@ -194,8 +199,8 @@ def _search_board(spec: ExoskeletonSpec, board: BoardSpec, image: np.ndarray, pr
             return [], []
         refined = len(ids)
         if settings.recover:  # appends what it recovers after the markers it was given
-            large_corners, ids, _, _ = aruco.refineDetectedMarkers(crop.large, _sub_board(board, search_ids, dictionary),
-                                                                   large_corners, ids, rejected)
+            layout = _sub_board(board, search_ids, dictionary)
+            large_corners, ids, _, _ = aruco.refineDetectedMarkers(crop.large, layout, large_corners, ids, rejected)
     except cv2.error:  # CONTOUR refinement asserts on some degenerate contours; the board is skipped
         return [], []
     new, gaps = [], []
@@ -248,7 +253,8 @@ class _Crop:
         self.large, self.u0, self.v0, self.u1, self.v1, self.upscale = large, u0, v0, u1, v1, upscale
 
     @classmethod
-    def around(cls, image: np.ndarray, points: np.ndarray, margin_px: float, settings: GuidedSettings) -> "_Crop | None":
+    def around(cls, image: np.ndarray, points: np.ndarray, margin_px: float,
+               settings: GuidedSettings) -> "_Crop | None":
         """The crop holding `points` (N, 2, image px) with `margin_px` around them, or None when too small."""
         height, width = image.shape[:2]
         u0, v0 = np.maximum(np.floor(points.min(axis=0) - margin_px).astype(int), 0)

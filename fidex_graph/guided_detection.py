@@ -62,9 +62,10 @@ from fidex_graph.robot_model import RobotModel
 
 # OpenCV drops candidates within 3 px of the image border (DetectorParameters.minDistanceToBorder).
 EDGE_MARGIN_PX = 3.0
-# Boards seen further off face-on are not searched: guided detection found 11-17 % of the visible
-# markers at 65-70 deg and 1 % beyond, and searching up to 80 deg added 0.3 points of recall, 10 %
-# more time and 2 markers whose corners were 3-4.6 px off (a board 77 deg off face-on; docs/detector.md).
+# Boards seen further off face-on are not searched: guided detection found 11-40 % of the visible
+# markers at 65-70 deg and at most 2 % beyond, and searching up to 80 deg added 0.3 points of recall,
+# 10 % more time and 2 markers whose corners were 3-4.6 px off (a board 77 deg off face-on;
+# docs/detector.md).
 GUIDED_MAX_VIEW_ANGLE_DEG = 70.0
 # The first pass's threshold windows (3, 5, 7 px) times about the upscale, and 5 correctable bits.
 GUIDED_PARAMETERS: dict[str, float | int | bool] = {

@@ -15,7 +15,7 @@ from fidex_graph import synthetic
 from fidex_graph.board_visibility import MAX_FACING_ANGLE_DEG, cos_view_angle, faces_camera
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
-from fidex_graph.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, _near_prediction,
+from fidex_graph.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, GuidedSettings, _near_prediction,
                                           expected_markers, guided_detect)
 from fidex_graph.transforms import invert
 
@@ -220,3 +220,10 @@ def test_an_oblique_marker_keeps_its_neighbour_out_even_across_its_short_sides()
     assert not _near_prediction(marker + (22.0, 0.0), marker, 0.5)
     assert not _near_prediction(np.roll(marker, 1, axis=0), marker, 0.5)  # a quarter turn
     assert _near_prediction(marker + (9.0, 2.0), marker, 0.5)  # under half a side along each
+
+
+def test_settings_refuse_a_tolerance_that_would_let_a_neighbour_pass():
+    with pytest.raises(ValueError, match="neighbour"):
+        GuidedSettings(max_corner_offset=0.6)
+    with pytest.raises(ValueError, match="no attribute"):
+        GuidedSettings(parameters={"adaptiveThreshConstnat": 5})

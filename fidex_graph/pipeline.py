@@ -1,4 +1,10 @@
-"""One image in, one estimate out: detection -> board observations -> graph."""
+"""Images in, estimates out: detection -> board observations -> graph.
+
+`FramePipeline` estimates each image on its own. `TrackingPipeline` feeds stamped frames, in
+time order, to the fixed-lag tracker (fidex_graph.tracker), and before each one asks the
+tracker where the boards should be, to look again for markers the detector missed there
+(fidex_graph.guided_detection).
+"""
 
 from __future__ import annotations
 
@@ -7,20 +13,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.board_observation import group_by_board
-from fidex_graph.camera import CameraIntrinsics, CameraError
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.board_observation import BoardObservation, group_by_board
+from fidex_graph.camera import CameraError, CameraIntrinsics
+from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.estimator import FrameEstimate, estimate_frame
+from fidex_graph.guided_detection import expected_markers, guided_detect
 from fidex_graph.robots import Robot
+from fidex_graph.tracker import FixedLagTracker, TrackedFrame
+
+
+@dataclass(frozen=True)
+class ImageObservations:
+    """What one image shows of the exoskeleton."""
+
+    detections: list[MarkerDetection]  # every marker of the dictionary found, spec or not
+    observations: list[BoardObservation]  # the spec's markers by board, corners undistorted
+    image_size: tuple[int, int]  # width, height (px)
+    detect_ms: float
 
 
 @dataclass(frozen=True)
 class FrameResult:
     estimate: FrameEstimate
     markers_detected: int  # every marker of the dictionary found, spec or not
-    detect_ms: float
+    detect_ms: float  # detection, guided detection included
     total_ms: float
+    guided_markers: int = 0  # of those, found by guided detection
 
 
 class FramePipeline:
@@ -31,17 +50,62 @@ class FramePipeline:
         self.robot = robot
         self.camera = camera
         self.config = config
-        self._detector = make_detector(robot.spec, refinement)
+        self.detector = make_detector(robot.spec, refinement)
 
-    def process(self, image: np.ndarray, encoders: dict[str, float] | None = None) -> FrameResult:
+    def observe(self, image: np.ndarray) -> ImageObservations:
+        """Detect the markers of one BGR or grey image and sort them onto the boards."""
         start = time.perf_counter()
         height, width = image.shape[:2]
         if self.camera is not None and (self.camera.width, self.camera.height) != (width, height):
             raise CameraError(f"image is {width}x{height} but the camera was calibrated at "
                               f"{self.camera.width}x{self.camera.height}")
-        detections = detect_markers(self._detector, image)
-        detect_ms = (time.perf_counter() - start) * 1e3
-        undistorting = self.camera if self.camera is not None else CameraIntrinsics.pinhole(1.0, width, height)
-        observations = group_by_board(self.robot.spec, detections, undistorting)
-        estimate = estimate_frame(self.robot.model, observations, self.camera, (width, height), encoders, self.config)
-        return FrameResult(estimate, len(detections), detect_ms, (time.perf_counter() - start) * 1e3)
+        detections = detect_markers(self.detector, image)
+        return ImageObservations(detections, self._grouped(detections, (width, height)), (width, height),
+                                 (time.perf_counter() - start) * 1e3)
+
+    def estimate(self, seen: ImageObservations, encoders: dict[str, float] | None = None) -> FrameResult:
+        estimate = estimate_frame(self.robot.model, seen.observations, self.camera, seen.image_size, encoders,
+                                  self.config)
+        return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms)
+
+    def process(self, image: np.ndarray, encoders: dict[str, float] | None = None) -> FrameResult:
+        return self.estimate(self.observe(image), encoders)
+
+    def _grouped(self, detections: list[MarkerDetection], image_size: tuple[int, int]) -> list[BoardObservation]:
+        undistorting = self.camera if self.camera is not None else CameraIntrinsics.pinhole(1.0, *image_size)
+        return group_by_board(self.robot.spec, detections, undistorting)
+
+
+class TrackingPipeline(FramePipeline):
+    """Stamped frames in time order through the fixed-lag tracker, with guided detection."""
+
+    def __init__(self, robot: Robot, camera: CameraIntrinsics | None, image_size: tuple[int, int],
+                 config: EstimatorConfig = EstimatorConfig(), tracking: TrackerConfig = TrackerConfig(),
+                 refinement: str = "contour", guided: bool = True):
+        super().__init__(robot, camera, config, refinement)
+        self.tracker = FixedLagTracker(robot.model, camera, image_size, config, tracking)
+        self.guided = guided
+
+    def process_at(self, image: np.ndarray, stamp: float, encoders: dict[str, float] | None = None) -> FrameResult:
+        """One frame captured at `stamp` (s), after every frame before it."""
+        seen = self.observe(image)
+        seen, guided = self.look_again(image, stamp, seen)
+        estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders))
+        return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
+                           guided)
+
+    def look_again(self, image: np.ndarray, stamp: float, seen: ImageObservations) -> tuple[ImageObservations, int]:
+        """`seen` with the markers guided detection finds where the track expects them; how many."""
+        predicted = self.tracker.predict(stamp) if self.guided else None
+        if predicted is None:
+            return seen, 0
+        start = time.perf_counter()
+        base_T_camera, angles = predicted
+        camera = self.camera or CameraIntrinsics.pinhole(self.tracker.focal_px(), *seen.image_size)
+        expected = expected_markers(self.robot.spec, self.robot.model, camera, base_T_camera, angles)
+        extra = guided_detect(self.detector, image, expected, seen.detections)
+        if not extra:
+            return seen, 0
+        detections = seen.detections + extra
+        return ImageObservations(detections, self._grouped(detections, seen.image_size), seen.image_size,
+                                 seen.detect_ms + (time.perf_counter() - start) * 1e3), len(extra)

@@ -50,4 +50,9 @@ def frame_json(image: str, robot: str, result: FrameResult) -> dict:
     if estimate.offsets is not None:
         out["offsets"] = estimate.offsets
         out["offset_sigmas"] = estimate.offset_sigmas
+    if estimate.smoothed:
+        out.update(smoothed=True, predicted=estimate.predicted, lag_s=estimate.lag_s, guided_markers=result.guided_markers)
+        if estimate.play is not None:
+            out["play"] = estimate.play
+            out["play_sigmas"] = estimate.play_sigmas
     return out

@@ -105,6 +105,14 @@ class FixedLagTracker:
             return None
         return self._camera_estimate(), self._predicted_angles(stamp)
 
+    def focal_px(self) -> float:
+        """The focal length in use (px): the calibration's, else the track's estimate or a first guess."""
+        if self.camera is not None:
+            return float(self.camera.camera_matrix[0, 0])
+        if self._window is not None:
+            return float(self._window.estimate(keys.focal_key()))
+        return self._image([]).camera_matrix[0, 0]
+
     def update(self, frame: TrackedFrame) -> FrameEstimate:
         start = time.perf_counter()
         readings = encoder_vector(self.model, frame.readings)

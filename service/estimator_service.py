@@ -1,8 +1,9 @@
 """The estimator daemon behind `fidex serve`: camera frames in, robot state out on Zenoh.
 
-Per frame: take the next image, pair it with the latest encoder reading if that reading is
-fresh, run fidex_graph's FramePipeline, publish a StateMessage on `fidex/<robot>/state` and,
-when the calibration estimate moved, an OffsetsMessage on `fidex/<robot>/offsets`. The service
+Per frame: take the next image, pair it with the encoder readings interpolated at its capture
+time if a reading is fresh, estimate it (fidex.service.state_estimators: through the fixed-lag
+smoother, or alone), publish a StateMessage on `fidex/<robot>/state` and, when the calibration
+estimate moved, an OffsetsMessage on `fidex/<robot>/offsets`. The service
 also holds the liveliness token `fidex/<robot>/alive/estimator` and answers the queryables
 `state/latest` and `calibrate` (docs/protocol.md).
 
@@ -24,14 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.robots import Robot
 from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
-from fidex.service.offset_tracker import OffsetTracker
 from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
 from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
+from fidex.service.state_estimators import SMOOTHING, Calibration, FixedLagEstimator, PerFrameEstimator
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +46,15 @@ class ReceivedReading:
 
 
 class LatestEncoders:
-    """The newest encoder reading of the robot's joints, filled from Zenoh's callback thread."""
+    """The recent encoder readings of the robot's joints, filled from Zenoh's callback thread."""
 
-    def __init__(self, joint_names: tuple[str, ...], history: int = 1000):
-        self._joints = set(joint_names)
+    def __init__(self, joint_names: tuple[str, ...], history: int = 1000, recent: int = 200):
+        self._joints = joint_names
         self._latest: ReceivedReading | None = None
         self._rejected: set[str] = set()
         self._delivery_ms: deque[float] = deque(maxlen=history)
-        self._lock = threading.Lock()  # the deque is appended here and read by the frame loop
+        self._recent: deque[tuple[float, np.ndarray]] = deque(maxlen=recent)  # (stamp s, positions rad)
+        self._lock = threading.Lock()  # the deques are appended here and read by the frame loop
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         arrival_wall, arrival = time.time(), time.perf_counter()
@@ -62,18 +63,31 @@ class LatestEncoders:
         except ProtocolError as err:
             self._reject(f"malformed encoder message ({err})")
             return
-        if set(message.positions) != self._joints:
+        if set(message.positions) != set(self._joints):
             self._reject(f"encoder message names {sorted(message.positions)}, the robot has {sorted(self._joints)}")
             return
         delivery_ms = (arrival_wall - message.stamp) * 1e3
         with self._lock:
             self._delivery_ms.append(delivery_ms)
+            self._recent.append((message.stamp, np.array([message.positions[n] for n in self._joints])))
         self._latest = ReceivedReading(message, arrival, delivery_ms)  # one reference swap: safe under the GIL
 
     def fresh(self, at_s: float, max_age_s: float) -> ReceivedReading | None:
         """The latest reading if it arrived at most `max_age_s` before `at_s` (perf_counter s)."""
         latest = self._latest
         return latest if latest is not None and at_s - latest.arrival_s <= max_age_s else None
+
+    def at(self, stamp: float, reading: ReceivedReading) -> dict[str, float]:
+        """The readings at `stamp` (UNIX s, an image's capture time): interpolated between the two
+        around it, the nearest one when `stamp` lies outside those kept, or `reading` itself
+        when no kept reading is within MAX_INTERPOLATION_GAP_S of `stamp` (clocks that disagree)."""
+        with self._lock:
+            recent = list(self._recent)
+        stamps = np.array([s for s, _ in recent])
+        if not len(stamps) or np.min(np.abs(stamps - stamp)) > MAX_INTERPOLATION_GAP_S:
+            return dict(reading.message.positions)
+        positions = interpolated(stamps, np.array([p for _, p in recent]), stamp)
+        return dict(zip(self._joints, positions.tolist()))
 
     def recent_delivery_ms(self) -> list[float]:
         """Delivery latencies (ms) of the most recent readings, oldest first."""
@@ -86,7 +100,17 @@ class LatestEncoders:
             log.warning("ignoring %s", problem)
 
 
-# ------------------------------------------------------------------ calibration offsets
+# A frame is paired with readings interpolated at its capture time when one lies this close to it (s).
+MAX_INTERPOLATION_GAP_S = 0.05
+
+
+def interpolated(stamps: np.ndarray, positions: np.ndarray, stamp: float) -> np.ndarray:
+    """Positions (n,) at `stamp` from readings (k, n) at `stamps` (k,): linear between the two
+    around it, the first or last outside them. A moving joint turns ~0.5 deg in the 10 ms between
+    readings at 100 Hz, five times the sigma the smoother gives a reading."""
+    order = np.argsort(stamps)
+    stamps, positions = stamps[order], positions[order]
+    return np.array([np.interp(stamp, stamps, column) for column in positions.T])
 
 
 # ------------------------------------------------------------------ the service
@@ -100,8 +124,15 @@ class ServiceSettings:
     rate_hz: float | None = None
     # Log throughput and latencies every this many frames.
     log_every: int = 100
-    # No offset sigma goes below this (rad): about the gear play, which frames of one pose share.
+    # No offset sigma goes below this (rad) without smoothing: about the gear play, which frames of one
+    # pose share.
     offset_sigma_floor_rad: float = 0.01
+    # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.tracker); `off`: each frame alone.
+    smoothing: str = "fixed-lag"
+    # The smoother's temporal model (camera motion, lag); its per-image sigmas are the EstimatorConfig's.
+    tracking: TrackerConfig = TrackerConfig()
+    # Look again where the track expects markers the detector missed (fidex_graph.guided_detection).
+    guided_detection: bool = True
     # Also publish joints as a ROS 2 JointState on this topic (rmw_zenoh keys); None: off.
     ros2_topic: str | None = None
     ros2_domain_id: int = 0
@@ -116,6 +147,8 @@ class ServiceSettings:
             raise ValueError("log_every must be at least 1")
         if not self.offset_sigma_floor_rad > 0:
             raise ValueError("offset_sigma_floor_rad must be positive")
+        if self.smoothing not in SMOOTHING:
+            raise ValueError(f"smoothing must be one of {', '.join(SMOOTHING)}, not {self.smoothing!r}")
 
 
 class EstimatorService:
@@ -129,11 +162,13 @@ class EstimatorService:
         self.robot = robot
         self.settings = settings
         self._source = source
-        self._config = config
-        self._pipeline = FramePipeline(robot, source.camera, config, refinement)
-        names = robot.model.joint_names
-        self._encoders = LatestEncoders(names)
-        self._offsets = OffsetTracker(names, config, settings.offset_sigma_floor_rad)
+        if settings.smoothing == "fixed-lag":
+            self._estimator = FixedLagEstimator(robot, source.camera, config, settings.tracking, refinement,
+                                                settings.guided_detection)
+        else:
+            self._estimator = PerFrameEstimator(robot, source.camera, config, settings.offset_sigma_floor_rad,
+                                                refinement)
+        self._encoders = LatestEncoders(robot.model.joint_names)
         self._seq = 0
         self._offsets_seq = 0
         self._latest_state: str | None = None  # JSON, swapped whole: read by queryable threads
@@ -168,30 +203,34 @@ class EstimatorService:
 
     def step(self) -> StateMessage | None:
         """Read, estimate and publish one frame; None once the source has ended."""
-        image = self._source.read()
-        if image is None:
+        frame = self._source.read()
+        if frame is None:
             return None
         arrival, stamp = time.perf_counter(), time.time()
         reading = self._encoders.fresh(arrival, self.settings.max_encoder_age_s)
-        self._pipeline.config = self._offsets.frame_config(self._config) if reading else self._config
-        result = self._pipeline.process(image, reading.message.positions if reading else None)
+        result, calibration_changed = self._estimator.process(
+            frame, self._encoders.at(frame.stamp, reading) if reading else None)
         estimate = result.estimate
-        offsets_changed = reading is not None and self._offsets.update(estimate)
-        current = self._offsets.current()
+        calibration = self._estimator.calibration()
         angles = [estimate.joints[n] for n in self.robot.model.joint_names] if estimate.joints else None
         message = StateMessage(
-            self.robot.name, stamp, self._seq, (time.perf_counter() - arrival) * 1e3, estimate.status,
-            list(estimate.reasons), estimate.joints, estimate.joint_sigmas, estimate.base_T_camera,
-            self.robot.model.link_poses(np.array(angles)) if angles else {},
-            current[0] if current else None, current[1] if current else None,
-            (arrival - reading.arrival_s) * 1e3 if reading else None, reading.delivery_ms if reading else None,
-            list(estimate.unobserved_joints), list(estimate.boards))
+            robot=self.robot.name, stamp=stamp, seq=self._seq, frame_latency_ms=(time.perf_counter() - arrival) * 1e3,
+            status=estimate.status, reasons=list(estimate.reasons), joints=estimate.joints,
+            joint_sigmas=estimate.joint_sigmas, base_T_camera=estimate.base_T_camera,
+            base_T_link=self.robot.model.link_poses(np.array(angles)) if angles else {},
+            offsets=calibration.offsets if calibration else None,
+            offset_sigmas=calibration.offset_sigmas if calibration else None,
+            encoder_age_ms=(arrival - reading.arrival_s) * 1e3 if reading else None,
+            encoder_latency_ms=reading.delivery_ms if reading else None,
+            unobserved_joints=list(estimate.unobserved_joints), boards=list(estimate.boards),
+            smoothed=estimate.smoothed, predicted=estimate.predicted, lag_s=estimate.lag_s,
+            play=calibration.play if calibration else None)
         payload = message.to_json()
         self._state_publisher.put(payload)
         published_ms = (time.perf_counter() - arrival) * 1e3
         self._latest_state = payload
-        if offsets_changed:
-            self._publish_offsets(stamp, *current)
+        if calibration_changed:
+            self._publish_offsets(stamp, calibration)
         if self._ros2 is not None and estimate.joints:
             self._ros2.publish(stamp, estimate.joints)
         self._seq += 1
@@ -216,15 +255,16 @@ class EstimatorService:
             done += 1
         return done
 
-    def _publish_offsets(self, stamp: float, offsets: dict[str, float], sigmas: dict[str, float]) -> None:
-        message = OffsetsMessage(self.robot.name, stamp, self._offsets_seq, offsets, sigmas, self._offsets.frames,
-                                 self._offsets.observed_joints)
+    def _publish_offsets(self, stamp: float, calibration: Calibration) -> None:
+        message = OffsetsMessage(self.robot.name, stamp, self._offsets_seq, calibration.offsets,
+                                 calibration.offset_sigmas, calibration.frames, calibration.observed_joints,
+                                 calibration.play, calibration.play_sigmas)
         self._offsets_seq += 1
         payload = message.to_json()
         self._offsets_publisher.put(payload)
         self._latest_offsets = payload
-        log.info("offsets now %s (deg)", ", ".join(f"{n} {np.degrees(v):+.2f}±{np.degrees(sigmas[n]):.2f}"
-                                                   for n, v in offsets.items()))
+        log.info("offsets now %s (deg)", ", ".join(f"{n} {np.degrees(v):+.2f}±{np.degrees(calibration.offset_sigmas[n]):.2f}"
+                                                   for n, v in calibration.offsets.items()))
 
     def _log_progress(self) -> None:
         delivery = self._encoders.recent_delivery_ms()

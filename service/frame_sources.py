@@ -10,6 +10,7 @@ import re
 import threading
 import time
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -34,14 +35,20 @@ class SourceError(RuntimeError):
 # ------------------------------------------------------------------ frame sources
 
 
+@dataclass(frozen=True)
+class Frame:
+    image: np.ndarray  # BGR uint8 (height, width, 3)
+    stamp: float  # s, UNIX time the image was captured (as near as the source knows)
+
+
 class FrameSource(ABC):
     """Where images come from. `camera` is the intrinsics of its images, None when unknown."""
 
     camera: CameraIntrinsics | None
 
     @abstractmethod
-    def read(self) -> np.ndarray | None:
-        """The next BGR uint8 image (blocking until it arrives), or None when the source has ended."""
+    def read(self) -> Frame | None:
+        """The next frame (blocking until it arrives), or None when the source has ended."""
 
     def close(self) -> None:
         pass
@@ -66,6 +73,7 @@ class VideoSource(FrameSource):
             self._capture = cv2.VideoCapture(target)
             opened = self._capture.isOpened()
             ok, self._first = self._capture.read() if opened else (False, None)
+            self._first_stamp = time.time()
         except cv2.error as err:
             raise SourceError(f"camera source {spec!r}: {err.err}") from None
         finally:
@@ -82,12 +90,12 @@ class VideoSource(FrameSource):
             raise SourceError(f"camera source {spec!r} gives {width}x{height} images but the camera file is "
                               f"calibrated at {camera.width}x{camera.height}")
 
-    def read(self) -> np.ndarray | None:
+    def read(self) -> Frame | None:
         if self._first is not None:
             frame, self._first = self._first, None
-            return frame
+            return Frame(frame, self._first_stamp)
         ok, frame = self._capture.read()
-        return frame if ok else None
+        return Frame(frame, time.time()) if ok else None
 
     def close(self) -> None:
         self._capture.release()
@@ -109,12 +117,12 @@ class SimSource(FrameSource):
         self.camera = self.world.camera
         self._last_read: float | None = None
 
-    def read(self) -> np.ndarray:
+    def read(self) -> Frame:
         now = time.perf_counter()
         if self._last_read is not None:
             self.world.step(min(now - self._last_read, self.MAX_STEP_S))
         self._last_read = now
-        return self.world.render()
+        return Frame(self.world.render(), time.time())
 
     def close(self) -> None:
         self.world.close()
@@ -152,7 +160,7 @@ class ZenohSource(FrameSource):
                  timeout_s: float = 10.0):
         self._robot, self._stop = robot, stop
         self._arrived = threading.Condition()
-        self._latest: np.ndarray | None = None
+        self._latest: Frame | None = None
         self._last_stamp = -math.inf  # capture stamp of the newest frame taken (UNIX s)
         self._gone = False
         self._problems = 0
@@ -182,7 +190,7 @@ class ZenohSource(FrameSource):
                     raise ProtocolError(f"a stale frame (seq {header.seq}, stamped {self._last_stamp - header.stamp:.3f} s "
                                         "before the last one taken)")
                 self._last_stamp = header.stamp
-                self._latest = image
+                self._latest = Frame(image, header.stamp)
                 self._arrived.notify_all()
         except ProtocolError as err:
             self._problems += 1
@@ -200,7 +208,7 @@ class ZenohSource(FrameSource):
         log.log(logging.WARNING if self._gone else logging.INFO, "the camera on %s %s",
                 protocol.camera_image_key(self._robot), "has gone: waiting for it" if self._gone else "is up")
 
-    def read(self) -> np.ndarray | None:
+    def read(self) -> Frame | None:
         waited_since, said = time.monotonic(), False
         with self._arrived:
             while self._latest is None:
@@ -210,10 +218,10 @@ class ZenohSource(FrameSource):
                     log.warning("no frame on %s for %.0f s", protocol.camera_image_key(self._robot), self.STALL_S)
                     said = True
                 self._arrived.wait(self.POLL_S)
-            image, self._latest = self._latest, None
+            frame, self._latest = self._latest, None
         if said:
             log.warning("frames on %s again", protocol.camera_image_key(self._robot))
-        return image
+        return frame
 
     def close(self) -> None:
         self._liveliness.undeclare()

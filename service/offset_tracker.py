@@ -29,8 +29,6 @@ class OffsetTracker:
     MIN_INFORMATION_GAIN = 0.2
     GATE_SIGMAS = 5.0
     RESET_AFTER = 5
-    # Republish when an offset moved by this share of its sigma, or a sigma shrank by this share.
-    REPUBLISH_SHARE = 0.25
 
     def __init__(self, joint_names: tuple[str, ...], config: EstimatorConfig, sigma_floor_rad: float):
         self.joint_names = joint_names
@@ -44,7 +42,7 @@ class OffsetTracker:
         self.observed = np.zeros(len(self.joint_names), bool)  # some fused frame informed the joint
         self.frames = 0
         self._rejections = 0
-        self._published: tuple[np.ndarray, np.ndarray] | None = None
+        self._republication = Republication()
 
     def frame_config(self, config: EstimatorConfig) -> EstimatorConfig:
         """`config` with the current offsets as the prior of the next frame."""
@@ -78,13 +76,7 @@ class OffsetTracker:
         self.sigma = np.where(informed, np.maximum(sigma, self._floor), self.sigma)
         self.observed |= informed
         self.frames += 1
-        if self._published is not None:
-            moved = np.abs(self.mean - self._published[0]) > self.REPUBLISH_SHARE * self._published[1]
-            sharper = self.sigma < (1 - self.REPUBLISH_SHARE) * self._published[1]
-            if not np.any(moved | sharper):
-                return False
-        self._published = (self.mean.copy(), self.sigma.copy())
-        return True
+        return self._republication.due(self.mean, self.sigma)
 
     def current(self) -> tuple[dict[str, float], dict[str, float]] | None:
         if self.frames == 0:
@@ -95,3 +87,22 @@ class OffsetTracker:
     def observed_joints(self) -> list[str]:
         """Joints whose offsets rest on images, not only on the prior."""
         return [name for name, seen in zip(self.joint_names, self.observed) if seen]
+
+
+class Republication:
+    """When an estimate of offsets is worth publishing again: the first time, and after an offset
+    moved by SHARE of its sigma or a sigma shrank by SHARE since the last publication."""
+
+    SHARE = 0.25
+
+    def __init__(self):
+        self._published: tuple[np.ndarray, np.ndarray] | None = None
+
+    def due(self, mean: np.ndarray, sigma: np.ndarray) -> bool:
+        if self._published is not None:
+            moved = np.abs(mean - self._published[0]) > self.SHARE * self._published[1]
+            sharper = sigma < (1 - self.SHARE) * self._published[1]
+            if not np.any(moved | sharper):
+                return False
+        self._published = (np.array(mean, float), np.array(sigma, float))
+        return True

@@ -205,6 +205,14 @@ def _optional_number(obj: dict, name: str) -> float | None:
     return None if obj.get(name) is None else float(_field(obj, name, (int, float)))
 
 
+def _flag(obj: dict, name: str) -> bool:
+    """An optional boolean, false when absent (from senders that predate it)."""
+    value = obj.get(name, False)
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{obj['schema']}: {name!r} must be true or false")
+    return value
+
+
 def _pose(value, what: str) -> np.ndarray:
     try:
         pose = np.array(value, float)
@@ -286,12 +294,17 @@ class OffsetsMessage:
     offset_sigmas: dict[str, float]  # rad, 1 sigma
     frames: int  # images with encoder readings fused into this estimate
     observed_joints: list[str] | None = None  # joints some image informed; None: the sender does not say
+    # rad, half the gears' free travel: true angle = reading + offset - play * side, `side` +1 while the
+    # motor drives the link towards positive angles; None from an estimator that does not model it
+    play: dict[str, float] | None = None
+    play_sigmas: dict[str, float] | None = None
 
     def to_json(self) -> str:
         return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp), "seq": int(self.seq),
                        "offsets": _floats(self.offsets), "offset_sigmas": _floats(self.offset_sigmas),
                        "frames": int(self.frames),
-                       "observed_joints": None if self.observed_joints is None else list(self.observed_joints)})
+                       "observed_joints": None if self.observed_joints is None else list(self.observed_joints),
+                       "play": _floats(self.play), "play_sigmas": _floats(self.play_sigmas)})
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> "OffsetsMessage":
@@ -300,7 +313,8 @@ class OffsetsMessage:
         if observed is not None and not (isinstance(observed, list) and all(isinstance(n, str) for n in observed)):
             raise ProtocolError(f"{cls.SCHEMA}: 'observed_joints' must be a list of joint names")
         return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))), _field(obj, "seq", int),
-                   _angles(obj, "offsets"), _angles(obj, "offset_sigmas"), _field(obj, "frames", int), observed)
+                   _angles(obj, "offsets"), _angles(obj, "offset_sigmas"), _field(obj, "frames", int), observed,
+                   _optional_angles(obj, "play"), _optional_angles(obj, "play_sigmas"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -325,6 +339,10 @@ class StateMessage:
     encoder_latency_ms: float | None = None  # that reading's stamp to its arrival here (clocks of two hosts)
     unobserved_joints: list[str] = field(default_factory=list)
     boards: list[str] = field(default_factory=list)  # boards that contributed markers
+    smoothed: bool = False  # the state rests on earlier frames too (fixed-lag smoothing), still causal
+    predicted: bool = False  # no board was seen: the motion model and the encoders carried this frame
+    lag_s: float | None = None  # the smoother's history (s); None without smoothing
+    play: dict[str, float] | None = None  # rad, the gears' play in use, as in OffsetsMessage
 
     @property
     def reason(self) -> str:
@@ -342,6 +360,8 @@ class StateMessage:
             "encoder_age_ms": None if self.encoder_age_ms is None else float(self.encoder_age_ms),
             "encoder_latency_ms": None if self.encoder_latency_ms is None else float(self.encoder_latency_ms),
             "unobserved_joints": list(self.unobserved_joints), "boards": list(self.boards),
+            "smoothed": bool(self.smoothed), "predicted": bool(self.predicted),
+            "lag_s": None if self.lag_s is None else float(self.lag_s), "play": _floats(self.play),
         })
 
     @classmethod
@@ -357,7 +377,8 @@ class StateMessage:
             {link: _pose(pose, f"base_T_link[{link!r}]") for link, pose in links.items()},
             _optional_angles(obj, "offsets"), _optional_angles(obj, "offset_sigmas"),
             _optional_number(obj, "encoder_age_ms"), _optional_number(obj, "encoder_latency_ms"),
-            _names(obj, "unobserved_joints", []), _names(obj, "boards", []))
+            _names(obj, "unobserved_joints", []), _names(obj, "boards", []), _flag(obj, "smoothed"),
+            _flag(obj, "predicted"), _optional_number(obj, "lag_s"), _optional_angles(obj, "play"))
 
 
 @dataclass(frozen=True)

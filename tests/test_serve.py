@@ -22,7 +22,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
 from fidex.service import protocol
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
-from fidex.service.frame_sources import FrameSource, SimSource, SourceError, VideoSource
+from fidex.service.frame_sources import Frame, FrameSource, SimSource, SourceError, VideoSource
 from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
 from fidex.service.ros2 import topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
@@ -148,19 +148,19 @@ def test_the_liveliness_token_comes_and_goes_with_the_service(so100, sim, peers)
 
 
 class Frames(FrameSource):
-    """A fixed list of images, then the end of the stream."""
+    """A fixed list of images, captured 1/30 s apart, then the end of the stream."""
 
     def __init__(self, images, camera):
-        self._images = list(images)
+        self._frames = [Frame(image, 1e9 + k / 30) for k, image in enumerate(images)]
         self.camera = camera
 
     def read(self):
-        return self._images.pop(0) if self._images else None
+        return self._frames.pop(0) if self._frames else None
 
 
 def test_run_processes_until_the_source_ends_or_stop_is_set(so100, sim, peers):
     service_side, _ = peers
-    image = sim.read()
+    image = sim.read().image
     with EstimatorService(service_side, so100, Frames([image] * 3, sim.camera),
                           settings=ServiceSettings(rate_hz=100.0)) as service:
         assert service.run(threading.Event()) == 3
@@ -173,7 +173,7 @@ def test_run_processes_until_the_source_ends_or_stop_is_set(so100, sim, peers):
 def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):
     service_side, _ = peers
     path = tmp_path / "arm.avi"
-    image = sim.read()
+    image = sim.read().image
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (sim.camera.width, sim.camera.height))
     for _ in range(3):
         writer.write(image)

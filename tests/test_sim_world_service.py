@@ -73,8 +73,9 @@ def test_frames_arrive_with_the_cameras_intrinsics_and_the_source_waits_out_a_ca
         assert (source.camera.width, source.camera.height) == SIZE
         np.testing.assert_allclose(source.camera.camera_matrix, expected.camera_matrix)
         first, second = source.read(), source.read()
-        assert first.shape == second.shape == (SIZE[1], SIZE[0], 3) and first.dtype == np.uint8
-        assert 20 < first.mean() < 235  # a rendered scene, neither black nor blank
+        assert first.image.shape == second.image.shape == (SIZE[1], SIZE[0], 3) and first.image.dtype == np.uint8
+        assert 20 < first.image.mean() < 235  # a rendered scene, neither black nor blank
+        assert first.stamp < second.stamp <= time.time()  # the camera's capture stamps
         world.close()
         deadline = time.monotonic() + 10
         while "has gone" not in caplog.text:  # the frames already on their way, then the camera is said gone
@@ -84,7 +85,7 @@ def test_frames_arrive_with_the_cameras_intrinsics_and_the_source_waits_out_a_ca
             stop.clear()
         again = WorldThread(so100, service_side)  # a camera back on the same key: the same source reads on
         try:
-            assert source.read().shape == first.shape
+            assert source.read().image.shape == first.image.shape
         finally:
             again.close()
         threading.Timer(0.5, stop.set).start()

@@ -11,12 +11,14 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
+from fidex_graph.config import CAMERA_MOTIONS, TrackerConfig
 from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
+from fidex.service.state_estimators import SMOOTHING
 from fidex.service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
 from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
 from fidex.service.zenoh_args import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
@@ -30,9 +32,15 @@ examples:
   fidex serve --camera-source 0 --camera cam.yaml        the first webcam, calibrated
   fidex serve --camera-source rtsp://cam/stream --uncalibrated -e tcp/192.168.1.10:7447
   fidex serve --camera-source sim --ros2                 also sensor_msgs/JointState for rmw_zenoh
+  fidex serve --camera-source 0 --camera cam.yaml --smooth off
+                                                         every frame on its own
+  fidex serve --camera-source 0 --camera cam.yaml --camera-motion moving
+                                                         a camera that moves (hand-held, on the arm)
 
-The actuator publishes encoder readings on fidex/<robot>/encoders; a reading fresher than
---max-encoder-age at an image's arrival is used for that image. Ctrl-C or SIGTERM stops the
+The actuator publishes encoder readings on fidex/<robot>/encoders; while a reading fresher than
+--max-encoder-age has arrived, each image is paired with the readings interpolated at its capture
+time. By default each state also rests on the frames before it (--smooth fixed-lag): the camera,
+the offsets and the gears' play carry over, and frames without boards are predicted. Ctrl-C or SIGTERM stops the
 service cleanly. Keys and payloads: docs/protocol.md. With --ros2 the type hash defaults to
 Jazzy's (and later); give --ros2-type-hash {TYPE_HASH_NOT_SUPPORTED} for Humble.
 """
@@ -63,6 +71,16 @@ def add_parser(subparsers) -> None:
                         help="log throughput and latencies every N frames (default: %(default)s; see -v)")
     parser.add_argument("--refinement", choices=sorted(REFINEMENTS), default="contour",
                         help="ArUco corner refinement (default: contour)")
+    parser.add_argument("--smooth", choices=SMOOTHING, default=ServiceSettings.smoothing,
+                        help="fixed-lag: each state also rests on the frames before it (the camera, the encoder "
+                             "offsets and the gear play carried over, frames without boards predicted); off: "
+                             "each frame alone (default: %(default)s)")
+    parser.add_argument("--camera-motion", choices=CAMERA_MOTIONS, default=TrackerConfig.camera_motion,
+                        help="static: one camera pose for the session, a bump re-estimated; moving: a pose per "
+                             "frame (default: %(default)s)")
+    parser.add_argument("--lag", type=float, default=TrackerConfig.lag_s, metavar="SECONDS",
+                        help="history the fixed-lag smoother keeps before folding it into its prior "
+                             "(default: %(default)s s)")
     parser.add_argument("--sim-resolution", default="1280x720", metavar="WxH",
                         help="sim image size; the focal length scales with the width (900 px at 1280)")
     parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
@@ -131,9 +149,12 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
             raise ValueError(f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']!r} is not a domain id") from None
     if args.ros2:
         topic_key(args.ros2_topic, domain, args.ros2_type_hash)
+    if not args.lag > 0:
+        raise ValueError("--lag must be positive")
     settings = ServiceSettings(max_encoder_age_s=args.max_encoder_age, rate_hz=args.rate, log_every=args.log_every,
                                ros2_topic=args.ros2_topic if args.ros2 else None, ros2_domain_id=domain,
-                               ros2_type_hash=args.ros2_type_hash)
+                               ros2_type_hash=args.ros2_type_hash, smoothing=args.smooth,
+                               tracking=TrackerConfig(camera_motion=args.camera_motion, lag_s=args.lag))
     _sim_camera(args.sim_resolution)
     return camera, settings
 

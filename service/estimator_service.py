@@ -224,7 +224,7 @@ class EstimatorService:
             encoder_latency_ms=reading.delivery_ms if reading else None,
             unobserved_joints=list(estimate.unobserved_joints), boards=list(estimate.boards),
             smoothed=estimate.smoothed, predicted=estimate.predicted, lag_s=estimate.lag_s,
-            play=calibration.play if calibration else None)
+            play=calibration.play if calibration else None, capture_stamp=frame.stamp)
         payload = message.to_json()
         self._state_publisher.put(payload)
         published_ms = (time.perf_counter() - arrival) * 1e3

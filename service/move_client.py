@@ -217,7 +217,8 @@ class StateWatch:
 
     def estimate(self, after: float) -> FrameEstimate:
         with self._arrived:
-            if not self._arrived.wait_for(lambda: self._latest is not None and self._latest.stamp > after,
+            # A frame the estimator took after `after` may have been captured before it, while the arm moved.
+            if not self._arrived.wait_for(lambda: self._latest is not None and _captured(self._latest) > after,
                                           self._timeout):
                 raise MoveError(f"no state on {protocol.state_key(self._robot)} within {self._timeout:g} s "
                                 "(is `fidex serve` running?)")
@@ -227,6 +228,11 @@ class StateWatch:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+def _captured(state: StateMessage) -> float:
+    """When the state's image was captured (UNIX s), as near as the estimator says."""
+    return state.stamp if state.capture_stamp is None else state.capture_stamp
 
 
 _dropped: set[str] = set()

@@ -343,6 +343,7 @@ class StateMessage:
     predicted: bool = False  # no board was seen: the motion model and the encoders carried this frame
     lag_s: float | None = None  # the smoother's history (s); None without smoothing
     play: dict[str, float] | None = None  # rad, the gears' play in use, as in OffsetsMessage
+    capture_stamp: float | None = None  # s, UNIX time the camera captured the image; None: not known
 
     @property
     def reason(self) -> str:
@@ -362,6 +363,7 @@ class StateMessage:
             "unobserved_joints": list(self.unobserved_joints), "boards": list(self.boards),
             "smoothed": bool(self.smoothed), "predicted": bool(self.predicted),
             "lag_s": None if self.lag_s is None else float(self.lag_s), "play": _floats(self.play),
+            "capture_stamp": None if self.capture_stamp is None else float(self.capture_stamp),
         })
 
     @classmethod
@@ -378,7 +380,8 @@ class StateMessage:
             _optional_angles(obj, "offsets"), _optional_angles(obj, "offset_sigmas"),
             _optional_number(obj, "encoder_age_ms"), _optional_number(obj, "encoder_latency_ms"),
             _names(obj, "unobserved_joints", []), _names(obj, "boards", []), _flag(obj, "smoothed"),
-            _flag(obj, "predicted"), _optional_number(obj, "lag_s"), _optional_angles(obj, "play"))
+            _flag(obj, "predicted"), _optional_number(obj, "lag_s"), _optional_angles(obj, "play"),
+            _optional_number(obj, "capture_stamp"))
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,9 @@ class TrackerConfig:
     encoder_sigma_rad: float = 0.002
     # Huber threshold on a reading's whitened residual: a link crossing its play is up to 2 b off a stop.
     encoder_huber_k: float = 2.0
+    # A reading that moved more than this since the frame before (rad; two STS3215 ticks) is of a
+    # joint in motion, whose link may be anywhere within its play.
+    moving_reading_rad: float = 2 * 2 * np.pi / 4096
     # A gap between frames longer than this (s) re-initialises the joints.
     max_gap_s: float = 1.0
     # A frame whose corners fit worse than this (RMS, sigmas) is solved alone to tell a bump or a
@@ -111,6 +114,7 @@ class TrackerConfig:
         positive = ("lag_s", "joint_speed_rad_s", "acceleration_psd", "camera_walk_rad", "camera_walk_m",
                     "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
                     "play_prior_sigma_rad", "play_floor_sigma_rad", "encoder_sigma_rad", "encoder_huber_k",
+                    "moving_reading_rad",
                     "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis")
         for name in positive:
             if not getattr(self, name) > 0:

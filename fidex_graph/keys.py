@@ -7,6 +7,7 @@
 | v | joint velocity j (rad/s), constant-velocity motion only | double | frame * MAX_JOINTS + j |
 | o | encoder offset j (rad): true angle = reading + offset | double | segment * MAX_JOINTS + j |
 | p | gear play j (rad): half the free travel between motor and link | double | segment * MAX_JOINTS + j |
+| k | reading scale j (rad per reading unit), when a recording's units are unknown | double | j |
 | f | focal length (px), only when the intrinsics are unknown | double | 0 |
 | s | inward corner shift of the detector (px) | double | frame |
 
@@ -48,6 +49,10 @@ def offset_key(j: int, segment: int = 0) -> int:
 
 def play_key(j: int, segment: int = 0) -> int:
     return _indexed("p", segment, j)
+
+
+def scale_key(j: int) -> int:
+    return _indexed("k", 0, j)
 
 
 def focal_key() -> int:

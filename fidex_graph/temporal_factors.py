@@ -31,37 +31,54 @@ from fidex_graph.factors import huber_loss_blocks, huber_weighted_blocks
 
 
 def encoder_play_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray, readings: np.ndarray,
-                          sigma_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                          sigma_rad: np.ndarray, scales: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each joint's reading against the stop it fits best: whitened residuals (n,) of the reading
     predicted at that stop minus the reading, their derivatives with respect to (angle, offset,
-    play) (n, 3), and the side chosen (n,), +1 or -1. `sigma_rad` (n,) is each stop's width."""
-    base = angles - offsets - readings
+    play, scale) (n, 4), and the side chosen (n,), +1 or -1. `sigma_rad` (n,) is each stop's width.
+
+    `scales` (n,) rad per reading unit maps readings in a recording's own units (a motor map: angle
+    = scale * reading + offset - play * side); None: readings already in rad (scale 1).
+    """
+    scales = np.ones_like(angles) if scales is None else scales
+    base = angles - offsets - scales * readings
     side = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lies nearer the reading
     residual = (base + plays * side) / sigma_rad
-    jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side], axis=1) / sigma_rad[:, None]
+    jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side, -readings], axis=1) / sigma_rad[:, None]
     return residual, jacobian, side
 
 
+def stop_sigmas(encoder_sigma_rad: float, calibration_variance: np.ndarray, play: np.ndarray,
+                moving: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+    """Each joint's stop width (rad) for a frame's readings: the reading's own sigma and what is not
+    yet known of its offset and play (`calibration_variance`, rad^2); for a joint whose reading
+    moved since the frame before (`moving`), the play itself, since a link being driven or coming
+    to rest may be anywhere within it (a uniform spread, variance b^2 / 3); and for a joint that
+    moves no seen board (`unseen`), b: its reading fits either stop as well, two modes 2 b apart
+    whose mixture spreads b, so that the frame tells the offset and the play nothing it cannot
+    know."""
+    spread = np.where(unseen, np.square(play), np.where(moving, np.square(play) / 3.0, 0.0))
+    return np.sqrt(encoder_sigma_rad**2 + calibration_variance + spread)
+
+
 def make_encoder_play_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sigma_rad: np.ndarray,
-                             huber_k: float) -> gtsam.CustomFactor:
-    """One frame's readings against its angles, the shared offsets and the shared play: one factor,
-    robust per joint."""
+                             huber_k: float, scale_keys=None) -> gtsam.CustomFactor:
+    """One frame's readings against its angles, the shared offsets and the shared play (and, for
+    readings in a recording's own units, the shared scales): one factor, robust per joint."""
     n = len(joint_keys)
     readings = np.asarray(readings, float)
     sigma_rad = np.asarray(sigma_rad, float)
-    factor_keys = [*joint_keys, *offset_keys, *play_keys]
+    groups = [joint_keys, offset_keys, play_keys] + ([scale_keys] if scale_keys is not None else [])
+    factor_keys = [key for group in groups for key in group]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        angles = np.array([values.atDouble(k) for k in joint_keys])
-        offsets = np.array([values.atDouble(k) for k in offset_keys])
-        plays = np.array([values.atDouble(k) for k in play_keys])
-        residual, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma_rad)
+        angles, offsets, plays, *scales = (np.array([values.atDouble(k) for k in group]) for group in groups)
+        residual, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma_rad,
+                                                      scales[0] if scales else None)
         if jacobians is None:
             return huber_loss_blocks(residual[:, None], huber_k).ravel()
-        dense = np.zeros((n, 1, 3))
-        dense[:, 0, :] = jacobian
-        weighted, weighted_jacobian = huber_weighted_blocks(residual[:, None], dense, huber_k)
-        for variable in range(3):
+        weighted, weighted_jacobian = huber_weighted_blocks(residual[:, None], jacobian[:, None, :], huber_k)
+        for variable in range(len(groups)):
             for j in range(n):
                 column = np.zeros((n, 1))
                 column[j, 0] = weighted_jacobian[j, 0, variable]

@@ -37,7 +37,7 @@ from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
-                                          make_state_prior_factor)
+                                          make_state_prior_factor, stop_sigmas)
 from fidex_graph.window_smoother import WindowSmoother
 
 # A variable is relinearised when its estimate moves this far from where its factors were linearised
@@ -49,6 +49,10 @@ LONE_FIT_RMS_SIGMAS = 2.0
 MAX_REJECTED_SHARE = 0.2
 # At a (re)start the lone solve's camera covariance is widened by this: its corners enter the smoother too.
 START_CAMERA_VARIANCE_SCALE = 100.0
+# So many frames after a (re)start the track is settled enough to tell wrong detections by their misfit.
+SETTLING_FRAMES = 5
+# A camera pose less certain than this (1-sigma translation, m) is said to be settling.
+CAMERA_SETTLED_M = 2e-3
 PREDICTED_REASON = "no boards seen: predicted from the motion model"
 BUMP_REASON = "camera moved: its pose re-estimated from this frame"
 LOST_REASON = "track lost: re-initialised from this frame"
@@ -145,6 +149,9 @@ class FixedLagTracker:
         self._has_calibration = False
         self._track_length = 0
         self._velocity = np.zeros(self._n)
+        self._play_estimate = np.full(self._n, self.tracking.play_prior_rad) if carried.calibration_mean is None \
+            else np.maximum(carried.calibration_mean[self._n:], 0.0)
+        self._last_readings = None
         self._calibration_variance = None if carried.calibration_mean is None else \
             np.diag(carried.calibration_covariance)[:self._n] + np.diag(carried.calibration_covariance)[self._n:]
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -238,7 +245,9 @@ class FixedLagTracker:
         reasons: list[str] = []
         self._rejected: list[int] = []
         if marker_index is not None:
-            marker = self._reject_outliers(frame, t, self._marker, self._window.new_factor_index(marker_index))
+            marker = self._marker
+            if self._track_length >= SETTLING_FRAMES:  # a young track's misfit is its own, not the detections'
+                marker = self._reject_outliers(frame, t, marker, self._window.new_factor_index(marker_index))
             rms = np.sqrt(marker.chi2(self._values_of(marker)) / marker.rows)
             if rms > self.tracking.refit_rms_sigmas:
                 lone = self._lone_estimate(frame, readings)
@@ -317,18 +326,21 @@ class FixedLagTracker:
         if readings is not None:
             factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(self._calibration_segment),
                                                  self._play_keys(self._calibration_segment), readings,
-                                                 self._stop_sigmas(), self.tracking.encoder_huber_k))
+                                                 self._stop_sigmas(readings, unseen_joints(model, frame.observations)),
+                                                 self.tracking.encoder_huber_k))
+            self._last_readings = readings
         return marker_index
 
-    def _stop_sigmas(self) -> np.ndarray:
-        """Per joint, the width of a stop: the reading's sigma and what is not yet known of the
-        offset and the play, from the last estimate."""
+    def _stop_sigmas(self, readings: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+        """Per joint, the width of a stop for these readings, from the last estimate of the calibration."""
         tracking = self.tracking
         if self._calibration_variance is None:
             unknown = np.square(self.config.offset_prior_sigma_rad) + tracking.play_prior_sigma_rad**2
         else:
             unknown = self._calibration_variance
-        return np.sqrt(tracking.encoder_sigma_rad**2 + unknown)
+        previous = getattr(self, "_last_readings", None)
+        moving = np.zeros(self._n, bool) if previous is None else np.abs(readings - previous) > tracking.moving_reading_rad
+        return stop_sigmas(tracking.encoder_sigma_rad, unknown, self._play_estimate, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
@@ -406,26 +418,9 @@ class FixedLagTracker:
             estimate.play_sigmas = dict(zip(names, [_sigma(smoother, k) for k in play_keys]))
             self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
                 np.square(list(estimate.play_sigmas.values()))
-        self._judge(estimate, angles, sigmas)
+            self._play_estimate = np.maximum(np.array(list(estimate.play.values())), 0.0)
+        judge_smoothed(self.model, self.config, estimate, angles, sigmas, self._has_calibration, self._estimate_focal)
         return estimate
-
-    def _judge(self, estimate: FrameEstimate, angles: np.ndarray, sigmas: np.ndarray) -> None:
-        model, config = self.model, self.config
-        if estimate.predicted:
-            estimate.reasons.insert(0, PREDICTED_REASON)
-        if self._estimate_focal:
-            estimate.reasons.append("intrinsics unknown: focal length estimated from the boards")
-        unobserved = [n for n, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
-        if unobserved:
-            source = "encoder + offset prior" if self._has_calibration else "the motion model"
-            estimate.reasons.append(f"unobserved joints {', '.join(unobserved)} (constrained by {source})")
-        estimate.unobserved_joints = unobserved
-        at_limit = [n for n, a, lo, hi in zip(model.joint_names, angles, model.lower, model.upper)
-                    if a < lo + config.at_limit_margin_rad or a > hi - config.at_limit_margin_rad]
-        if at_limit:
-            estimate.reasons.append(f"joints at a limit: {', '.join(at_limit)}")
-        if estimate.reasons:
-            estimate.status = DEGRADED
 
     def _predicted_angles(self, stamp: float) -> np.ndarray:
         return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),
@@ -477,6 +472,38 @@ class FixedLagTracker:
         if self._has_calibration:
             out += self._calibration_keys(self._calibration_segment)
         return out
+
+
+def unseen_joints(model: RobotModel, observations: list[BoardObservation]) -> np.ndarray:
+    """(n,) bool: the joints that move none of the observed boards."""
+    seen = np.zeros(len(model.joints), bool)
+    for observation in observations:
+        seen |= model.depends_on(observation.board.link)
+    return ~seen
+
+
+def judge_smoothed(model: RobotModel, config: EstimatorConfig, estimate: FrameEstimate, angles: np.ndarray,
+                   sigmas: np.ndarray, has_readings: bool, estimate_focal: bool) -> None:
+    """A smoothed frame's status and reasons, from what the smoother made of it."""
+    if estimate.predicted:
+        estimate.reasons.insert(0, PREDICTED_REASON)
+    if estimate_focal:
+        estimate.reasons.append("intrinsics unknown: focal length estimated from the boards")
+    unobserved = [n for n, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
+    if unobserved:
+        source = "encoder + offset prior" if has_readings else "the motion model"
+        estimate.reasons.append(f"unobserved joints {', '.join(unobserved)} (constrained by {source})")
+    estimate.unobserved_joints = unobserved
+    at_limit = [n for n, a, lo, hi in zip(model.joint_names, angles, model.lower, model.upper)
+                if a < lo + config.at_limit_margin_rad or a > hi - config.at_limit_margin_rad]
+    if at_limit:
+        estimate.reasons.append(f"joints at a limit: {', '.join(at_limit)}")
+    camera_sigma_m = float(np.sqrt(np.trace(estimate.camera_covariance[3:, 3:])))
+    if camera_sigma_m > CAMERA_SETTLED_M:
+        estimate.reasons.append(f"camera pose uncertain ({camera_sigma_m * 1e3:.1f} mm): not settled since it moved, "
+                                "or no board fixes it")
+    if estimate.reasons:
+        estimate.status = DEGRADED
 
 
 def _sigma(smoother: gtsam.ISAM2, key: int) -> float:

@@ -62,11 +62,7 @@ class WindowSmoother:
 
     def joint_covariance(self, kept: list[int]) -> np.ndarray:
         """The joint marginal covariance of `kept`, blocks in that order (tangent spaces)."""
-        ordered = gtsam.KeyVector()
-        for key in kept:
-            ordered.append(key)
-        joint = self.isam.jointMarginalCovariance(ordered)
-        return np.block([[joint.at(a, b) for b in kept] for a in kept])
+        return joint_covariance(self.isam, kept)
 
     def condensed(self, kept: list[int]) -> "WindowSmoother":
         """A new smoother holding only `kept` (which should be the root's variables: the newest
@@ -103,3 +99,13 @@ class WindowSmoother:
         for key in existing[:count]:
             keys.push_back(key)
         return keys
+
+
+def joint_covariance(source, kept: list[int]) -> np.ndarray:
+    """The joint marginal covariance of `kept` from an iSAM2 or a gtsam.Marginals, blocks in that
+    order (tangent spaces)."""
+    ordered = gtsam.KeyVector()
+    for key in kept:
+        ordered.append(key)
+    joint = source.jointMarginalCovariance(ordered)
+    return np.block([[joint.at(a, b) for b in kept] for a in kept])

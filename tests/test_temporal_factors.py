@@ -23,21 +23,21 @@ def test_each_reading_takes_the_stop_nearest_it():
 def test_encoder_play_jacobian_matches_central_differences():
     rng = np.random.default_rng(3)
     angles, offsets = rng.normal(size=4), rng.normal(scale=0.05, size=4)
-    plays = np.full(4, 0.008)
-    readings = angles - offsets + plays * np.array([1, -1, 1, -1]) + rng.normal(scale=0.001, size=4)
+    plays, scales = np.full(4, 0.008), np.array([np.pi / 180, -np.pi / 180, 1.0, 0.02])
+    readings = (angles - offsets + plays * np.array([1, -1, 1, -1]) + rng.normal(scale=0.001, size=4)) / scales
     sigma = np.full(4, 0.003)
-    _, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma)
-    for variable in range(3):
+    _, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma, scales)
+    for variable in range(4):
         for j in range(4):
-            args = [angles.copy(), offsets.copy(), plays.copy()]
+            args = [angles.copy(), offsets.copy(), plays.copy(), scales.copy()]
             args[variable][j] += STEP
-            up = encoder_play_residual(*args, readings, sigma)[0]
+            up = encoder_play_residual(*args[:3], readings, sigma, args[3])[0]
             args[variable][j] -= 2 * STEP
-            down = encoder_play_residual(*args, readings, sigma)[0]
+            down = encoder_play_residual(*args[:3], readings, sigma, args[3])[0]
             numeric = (up - down) / (2 * STEP)
             expected = np.zeros(4)
             expected[j] = jacobian[j, variable]
-            np.testing.assert_allclose(numeric, expected, atol=1e-5)
+            np.testing.assert_allclose(numeric, expected, atol=1e-5 * max(1, np.abs(readings).max()))
 
 
 def test_encoder_play_factor_is_huber_robust_per_joint():

@@ -1,0 +1,351 @@
+"""The batch smoother: one graph over a recording, each frame solved with every other.
+
+The same per-image factors (fidex_graph.frame_graph) and the same motion and reading factors
+(fidex_graph.temporal_factors) as the fixed-lag tracker, over all frames at once and solved by
+Levenberg-Marquardt, so each frame's state rests on the frames after it as well as before.
+Shared by the frames: the camera, one pose per static segment (the causal pass starts a new
+segment where it found a bump) or one per frame (moving); one set of encoder offsets and gear
+play (re-homing does not happen within a recording); and, for readings in a recording's own
+units, one scale per joint (the motor map: angle = scale * reading + offset - play * side).
+The causal tracker's pass over the recording gives every variable its starting point.
+
+A recording longer than BatchConfig.window_frames is solved in overlapping windows so memory
+stays flat: first the shared variables over keyframes spread across the whole recording, then
+each window with those as priors; each frame is reported from the window it lies deepest in.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import gtsam
+import numpy as np
+
+from fidex_graph import keys
+from fidex_graph.block_marginals import Layout, Marginals, marginals as block_marginals
+from fidex_graph.board_observation import BoardObservation
+from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.estimator import OK, FrameEstimate
+from fidex_graph.factors import make_joint_limit_factor
+from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.robot_model import RobotModel
+from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
+                                          make_state_prior_factor, stop_sigmas)
+from fidex_graph.tracker import judge_smoothed, unseen_joints
+
+# A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's
+# covariance widened by this.
+CAMERA_PRIOR_VARIANCE_SCALE = 100.0
+# A scale's prior (a share of its starting value): wide, so the recording decides.
+SCALE_PRIOR_SHARE = 0.2
+CAMERA_SEGMENT_REASON = "camera moved: a new camera pose from this frame"
+
+
+@dataclass(frozen=True)
+class BatchFrame:
+    stamp: float  # s
+    observations: list[BoardObservation]
+    readings: np.ndarray | None  # (n,) rad, or the recording's own units when the batch has scales
+    start_angles: np.ndarray  # (n,) rad: the causal pass's estimate, the starting point
+    start_base_T_camera: np.ndarray  # 4x4, m
+    start_camera_covariance: np.ndarray  # 6x6
+    camera_segment: int = 0  # which static camera pose this frame sees from
+
+
+@dataclass(frozen=True)
+class ReadingModel:
+    """The shared reading model, each quantity with its 1-sigma (arrays in joint order, rad)."""
+
+    offsets: np.ndarray
+    offset_sigmas: np.ndarray
+    play: np.ndarray
+    play_sigmas: np.ndarray
+    scales: np.ndarray | None = None  # rad per reading unit, when the readings are in the recording's units
+    scale_sigmas: np.ndarray | None = None
+    covariance: np.ndarray | None = field(default=None, repr=False)  # joint, offsets then play (then scales)
+
+
+@dataclass
+class BatchResult:
+    estimates: list[FrameEstimate]
+    calibration: ReadingModel | None
+    cameras: dict[int, tuple[np.ndarray, np.ndarray]]  # segment -> (base_T_camera, 6x6 covariance)
+    iterations: int
+    solve_ms: float
+
+
+def solve(model: RobotModel, frames: list[BatchFrame], camera: CameraIntrinsics | None, image_size: tuple[int, int],
+          calibration: ReadingModel, config: EstimatorConfig = EstimatorConfig(),
+          tracking: TrackerConfig = TrackerConfig(),
+          camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> BatchResult:
+    """Every frame's state, the calibration and the cameras from one graph over `frames`.
+
+    `calibration` is the prior of the shared reading model (its covariance, or its sigmas);
+    `camera_priors` segment -> (pose, covariance) replace the causal pass's widened ones
+    (a window inside a long recording gets them from the keyframe solve).
+    """
+    start = time.perf_counter()
+    problem = _Graph(model, frames, camera, image_size, calibration, config, tracking, camera_priors)
+    result, iterations = problem.optimise(problem.values)
+    rejected = problem.reject_outliers(result)
+    if rejected:
+        result, more = problem.optimise(result)
+        iterations += more
+    solve_ms = (time.perf_counter() - start) * 1e3
+    return problem.report(result, rejected, iterations, solve_ms)
+
+
+class _Graph:
+    """The batch graph of one window and what reporting needs of it."""
+
+    def __init__(self, model, frames, camera, image_size, calibration, config, tracking, camera_priors):
+        self.model, self.frames, self.camera, self.image_size = model, frames, camera, image_size
+        self.config, self.tracking, self.calibration = config, tracking, calibration
+        self.n = len(model.joints)
+        self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
+        self.has_readings = any(f.readings is not None for f in frames)
+        self._add_cameras(camera_priors or {})
+        if self.has_readings:
+            self._add_calibration()
+        if self.estimate_focal:
+            self._add_focal()
+        for t, frame in enumerate(frames):
+            self._add_frame(t, frame)
+
+    @property
+    def estimate_focal(self) -> bool:
+        return self.camera is None
+
+    # -------------------------------------------------------------- building
+
+    def _camera_key(self, t: int) -> int:
+        moving = self.tracking.camera_motion == "moving"
+        return keys.camera_key(t if moving else self.frames[t].camera_segment)
+
+    def _add_cameras(self, priors: dict[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        tracking = self.tracking
+        for t, frame in enumerate(self.frames):
+            key = self._camera_key(t)
+            if self.values.exists(key):
+                continue
+            self.values.insert(key, gtsam.Pose3(frame.start_base_T_camera))
+            pose, covariance = priors.get(frame.camera_segment, (frame.start_base_T_camera,
+                                                                  frame.start_camera_covariance * CAMERA_PRIOR_VARIANCE_SCALE))
+            if tracking.camera_motion == "static" or t == 0:
+                self.graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(pose), gtsam.noiseModel.Gaussian.Covariance(
+                    _regularised(covariance))))
+            if tracking.camera_motion == "moving" and t > 0:
+                dt = max(frame.stamp - self.frames[t - 1].stamp, 1e-6)
+                sigmas = np.concatenate([np.full(3, tracking.camera_speed_rad_s * dt),
+                                         np.full(3, tracking.camera_speed_m_s * dt)])
+                self.graph.add(gtsam.BetweenFactorPose3(self._camera_key(t - 1), key, gtsam.Pose3(),
+                                                        gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+
+    def calibration_keys(self) -> list[int]:
+        out = [keys.offset_key(j) for j in range(self.n)] + [keys.play_key(j) for j in range(self.n)]
+        return out + ([keys.scale_key(j) for j in range(self.n)] if self.calibration.scales is not None else [])
+
+    def _add_calibration(self) -> None:
+        c = self.calibration
+        mean = np.concatenate([c.offsets, c.play] + ([c.scales] if c.scales is not None else []))
+        covariance = c.covariance if c.covariance is not None else np.diag(np.concatenate(
+            [c.offset_sigmas, c.play_sigmas] + ([c.scale_sigmas] if c.scales is not None else [])) ** 2)
+        means = gtsam.Values()
+        for key, value in zip(self.calibration_keys(), mean):
+            self.values.insert(key, float(value))
+            means.insert(key, float(value))
+        self.graph.add(make_state_prior_factor(self.calibration_keys(), means, _regularised(covariance)))
+        self.graph.add(make_joint_limit_factor(np.zeros(self.n), np.full(self.n, np.inf),
+                                               self.tracking.play_floor_sigma_rad,
+                                               tuple(keys.play_key(j) for j in range(self.n))))
+
+    def _add_focal(self) -> None:
+        focal = float(max(self.image_size))
+        self.values.insert(keys.focal_key(), focal)
+        self.graph.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(1, focal)))
+
+    def _image(self, observations: list[BoardObservation]) -> ImageData:
+        if self.camera is not None:
+            return ImageData(observations, self.camera.camera_matrix)
+        return ImageData(observations, CameraIntrinsics.pinhole(float(max(self.image_size)),
+                                                                *self.image_size).camera_matrix, True)
+
+    def frame_keys(self, t: int) -> FrameKeys:
+        return FrameKeys(self._camera_key(t), tuple(keys.joint_key(j, t) for j in range(self.n)),
+                         keys.shift_key(t) if self.config.model_corner_shift else None,
+                         keys.focal_key() if self.estimate_focal else None)
+
+    def _add_frame(self, t: int, frame: BatchFrame) -> None:
+        model, config, tracking = self.model, self.config, self.tracking
+        frame_keys = self.frame_keys(t)
+        for key, angle in zip(frame_keys.joints, frame.start_angles):
+            self.values.insert(key, float(angle))
+        self.graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad,
+                                               frame_keys.joints))
+        constant_velocity = tracking.motion_model == "constant_velocity"
+        if constant_velocity:
+            self._add_velocity(t, frame)
+        if t == 0:
+            weak = gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)
+            for key in frame_keys.joints:
+                self.graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
+        elif not constant_velocity:
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, tracking.joint_speed_rad_s *
+                                                     max(frame.stamp - self.frames[t - 1].stamp, 1e-6))
+            for j in range(self.n):
+                self.graph.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
+        if frame.observations:
+            if frame_keys.shift is not None:
+                self.values.insert(frame_keys.shift, 0.0)
+                add_shift_prior(self.graph, frame_keys.shift, config)
+            index = self.graph.size()
+            self.markers[t] = (index, add_marker_factor(self.graph, model, self._image(frame.observations), frame_keys,
+                                                        config))
+        if frame.readings is not None:
+            scales = tuple(keys.scale_key(j) for j in range(self.n)) if self.calibration.scales is not None else None
+            self.graph.add(make_encoder_play_factor(frame_keys.joints, tuple(keys.offset_key(j) for j in range(self.n)),
+                                                    tuple(keys.play_key(j) for j in range(self.n)), frame.readings,
+                                                    self._stop_sigmas(t), tracking.encoder_huber_k, scales))
+
+    def _stop_sigmas(self, t: int) -> np.ndarray:
+        """Frame t's stop widths: a joint whose reading moves (to the frame before or after) may be
+        crossing its play."""
+        near = [self.frames[u].readings for u in (t - 1, t + 1) if 0 <= u < len(self.frames)]
+        scales = np.ones(self.n) if self.calibration.scales is None else np.abs(self.calibration.scales)
+        reading = self.frames[t].readings
+        moving = np.any([np.abs(r - reading) * scales > self.tracking.moving_reading_rad for r in near
+                         if r is not None] or [np.zeros(self.n, bool)], axis=0)
+        return stop_sigmas(self.tracking.encoder_sigma_rad, np.zeros(self.n), np.maximum(self.calibration.play, 0.0),
+                           moving, unseen_joints(self.model, self.frames[t].observations))
+
+    def _add_velocity(self, t: int, frame: BatchFrame) -> None:
+        velocity_keys = [keys.velocity_key(j, t) for j in range(self.n)]
+        if t + 1 < len(self.frames):
+            dt = max(self.frames[t + 1].stamp - frame.stamp, 1e-6)
+            velocities = (self.frames[t + 1].start_angles - frame.start_angles) / dt
+        else:
+            velocities = np.zeros(self.n)
+        for key, velocity in zip(velocity_keys, velocities):
+            self.values.insert(key, float(velocity))
+        if t == 0:
+            still = gtsam.noiseModel.Isotropic.Sigma(1, self.tracking.joint_speed_rad_s)
+            for key in velocity_keys:
+                self.graph.add(gtsam.PriorFactorDouble(key, 0.0, still))
+            return
+        dt = max(frame.stamp - self.frames[t - 1].stamp, 1e-6)
+        for j in range(self.n):
+            self.graph.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
+                                                         (keys.joint_key(j, t), velocity_keys[j]), dt,
+                                                         self.tracking.acceleration_psd))
+
+    # -------------------------------------------------------------- solving
+
+    def optimise(self, values: gtsam.Values) -> tuple[gtsam.Values, int]:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.max_iterations)
+        params.setRelativeErrorTol(1e-6)
+        params.setAbsoluteErrorTol(1e-10)
+        params.setlambdaUpperBound(1e12)  # as the per-frame solve: see fidex_graph.estimator
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
+        return optimizer.optimize(), optimizer.iterations()
+
+    def reject_outliers(self, values: gtsam.Values) -> dict[int, list[int]]:
+        """Drop the markers far off the solution from their frames' marker factors, as the per-frame
+        solve does (unless many of a frame's, or most of a board's, are off at once); frame -> ids."""
+        config = self.config
+        rejected = {}
+        for t, (index, marker) in list(self.markers.items()):
+            outliers = marker.outlier_markers(values, config.outlier_threshold, config.huber_k)
+            count = sum(len(o.marker_ids) for o in marker.observations)
+            if not outliers or len(outliers) > 0.2 * count or any(
+                    sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in marker.observations):
+                continue
+            kept = [o2 for o in marker.observations if (o2 := o.without(outliers)) is not None]
+            replacement = gtsam.NonlinearFactorGraph()
+            new = add_marker_factor(replacement, self.model, self._image(kept), self.frame_keys(t), config)
+            self.graph.replace(index, new.factor)
+            self.markers[t] = (index, new)
+            rejected[t] = sorted(outliers)
+        return rejected
+
+    # -------------------------------------------------------------- reporting
+
+    def layout(self) -> Layout:
+        """Each frame's own variables, and those the frames share (for block_marginals)."""
+        frames = []
+        for t, frame in enumerate(self.frames):
+            frame_keys = self.frame_keys(t)
+            block = list(frame_keys.joints)
+            if frame.observations and frame_keys.shift is not None:
+                block.append(frame_keys.shift)
+            if self.tracking.motion_model == "constant_velocity":
+                block += [keys.velocity_key(j, t) for j in range(self.n)]
+            if self.tracking.camera_motion == "moving":
+                block.append(frame_keys.camera)
+            frames.append(block)
+        shared = [] if self.tracking.camera_motion == "moving" else \
+            sorted({self._camera_key(t) for t in range(len(self.frames))})
+        shared += self.calibration_keys() if self.has_readings else []
+        return Layout(frames, shared + ([keys.focal_key()] if self.estimate_focal else []))
+
+    def report(self, values: gtsam.Values, rejected: dict[int, list[int]], iterations: int,
+               solve_ms: float) -> BatchResult:
+        marginals = block_marginals(self.graph, values, self.layout())
+        names = self.model.joint_names
+        calibration = self._calibration(values, marginals) if self.has_readings else None
+        cameras = {}
+        for t, frame in enumerate(self.frames):
+            key = self._camera_key(t)
+            if frame.camera_segment not in cameras or self.tracking.camera_motion == "moving":
+                cameras[frame.camera_segment] = (values.atPose3(key).matrix(), marginals.of(key))
+        estimates = []
+        for t, frame in enumerate(self.frames):
+            frame_keys = self.frame_keys(t)
+            angles = np.array([values.atDouble(k) for k in frame_keys.joints])
+            sigmas = np.sqrt(np.maximum(np.diag(marginals.of(*frame_keys.joints)), 0.0))
+            base_T_camera = values.atPose3(frame_keys.camera).matrix()
+            camera_matrix = self._image([]).camera_matrix.copy()
+            reasons = [CAMERA_SEGMENT_REASON] if t > 0 and frame.camera_segment != self.frames[t - 1].camera_segment \
+                else []
+            estimate = FrameEstimate(OK, reasons, joints=dict(zip(names, angles.tolist())),
+                                     joint_sigmas=dict(zip(names, sigmas.tolist())), base_T_camera=base_T_camera,
+                                     camera_covariance=marginals.of(frame_keys.camera),
+                                     camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
+                                     rejected_markers=rejected.get(t, []), smoothed=True,
+                                     predicted=not frame.observations)
+            if self.estimate_focal:
+                camera_matrix[0, 0] = camera_matrix[1, 1] = values.atDouble(keys.focal_key())
+                estimate.focal_sigma_px = float(np.sqrt(marginals.of(keys.focal_key())[0, 0]))
+            if frame_keys.shift is not None and frame.observations:
+                estimate.corner_shift_px = values.atDouble(frame_keys.shift)
+            if t in self.markers:
+                marker = self.markers[t][1]
+                estimate.residual_rms_px = float(np.sqrt(marker.chi2(values) / marker.rows)) * \
+                    self.config.marker_corner_sigma_px
+            if calibration is not None:
+                estimate.offsets = dict(zip(names, calibration.offsets.tolist()))
+                estimate.offset_sigmas = dict(zip(names, calibration.offset_sigmas.tolist()))
+                estimate.play = dict(zip(names, calibration.play.tolist()))
+                estimate.play_sigmas = dict(zip(names, calibration.play_sigmas.tolist()))
+            judge_smoothed(self.model, self.config, estimate, angles, sigmas, calibration is not None,
+                           self.estimate_focal)
+            estimates.append(estimate)
+        return BatchResult(estimates, calibration, cameras, iterations, solve_ms)
+
+    def _calibration(self, values: gtsam.Values, marginals: Marginals) -> ReadingModel:
+        calibration_keys = self.calibration_keys()
+        mean = np.array([values.atDouble(k) for k in calibration_keys])
+        covariance = marginals.of(*calibration_keys)
+        sigmas = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+        n = self.n
+        scaled = self.calibration.scales is not None
+        return ReadingModel(mean[:n], sigmas[:n], mean[n:2 * n], sigmas[n:2 * n], mean[2 * n:] if scaled else None,
+                           sigmas[2 * n:] if scaled else None, covariance)
+
+
+def _regularised(covariance: np.ndarray) -> np.ndarray:
+    covariance = 0.5 * (covariance + covariance.T)
+    return covariance + 1e-12 * np.eye(len(covariance))

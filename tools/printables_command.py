@@ -1,0 +1,176 @@
+"""`fidex printables`: board sheets (PDF), mounts (STL and a 3MF plate), the ChArUco sheet, all
+generated from the robot's exoskeleton.toml and its URDF meshes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fidex_graph.charuco import DEFAULT_CHARUCO
+from fidex_graph.exoskeleton import SpecError
+from fidex_graph.meshes import MeshError, load_link_meshes
+from fidex_graph.robot_model import RobotModelError
+from fidex_graph.robots import UnknownRobotError, load_robot
+
+EXAMPLES = """
+examples:
+  fidex printables --out print/                    the SO-100's sheets, mounts and pictures, on A4
+  fidex printables --robot so100 --out print/ --paper letter
+  fidex printables --out print/ --clearance 0.4    a looser fit on the links (mm)
+
+writes, into --out:
+  boards.pdf            every board at 1:1, labelled, with cut marks, a 100 mm ruler and where its mount goes
+  charuco.pdf           the ChArUco board `fidex intrinsics` looks for
+  mount_<board>.stl     one mount per board, in its link's frame, in mm
+  mounts.3mf            all mounts face down on one plate, in mm
+  preview_<board>.png   the mount and its board on the link (needs MuJoCo rendering; --no-previews skips)
+
+Print the PDFs at 100 % ("actual size") and check the ruler. docs/printables.md says how the
+mounts are made and checked.
+"""
+
+EXTRA_HINT = "pip install 'fidex[printables]'"
+APPROACH_WORDS = {"-z": "on the link behind the board", "+y": "on the link beyond the board's top edge",
+                  "-y": "on the link beyond the board's bottom edge", "+x": "on the link beyond the board's right edge",
+                  "-x": "on the link beyond the board's left edge"}
+
+
+class PrintablesError(ValueError):
+    """A bad input or a missing package: one line for the user."""
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "printables", help="board sheets (PDF), mounts (STL, 3MF) and the ChArUco sheet for a robot",
+        description="Generate everything to print for a robot's fiducial exoskeleton from its exoskeleton.toml "
+                    "and URDF meshes: board sheets at exact scale, one mount per board that seats on its link, "
+                    "a 3MF plate of all mounts, and the ChArUco calibration board.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder with a URDF and "
+                        "exoskeleton.toml (default: so100)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write into (made if needed)")
+    parser.add_argument("--paper", choices=("a4", "letter"), default="a4", help="paper size (default: a4)")
+    parser.add_argument("--clearance", type=float, default=0.3, metavar="MM",
+                        help="least gap between a mount and its link (default: %(default)s mm)")
+    parser.add_argument("--recess-clearance", type=float, default=0.3, metavar="MM",
+                        help="room around the cut board in its recess, each side (default: %(default)s mm)")
+    parser.add_argument("--sheet-thickness", type=float, default=0.2, metavar="MM",
+                        help="printed sheet plus glue; the recess depth (default: %(default)s mm)")
+    parser.add_argument("--no-previews", action="store_true", help="skip the rendered pictures")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    start = time.perf_counter()
+    try:
+        modules = _load_modules()
+        design = _design(args, modules.mounts.MountDesign)
+        robot = load_robot(args.robot)
+        meshes = load_link_meshes(robot)
+        _make_folder(args.out)
+    except (PrintablesError, UnknownRobotError, SpecError, RobotModelError, MeshError) as err:
+        print(f"fidex printables: {err}", file=sys.stderr)
+        return 2
+    mounts = []
+    try:
+        for board in robot.spec.boards:
+            began = time.perf_counter()
+            mount = _mount(modules.mounts, robot, board, meshes, design)
+            modules.mounts.export_stl_mm(mount.mesh_in_link(), args.out / modules.mounts.mount_filename(board))
+            mounts.append(mount)
+            print(f"mount {board.name}: reaches the link along board {mount.approach}, "
+                  f"{time.perf_counter() - began:.1f} s", file=sys.stderr, flush=True)
+    except (modules.solids.SolidError, ValueError) as err:
+        print(f"fidex printables: {err}", file=sys.stderr)
+        return 1
+    modules.mounts.build_plate_3mf(mounts, args.out / "mounts.3mf")
+    notes = {mount.board.name: mount_note(mount, modules.mounts.mount_filename(mount.board)) for mount in mounts}
+    placements = modules.sheets.write_board_sheets(args.out / "boards.pdf", robot.spec, robot.name, args.paper, notes)
+    modules.sheets.write_charuco_sheet(args.out / "charuco.pdf", DEFAULT_CHARUCO, args.paper)
+    previews = 0 if args.no_previews else _write_previews(modules, mounts, meshes, robot, args.out)
+    print(_table(mounts, modules.mounts.mount_filename))
+    pages = max(p.page for p in placements) + 1
+    print(f"wrote boards.pdf ({pages} pages, {args.paper}), charuco.pdf, {len(mounts)} STL files, mounts.3mf"
+          f"{f' and {previews} previews' if previews else ''} to {args.out} in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+class _Modules:
+    def __init__(self):
+        from fidex.printables import mounts, sheets, solids
+
+        self.mounts, self.sheets, self.solids = mounts, sheets, solids
+
+
+def _load_modules() -> _Modules:
+    """The printables modules, or a one-line error naming the optional packages they need."""
+    try:
+        return _Modules()
+    except ModuleNotFoundError as err:
+        package = (err.name or "?").split(".")[0]
+        raise PrintablesError(f"needs the optional package {package!r} (reportlab, manifold3d, networkx): "
+                              f"{EXTRA_HINT}") from None
+
+
+def _design(args, mount_design):
+    for flag, value in (("--clearance", args.clearance), ("--recess-clearance", args.recess_clearance),
+                        ("--sheet-thickness", args.sheet_thickness)):
+        if not 0 < value < 5:
+            raise PrintablesError(f"{flag} {value}: expected a length in mm between 0 and 5")
+    try:
+        return mount_design(link_clearance=args.clearance / 1e3, recess_clearance=args.recess_clearance / 1e3,
+                            sheet_thickness=args.sheet_thickness / 1e3)
+    except ValueError as err:
+        raise PrintablesError(str(err)) from None
+
+
+def _make_folder(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise PrintablesError(f"cannot make {folder}: {err.strerror}") from None
+
+
+def _mount(mounts, robot, board, meshes, design):
+    if board.link not in meshes:
+        raise PrintablesError(f"board {board.name!r}: link {board.link!r} has no mesh in the URDF to fit a mount to")
+    root = board.link == robot.model.root
+    return mounts.build_mount(board, meshes[board.link], design, link_T_mounting_plane=np.eye(4) if root else None,
+                              moving=mounts.neighbours(robot.model, board.link, meshes))
+
+
+def mount_note(mount, filename: str) -> list[str]:
+    """Where a board's mount goes, as printed under the board."""
+    design, board = mount.design, mount.board
+    return [f"mount {filename} (also in mounts.3mf; picture preview_{board.name}.png) sits "
+            f"{APPROACH_WORDS[mount.approach]} {board.link!r}; it fits one way only. Lay the cut board in its "
+            f"{2 * design.recess_half(board) * 1e3:.1f} mm recess ({design.sheet_thickness * 1e3:.1f} mm deep)."]
+
+
+def _write_previews(modules, mounts, meshes, robot, folder: Path) -> int:
+    import cv2
+
+    from fidex.service.sim_loading import SimUnavailable
+
+    try:
+        from fidex.printables.preview import render_preview
+
+        for mount in mounts:
+            image = render_preview(meshes[mount.board.link], mount.mesh_in_link(), mount.board, robot.spec.dictionary)
+            cv2.imwrite(str(folder / f"preview_{mount.board.name}.png"), image)
+    except SimUnavailable as err:
+        print(f"fidex printables: no previews: {err}", file=sys.stderr)
+        return 0
+    return len(mounts)
+
+
+def _table(mounts, filename) -> str:
+    lines = [f"{'board':<11}{'link':<11}{'approach':>9}{'contact mm2':>13}{'volume cm3':>12}   file"]
+    for mount in mounts:
+        lines.append(f"{mount.board.name:<11}{mount.board.link:<11}{mount.approach:>9}"
+                     f"{mount.contact_area * 1e6:>13.0f}{mount.solid.volume() * 1e6:>12.1f}   {filename(mount.board)}")
+    return "\n".join(lines)

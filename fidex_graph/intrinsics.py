@@ -123,7 +123,6 @@ class Calibration:
     rms_px: float  # reprojection RMS over every corner of the kept views, fitted on all of them
     per_view_rms_px: dict[str, float]  # view name -> its corners' RMS
     heldout_rms_px: dict[str, float]  # model -> held-out reprojection RMS
-    views: list[View] = field(repr=False)
 
 
 def _fit(views: list[View], size: tuple[int, int], model: str):
@@ -161,8 +160,7 @@ def calibrate(views: list[View], size: tuple[int, int], models: tuple[str, ...] 
         model = "standard"
     rms, matrix, distortion, per_view = _fit(views, size, model)
     camera = CameraIntrinsics(matrix, distortion, size[0], size[1])
-    return Calibration(camera, model, float(rms), {v.name: float(e) for v, e in zip(views, per_view)}, heldout,
-                       views)
+    return Calibration(camera, model, float(rms), {v.name: float(e) for v, e in zip(views, per_view)}, heldout)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Meshes as closed solids for booleans: trimesh <-> manifold3d, repair, and a clearance offset.
+"""Meshes as closed solids for booleans: trimesh <-> manifold3d, and repair.
 
 manifold3d (the `manifold` engine behind trimesh's booleans) needs two-manifold input. Two of
 the SO-100's official STLs are not: Lower_Arm.stl carries 16 loose triangles lying on faces
@@ -11,7 +11,6 @@ both solid, without changing their volume (111 462 mm^3 for Lower_Arm either way
 from __future__ import annotations
 
 import logging
-from itertools import product
 
 import manifold3d
 import numpy as np
@@ -21,13 +20,6 @@ log = logging.getLogger(__name__)
 
 # A part of a mesh with fewer triangles than this that is not closed is a loose fragment.
 MAX_FRAGMENT_TRIANGLES = 100
-# Offsetting by a union of translates moves a surface with normal n by max_i d_i . n; the
-# six axis and eight diagonal unit directions keep that at least cos(35.3 deg) = 0.816 of
-# the distance for any n.
-OFFSET_DIRECTIONS = np.array([d for d in product((-1, 0, 1), repeat=3)
-                              if sum(map(abs, d)) in (1, 3)], float)
-OFFSET_DIRECTIONS /= np.linalg.norm(OFFSET_DIRECTIONS, axis=1, keepdims=True)
-MIN_OFFSET_FRACTION = 0.816
 
 
 class SolidError(ValueError):
@@ -68,16 +60,6 @@ def _closed_parts(mesh: trimesh.Trimesh, name: str) -> manifold3d.Manifold:
                          f"{len(loose)} loose fragments does not make it one")
     log.info("%s: dropped %d loose triangles to make a closed solid", name, len(mesh.faces) - len(keep))
     return repaired
-
-
-def offset_solid(solid: manifold3d.Manifold, distance: float) -> manifold3d.Manifold:
-    """The solid grown outwards by between MIN_OFFSET_FRACTION x distance and distance (m).
-
-    A union of the solid translated along OFFSET_DIRECTIONS: exact Minkowski sums with a
-    sphere took 8-14 s per SO-100 link here, this 0.1-5 s.
-    """
-    copies = [solid] + [solid.translate(tuple(distance * d)) for d in OFFSET_DIRECTIONS]
-    return manifold3d.Manifold.batch_boolean(copies, manifold3d.OpType.Add)
 
 
 def box(lower, upper) -> manifold3d.Manifold:

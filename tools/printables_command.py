@@ -82,7 +82,8 @@ def run(args) -> int:
             mount = _mount(modules.mounts, robot, board, meshes, design)
             modules.mounts.export_stl_mm(mount.mesh_in_link(), args.out / modules.mounts.mount_filename(board))
             mounts.append(mount)
-            print(f"mount {board.name}: reaches the link along board {mount.approach}, "
+            loose = f", {mount.dropped_volume * 1e9:.0f} mm3 of loose pieces left out" if mount.dropped_volume > 1e-9 else ""
+            print(f"mount {board.name}: reaches the link along board {mount.approach}{loose}, "
                   f"{time.perf_counter() - began:.1f} s", file=sys.stderr, flush=True)
     except (modules.solids.SolidError, ValueError) as err:
         print(f"fidex printables: {err}", file=sys.stderr)

@@ -32,7 +32,7 @@ from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
-                                          make_state_prior_factor, stop_sigmas)
+                                          chosen_sides, make_state_prior_factor, split_sigmas, stop_sigmas)
 from fidex_graph.tracker import judge_smoothed, unseen_joints
 
 # A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's
@@ -210,16 +210,21 @@ class _Graph:
                                                     tuple(keys.play_key(j) for j in range(self.n)), frame.readings,
                                                     self._stop_sigmas(t), tracking.encoder_huber_k, scales))
 
-    def _stop_sigmas(self, t: int) -> np.ndarray:
-        """Frame t's stop widths: a joint whose reading moves (to the frame before or after) may be
-        crossing its play."""
+    def _moving(self, t: int) -> np.ndarray:
+        """(n,) bool: the joints whose reading moves to the frame before or after t."""
         near = [self.frames[u].readings for u in (t - 1, t + 1) if 0 <= u < len(self.frames)]
         scales = np.ones(self.n) if self.calibration.scales is None else np.abs(self.calibration.scales)
         reading = self.frames[t].readings
-        moving = np.any([np.abs(r - reading) * scales > self.tracking.moving_reading_rad for r in near
-                         if r is not None] or [np.zeros(self.n, bool)], axis=0)
-        return stop_sigmas(self.tracking.encoder_sigma_rad, np.zeros(self.n), np.maximum(self.calibration.play, 0.0),
-                           moving, unseen_joints(self.model, self.frames[t].observations))
+        with np.errstate(invalid="ignore"):
+            return np.any([np.abs(r - reading) * scales > self.tracking.moving_reading_rad for r in near
+                           if r is not None] or [np.zeros(self.n, bool)], axis=0)
+
+    def _stop_sigmas(self, t: int) -> np.ndarray:
+        """Frame t's stop widths: a joint whose reading moves may be crossing its play, and one no seen
+        board moves fits either stop."""
+        spread = np.maximum(self.calibration.play, self.tracking.play_prior_rad)  # as the tracker's
+        return stop_sigmas(self.tracking.encoder_sigma_rad, np.zeros(self.n), spread, self._moving(t),
+                           unseen_joints(self.model, self.frames[t].observations))
 
     def _add_velocity(self, t: int, frame: BatchFrame) -> None:
         velocity_keys = [keys.velocity_key(j, t) for j in range(self.n)]
@@ -342,8 +347,25 @@ class _Graph:
         sigmas = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         n = self.n
         scaled = self.calibration.scales is not None
-        return ReadingModel(mean[:n], sigmas[:n], mean[n:2 * n], sigmas[n:2 * n], mean[2 * n:] if scaled else None,
-                           sigmas[2 * n:] if scaled else None, covariance)
+        offset_sigmas, play_sigmas = split_sigmas(sigmas[:n], sigmas[n:2 * n], self._side_counts(values, mean),
+                                                  self.tracking.play_prior_rad, self.tracking.split_frames)
+        return ReadingModel(mean[:n], offset_sigmas, mean[n:2 * n], play_sigmas, mean[2 * n:] if scaled else None,
+                            sigmas[2 * n:] if scaled else None, covariance)
+
+    def _side_counts(self, values: gtsam.Values, mean: np.ndarray) -> np.ndarray:
+        """(2, n): frames seen at rest at each stop of each joint, by the solution."""
+        n = self.n
+        scales = mean[2 * n:] if self.calibration.scales is not None else np.ones(n)
+        counts = np.zeros((2, n), int)
+        for t, frame in enumerate(self.frames):
+            if frame.readings is None:
+                continue
+            angles = np.array([values.atDouble(k) for k in self.frame_keys(t).joints])
+            resting = ~self._moving(t) & ~unseen_joints(self.model, frame.observations) & np.isfinite(frame.readings)
+            sides = chosen_sides(angles, mean[:n], scales * np.nan_to_num(frame.readings))
+            counts[0] += resting & (sides < 0)
+            counts[1] += resting & (sides > 0)
+        return counts
 
 
 def _regularised(covariance: np.ndarray) -> np.ndarray:

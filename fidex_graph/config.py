@@ -98,6 +98,8 @@ class TrackerConfig:
     # A reading that moved more than this since the frame before (rad; two STS3215 ticks) is of a
     # joint in motion, whose link may be anywhere within its play.
     moving_reading_rad: float = 2 * 2 * np.pi / 4096
+    # Offsets and play count as told apart once this many frames at rest were seen on each side of the play.
+    split_frames: int = 10
     # A gap between frames longer than this (s) re-initialises the joints.
     max_gap_s: float = 1.0
     # A frame whose corners fit worse than this (RMS, sigmas) is solved alone to tell a bump or a

@@ -88,8 +88,14 @@ class TrackingPipeline(FramePipeline):
 
     def process_at(self, image: np.ndarray, stamp: float, encoders: dict[str, float] | None = None) -> FrameResult:
         """One frame captured at `stamp` (s), after every frame before it."""
-        seen = self.observe(image)
+        return self.track(image, stamp, self.observe(image), encoders)
+
+    def track(self, image: np.ndarray, stamp: float, seen: ImageObservations,
+              encoders: dict[str, float] | None = None) -> FrameResult:
+        """process_at with the first pass's detections already made (`observe` may run ahead, in
+        another thread: it holds no state of the track)."""
         seen, guided = self.look_again(image, stamp, seen)
+        self.last_observations = seen.observations  # what went into the track, guided markers included
         estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders))
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
                            guided)

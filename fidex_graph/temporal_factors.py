@@ -38,14 +38,17 @@ def encoder_play_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.nda
     play, scale) (n, 4), and the side chosen (n,), +1 or -1. `sigma_rad` (n,) is each stop's width.
 
     `scales` (n,) rad per reading unit maps readings in a recording's own units (a motor map: angle
-    = scale * reading + offset - play * side); None: readings already in rad (scale 1).
+    = scale * reading + offset - play * side); None: readings already in rad (scale 1). A NaN
+    reading leaves its joint's residual and derivatives zero.
     """
     scales = np.ones_like(angles) if scales is None else scales
+    known = np.isfinite(readings)  # a joint without a reading (NaN) adds nothing
+    readings = np.where(known, readings, 0.0)
     base = angles - offsets - scales * readings
     side = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lies nearer the reading
-    residual = (base + plays * side) / sigma_rad
+    residual = np.where(known, (base + plays * side) / sigma_rad, 0.0)
     jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side, -readings], axis=1) / sigma_rad[:, None]
-    return residual, jacobian, side
+    return residual, jacobian * known[:, None], side
 
 
 def stop_sigmas(encoder_sigma_rad: float, calibration_variance: np.ndarray, play: np.ndarray,
@@ -59,6 +62,26 @@ def stop_sigmas(encoder_sigma_rad: float, calibration_variance: np.ndarray, play
     know."""
     spread = np.where(unseen, np.square(play), np.where(moving, np.square(play) / 3.0, 0.0))
     return np.sqrt(encoder_sigma_rad**2 + calibration_variance + spread)
+
+
+def split_sigmas(offset_sigmas: np.ndarray, play_sigmas: np.ndarray, side_counts: np.ndarray, play_prior: float,
+                 min_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offset and play sigmas (rad) that say when the recording has not told them apart.
+
+    Only frames at rest on both sides of the play separate an offset from its play; with fewer
+    than `min_frames` on either side (`side_counts` (2, n): frames seen at rest at the -1 and +1
+    stop) only offset - play * side is known, and a solve that still reports the two sharply has
+    split them by a guess (its prior, or frames whose side it chose wrongly). There, both sigmas
+    are widened by the play's prior.
+    """
+    split = np.all(side_counts >= min_frames, axis=0)
+    widen = np.where(split, 0.0, play_prior**2)
+    return np.sqrt(np.square(offset_sigmas) + widen), np.sqrt(np.square(play_sigmas) + widen)
+
+
+def chosen_sides(angles: np.ndarray, offsets: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """The stop each reading is nearer (+1 / -1, as encoder_play_residual chooses)."""
+    return np.where(angles - offsets - readings >= 0, -1.0, 1.0)
 
 
 def make_encoder_play_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sigma_rad: np.ndarray,

@@ -37,7 +37,7 @@ from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
-                                          make_state_prior_factor, stop_sigmas)
+                                          chosen_sides, make_state_prior_factor, split_sigmas, stop_sigmas)
 from fidex_graph.window_smoother import WindowSmoother
 
 # A variable is relinearised when its estimate moves this far from where its factors were linearised
@@ -96,6 +96,8 @@ class FixedLagTracker:
         self._window: WindowSmoother | None = None  # None when not tracking
         self._frame = -1  # key index of the last frame added; never reused, so restarts need no cleanup
         self._carried = _Carried()
+        self._side_counts = np.zeros((2, self._n), int)  # seen frames at rest on each side of each joint's play
+        self._previous_readings: np.ndarray | None = None
 
     # -------------------------------------------------------------- public
 
@@ -340,7 +342,10 @@ class FixedLagTracker:
             unknown = self._calibration_variance
         previous = getattr(self, "_last_readings", None)
         moving = np.zeros(self._n, bool) if previous is None else np.abs(readings - previous) > tracking.moving_reading_rad
-        return stop_sigmas(tracking.encoder_sigma_rad, unknown, self._play_estimate, moving, unseen)
+        # Spread by at least the prior play: were it a small estimate's, frames whose side nothing tells
+        # would fit either side and pull the play smaller still.
+        spread = np.maximum(self._play_estimate, tracking.play_prior_rad)
+        return stop_sigmas(tracking.encoder_sigma_rad, unknown, spread, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
@@ -419,8 +424,29 @@ class FixedLagTracker:
             self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
                 np.square(list(estimate.play_sigmas.values()))
             self._play_estimate = np.maximum(np.array(list(estimate.play.values())), 0.0)
+            self._count_sides(frame, angles, np.array(list(estimate.offsets.values())))
+            offset_sigmas, play_sigmas = split_sigmas(np.array(list(estimate.offset_sigmas.values())),
+                                                      np.array(list(estimate.play_sigmas.values())), self._side_counts,
+                                                      self.tracking.play_prior_rad, self.tracking.split_frames)
+            estimate.offset_sigmas = dict(zip(names, offset_sigmas.tolist()))
+            estimate.play_sigmas = dict(zip(names, play_sigmas.tolist()))
         judge_smoothed(self.model, self.config, estimate, angles, sigmas, self._has_calibration, self._estimate_focal)
         return estimate
+
+    def _count_sides(self, frame: TrackedFrame, angles: np.ndarray, offsets: np.ndarray) -> None:
+        """Count the frame's seen, resting joints by the side of the play their reading is on."""
+        if frame.readings is None:
+            return
+        readings = encoder_vector(self.model, frame.readings)
+        previous = self._previous_readings
+        self._previous_readings = readings
+        if previous is None:
+            return
+        resting = (np.abs(readings - previous) <= self.tracking.moving_reading_rad) & \
+            ~unseen_joints(self.model, frame.observations)
+        sides = chosen_sides(angles, offsets, readings)
+        self._side_counts[0] += resting & (sides < 0)
+        self._side_counts[1] += resting & (sides > 0)
 
     def _predicted_angles(self, stamp: float) -> np.ndarray:
         return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),

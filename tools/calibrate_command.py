@@ -16,6 +16,7 @@ from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
+from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import Robot, UnknownRobotError, load_robot
 from fidex.service import protocol
@@ -23,7 +24,6 @@ from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
 from fidex.service.move_client import MoveError, estimator_calibration
 from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
-from fidex.tools.estimate_command import InputError, read_encoders
 
 EXAMPLES = """
 examples:
@@ -89,7 +89,7 @@ def run(args) -> int:
         robot = load_robot(args.robot)
         _check_options(args)
         offsets = live_offsets(args, robot) if args.live else image_offsets(args, robot)
-    except (CalibrateError, InputError, UnknownRobotError, SpecError, RobotModelError, CameraError,
+    except (CalibrateError, RecordingError, UnknownRobotError, SpecError, RobotModelError, CameraError,
             ZenohConfigError) as err:
         print(f"fidex calibrate: {err}", file=sys.stderr)
         return 1 if isinstance(err, LiveError) else 2

@@ -7,8 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-import math
-
 import cv2
 import numpy as np
 
@@ -18,6 +16,7 @@ from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
+from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
@@ -34,10 +33,6 @@ examples:
 .jsonl file with one such object per image, in order. Readings are angles under the current
 calibration: true angle = reading + offset, and the offsets are estimated.
 """
-
-
-class InputError(ValueError):
-    """A user-supplied file is missing or malformed."""
 
 
 def add_parser(subparsers) -> None:
@@ -79,7 +74,7 @@ def run(args) -> int:
         robot = load_robot(args.robot)
         camera = load_camera_yaml(args.camera) if args.camera else None
         encoders = read_encoders(args.encoders, len(args.images)) if args.encoders else None
-    except (UnknownRobotError, SpecError, RobotModelError, CameraError, InputError) as err:
+    except (UnknownRobotError, SpecError, RobotModelError, CameraError, RecordingError) as err:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 2
     config = EstimatorConfig(formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
@@ -102,41 +97,6 @@ def run(args) -> int:
             continue
         print(json.dumps(frame_json(str(path), robot.name, result)), flush=True)
     return 1 if failures else 0
-
-
-def read_encoders(path: Path, image_count: int) -> list[dict[str, float]]:
-    """One readings dict per image from a .json (shared) or .jsonl (per image) file."""
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"cannot read encoder file {path}: {getattr(err, 'strerror', None) or err}") from None
-    if path.suffix == ".jsonl":
-        rows = [_reading(line, path, number) for number, line in enumerate(text.splitlines(), 1) if line.strip()]
-        if image_count and len(rows) != image_count:
-            raise InputError(f"{path} has {len(rows)} readings for {image_count} images")
-    else:
-        rows = [_reading(text, path, None)] * max(image_count, 1)
-    return rows
-
-
-def _reading(text: str, path: Path, line: int | None) -> dict[str, float]:
-    """One {joint: radians} object; InputError naming the file (and line) for anything else."""
-    where = f"{path}" + (f" line {line}" if line is not None else "")
-    try:
-        row = json.loads(text, parse_constant=lambda name: math.nan)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{where}: not valid JSON ({err.msg}, line {err.lineno})") from None
-    except (ValueError, RecursionError):  # an integer of thousands of digits; nesting deeper than Python's stack
-        raise InputError(f"{where}: not a JSON object of joint angles") from None
-    if not isinstance(row, dict) or not all(_finite(v) for v in row.values()):
-        raise InputError(f"{where}: each reading must be an object {{joint: radians}} of finite numbers")
-    return {name: float(value) for name, value in row.items()}
-
-
-def _finite(value) -> bool:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    return abs(value) < 1e300 if isinstance(value, int) else math.isfinite(value)
 
 
 def run_demo(robot, config: EstimatorConfig, args) -> int:

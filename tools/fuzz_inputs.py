@@ -116,7 +116,7 @@ def _urdf(data: bytes, scratch: Path) -> None:
 
 def _encoders(suffix: str, images: int):
     def parse(data: bytes, scratch: Path) -> None:
-        from fidex.tools.estimate_command import read_encoders
+        from fidex_graph.recordings import read_encoders
         rows = read_encoders(_write(scratch, "encoders" + suffix, data), images)
         assert all(all(math.isfinite(v) for v in row.values()) for row in rows)
     return parse
@@ -156,7 +156,7 @@ def _frame(data: bytes, scratch: Path) -> None:
 
 def targets() -> dict[str, Target]:
     from fidex.tools.calibrate_command import CalibrateError
-    from fidex.tools.estimate_command import InputError
+    from fidex_graph.recordings import RecordingError
 
     found = [
         Target("image", "image files (any format, any suffix) through detection and the estimator", ImageError,
@@ -164,8 +164,8 @@ def targets() -> dict[str, Target]:
         Target("camera_yaml", "OpenCV camera calibration YAML", CameraError, _camera_yaml),
         Target("exoskeleton_toml", "exoskeleton.toml", SpecError, _exoskeleton),
         Target("urdf", "URDF", RobotModelError, _urdf),
-        Target("encoders_json", "encoder readings .json", InputError, _encoders(".json", 1)),
-        Target("encoders_jsonl", "encoder readings .jsonl", InputError, _encoders(".jsonl", 0)),
+        Target("encoders_json", "encoder readings .json", RecordingError, _encoders(".json", 1)),
+        Target("encoders_jsonl", "encoder readings .jsonl", RecordingError, _encoders(".jsonl", 0)),
         Target("lerobot_calibration", "LeRobot calibration JSON", CalibrationError, _calibration),
         Target("motor_map", "motor map JSON (fidex calibrate --motor-map)", CalibrateError, _motor_map),
         Target("move_target", "fidex move's target argument", ValueError, _move_target),

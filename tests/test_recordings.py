@@ -368,3 +368,14 @@ def test_write_dataset_copy_refuses_what_it_cannot_do(datasets, tmp_path):
     empty.mkdir()
     write_dataset_copy(source, empty, good, features)
     assert (empty / "meta" / "info.json").exists()
+
+
+def test_episodes_travel_to_other_processes(datasets, image_folder, tmp_path):
+    """Episodes hold paths and small arrays only: pickled (as for worker processes or Ray), they decode alike."""
+    import pickle
+    video = write_video(tmp_path / "clip.mp4", 5)
+    for episode in [*open_recording(str(datasets["v3.0", "libx264"]), episodes="2"), *open_recording(str(video)),
+                    *open_recording(str(image_folder))]:
+        copy = pickle.loads(pickle.dumps(episode))
+        assert repr(copy) == repr(episode)
+        assert [frame_number(f.image) for f in copy.frames()] == [frame_number(f.image) for f in episode.frames()]

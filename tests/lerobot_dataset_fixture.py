@@ -215,6 +215,8 @@ def write_lerobot_dataset(root: Path, episodes: Sequence[tuple[Sequence[np.ndarr
         if len(frames) != len(states) or states.shape[1:] != (len(STATE_NAMES),):
             raise ValueError(f"episode {e}: {len(frames)} frames and states of shape {states.shape}")
     height, width = episodes[0][0][0].shape[:2]
+    root.mkdir(parents=True)
+    (root / "README.md").write_text("# A test dataset\n\nWritten by tests/lerobot_dataset_fixture.py in LeRobot's layout.\n")
     if version == "v3.0":
         return _write_v30(root, episodes, fps, codec, video_key, robot_type, height, width)
     if version == "v2.1":

@@ -327,6 +327,7 @@ def test_written_copy_has_the_new_columns_and_the_input_is_untouched(datasets, t
     np.testing.assert_allclose(sigma[given], 0.25)
     assert np.isnan(fidex[~given]).all() and np.isnan(sigma[~given]).all()
 
+    assert (out / "README.md").read_text() == (source / "README.md").read_text()
     reread = open_recording(str(out), episodes="3")[0]
     assert [frame_number(f.image) for f in reread.frames()] == list(range(first_frame(3), first_frame(4)))
     assert os.stat(reread.entry.video_file).st_nlink == 2  # hard link to the source's video
@@ -357,13 +358,14 @@ def test_write_dataset_copy_refuses_what_it_cannot_do(datasets, tmp_path):
         (tmp_path / "c", good, {"observation.state": features["observation.state.fidex"]}, "already has a column"),
         (tmp_path / "d", good, {"observation.state.fidex": {"dtype": "float64", "shape": [6]}}, "float32 vectors"),
         (tmp_path / "e", {1: {"other": np.zeros((LENGTHS[1], 6))}}, features, "not among the features"),
+        (taken / "file" / "copy", good, features, "cannot write the copy"),
     ]
     for out, added, feats, message in cases:
         with pytest.raises(RecordingError) as err:
             write_dataset_copy(source, out, added, feats)
         assert message in one_line(err)
         assert not out.exists() or out == taken
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial copy left behind
+    assert not [p for p in [*tmp_path.iterdir(), *taken.iterdir()] if p.name.startswith(".")]  # no partial copy left behind
     empty = tmp_path / "empty"
     empty.mkdir()
     write_dataset_copy(source, empty, good, features)

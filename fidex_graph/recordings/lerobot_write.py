@@ -21,8 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fidex_graph.recordings.episode import RecordingError
-from fidex_graph.recordings.lerobot_dataset import (EPISODES_DIR, INFO_PATH, LEGACY_EPISODES_PATH, STATE_KEY,
-                                                    episode_entries, is_v3, read_info, read_jsonl, read_parquet)
+from fidex_graph.recordings.lerobot_dataset import (EPISODES_DIR, INFO_PATH, STATE_KEY, episode_entries, is_v3,
+                                                    read_info, read_jsonl, read_parquet)
 
 STATS_PATH = "meta/stats.json"
 LEGACY_EPISODES_STATS_PATH = "meta/episodes_stats.jsonl"
@@ -45,32 +45,42 @@ def write_dataset_copy(source_root: Path, out_root: Path, added: dict[int, dict[
     partial = out_root.with_name(f".{out_root.name}.partial-{os.getpid()}")
     shutil.rmtree(partial, ignore_errors=True)
     try:
-        filled = {(e, c): 0 for e, cols in added.items() for c in cols}
-        for path in sorted(source_root.rglob("*")):
-            relative = path.relative_to(source_root)
-            target = partial / relative
-            if path.is_dir():
-                target.mkdir(parents=True, exist_ok=True)
-            elif relative.parts[0] == "data" and path.suffix == ".parquet":
-                _add_columns(path, target, added, columns, filled)
-            elif relative.parts[0] == "videos":
-                _link_or_copy(path, target)
-            elif relative.as_posix() not in (INFO_PATH, STATS_PATH, LEGACY_EPISODES_STATS_PATH) and not (
-                    is_v3(info) and relative.as_posix().startswith(EPISODES_DIR + "/")):
-                shutil.copy2(path, target)
-        short = [(e, c, n) for (e, c), n in filled.items() if n != len(added[e][c])]
-        if short:
-            e, c, n = short[0]
-            raise RecordingError(f"{source_root}: episode {e} has {n} rows in data/, but {len(added[e][c])} values "
-                                 f"of {c} were given")
-        episode_stats = {e: {c: column_stats(v) for c, v in cols.items()} for e, cols in added.items()}
-        _write_metadata(source_root, partial, features, columns, added, episode_stats)
+        partial.mkdir(parents=True)
+        _copy_with_columns(source_root, partial, info, features, columns, added)
         if out_root.exists():
             out_root.rmdir()
         partial.rename(out_root)
+    except OSError as err:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise RecordingError(f"{out_root}: cannot write the copy ({err.strerror or err}"
+                             f"{': ' + str(err.filename) if err.filename else ''})") from None
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+
+
+def _copy_with_columns(source_root: Path, out: Path, info: dict, features: dict[str, dict], columns: dict[str, int],
+                       added: dict[int, dict[str, np.ndarray]]) -> None:
+    filled = {(e, c): 0 for e, cols in added.items() for c in cols}
+    for path in sorted(source_root.rglob("*")):
+        relative = path.relative_to(source_root)
+        target = out / relative
+        if path.is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+        elif relative.parts[0] == "data" and path.suffix == ".parquet":
+            _add_columns(path, target, added, columns, filled)
+        elif relative.parts[0] == "videos":
+            _link_or_copy(path, target)
+        elif relative.as_posix() not in (INFO_PATH, STATS_PATH, LEGACY_EPISODES_STATS_PATH) and not (
+                is_v3(info) and relative.as_posix().startswith(EPISODES_DIR + "/")):
+            shutil.copy2(path, target)
+    short = [(e, c, n) for (e, c), n in filled.items() if n != len(added[e][c])]
+    if short:
+        e, c, n = short[0]
+        raise RecordingError(f"{source_root}: episode {e} has {n} rows in data/, but {len(added[e][c])} values "
+                             f"of {c} were given")
+    episode_stats = {e: {c: column_stats(v) for c, v in cols.items()} for e, cols in added.items()}
+    _write_metadata(source_root, out, features, columns, added, episode_stats)
 
 
 def column_stats(values: np.ndarray) -> dict[str, list] | None:

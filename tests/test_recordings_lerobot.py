@@ -71,3 +71,31 @@ def test_lerobot_decodes_every_frame_of_the_copy(written_copy):
         item = dataset[i]
         image = (item[VIDEO_KEY].permute(1, 2, 0).numpy()[..., ::-1] * 255).round().astype(np.uint8)
         assert frame_number(image) == int(item["index"]) == i
+
+
+def test_open_recording_reads_a_dataset_lerobot_wrote(tmp_path):
+    """LeRobot's own writer (SVT-AV1, episodes joined in one MP4), read back by fidex frame by frame."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    vector = {"dtype": "float32", "shape": (6,), "names": list(STATE_NAMES)}
+    features = {"observation.state": vector, "action": vector,
+                VIDEO_KEY: {"dtype": "video", "shape": (144, 256, 3), "names": ["height", "width", "channels"]}}
+    recorder = LeRobotDataset.create("local/recorded", fps=FPS, features=features, root=tmp_path / "recorded",
+                                     robot_type="so100_follower", use_videos=True)
+    number = 0
+    for length in LENGTHS:
+        for _ in range(length):
+            state = (number + 0.01 * np.arange(6)).astype(np.float32)
+            recorder.add_frame({"observation.state": state, "action": state, "task": "move",
+                                VIDEO_KEY: numbered_frame(number)[..., ::-1].copy()})  # LeRobot takes RGB
+            number += 1
+        recorder.save_episode()
+    recorder.finalize()
+    episodes = open_recording(str(tmp_path / "recorded"), episodes="1-2")
+    for episode in episodes:
+        start = sum(LENGTHS[:episode.index])
+        frames = list(episode.frames())
+        assert [frame_number(f.image) for f in frames] == list(range(start, start + LENGTHS[episode.index]))
+        np.testing.assert_allclose([f.stamp for f in frames], np.arange(len(frames)) / FPS, atol=1e-6)
+        np.testing.assert_allclose([f.readings for f in frames],
+                                   np.arange(start, start + len(frames))[:, None] + 0.01 * np.arange(6), rtol=1e-6)
+    assert episodes[0].reading_names == STATE_NAMES

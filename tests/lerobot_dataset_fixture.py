@@ -205,10 +205,11 @@ def _write_json(path: Path, data) -> None:
 # ------------------------------------------------------------------ datasets
 
 def write_lerobot_dataset(root: Path, episodes: Sequence[tuple[Sequence[np.ndarray], np.ndarray]], *, fps: int = 30,
-                          codec: str = "libx264", video_key: str = VIDEO_KEY, version: str = "v3.0",
-                          robot_type: str = "so100_follower") -> Path:
+                          codec: str = "libx264", codec_options: dict[str, str] | None = None,
+                          video_key: str = VIDEO_KEY, version: str = "v3.0", robot_type: str = "so100_follower") -> Path:
     """A LeRobotDataset at `root` (created) from (BGR frames, observation.state (frames, 6) float32) per
-    episode, episode indices from 0; `action` repeats the state; one task. version "v3.0" or "v2.1"."""
+    episode, episode indices from 0; `action` repeats the state; one task. version "v3.0" or "v2.1";
+    the video encoded with `codec` and LeRobot's options for it unless `codec_options` are given."""
     root = Path(root)
     episodes = [(list(frames), np.asarray(states, np.float32)) for frames, states in episodes]
     for e, (frames, states) in enumerate(episodes):
@@ -218,9 +219,9 @@ def write_lerobot_dataset(root: Path, episodes: Sequence[tuple[Sequence[np.ndarr
     root.mkdir(parents=True)
     (root / "README.md").write_text("# A test dataset\n\nWritten by tests/lerobot_dataset_fixture.py in LeRobot's layout.\n")
     if version == "v3.0":
-        return _write_v30(root, episodes, fps, codec, video_key, robot_type, height, width)
+        return _write_v30(root, episodes, fps, (codec, codec_options), video_key, robot_type, height, width)
     if version == "v2.1":
-        return _write_v21(root, episodes, fps, codec, video_key, robot_type, height, width)
+        return _write_v21(root, episodes, fps, (codec, codec_options), video_key, robot_type, height, width)
     raise ValueError(f"version {version!r}: v3.0 or v2.1")
 
 
@@ -230,12 +231,12 @@ def _info(version: str, robot_type: str, episodes: list, fps: int, features: dic
             **paths, "fps": fps, "splits": {"train": f"0:{len(episodes)}"}, "features": features}
 
 
-def _write_v30(root, episodes, fps, codec, video_key, robot_type, height, width) -> Path:
+def _write_v30(root, episodes, fps, encoding, video_key, robot_type, height, width) -> Path:
     video_path = root / "videos" / video_key / "chunk-000" / "file-000.mp4"
     with tempfile.TemporaryDirectory() as scratch:
         parts = [Path(scratch) / f"episode_{e:06d}.mp4" for e in range(len(episodes))]
         for part, (frames, _) in zip(parts, episodes):
-            encode_video(part, frames, fps, codec)
+            encode_video(part, frames, fps, *encoding)
         durations = [video_duration_s(p) for p in parts]
         concatenate_videos(parts, video_path)
     starts = np.concatenate([[0.0], np.cumsum(durations)])
@@ -274,12 +275,12 @@ def _write_v30(root, episodes, fps, codec, video_key, robot_type, height, width)
     return root
 
 
-def _write_v21(root, episodes, fps, codec, video_key, robot_type, height, width) -> Path:
+def _write_v21(root, episodes, fps, encoding, video_key, robot_type, height, width) -> Path:
     first = 0
     episode_lines, stats_lines = [], []
     for e, (frames, states) in enumerate(episodes):
         video = root / "videos" / "chunk-000" / video_key / f"episode_{e:06d}.mp4"
-        encode_video(video, frames, fps, codec)
+        encode_video(video, frames, fps, *encoding)
         rows = _frame_rows([states], fps, first_episode=e)
         rows["index"] += first
         first += len(states)

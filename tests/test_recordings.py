@@ -40,12 +40,14 @@ def episodes_of_numbered_frames(lengths=LENGTHS):
 
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
-    """{(version, codec): dataset root} for v3.0 H.264, v3.0 AV1 and v2.1 H.264."""
+    """{(version, codec): dataset root} for v3.0 H.264, v3.0 AV1 and v2.1 H.264 as LeRobot encodes them, and
+    v3.0 "camera": H.264 with libx264's defaults (B-frames, a keyframe per episode only)."""
     base = tmp_path_factory.mktemp("datasets")
     made = {}
-    for version, codec in (("v3.0", "libx264"), ("v3.0", "libsvtav1"), ("v2.1", "libx264")):
-        made[version, codec] = write_lerobot_dataset(base / f"{version}-{codec}", episodes_of_numbered_frames(),
-                                                     fps=FPS, codec=codec, version=version)
+    for version, codec in (("v3.0", "libx264"), ("v3.0", "libsvtav1"), ("v2.1", "libx264"), ("v3.0", "camera")):
+        made[version, codec] = write_lerobot_dataset(
+            base / f"{version}-{codec}", episodes_of_numbered_frames(), fps=FPS, version=version,
+            codec="libx264" if codec == "camera" else codec, codec_options={} if codec == "camera" else None)
     return made
 
 
@@ -63,7 +65,8 @@ def one_line(err: pytest.ExceptionInfo) -> str:
 # ------------------------------------------------------------------ datasets
 
 
-@pytest.mark.parametrize("version,codec", [("v3.0", "libx264"), ("v3.0", "libsvtav1"), ("v2.1", "libx264")])
+@pytest.mark.parametrize("version,codec", [("v3.0", "libx264"), ("v3.0", "libsvtav1"), ("v2.1", "libx264"),
+                                           ("v3.0", "camera")])
 def test_dataset_episodes_decode_every_frame_in_order(datasets, version, codec):
     root = datasets[version, codec]
     episodes = open_recording(str(root), episodes="1,3-4")

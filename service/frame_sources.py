@@ -17,6 +17,7 @@ import numpy as np
 import zenoh
 
 from fidex_graph.camera import CameraError, CameraIntrinsics
+from fidex_graph.opencv_compat import opencv_log_silenced
 from fidex_graph.robots import Robot
 from fidex.service import protocol
 from fidex.service.protocol import CameraInfoMessage, ProtocolError
@@ -67,17 +68,14 @@ class VideoSource(FrameSource):
         self.camera = camera
         target = int(spec) if spec.isdigit() else spec
         # OpenCV reports a failed open through its own stderr warnings; the SourceError says it once.
-        level = cv2.utils.logging.getLogLevel()
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
         try:
-            self._capture = cv2.VideoCapture(target)
-            opened = self._capture.isOpened()
-            ok, self._first = self._capture.read() if opened else (False, None)
+            with opencv_log_silenced():
+                self._capture = cv2.VideoCapture(target)
+                opened = self._capture.isOpened()
+                ok, self._first = self._capture.read() if opened else (False, None)
             self._first_stamp = time.time()
         except cv2.error as err:
             raise SourceError(f"camera source {spec!r}: {err.err}") from None
-        finally:
-            cv2.utils.logging.setLogLevel(level)
         if not opened or not ok:
             self._capture.release()
             hint = " (no such file)" if isinstance(target, str) and "://" not in target and not os.path.exists(target) \

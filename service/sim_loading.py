@@ -21,6 +21,9 @@ def load_sim():
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import fidex.service.sim as sim
+    except ModuleNotFoundError as err:
+        raise SimUnavailable(f"the simulated world needs {err.name}, which is not installed: "
+                             f"pip install 'fidex[sim]'") from None
     except (ImportError, OSError, RuntimeError) as err:
         raise SimUnavailable(f"cannot load MuJoCo ({' '.join(str(err).split())}); {HEADLESS_HINT}") from None
     return sim

@@ -33,12 +33,18 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from fidex_graph.robots import load_robot
-    from fidex.tools.bench.control import control
-    from fidex.tools.bench.latency import latency
-    from fidex.tools.bench.methods import Methods
-    from fidex.tools.bench.report import write_plots, write_report, write_results
-    from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+    try:
+        import matplotlib  # noqa: F401  (the report's plots, imported late by write_plots)
+
+        from fidex_graph.robots import load_robot
+        from fidex.tools.bench.control import control
+        from fidex.tools.bench.latency import latency
+        from fidex.tools.bench.methods import Methods
+        from fidex.tools.bench.report import write_plots, write_report, write_results
+        from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+    except ModuleNotFoundError as err:
+        print(f"fidex bench: needs {err.name}, which is not installed: pip install 'fidex[bench]'", file=sys.stderr)
+        return 2
 
     try:
         args.out.mkdir(parents=True, exist_ok=True)

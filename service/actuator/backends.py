@@ -26,7 +26,11 @@ class BackendError(ValueError):
 def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, robot_id: str | None = None,
              baudrate: int | None = None, write_calibration: bool = False,
              reply_timeout_ms: float | None = None) -> ArmDevice:
-    from fidex.service.actuator.feetech import DEFAULT_BAUDRATE, DEFAULT_REPLY_TIMEOUT_MS, FeetechArm
+    try:
+        from fidex.service.actuator.feetech import DEFAULT_BAUDRATE, DEFAULT_REPLY_TIMEOUT_MS, FeetechArm
+    except ModuleNotFoundError as err:
+        raise BackendError(f"the feetech backend needs {err.name}, which is not installed: "
+                           f"pip install 'fidex[feetech]'") from None
 
     if (calibration is None) == (robot_id is None):
         raise BackendError("feetech: give exactly one of calibration (a file) and robot_id (LeRobot's robot id)")

@@ -11,7 +11,10 @@ Each servo is a 256-byte register table (little-endian words) plus a raw encoder
 - Present_Position (56) = (actual - Homing_Offset) mod 4096, Homing_Offset (31) sign-magnitude
   with the sign in bit 11;
 - with Torque_Enable (40) on, `actual` jumps to where the goal asks, the goal (42) first clamped to
-  the angle limits (9, 11), then off by the servo's `bias_ticks` (load, play) — no dynamics.
+  the angle limits (9, 11), then off by the servo's `bias_ticks` (load, play) — no dynamics;
+- at power-on (`power_on`, also on construction) torque is off and Goal_Position holds the present
+  position, as a real servo starts: a driver that enables torque without writing a goal first
+  (LeRobot's SOFollower does) then holds the arm where it is.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ class EmulatedServo:
         self.registers[5] = self.id
         self._put(MODEL_NUMBER, self.model_number)
         self._put(MAX_LIMIT, TICKS - 1)
+        self.power_on()
 
     # ----- what a test inspects
 
@@ -74,6 +78,12 @@ class EmulatedServo:
     @property
     def torque(self) -> bool:
         return bool(self.registers[TORQUE_ENABLE])
+
+    def power_on(self) -> None:
+        """Start as a servo does when powered: torque off, Goal_Position at the present position.
+        Call it again after changing the stored calibration, as a power cycle would."""
+        self.registers[TORQUE_ENABLE] = 0
+        self._put(GOAL_POSITION, self.present)
 
     def set_register(self, address: int, value: int) -> None:
         """Store a word (homing offsets sign-magnitude) as if written on the bus."""

@@ -1,9 +1,8 @@
 """FeetechArm through the real feetech-servo-sdk code path, against servos emulated on a pty.
 
-Expected values are worked from the emulated registers with FACTS.md's formulas, not with the
-code under test: present = actual - homing_offset, reading = (present - mid) * 2 pi / 4095.
-Sync writes get no reply, so a test reads once (a round trip, served in order) before it looks at
-what a write left in the registers.
+Expected values are worked from the emulated registers (tests/so100_bus.py), not with the code
+under test. Sync writes get no reply, so a test reads once (a round trip, served in order) before
+it looks at what a write left in the registers.
 """
 
 import math
@@ -13,38 +12,14 @@ import serial
 
 from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.feetech import FeetechArm, FeetechError, decode_sign_magnitude, encode_sign_magnitude
-from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
+from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS
 from servo_bus_emulator import (GOAL_POSITION, HOMING_OFFSET, MAX_LIMIT, MIN_LIMIT, PING, SYNC_READ,
-                                      SYNC_WRITE, EmulatedServo, ServoBusEmulator, packet)
-
-ENTRIES = {  # (homing_offset, range_min, range_max) per joint, as LeRobot might have recorded
-    "shoulder_pan": (-1000, 758, 3292), "shoulder_lift": (1311, 822, 3140), "elbow_flex": (-1519, 850, 3080),
-    "wrist_flex": (977, 870, 3210), "wrist_roll": (-1270, 0, 4095), "gripper": (1432, 2025, 3495)}
-CALIBRATION = {name: MotorCalibration(SO100_MOTOR_IDS[name], 0, *entry) for name, entry in ENTRIES.items()}
-ACTUAL = {1: 1100, 2: 3300, 3: 500, 4: 3000, 5: 1000, 6: 3700}  # raw encoder counts at the start
-TICK_RAD = 2 * math.pi / 4095
-# The emulator is a Python thread: on a loaded machine it may take longer than a servo to answer.
-REPLY_TIMEOUT_MS = 1000.0
+                                SYNC_WRITE, EmulatedServo, ServoBusEmulator, packet)
+from so100_bus import ACTUAL, CALIBRATION, ENTRIES, REPLY_TIMEOUT_MS, TICK_RAD, calibrated_servo, expected_reading
 
 
 def feetech_arm(port, **options):
     return FeetechArm(port, CALIBRATION, reply_timeout_ms=REPLY_TIMEOUT_MS, **options)
-
-
-def expected_reading(present, name):
-    _, low, high = ENTRIES[name]
-    return (present - (low + high) / 2) * TICK_RAD
-
-
-def calibrated_servo(name, **kwargs):
-    """A servo holding its LeRobot calibration, as after `lerobot-calibrate`."""
-    servo_id = SO100_MOTOR_IDS[name]
-    servo = EmulatedServo(servo_id, actual=ACTUAL[servo_id], **kwargs)
-    homing, low, high = ENTRIES[name]
-    servo.set_register(HOMING_OFFSET, homing)
-    servo.set_register(MIN_LIMIT, low)
-    servo.set_register(MAX_LIMIT, high)
-    return servo
 
 
 @pytest.fixture

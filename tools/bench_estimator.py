@@ -1,13 +1,15 @@
 """Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
 
-    python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json]
+    python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json] [--frames frames.jsonl]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
 camera 0.45-0.8 m away looking down 30-65 deg). Joint errors are taken over the joints the
 detected corners make observable: those whose Cramér-Rao bound at the true state, for the
 corner noise measured in the same run, is under OBSERVABLE_BOUND_DEG (so a 5 deg error is
 at least a 5-sigma event for any method). Prints markdown tables; docs/estimator.md keeps a
-run's numbers.
+run's numbers. --frames writes every scene's detections and estimates, one JSON object a line,
+for `python -m fidex.tools.compare_runs` to set two runs side by side (docs/install.md compares
+OpenCV 4.x with 5.x that way).
 """
 
 from __future__ import annotations
@@ -81,7 +83,8 @@ class Tally:
         }
 
 
-def run(scenes: int, seed: int, progress) -> dict:
+def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
+    """The run's summary; `frame_sink`, if given, is called with each scene's record (frame_record)."""
     robot = load_robot("so100")
     model = robot.model
     detector = make_detector(robot.spec)
@@ -114,10 +117,14 @@ def run(scenes: int, seed: int, progress) -> dict:
             bound = corner_crlb(model, observations, scene.camera.camera_matrix, scene.angles, scene.base_T_camera,
                                 noise_px, recovered_noise_px).joint_sigmas
         observable = bound < np.radians(OBSERVABLE_BOUND_DEG)
+        estimates = {}
         for name, (config, with_encoders) in METHODS.items():
-            estimate = estimate_frame(model, observations, scene.camera, (scene.camera.width, scene.camera.height),
-                                      encoders if with_encoders else None, config)
-            _score(tallies[name], estimate, scene, observable, bound, model)
+            estimates[name] = estimate_frame(model, observations, scene.camera,
+                                             (scene.camera.width, scene.camera.height),
+                                             encoders if with_encoders else None, config)
+            _score(tallies[name], estimates[name], scene, observable, bound, model)
+        if frame_sink is not None:
+            frame_sink(frame_record(index, observations, estimates, model))
         progress(scenes + index + 1, 2 * scenes)
     return {
         "corner_noise_px": noise_px,
@@ -129,6 +136,17 @@ def run(scenes: int, seed: int, progress) -> dict:
         "image_to_json_p90_ms": float(np.percentile(pipeline_ms, 90)),
         "render_median_ms": float(np.median(render_ms)),
     }
+
+
+def frame_record(index: int, observations, estimates: dict, model) -> dict:
+    """One scene's detected corners (undistorted px, by marker id) and each method's estimate
+    (status, joints in rad in the model's order, base_T_camera in m)."""
+    corners = {str(i): pixels.tolist() for o in observations for i, pixels in zip(o.marker_ids, o.pixels)}
+    return {"scene": index, "corners_px": corners,
+            "methods": {name: {"status": e.status,
+                               "joints_rad": [e.joints[n] for n in model.joint_names] if e.joints else None,
+                               "base_T_camera": None if e.base_T_camera is None else e.base_T_camera.tolist()}
+                        for name, e in estimates.items()}}
 
 
 def _score(tally: Tally, estimate, scene, observable: np.ndarray, bound: np.ndarray, model) -> None:
@@ -179,6 +197,8 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", type=int, default=200, help="rendered scenes (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene sequence (default: %(default)s)")
     parser.add_argument("--out", type=Path, help="also write the results as JSON here")
+    parser.add_argument("--frames", type=Path, metavar="JSONL", help="also write every scene's detections and "
+                        "estimates here, one JSON object a line (for fidex.tools.compare_runs)")
     args = parser.parse_args(argv)
     if args.scenes < 1:
         parser.error("--scenes must be at least 1")
@@ -186,7 +206,11 @@ def main(argv=None) -> int:
     def progress(done, total):
         print(f"\rscene {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    results = run(args.scenes, args.seed, progress)
+    if args.frames is None:
+        results = run(args.scenes, args.seed, progress)
+    else:
+        with args.frames.open("w") as frames:
+            results = run(args.scenes, args.seed, progress, lambda record: frames.write(json.dumps(record) + "\n"))
     print(markdown(results))
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))

@@ -67,6 +67,15 @@ class CameraIntrinsics:
                                   self.distortion, P=self.camera_matrix)
         return out.reshape(-1, 2)
 
+    def distort(self, pixels: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of an ideal pinhole camera with the same K where this lens puts them: the
+        inverse of `undistort`, for drawing on the image as it was taken."""
+        if not self.has_distortion or len(pixels) == 0:
+            return np.asarray(pixels, float)
+        rays = np.linalg.solve(self.camera_matrix, np.column_stack([pixels, np.ones(len(pixels))]).T).T
+        out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.camera_matrix, self.distortion)
+        return out.reshape(-1, 2)
+
     def with_size(self, width: int, height: int) -> "CameraIntrinsics":
         return CameraIntrinsics(self.camera_matrix, self.distortion, width, height)
 

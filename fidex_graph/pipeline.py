@@ -40,6 +40,7 @@ class FrameResult:
     detect_ms: float  # detection, guided detection included
     total_ms: float
     guided_markers: int = 0  # of those, found by guided detection
+    observations: tuple[BoardObservation, ...] = ()  # what the estimate was solved from (undistorted px)
 
 
 class FramePipeline:
@@ -66,7 +67,8 @@ class FramePipeline:
     def estimate(self, seen: ImageObservations, encoders: dict[str, float] | None = None) -> FrameResult:
         estimate = estimate_frame(self.robot.model, seen.observations, self.camera, seen.image_size, encoders,
                                   self.config)
-        return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms)
+        return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
+                           observations=tuple(seen.observations))
 
     def process(self, image: np.ndarray, encoders: dict[str, float] | None = None) -> FrameResult:
         return self.estimate(self.observe(image), encoders)
@@ -98,7 +100,7 @@ class TrackingPipeline(FramePipeline):
         self.last_observations = seen.observations  # what went into the track, guided markers included
         estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders))
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
-                           guided)
+                           guided, tuple(seen.observations))
 
     def look_again(self, image: np.ndarray, stamp: float, seen: ImageObservations) -> tuple[ImageObservations, int]:
         """`seen` with the markers guided detection finds where the track expects them; how many."""

@@ -43,3 +43,10 @@ def test_fidex_bench_names_the_bench_extra(monkeypatch, capsys, tmp_path):
     assert capsys.readouterr().err == "fidex bench: needs mink, which is not installed: pip install 'fidex[bench]'\n"
     assert not any(tmp_path.iterdir())
 
+
+def test_the_rerun_view_names_the_viz_extra(monkeypatch, so100, tmp_path):
+    from fidex.service.rerun_view import RerunUnavailable, RerunView
+
+    hide(monkeypatch, "rerun")
+    with pytest.raises(RerunUnavailable, match=r"needs rerun-sdk, which is not installed: pip install 'fidex\[viz\]'"):
+        RerunView(so100, str(tmp_path / "run.rrd"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import cv2
@@ -20,6 +21,7 @@ from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex.service.rerun_view import RerunUnavailable, RerunView
 from fidex.service.sim_loading import SimUnavailable, load_sim
 
 EXAMPLES = """
@@ -28,11 +30,20 @@ examples:
   fidex estimate photo.png --camera cam.yaml     one calibrated photo
   fidex estimate *.png --camera cam.yaml --encoders readings.jsonl
   fidex estimate photo.png                       uncalibrated camera: the focal length is estimated too
+  fidex estimate *.png --camera cam.yaml --rerun run.rrd      also record a Rerun view (`rerun run.rrd`)
+  fidex estimate *.png --rerun 127.0.0.1:9876    send it to a running Rerun viewer (bare --rerun spawns one)
 
 --encoders takes a .json object {"shoulder_pan": 0.1, ...} (rad) applied to every image, or a
 .jsonl file with one such object per image, in order. Readings are angles under the current
 calibration: true angle = reading + offset, and the offsets are estimated.
+
+--rerun (pip install 'fidex[viz]') shows each image with the detected and reprojected corners, the
+robot's meshes posed by the estimate with the camera's frustum, and every joint's estimate with its
+sigma, reading and offset over the images (docs/rerun.md). It takes FILE.rrd, HOST:PORT or a
+rerun+http:// URL; a word after it that is none of these is read as an image, and a viewer spawned.
 """
+
+SPAWN_VIEWER = "spawn"  # --rerun given without a target
 
 
 def add_parser(subparsers) -> None:
@@ -60,10 +71,26 @@ def add_parser(subparsers) -> None:
                         "miscalibrated encoders) and estimate it; prints the truth beside the estimate on stderr")
     parser.add_argument("--seed", type=int, default=16, help="scene seed for --demo (default: %(default)s)")
     parser.add_argument("--save-image", type=Path, metavar="PNG", help="with --demo, also write the rendered image")
+    parser.add_argument("--rerun", nargs="?", const=SPAWN_VIEWER, metavar="ADDRESS|FILE.rrd",
+                        help="also show the estimates in Rerun: write FILE.rrd, send to a viewer at HOST:PORT, "
+                        "or spawn a viewer when given alone")
     parser.set_defaults(run=run)
 
 
+def rerun_target(args) -> str | None:
+    """Where --rerun goes (None: spawn a viewer); an image path that argparse took for its value goes
+    back to the images."""
+    value = args.rerun
+    if value == SPAWN_VIEWER:
+        return None
+    if not value.endswith(".rrd") and ":" not in value:
+        args.images.insert(0, Path(value))
+        return None
+    return value
+
+
 def run(args) -> int:
+    target = rerun_target(args) if args.rerun is not None else None
     if not args.images and not args.demo:
         print("fidex estimate: give one or more images, or --demo", file=sys.stderr)
         return 2
@@ -78,8 +105,27 @@ def run(args) -> int:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 2
     config = EstimatorConfig(formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
-    if args.demo:
-        return run_demo(robot, config, args)
+    with ExitStack() as closing:
+        view = None
+        if args.rerun is not None:
+            try:
+                view = closing.enter_context(open_view(robot, target, camera))
+            except RerunUnavailable as err:
+                print(f"fidex estimate: {err}", file=sys.stderr)
+                return 2
+        if args.demo:
+            return run_demo(robot, config, args, view)
+        return estimate_images(robot, camera, config, args, encoders, view)
+
+
+def open_view(robot, target: str | None, camera) -> RerunView:
+    view = RerunView(robot, target, camera)
+    if target is not None and target.endswith(".rrd"):
+        print(f"fidex estimate: recording to {target} (open it with `rerun {target}`)", file=sys.stderr)
+    return view
+
+
+def estimate_images(robot, camera, config: EstimatorConfig, args, encoders, view) -> int:
     pipeline = FramePipeline(robot, camera, config, args.refinement)
     failures = 0
     for index, path in enumerate(args.images):
@@ -89,17 +135,20 @@ def run(args) -> int:
             print(f"fidex estimate: {err}", file=sys.stderr)
             failures += 1
             continue
+        readings = encoders[index] if encoders else None
         try:
-            result = pipeline.process(image, encoders[index] if encoders else None)
+            result = pipeline.process(image, readings)
         except (CameraError, ValueError) as err:
             print(f"fidex estimate: {path}: {err}", file=sys.stderr)
             failures += 1
             continue
         print(json.dumps(frame_json(str(path), robot.name, result)), flush=True)
+        if view is not None:
+            view.log_frame(index, image, result.observations, result.estimate, readings)
     return 1 if failures else 0
 
 
-def run_demo(robot, config: EstimatorConfig, args) -> int:
+def run_demo(robot, config: EstimatorConfig, args, view=None) -> int:
     """Render the simulated arm (seeded faults and pose), estimate it, and compare with the truth."""
     try:
         world = load_sim().sample_world(robot, np.random.default_rng(args.seed))
@@ -116,6 +165,9 @@ def run_demo(robot, config: EstimatorConfig, args) -> int:
         print(f"rendered scene written to {args.save_image}", file=sys.stderr)
     result = FramePipeline(robot, camera, config, args.refinement).process(image, readings)
     print(json.dumps(frame_json(f"demo-seed-{args.seed}", robot.name, result)))
+    if view is not None:
+        view.camera = camera
+        view.log_frame(0, image, result.observations, result.estimate, readings)
     estimate = result.estimate
     if not estimate.joints:
         print(f"demo: {estimate.status}: {'; '.join(estimate.reasons)}", file=sys.stderr)

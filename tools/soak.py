@@ -8,7 +8,7 @@ The deployment is fidex.tools.faults.Deployment (world, actuator, estimator, and
 runs as the commander). Every --fault-every seconds one process, chosen at random, is SIGKILLed
 and started again; every few seconds a burst of malformed payloads goes to the keys the services
 read. At the end it prints one table: crashes (services that exited by themselves, tracebacks in
-any log), state sequence gaps within each estimator run, camera frames the estimator skipped,
+any log), states lost in transit within each estimator run, camera frames the estimator skipped,
 how long the actuator took to hold after its commander or estimator went silent, how long each
 restarted process took to publish and the others to use it, goals beyond the joint limits,
 resident memory growth per service, and the image-to-state delay seen by a subscriber.
@@ -129,19 +129,29 @@ def _fault(deployment: Deployment, role: str, say) -> dict:
     return fault
 
 
+# States go out with CongestionControl.DROP (the freshest state matters, not every one), so a subscriber
+# starved of CPU may miss one; losing more than this share means the transport or the estimator is broken.
+STATE_LOSS_SHARE = 0.01
+
+
+def within_state_loss(results: dict) -> bool:
+    return results["states_lost"] <= STATE_LOSS_SHARE * max(1, results["states"])
+
+
 def _numbers(deployment: Deployment, memory: dict[str, list[float]], crashed: list[str], minutes: float) -> dict:
     states = [v for v in deployment.recorder["state"].values if v is not None]
-    gaps, runs = 0, 1
+    gaps, lost, runs = 0, 0, 1
     for (seq, _, _), (next_seq, _, _) in zip(states, states[1:]):
         if next_seq == 0:
             runs += 1
         elif next_seq != seq + 1:
             gaps += 1
+            lost += max(0, next_seq - seq - 1)
     frames = [v for v in deployment.recorder["frame"].values if v is not None]
     delays = [(arrival - stamp) * 1e3 for _, stamp, arrival in states]
     return {
         "minutes": minutes, "crashed": crashed, "tracebacks": deployment.tracebacks(),
-        "states": len(states), "estimator_runs": runs, "state_seq_gaps": gaps,
+        "states": len(states), "estimator_runs": runs, "state_seq_gaps": gaps, "states_lost": lost,
         "frames": len(frames), "frames_not_estimated": max(0, len(frames) - len(states)),
         "goals": len(deployment.recorder["goal"].times), "goals_beyond_limits": deployment.goals_beyond_limits(),
         "moves": len(deployment.commander.moves), "moves_failed": sum(c != 0 for c in deployment.commander.moves),
@@ -158,7 +168,7 @@ def table(results: dict) -> str:
             ("services that exited by themselves", str(len(results["crashed"]))),
             ("tracebacks in the logs", str(sum(results["tracebacks"].values()))),
             ("states published / estimator runs", f"{results['states']} / {results['estimator_runs']}"),
-            ("state seq gaps within a run", str(results["state_seq_gaps"])),
+            ("state seq gaps within a run / states lost in them", f"{results['state_seq_gaps']} / {results['states_lost']}"),
             ("camera frames seen / not estimated (skipped as stale or while busy)",
              f"{results['frames']} / {results['frames_not_estimated']}"),
             ("goals on the servo bus / beyond the limits", f"{results['goals']} / {results['goals_beyond_limits']}"),
@@ -209,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(table(results))
-    healthy = (not results["crashed"] and not results["tracebacks"] and results["state_seq_gaps"] == 0
+    healthy = (not results["crashed"] and not results["tracebacks"] and within_state_loss(results)
                and results["goals_beyond_limits"] == 0 and all(f.get("recovered") for f in results["faults"]))
     return 0 if healthy else 1
 

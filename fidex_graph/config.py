@@ -105,8 +105,12 @@ class TrackerConfig:
     # A frame whose corners fit worse than this (RMS, sigmas) is solved alone to tell a bump or a
     # lost track from bad detections.
     refit_rms_sigmas: float = 2.0
-    # The lone solve's camera this far from the tracked one (Mahalanobis, its own covariance) is a bump.
+    # The lone solve's camera this far from the tracked one (Mahalanobis, its own covariance) is a bump...
     bump_mahalanobis: float = 5.0
+    # ...and so is a settled static camera moved this far (m, rad) by one frame: the joints take up
+    # part of a bump, so that a 1 deg, 5 mm one can leave every corner within 2 sigma.
+    camera_jump_m: float = 2e-3
+    camera_jump_rad: float = float(np.radians(0.3))
 
     def __post_init__(self):
         if self.camera_motion not in CAMERA_MOTIONS:
@@ -117,7 +121,7 @@ class TrackerConfig:
                     "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
                     "play_prior_sigma_rad", "play_floor_sigma_rad", "encoder_sigma_rad", "encoder_huber_k",
                     "moving_reading_rad",
-                    "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis")
+                    "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis", "camera_jump_m", "camera_jump_rad")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive")

@@ -38,6 +38,7 @@ from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_mark
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
                                           chosen_sides, make_state_prior_factor, split_sigmas, stop_sigmas)
+from fidex_graph.transforms import rotation_angle
 from fidex_graph.window_smoother import WindowSmoother
 
 # A variable is relinearised when its estimate moves this far from where its factors were linearised
@@ -47,8 +48,13 @@ RELINEARIZE_THRESHOLD = 1e-3
 LONE_FIT_RMS_SIGMAS = 2.0
 # Many markers off at once means a wrong state, not wrong detections (as in the per-frame solve).
 MAX_REJECTED_SHARE = 0.2
-# At a (re)start the lone solve's camera covariance is widened by this: its corners enter the smoother too.
+# At a (re)start the lone solve's camera covariance is widened by this: its corners enter the smoother too...
 START_CAMERA_VARIANCE_SCALE = 100.0
+# ...and kept within 1 rad and 1 m (1-sigma): wider says nothing more and leaves the system ill-conditioned
+# (a frame without the base board or readings places the camera only up to a turn about the pan axis).
+START_CAMERA_MAX_VARIANCE = 1.0
+# A lone solve places the camera well enough to tell a bump when its 1-sigma is within these (rad, m).
+BUMP_CAMERA_SIGMA = (0.02, 0.02)
 # So many frames after a (re)start the track is settled enough to tell wrong detections by their misfit.
 SETTLING_FRAMES = 5
 # A camera pose less certain than this (1-sigma translation, m) is said to be settling.
@@ -56,6 +62,7 @@ CAMERA_SETTLED_M = 2e-3
 PREDICTED_REASON = "no boards seen: predicted from the motion model"
 BUMP_REASON = "camera moved: its pose re-estimated from this frame"
 LOST_REASON = "track lost: re-initialised from this frame"
+MISFIT_REASON = "corner residuals"
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,7 @@ class FixedLagTracker:
         self._carried = _Carried()
         self._side_counts = np.zeros((2, self._n), int)  # seen frames at rest on each side of each joint's play
         self._previous_readings: np.ndarray | None = None
+        self._settled: np.ndarray | None = None
 
     # -------------------------------------------------------------- public
 
@@ -139,7 +147,8 @@ class FixedLagTracker:
         if self.tracking.camera_motion == "static" and carried.base_T_camera is not None:
             base_T_camera, camera_covariance = carried.base_T_camera, carried.camera_covariance
         else:
-            base_T_camera, camera_covariance = lone.base_T_camera, lone.camera_covariance * START_CAMERA_VARIANCE_SCALE
+            base_T_camera = lone.base_T_camera
+            camera_covariance = _bounded(lone.camera_covariance * START_CAMERA_VARIANCE_SCALE, START_CAMERA_MAX_VARIANCE)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
         params.relinearizeSkip = 1
@@ -240,6 +249,7 @@ class FixedLagTracker:
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         dt = max(frame.stamp - self._last_stamp, 1e-6)
         predicted = self._predicted_angles(frame.stamp)
+        camera_before = self._settled  # the static camera's last reported pose, if it had settled
         self._add_motion(factors, values, t, dt)
         self._renew_shared(factors, values, frame.stamp, dt, t, readings is not None)
         marker_index = self._add_frame(factors, values, t, frame, readings, predicted, self._last_shift)
@@ -255,10 +265,16 @@ class FixedLagTracker:
                 lone = self._lone_estimate(frame, readings)
                 if lone.status != FAILED and lone.residual_rms_px is not None and \
                         lone.residual_rms_px / self.config.marker_corner_sigma_px <= LONE_FIT_RMS_SIGMAS:
-                    bumped = self.tracking.camera_motion == "static" and self._camera_moved(lone)
+                    bumped = self.tracking.camera_motion == "static" and _places_camera(lone) and \
+                        self._camera_moved(lone)
                     self._stop(keep_camera=not bumped)
                     return self._start(frame, readings, [BUMP_REASON if bumped else LOST_REASON])
-                reasons.append(f"corner residuals {rms:.1f} sigma RMS, and the frame alone fits no better")
+                reasons.append(f"{MISFIT_REASON} {rms:.1f} sigma RMS, and the frame alone fits no better")
+        if camera_before is not None and self._jumped(camera_before):
+            # The image moved the settled camera in one frame further than it drifts: it was bumped, and
+            # the track, which spread the bump over the joints as well, starts again from this frame.
+            self._stop(keep_camera=False)
+            return self._start(frame, readings, [BUMP_REASON])
         estimate = self._report(frame, t, reasons, marker_index is not None)
         if frame.stamp - self._window.started_at >= self.tracking.lag_s:
             self._window = self._window.condensed(self._carried_forward(t))
@@ -409,6 +425,8 @@ class FixedLagTracker:
                                  camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
                                  rejected_markers=list(getattr(self, "_rejected", [])), smoothed=True,
                                  lag_s=self.tracking.lag_s, predicted=not seen)
+        settled = np.sqrt(np.trace(estimate.camera_covariance[3:, 3:])) <= CAMERA_SETTLED_M
+        self._settled = estimate.base_T_camera if settled and self.tracking.camera_motion == "static" else None
         if self._estimate_focal:
             camera_matrix[0, 0] = camera_matrix[1, 1] = smoother.calculateEstimateDouble(keys.focal_key())
             estimate.focal_sigma_px = _sigma(smoother, keys.focal_key())
@@ -451,6 +469,12 @@ class FixedLagTracker:
     def _predicted_angles(self, stamp: float) -> np.ndarray:
         return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),
                        self.model.lower, self.model.upper)
+
+    def _jumped(self, before: np.ndarray) -> bool:
+        after = self._camera_estimate()
+        turn = rotation_angle(before[:3, :3].T @ after[:3, :3])
+        return bool(np.linalg.norm(after[:3, 3] - before[:3, 3]) > self.tracking.camera_jump_m or
+                    turn > self.tracking.camera_jump_rad)
 
     def _camera_estimate(self) -> np.ndarray:
         return self._window.estimate(keys.camera_key(self._camera_segment)).matrix()
@@ -534,6 +558,18 @@ def judge_smoothed(model: RobotModel, config: EstimatorConfig, estimate: FrameEs
 
 def _sigma(smoother: gtsam.ISAM2, key: int) -> float:
     return float(np.sqrt(max(smoother.marginalCovariance(key)[0, 0], 0.0)))
+
+
+def _places_camera(lone: FrameEstimate) -> bool:
+    """Whether a lone solve fixes the camera well enough to say it moved."""
+    sigmas = np.sqrt(np.maximum(np.diag(lone.camera_covariance), 0.0))
+    return bool(np.all(sigmas[:3] <= BUMP_CAMERA_SIGMA[0]) and np.all(sigmas[3:] <= BUMP_CAMERA_SIGMA[1]))
+
+
+def _bounded(covariance: np.ndarray, max_variance: float) -> np.ndarray:
+    """The covariance with its eigenvalues clipped to `max_variance`."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    return (vectors * np.minimum(values, max_variance)) @ vectors.T
 
 
 def _regularised(covariance: np.ndarray) -> np.ndarray:

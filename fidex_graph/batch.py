@@ -131,9 +131,10 @@ class _Graph:
             key = self._camera_key(t)
             if self.values.exists(key):
                 continue
-            self.values.insert(key, gtsam.Pose3(frame.start_base_T_camera))
-            pose, covariance = priors.get(frame.camera_segment, (frame.start_base_T_camera,
-                                                                  frame.start_camera_covariance * CAMERA_PRIOR_VARIANCE_SCALE))
+            start = frame if tracking.camera_motion == "moving" else self._surest_camera(frame.camera_segment)
+            self.values.insert(key, gtsam.Pose3(start.start_base_T_camera))
+            pose, covariance = priors.get(frame.camera_segment, (start.start_base_T_camera,
+                                                                  start.start_camera_covariance * CAMERA_PRIOR_VARIANCE_SCALE))
             if tracking.camera_motion == "static" or t == 0:
                 self.graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(pose), gtsam.noiseModel.Gaussian.Covariance(
                     _regularised(covariance))))
@@ -143,6 +144,11 @@ class _Graph:
                                          np.full(3, tracking.camera_speed_m_s * dt)])
                 self.graph.add(gtsam.BetweenFactorPose3(self._camera_key(t - 1), key, gtsam.Pose3(),
                                                         gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+
+    def _surest_camera(self, segment: int) -> BatchFrame:
+        """The frame of a static segment whose starting camera the causal pass was surest of."""
+        return min((f for f in self.frames if f.camera_segment == segment),
+                   key=lambda f: np.trace(f.start_camera_covariance[3:, 3:]))
 
     def calibration_keys(self) -> list[int]:
         out = [keys.offset_key(j) for j in range(self.n)] + [keys.play_key(j) for j in range(self.n)]

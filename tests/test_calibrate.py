@@ -12,12 +12,15 @@ import numpy as np
 import pytest
 import zenoh
 
+from fidex_graph import motor_map
 from fidex_graph.camera import save_camera_yaml
+from fidex_graph.motor_map import JointMap
 from fidex.service import protocol
 from fidex.service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
 from fidex.service.protocol import ErrorMessage, OffsetsMessage
 from zenoh_helpers import config, free_endpoint
 from fidex.tools import calibrate_command
+from fidex.tools.calibrate_command import CalibrateError, read_motor_map
 
 SEED = 16  # `fidex estimate --demo`'s scene: five boards in view
 
@@ -131,11 +134,24 @@ def lerobot_file(so100, tmp_path):
     return path
 
 
-@pytest.fixture
-def signs(so100, tmp_path):
-    path = tmp_path / "signs.json"
-    path.write_text(json.dumps({**dict.fromkeys(so100.model.joint_names, 1), "wrist_roll": -1}))
+@pytest.fixture(params=["signs", "smooth"])
+def signs(so100, tmp_path, request):
+    """wrist_roll counting against the URDF: as +1/-1 per joint, or as `fidex smooth`'s motor map."""
+    signs = {**dict.fromkeys(so100.model.joint_names, 1), "wrist_roll": -1}
+    path = tmp_path / "motor_map.json"
+    if request.param == "signs":
+        path.write_text(json.dumps(signs))
+    else:
+        maps = [JointMap(sign * math.pi / 180, 0.01, 1e-5, 0.002) for sign in signs.values()]
+        motor_map.write(path, so100.model.joint_names, maps, "a recording")
     return path
+
+
+def test_a_motor_map_without_scales_is_one_line(so100, tmp_path):
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps({"schema": "fidex.motor_map/1", "joints": {"elbow_flex": {"offset_rad": 0.1}}}))
+    with pytest.raises(CalibrateError, match="non-zero `scale`"):
+        read_motor_map(path, so100)
 
 
 def live_write(so100, endpoint, *argv):

@@ -15,6 +15,7 @@ import zenoh
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
+from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.robot_model import RobotModelError
@@ -34,10 +35,11 @@ examples:
       --write ~/.cache/huggingface/lerobot/calibration/robots/so_follower/my_arm.json --motor-map signs.json
 
 --encoders is a JSON object {"shoulder_pan": 0.1, ...}: the readings (rad) when the photo was taken.
---write needs --motor-map: a JSON object giving, per joint, +1 or -1, whether the servo's reading
-turns with (+1) or against (-1) the URDF's joint axis, measured on the arm. LeRobot's zero and sign
-differ from the URDF's and fidex ships no such map yet (docs/actuator.md), so without one an
-offset cannot be trusted to mean the same thing in the file. Only joints the image observed, with
+--write needs --motor-map: the motor_map.json `fidex smooth` writes from a LeRobot recording of the
+arm (docs/smooth.md), or a JSON object giving, per joint, +1 or -1: whether the servo's reading
+turns with (+1) or against (-1) the URDF's joint axis. LeRobot's zero and sign differ from the
+URDF's (docs/actuator.md), so without one an offset cannot be trusted to mean the same thing in
+the file. Only joints the image observed, with
 a sigma under --max-sigma, a +1 in the map and an offset the actuator accepts are written; the old
 file is kept as <file>.bak.
 """
@@ -75,8 +77,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--write", type=Path, metavar="CALIBRATION.json",
                         help="apply the offsets to this LeRobot calibration file (needs --motor-map)")
-    parser.add_argument("--motor-map", type=Path, metavar="SIGNS.json",
-                        help="per joint +1 or -1: the servo reading's direction against the URDF axis")
+    parser.add_argument("--motor-map", type=Path, metavar="MAP.json",
+                        help="fidex smooth's motor_map.json, or per joint +1 or -1: the servo reading's "
+                             "direction against the URDF axis")
     parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
@@ -177,19 +180,37 @@ def _json(offsets: list[JointOffset]) -> str:
 
 
 def read_motor_map(path: Path, robot: Robot) -> dict[str, int]:
-    """Per joint +1 or -1 from a JSON object; CalibrateError for anything else."""
+    """Per joint +1 or -1: from `fidex smooth`'s motor_map.json (fidex.motor_map/1, the sign of each
+    joint's scale) or from a JSON object of joints to +1 or -1; CalibrateError for anything else."""
     try:
-        signs = json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except OSError as err:
         raise CalibrateError(f"cannot read motor map {path}: {err.strerror}") from None
     except json.JSONDecodeError as err:
         raise CalibrateError(f"{path}: not valid JSON ({err.msg}, line {err.lineno})") from None
     except (ValueError, RecursionError):  # undecodable text, integers of thousands of digits, deep nesting
         raise CalibrateError(f"{path}: not a JSON object of joints to +1 or -1") from None
-    if not isinstance(signs, dict) or not all(name in robot.model.joint_names and sign in (1, -1)
-                                              and not isinstance(sign, bool) for name, sign in signs.items()):
-        raise CalibrateError(f"{path}: expected an object of {robot.name}'s joints to +1 or -1")
-    return signs
+    if isinstance(data, dict) and data.get("schema") == MOTOR_MAP_SCHEMA:
+        return _signs_of_map(path, data, robot)
+    if not isinstance(data, dict) or not all(name in robot.model.joint_names and sign in (1, -1)
+                                             and not isinstance(sign, bool) for name, sign in data.items()):
+        raise CalibrateError(f"{path}: expected an object of {robot.name}'s joints to +1 or -1, or a "
+                             f"{MOTOR_MAP_SCHEMA} file")
+    return data
+
+
+def _signs_of_map(path: Path, data: dict, robot: Robot) -> dict[str, int]:
+    joints = data.get("joints")
+    if not isinstance(joints, dict) or not all(
+            name in robot.model.joint_names and isinstance(entry, dict) and _number(entry.get("scale"))
+            and entry["scale"] != 0 for name, entry in joints.items()):
+        raise CalibrateError(f"{path}: {MOTOR_MAP_SCHEMA} needs `joints`, {robot.name}'s joints each with a "
+                             f"non-zero `scale`")
+    return {name: 1 if entry["scale"] > 0 else -1 for name, entry in joints.items()}
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLimits,

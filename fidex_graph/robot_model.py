@@ -4,6 +4,12 @@ Each revolute joint places its child at `parent_T_child_zero` and then rotates i
 `axis` (child frame, unit vector) by the joint angle, at the child origin — the URDF and
 MuJoCo convention. yourdfpy reads the file; forward kinematics is our own code so the
 estimator can take analytic derivatives.
+
+Fixed joints are folded away: a link hung from its parent by a fixed joint is a `FixedFrame`
+of the nearest "body" above it (the root or a revolute joint's child) at a constant
+`body_T_frame`, and a revolute joint below such a frame starts from that body with the fixed
+transforms composed into its `parent_T_child_zero`. Every URDF link keeps its name and its pose
+in `link_poses`; only the angles are the revolute joints'.
 """
 
 from __future__ import annotations
@@ -25,9 +31,9 @@ class RobotModelError(ValueError):
 @dataclass(frozen=True)
 class Joint:
     name: str
-    parent: str  # parent link name
+    parent: str  # parent body: the URDF parent link, or the body a fixed parent frame hangs from
     child: str  # child link name
-    parent_T_child_zero: np.ndarray  # 4x4, child pose in parent at zero angle (m)
+    parent_T_child_zero: np.ndarray  # 4x4, child pose in `parent` at zero angle (m), fixed joints composed in
     axis: np.ndarray  # unit rotation axis in the child frame
     lower: float  # rad
     upper: float  # rad
@@ -37,6 +43,15 @@ class Joint:
         out = self.parent_T_child_zero.copy()
         out[:3, :3] = self.parent_T_child_zero[:3, :3] @ axis_angle_to_matrix(self.axis, angle)
         return out
+
+
+@dataclass(frozen=True)
+class FixedFrame:
+    """A link that a chain of fixed joints hangs from a body (the root or a revolute joint's child)."""
+
+    name: str  # its URDF link name
+    body: str  # the body it moves with
+    body_T_frame: np.ndarray  # 4x4, its constant pose in that body (m)
 
 
 @dataclass(frozen=True)
@@ -58,6 +73,14 @@ class Kinematics:
         return np.concatenate([self.base_axes, np.cross(self.base_origins, self.base_axes)], axis=1)
 
 
+def _origin(joint: yourdfpy.Joint, path: Path) -> np.ndarray:
+    """A joint's child pose in its parent (4x4, m) at zero angle."""
+    origin = np.eye(4) if joint.origin is None else np.array(joint.origin, float)
+    if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):
+        raise RobotModelError(f"{path}: joint {joint.name!r} has a non-finite origin")
+    return origin
+
+
 def _load_urdf(path: Path) -> yourdfpy.URDF:
     """yourdfpy's URDF, or RobotModelError with one line.
 
@@ -77,18 +100,22 @@ def _load_urdf(path: Path) -> yourdfpy.URDF:
 
 
 class RobotModel:
-    """A tree of revolute joints rooted at one link; angles are indexed in `joints` order."""
+    """A tree of revolute joints rooted at one link, with fixed frames hung from its links; angles are
+    indexed in `joints` order. `links` lists the root, each joint's child, then each fixed frame."""
 
-    def __init__(self, name: str, root: str, joints: tuple[Joint, ...]):
+    def __init__(self, name: str, root: str, joints: tuple[Joint, ...], frames: tuple[FixedFrame, ...] = ()):
         self.name = name
         self.root = root
         self.joints = joints
+        self.frames = frames
         self.joint_names = tuple(j.name for j in joints)
-        self.links = (root,) + tuple(j.child for j in joints)
+        self.links = (root,) + tuple(j.child for j in joints) + tuple(f.name for f in frames)
         self.lower = np.array([j.lower for j in joints])
         self.upper = np.array([j.upper for j in joints])
         self._joint_of_child = {j.child: i for i, j in enumerate(joints)}
-        self._path = {link: self._path_to(link) for link in self.links}
+        self._body = {root: root} | {j.child: j.child for j in joints} | {f.name: f.body for f in frames}
+        self._body_T = {f.name: f.body_T_frame for f in frames}
+        self._path = {link: self._path_to(self._body[link]) for link in self.links}
         self._depends = {link: np.isin(np.arange(len(joints)), self._path[link]) for link in self.links}
 
     @classmethod
@@ -96,8 +123,9 @@ class RobotModel:
         urdf = _load_urdf(Path(path))
         by_child = {}
         for joint in urdf.robot.joints:
-            if joint.type not in ("revolute", "continuous"):
-                raise RobotModelError(f"{path}: joint {joint.name!r} is {joint.type}; only revolute joints are supported")
+            if joint.type not in ("revolute", "continuous", "fixed"):
+                raise RobotModelError(f"{path}: joint {joint.name!r} is {joint.type}; only revolute and fixed "
+                                      "joints are supported")
             if joint.child in by_child:
                 raise RobotModelError(f"{path}: link {joint.child!r} has two parent joints")
             by_child[joint.child] = joint
@@ -111,24 +139,38 @@ class RobotModel:
                 if joint.parent == parent:
                     ordered.append(joint)
                     frontier.append(joint.child)
-        if not ordered:
+        if not any(joint.type != "fixed" for joint in ordered):
             raise RobotModelError(f"{path}: no revolute joints")
-        joints = []
+        # Each link's body and its pose there: a fixed joint's child inherits its parent's body.
+        body_of, body_T = {roots[0]: roots[0]}, {roots[0]: np.eye(4)}
+        joints, frames = [], []
         for joint in ordered:
-            origin = np.eye(4) if joint.origin is None else np.array(joint.origin, float)
+            origin = _origin(joint, path)
+            if joint.type == "fixed":
+                body_of[joint.child] = body_of[joint.parent]
+                body_T[joint.child] = body_T[joint.parent] @ origin
+                frames.append(FixedFrame(joint.child, body_of[joint.child], body_T[joint.child]))
+                continue
             axis = np.array(joint.axis, float)
             limit = joint.limit
             lower = -np.inf if limit is None or limit.lower is None else float(limit.lower)
             upper = np.inf if limit is None or limit.upper is None else float(limit.upper)
-            if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):
-                raise RobotModelError(f"{path}: joint {joint.name!r} has a non-finite origin")
             if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
                 raise RobotModelError(f"{path}: joint {joint.name!r} needs a finite, non-zero axis")
             if np.isnan(lower) or np.isnan(upper) or not lower <= upper:
                 raise RobotModelError(f"{path}: joint {joint.name!r} has limits {lower}..{upper}: lower must be <= upper")
-            joints.append(Joint(joint.name, joint.parent, joint.child, origin, axis / np.linalg.norm(axis), lower,
-                                upper))
-        return cls(urdf.robot.name, roots[0], tuple(joints))
+            body_of[joint.child], body_T[joint.child] = joint.child, np.eye(4)
+            joints.append(Joint(joint.name, body_of[joint.parent], joint.child, body_T[joint.parent] @ origin,
+                                axis / np.linalg.norm(axis), lower, upper))
+        return cls(urdf.robot.name, roots[0], tuple(joints), tuple(frames))
+
+    def body_of(self, link: str) -> str:
+        """The link `link` moves with: itself, or for a fixed frame the body it hangs from."""
+        return self._body[link]
+
+    def body_T_link(self, link: str) -> np.ndarray:
+        """`link`'s constant pose (4x4, m) in `body_of(link)`: identity unless it is a fixed frame."""
+        return self._body_T.get(link, np.eye(4))
 
     def _path_to(self, link: str) -> tuple[int, ...]:
         path = []
@@ -150,6 +192,8 @@ class RobotModel:
         poses = {self.root: np.eye(4)}
         for joint, angle in zip(self.joints, angles):
             poses[joint.child] = poses[joint.parent] @ joint.parent_T_child(angle)
+        for frame in self.frames:
+            poses[frame.name] = poses[frame.body] @ frame.body_T_frame
         return poses
 
     def batch_link_poses(self, angles: np.ndarray) -> dict[str, np.ndarray]:
@@ -163,6 +207,8 @@ class RobotModel:
             parent_T_child = np.broadcast_to(joint.parent_T_child_zero, (count, 4, 4)).copy()
             parent_T_child[:, :3, :3] = joint.parent_T_child_zero[:3, :3] @ turn
             poses[joint.child] = poses[joint.parent] @ parent_T_child
+        for frame in self.frames:
+            poses[frame.name] = poses[frame.body] @ frame.body_T_frame
         return poses
 
     def within_limits(self, angles: np.ndarray) -> np.ndarray:

@@ -223,3 +223,74 @@ def test_rejects_two_roots(tmp_path):
                       '<axis xyz="1 0 0"/><limit lower="0" upper="1" effort="1" velocity="1"/></joint>')
     with pytest.raises(RobotModelError, match="one root link"):
         RobotModel.from_urdf(path)
+
+
+# A chain with fixed joints in every place a URDF puts them: a world link above the base, a mount
+# between two revolute joints, a tool frame at the tip and a frame hung from another frame.
+FIXED_JOINTS_URDF = (
+    '<link name="world"/><link name="base"/><link name="arm"/><link name="mount"/><link name="hand"/>'
+    '<link name="tool"/><link name="tip"/>'
+    '<joint name="to_base" type="fixed"><parent link="world"/><child link="base"/>'
+    '<origin xyz="0.1 -0.2 0.05" rpy="0 0 0.7"/></joint>'
+    '<joint name="pan" type="revolute"><parent link="base"/><child link="arm"/>'
+    '<origin xyz="0 0 0.1" rpy="0.3 0 0"/><axis xyz="0 0 1"/>'
+    '<limit lower="-2" upper="2" effort="1" velocity="1"/></joint>'
+    '<joint name="to_mount" type="fixed"><parent link="arm"/><child link="mount"/>'
+    '<origin xyz="0.02 0.01 0.2" rpy="1.1 -0.4 0.2"/></joint>'
+    '<joint name="lift" type="revolute"><parent link="mount"/><child link="hand"/>'
+    '<origin xyz="0.05 0 0.03" rpy="0 0.5 0"/><axis xyz="1 0 0"/>'
+    '<limit lower="-2" upper="2" effort="1" velocity="1"/></joint>'
+    '<joint name="to_tool" type="fixed"><parent link="hand"/><child link="tool"/>'
+    '<origin xyz="-0.0079 -0.0002 -0.098" rpy="0 3.14159 0"/></joint>'
+    '<joint name="to_tip" type="fixed"><parent link="tool"/><child link="tip"/>'
+    '<origin xyz="0 0 0.01" rpy="0.2 0 0"/></joint>')
+
+
+def test_fixed_joints_fold_into_their_bodies(tmp_path):
+    model = RobotModel.from_urdf(write_urdf(tmp_path, FIXED_JOINTS_URDF))
+    assert model.joint_names == ("pan", "lift")
+    assert model.root == "world"
+    assert set(model.links) == {"world", "base", "arm", "mount", "hand", "tool", "tip"}
+    assert [model.body_of(link) for link in ("base", "mount", "tool", "tip", "hand")] == \
+        ["world", "arm", "hand", "hand", "hand"]
+    assert [(j.parent, j.child) for j in model.joints] == [("world", "arm"), ("arm", "hand")]
+    assert model.joints_to("tip") == (0, 1) and model.joints_to("base") == () and model.joints_to("mount") == (0,)
+    np.testing.assert_array_equal(model.depends_on("mount"), [True, False])
+
+
+def test_fixed_joints_keep_every_link_frame(tmp_path):
+    """Every link's pose, fixed frames included, equals yourdfpy's own forward kinematics."""
+    import yourdfpy
+
+    path = write_urdf(tmp_path, FIXED_JOINTS_URDF)
+    model = RobotModel.from_urdf(path)
+    reference = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False)
+    rng = np.random.default_rng(11)
+    angles = rng.uniform(-2, 2, (5, 2))
+    batch = model.batch_link_poses(angles)
+    for k, sample in enumerate(angles):
+        reference.update_cfg(dict(zip(model.joint_names, sample)))
+        poses = model.link_poses(sample)
+        kinematics = model.kinematics(sample)
+        for link in model.links:
+            expected = reference.get_transform(link, "world")
+            np.testing.assert_allclose(poses[link], expected, atol=1e-12, err_msg=link)
+            np.testing.assert_allclose(batch[link][k], expected, atol=1e-12, err_msg=link)
+            np.testing.assert_allclose(kinematics.base_T_link[link], expected, atol=1e-12, err_msg=link)
+
+
+def test_point_jacobian_of_a_fixed_frame(tmp_path):
+    model = RobotModel.from_urdf(write_urdf(tmp_path, FIXED_JOINTS_URDF))
+    angles, step = np.array([0.4, -0.9]), 1e-6
+    link_p = np.array([[0.01, 0.02, -0.03]])
+    analytic = model.kinematics(angles).point_jacobian(base_points(model, angles, "tip", link_p),
+                                                       model.depends_on("tip")[None, :])
+    for joint in range(2):
+        plus, minus = angles.copy(), angles.copy()
+        plus[joint] += step
+        minus[joint] -= step
+        numeric = (base_points(model, plus, "tip", link_p) - base_points(model, minus, "tip", link_p)) / (2 * step)
+        np.testing.assert_allclose(analytic[:, :, joint], numeric, atol=1e-8)
+    assert all(np.allclose(model.link_poses(angles)[link],
+                           model.link_poses(angles)[model.body_of(link)] @ model.body_T_link(link))
+               for link in model.links)

@@ -349,10 +349,11 @@ def _judge(problem: _Problem, solution: _Solution, estimate: FrameEstimate, angl
     model, config = problem.model, problem.config
     seen_links = {o.board.link for o in problem.observations}
     if model.root not in seen_links:
+        first = model.joint_names[0]  # the joint turning about the base, whose angle trades off against the camera
         if problem.encoders is None:
-            estimate.reasons.append("no base board and no encoder prior: camera-shoulder_pan gauge unobservable")
+            estimate.reasons.append(f"no base board and no encoder prior: camera-{first} gauge unobservable")
         else:
-            estimate.reasons.append("no base board: camera pose rests on the shoulder_pan encoder")
+            estimate.reasons.append(f"no base board: camera pose rests on the {first} encoder")
     unobserved = [name for name, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
     if unobserved:
         source = "encoder + offset prior" if problem.encoders is not None else "nothing"

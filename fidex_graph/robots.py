@@ -1,13 +1,19 @@
-"""Find a robot's description (URDF + exoskeleton spec) by name or folder."""
+"""Find a robot's description (URDF, exoskeleton.toml, robot.toml) by name or folder."""
 
 from __future__ import annotations
 
 import importlib.resources
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.exoskeleton import ExoskeletonSpec, load_spec
+from fidex_graph.robot_facts import RobotFacts, load_robot_facts
 from fidex_graph.robot_model import RobotModel
+
+DESCRIPTION_FILES = ("exoskeleton.toml", "robot.toml")
 
 
 class UnknownRobotError(ValueError):
@@ -17,29 +23,55 @@ class UnknownRobotError(ValueError):
 @dataclass(frozen=True)
 class Robot:
     name: str
-    folder: Path  # robots/<name>/ holding <name>.urdf and exoskeleton.toml
+    folder: Path  # robots/<name>/ holding one .urdf, exoskeleton.toml and robot.toml
     model: RobotModel
-    spec: ExoskeletonSpec
+    spec: ExoskeletonSpec  # every board on a body link (a board given on a fixed frame is moved onto its body)
+    facts: RobotFacts
+
+    def estimator_config(self, **fields) -> EstimatorConfig:
+        """EstimatorConfig with this robot's encoder-offset priors; `fields` set the rest."""
+        fields.setdefault("offset_prior_sigma_rad", self.facts.offset_prior_sigma_rad)
+        fields.setdefault("offset_prior_mean_rad", (0.0,) * len(self.model.joints))
+        return EstimatorConfig(**fields)
+
+    def base_p_end_effector(self, angles: np.ndarray) -> np.ndarray:
+        """The end-effector point (3,) in the base frame (m) at joint angles (rad)."""
+        base_T_link = self.model.link_poses(np.asarray(angles, float))[self.facts.end_effector_link]
+        return base_T_link[:3, :3] @ self.facts.link_p_end_effector + base_T_link[:3, 3]
 
 
 def robots_root() -> Path:
     return Path(str(importlib.resources.files("fidex.robots")))
 
 
+def _is_robot_folder(folder: Path) -> bool:
+    return all((folder / name).is_file() for name in DESCRIPTION_FILES)
+
+
 def available_robots() -> list[str]:
-    return sorted(p.name for p in robots_root().iterdir() if (p / "exoskeleton.toml").is_file())
+    return sorted(p.name for p in robots_root().iterdir() if _is_robot_folder(p))
 
 
 def load_robot(name_or_folder: str) -> Robot:
     """A robot shipped in robots/ by name (e.g. "so100"), or any folder laid out the same way."""
     folder = Path(name_or_folder)
-    if not (folder / "exoskeleton.toml").is_file():
+    if not _is_robot_folder(folder):
         folder = robots_root() / name_or_folder
-    if not (folder / "exoskeleton.toml").is_file():
-        raise UnknownRobotError(f"unknown robot {name_or_folder!r} (available: {', '.join(available_robots())})")
+    if not _is_robot_folder(folder):
+        raise UnknownRobotError(f"unknown robot {name_or_folder!r}: a robot folder holds one .urdf, "
+                                f"{' and '.join(DESCRIPTION_FILES)} (available: {', '.join(available_robots())})")
     urdfs = sorted(folder.glob("*.urdf"))
     if len(urdfs) != 1:
         raise UnknownRobotError(f"{folder}: expected one .urdf file, found {len(urdfs)}")
     model = RobotModel.from_urdf(urdfs[0])
-    spec = load_spec(folder / "exoskeleton.toml", model.links)
-    return Robot(folder.name, folder, model, spec)
+    spec = _boards_on_bodies(load_spec(folder / "exoskeleton.toml", model.links), model)
+    return Robot(folder.name, folder, model, spec, load_robot_facts(folder / "robot.toml", model))
+
+
+def _boards_on_bodies(spec: ExoskeletonSpec, model: RobotModel) -> ExoskeletonSpec:
+    """The spec with each board on a fixed frame moved, at the same place, onto the body the frame
+    hangs from: the estimator, the simulator and the mounts work with bodies."""
+    boards = tuple(replace(board, link=model.body_of(board.link),
+                           link_T_board=model.body_T_link(board.link) @ board.link_T_board)
+                   if model.body_of(board.link) != board.link else board for board in spec.boards)
+    return replace(spec, boards=boards)

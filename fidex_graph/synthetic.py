@@ -32,19 +32,10 @@ from fidex_graph.projection import project
 from fidex_graph.robots import Robot
 from fidex_graph.transforms import axis_angle_to_matrix, make_transform, transform_points
 
-# Joint ranges (rad) an SO-100 plausibly works in, narrower than its URDF limits; joints not
-# listed here are sampled within their URDF limits.
-WORKING_RANGE_RAD = {
-    "shoulder_pan": (-1.9, 1.9),
-    "shoulder_lift": (-3.4, 0.1),
-    "elbow_flex": (0.0, 3.1),
-    "wrist_flex": (-1.8, 1.7),
-    "wrist_roll": (-np.pi, np.pi),
-    "gripper": (0.0, 1.5),
-}
-LOOK_AT_BASE_M = np.array([0.0, -0.15, 0.12])  # nominal look-at point, near the arm's middle
+# The joint ranges scenes are drawn from, the arm's front and the point cameras look at are the
+# robot's (robot.toml: working_range_rad, workspace).
 LOOK_AT_JITTER_M = 0.03  # the look-at point moves uniformly within +-this per base axis
-AZIMUTH_FROM_FRONT_DEG = 100.0  # camera azimuth within +-this of the arm's front (base -y)
+AZIMUTH_FROM_FRONT_DEG = 100.0  # camera azimuth within +-this of the arm's front (robot.toml workspace.front)
 ROLL_JITTER_DEG = 5.0  # camera roll about its optical axis within +-this
 MIN_FACING_BOARDS = 3
 MAX_SAMPLING_ATTEMPTS = 10_000
@@ -84,14 +75,9 @@ def world_T_base(upside_down: bool) -> np.ndarray:
 
 
 def working_range(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper joint angles (rad, model order) to sample from: WORKING_RANGE_RAD within the URDF limits."""
-    model = robot.model
-    lower, upper = model.lower.copy(), model.upper.copy()
-    for i, name in enumerate(model.joint_names):
-        if name in WORKING_RANGE_RAD:
-            low, high = WORKING_RANGE_RAD[name]
-            lower[i], upper[i] = max(lower[i], low), min(upper[i], high)
-    return lower, upper
+    """Lower and upper joint angles (rad, model order) to sample from: robot.toml's working ranges
+    within the URDF limits."""
+    return robot.facts.working_lower_rad.copy(), robot.facts.working_upper_rad.copy()
 
 
 def _base_p_keypoints(robot: Robot, angles: np.ndarray) -> np.ndarray:
@@ -132,22 +118,29 @@ def _look_at(base_p_eye: np.ndarray, base_p_target: np.ndarray, base_up: np.ndar
     return make_transform(base_R_camera, base_p_eye)
 
 
-def _sample_camera_pose(rng: np.random.Generator, distance_range: tuple[float, float],
+def _sample_camera_pose(robot: Robot, rng: np.random.Generator, distance_range: tuple[float, float],
                         elevation_deg_range: tuple[float, float], upside_down: bool) -> np.ndarray:
-    """base_T_camera (4x4, m): on a sphere around a jittered look-at point, above the mounting plane.
+    """base_T_camera (4x4, m): on a sphere around a jittered look-at point (the robot's workspace
+    centre), on the arm's front side, above the mounting plane.
 
     Distance (m) and elevation above the mounting plane (deg) are uniform in their ranges;
     the image's up is the world's up, so a ceiling-mounted arm appears upside down.
     """
-    target = LOOK_AT_BASE_M + rng.uniform(-LOOK_AT_JITTER_M, LOOK_AT_JITTER_M, 3)
+    target = robot.facts.base_p_workspace + rng.uniform(-LOOK_AT_JITTER_M, LOOK_AT_JITTER_M, 3)
     distance = rng.uniform(*distance_range)
     elevation = np.radians(rng.uniform(*elevation_deg_range))
     azimuth = np.radians(rng.uniform(-AZIMUTH_FROM_FRONT_DEG, AZIMUTH_FROM_FRONT_DEG))
     roll = np.radians(rng.uniform(-ROLL_JITTER_DEG, ROLL_JITTER_DEG))
-    horizontal = np.array([np.sin(azimuth), -np.cos(azimuth), 0.0])  # azimuth 0 is in front, at base -y
+    horizontal = _turned_about_z(robot.facts.base_front, azimuth)  # azimuth 0 is in front of the arm
     eye = target + distance * (np.cos(elevation) * horizontal + np.array([0.0, 0.0, np.sin(elevation)]))
     base_up = world_T_base(upside_down)[2, :3]  # the world z axis in the base frame
     return _look_at(eye, target, base_up, roll)
+
+
+def _turned_about_z(base_direction: np.ndarray, angle: float) -> np.ndarray:
+    """A horizontal direction (3,) turned by `angle` (rad) about base z."""
+    x, y = base_direction[0], base_direction[1]
+    return np.array([np.cos(angle) * x - np.sin(angle) * y, np.sin(angle) * x + np.cos(angle) * y, 0.0])
 
 
 DEFAULT_FOCAL_PX = 900.0  # the scenes' camera at 1280x720...
@@ -175,22 +168,25 @@ def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
         raise SceneError(f"hidden_boards names unknown boards: {sorted(unknown)}")
     for _ in range(MAX_SAMPLING_ATTEMPTS):
         angles = sample_angles(robot, rng)
-        base_T_camera = _sample_camera_pose(rng, distance_range, elevation_deg_range, upside_down)
+        base_T_camera = _sample_camera_pose(robot, rng, distance_range, elevation_deg_range, upside_down)
         scene = Scene(angles, base_T_camera, camera, tuple(hidden_boards))
         if len(facing_boards(robot, scene)) >= MIN_FACING_BOARDS:
             return scene
     raise SceneError(f"no scene with {MIN_FACING_BOARDS} facing boards in {MAX_SAMPLING_ATTEMPTS} draws")
 
 
-def simulated_encoders(angles: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Encoder readings (rad) of an SO-100 at true `angles`, and the true offsets (true = reading + offset).
+def simulated_encoders(robot: Robot, angles: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Encoder readings (rad) of the robot's STS3215 servos at true `angles`, and the true offsets
+    (true = reading + offset).
 
     The encoder sits on the motor side of the backlash (the link is up to BACKLASH_DEG either
     way of the motor), reads in 4096 ticks a turn, and its calibration has drifted: a few
-    degrees per arm joint, up to GRIPPER_OFFSET_MAX_RAD on the gripper (half-turn homing).
+    degrees per arm joint, up to GRIPPER_OFFSET_MAX_RAD on the gripper joint (half-turn homing).
     """
     offsets = np.radians(rng.normal(0.0, ARM_OFFSET_SIGMA_DEG, len(angles)))
-    offsets[-1] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD, GRIPPER_OFFSET_MAX_RAD)
+    if robot.facts.gripper_joint is not None:
+        offsets[robot.model.joint_index(robot.facts.gripper_joint)] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD,
+                                                                                   GRIPPER_OFFSET_MAX_RAD)
     motor = angles + np.radians(rng.uniform(-BACKLASH_DEG, BACKLASH_DEG, len(angles)))
     tick = 2 * np.pi / TICKS_PER_TURN
     return np.round((motor - offsets) / tick) * tick, offsets

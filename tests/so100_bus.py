@@ -8,8 +8,11 @@ with mid = (range_min + range_max) / 2.
 
 import math
 
-from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
+from fidex.service.actuator.lerobot_calibration import MotorCalibration
+from fidex_graph.robots import load_robot
 from servo_bus_emulator import HOMING_OFFSET, MAX_LIMIT, MIN_LIMIT, EmulatedServo
+
+SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 
 ENTRIES = {  # (homing_offset, range_min, range_max) per joint, as LeRobot might have recorded
     "shoulder_pan": (-1000, 758, 3292), "shoulder_lift": (1311, 822, 3140), "elbow_flex": (-1519, 850, 3080),

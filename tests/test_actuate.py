@@ -52,7 +52,7 @@ class RecordingArm(ArmDevice):
 
 @pytest.fixture
 def limits(so100):
-    return SafetyLimits.from_model(so100.model, estimate_stale_after_s=float("inf"))
+    return SafetyLimits.from_robot(so100, estimate_stale_after_s=float("inf"))
 
 
 def middle(so100):
@@ -167,7 +167,7 @@ def test_out_of_limit_targets_are_clamped_to_the_limits(so100, limits, peers):
 
 def test_stale_commands_hold_the_position(so100, peers, caplog):
     service_side, client_side = peers
-    limits = SafetyLimits.from_model(so100.model, command_stale_after_s=0.2, estimate_stale_after_s=float("inf"))
+    limits = SafetyLimits.from_robot(so100, command_stale_after_s=0.2, estimate_stale_after_s=float("inf"))
     arm = RecordingArm(so100.model.joint_names, middle(so100))
     send = commander(client_side)
     with caplog.at_level("WARNING", logger="fidex.service.actuator_service"), \
@@ -182,7 +182,7 @@ def test_stale_commands_hold_the_position(so100, peers, caplog):
 
 def test_commands_wait_for_the_estimators_liveliness_token(so100, peers):
     service_side, client_side = peers
-    limits = SafetyLimits.from_model(so100.model)
+    limits = SafetyLimits.from_robot(so100)
     arm = RecordingArm(so100.model.joint_names, middle(so100))
     send = commander(client_side)
     target = {"elbow_flex": middle(so100)["elbow_flex"] + 0.05}

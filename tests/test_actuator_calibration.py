@@ -10,10 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from fidex.service.actuator.lerobot_calibration import (SO100_MOTOR_IDS, CalibrationError, MotorCalibration,
+from fidex.service.actuator.lerobot_calibration import (CalibrationError, MotorCalibration,
                                                   apply_offsets, calibration_path, calibration_root,
                                                   check_motor_map, load_calibration, rad_to_ticks,
                                                   save_calibration, ticks_to_rad)
+from fidex_graph.robots import load_robot
+
+SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 
 # A file as LeRobot writes one (json.dump, indent 4), with FACTS.md's example entry first.
 LEROBOT_FILE = {
@@ -45,7 +48,7 @@ def test_a_lerobot_file_loads_in_order(calibration_file):
     assert calibration["shoulder_pan"] == MotorCalibration(1, 0, -1000, 758, 3292)
     assert calibration["shoulder_pan"].mid_ticks == 2025.0
     assert calibration["wrist_roll"].full_turn and not calibration["gripper"].full_turn
-    check_motor_map(calibration)
+    check_motor_map(calibration, SO100_MOTOR_IDS)
 
 
 def test_saving_round_trips_and_keeps_a_backup(calibration_file):
@@ -86,13 +89,14 @@ def test_malformed_files_are_refused_with_the_file_named(tmp_path, text, words):
 
 
 def test_the_motor_map_is_lerobots():
+    """robot.toml's motors for the SO-100 are LeRobot's SOFollower motor table."""
     assert SO100_MOTOR_IDS == {"shoulder_pan": 1, "shoulder_lift": 2, "elbow_flex": 3, "wrist_flex": 4,
                                "wrist_roll": 5, "gripper": 6}
     calibration = {name: MotorCalibration(**entry) for name, entry in LEROBOT_FILE.items()}
     with pytest.raises(CalibrationError, match="expected"):
-        check_motor_map({k: v for k, v in calibration.items() if k != "gripper"})
+        check_motor_map({k: v for k, v in calibration.items() if k != "gripper"}, SO100_MOTOR_IDS)
     with pytest.raises(CalibrationError, match="ids"):
-        check_motor_map({**calibration, "gripper": MotorCalibration(7, 0, 0, 1, 9)})
+        check_motor_map({**calibration, "gripper": MotorCalibration(7, 0, 0, 1, 9)}, SO100_MOTOR_IDS)
 
 
 def test_calibration_paths_follow_lerobot():

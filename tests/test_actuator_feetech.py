@@ -12,14 +12,14 @@ import serial
 
 from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.feetech import FeetechArm, FeetechError, decode_sign_magnitude, encode_sign_magnitude
-from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS
 from servo_bus_emulator import (GOAL_POSITION, HOMING_OFFSET, MAX_LIMIT, MIN_LIMIT, PING, SYNC_READ,
                                 SYNC_WRITE, EmulatedServo, ServoBusEmulator, packet)
-from so100_bus import ACTUAL, CALIBRATION, ENTRIES, REPLY_TIMEOUT_MS, TICK_RAD, calibrated_servo, expected_reading
+from so100_bus import (ACTUAL, CALIBRATION, ENTRIES, REPLY_TIMEOUT_MS, SO100_MOTOR_IDS, TICK_RAD, calibrated_servo,
+                       expected_reading)
 
 
 def feetech_arm(port, **options):
-    return FeetechArm(port, CALIBRATION, reply_timeout_ms=REPLY_TIMEOUT_MS, **options)
+    return FeetechArm(port, CALIBRATION, SO100_MOTOR_IDS, reply_timeout_ms=REPLY_TIMEOUT_MS, **options)
 
 
 @pytest.fixture

@@ -13,8 +13,10 @@ import pytest
 from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.lerobot_backend import (LeRobotArm, LeRobotUnavailableError, lerobot_to_rad, rad_to_lerobot,
                                               so_follower_arm)
-from fidex.service.actuator.lerobot_calibration import SO100_MOTOR_IDS, MotorCalibration
+from fidex.service.actuator.lerobot_calibration import MotorCalibration
+from fidex_graph.robots import load_robot
 
+SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 RANGES = {"shoulder_pan": (758, 3292), "shoulder_lift": (822, 3140), "elbow_flex": (850, 3080),
           "wrist_flex": (870, 3210), "wrist_roll": (0, 4095), "gripper": (2025, 3495)}
 
@@ -58,14 +60,14 @@ class FakeFollower:
 def test_a_missing_lerobot_is_one_clear_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "lerobot", None)  # makes `import lerobot...` fail, installed or not
     with pytest.raises(LeRobotUnavailableError, match="pip install lerobot") as raised:
-        so_follower_arm("/dev/ttyACM0", "my_arm")
+        so_follower_arm("/dev/ttyACM0", "my_arm", SO100_MOTOR_IDS)
     assert "\n" not in str(raised.value)
 
 
 @pytest.mark.parametrize("drive_mode", [0, 1])
 def test_readings_are_the_ticks_in_radians(drive_mode):
     robot = FakeFollower(gripper_drive_mode=drive_mode)
-    with LeRobotArm(robot) as arm:
+    with LeRobotArm(robot, SO100_MOTOR_IDS) as arm:
         assert robot.connected and arm.joint_names == tuple(SO100_MOTOR_IDS)
         readings = arm.read()
         for name, (low, high) in RANGES.items():
@@ -77,7 +79,7 @@ def test_readings_are_the_ticks_in_radians(drive_mode):
 @pytest.mark.parametrize("drive_mode", [0, 1])
 def test_targets_become_lerobot_units_clamped_to_the_range(drive_mode):
     robot = FakeFollower(gripper_drive_mode=drive_mode)
-    with LeRobotArm(robot) as arm:
+    with LeRobotArm(robot, SO100_MOTOR_IDS) as arm:
         sent = arm.send({"elbow_flex": 0.5, "gripper": 0.2, "wrist_flex": -9.0})
         assert robot.last_action["elbow_flex.pos"] == pytest.approx(math.degrees(0.5))
         gripper_ticks = (2025 + 3495) / 2 + 0.2 * 4095 / (2 * math.pi)
@@ -100,7 +102,7 @@ def test_the_conversions_invert_each_other():
 def test_an_uncalibrated_arm_is_refused_and_released():
     robot = FakeFollower(calibrated=False)
     with pytest.raises(DeviceError, match="lerobot-calibrate"):
-        LeRobotArm(robot).connect()
+        LeRobotArm(robot, SO100_MOTOR_IDS).connect()
     assert not robot.connected
     with pytest.raises(DeviceError, match="not connected"):
-        LeRobotArm(FakeFollower()).read()
+        LeRobotArm(FakeFollower(), SO100_MOTOR_IDS).read()

@@ -12,10 +12,11 @@ import pytest
 from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.feetech import FeetechArm
 from fidex.service.actuator.lerobot_backend import LeRobotArm, so_follower_arm
-from fidex.service.actuator.lerobot_calibration import (SO100_MOTOR_IDS, MotorCalibration, apply_offsets,
-                                                        load_calibration, save_calibration)
+from fidex.service.actuator.lerobot_calibration import (MotorCalibration, apply_offsets, load_calibration,
+                                                        save_calibration)
 from servo_bus_emulator import ServoBusEmulator
-from so100_bus import CALIBRATION, ENTRIES, REPLY_TIMEOUT_MS, TICK_RAD, calibrated_servo, expected_reading
+from so100_bus import (CALIBRATION, ENTRIES, REPLY_TIMEOUT_MS, SO100_MOTOR_IDS, TICK_RAD, calibrated_servo,
+                       expected_reading)
 
 pytestmark = pytest.mark.lerobot
 ROBOT_ID = "emulated_arm"
@@ -35,7 +36,7 @@ def calibration_dir(tmp_path):
 
 
 def lerobot_arm(port, calibration_dir) -> LeRobotArm:
-    return so_follower_arm(port, ROBOT_ID, calibration_dir)
+    return so_follower_arm(port, ROBOT_ID, SO100_MOTOR_IDS, calibration_dir)
 
 
 def ticks_for(angle_rad, name, entries=ENTRIES):
@@ -84,7 +85,7 @@ def test_readings_are_the_registers_through_the_calibration(bus, calibration_dir
 def test_lerobot_and_fidex_drivers_read_the_same_arm_alike(bus, calibration_dir):
     with lerobot_arm(bus.port, calibration_dir) as arm:
         through_lerobot = arm.read()
-    with FeetechArm(bus.port, CALIBRATION, reply_timeout_ms=REPLY_TIMEOUT_MS) as arm:
+    with FeetechArm(bus.port, CALIBRATION, SO100_MOTOR_IDS, reply_timeout_ms=REPLY_TIMEOUT_MS) as arm:
         through_fidex = arm.read()
     assert through_lerobot == pytest.approx(through_fidex, abs=1e-9)
 
@@ -159,7 +160,8 @@ def test_the_file_fidex_calibrate_writes_is_lerobots_and_both_read_it_alike(bus,
         assert isinstance(robot.calibration[name], LeRobotCalibration)
         assert vars(robot.calibration[name]) == vars(entry)
 
-    with FeetechArm(bus.port, written, write_calibration=True, reply_timeout_ms=REPLY_TIMEOUT_MS) as arm:
+    with FeetechArm(bus.port, written, SO100_MOTOR_IDS, write_calibration=True,
+                    reply_timeout_ms=REPLY_TIMEOUT_MS) as arm:
         through_fidex = arm.read()  # the servos now hold the new homing offsets
     with lerobot_arm(bus.port, tmp_path) as arm:  # LeRobot finds its file in the servos: calibrated
         through_lerobot = arm.read()

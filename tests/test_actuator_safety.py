@@ -15,7 +15,7 @@ JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_ro
 
 @pytest.fixture(scope="module")
 def limits(so100):
-    return SafetyLimits.from_model(so100.model, max_step_rad=0.1, max_velocity_rad_s=1.0)
+    return SafetyLimits.from_robot(so100, max_step_rad=0.1, max_velocity_rad_s=1.0)
 
 
 def test_limits_come_from_the_urdf(so100, limits):
@@ -24,7 +24,7 @@ def test_limits_come_from_the_urdf(so100, limits):
     assert set(limits.lower) == set(so100.model.joint_names)
     assert limits.max_offset_rad["gripper"] == GRIPPER_MAX_OFFSET_RAD
     assert limits.max_offset_rad["elbow_flex"] == ARM_MAX_OFFSET_RAD
-    tighter = SafetyLimits.from_model(so100.model, max_offset_rad={"gripper": 0.1})
+    tighter = SafetyLimits.from_robot(so100, max_offset_rad={"gripper": 0.1})
     assert tighter.max_offset_rad["gripper"] == 0.1 and tighter.max_offset_rad["wrist_flex"] == ARM_MAX_OFFSET_RAD
 
 
@@ -123,7 +123,7 @@ motion = st.fixed_dictionaries({"max_step_rad": st.floats(1e-6, 10.0), "max_velo
        current=st.dictionaries(st.sampled_from(JOINTS), st.one_of(any_float, near_float), max_size=6),
        dt_s=st.one_of(any_float, st.floats(1e-9, 10.0)), motion=motion)
 def test_nothing_outside_the_envelope_is_ever_sent(so100, targets, current, dt_s, motion):
-    limits = SafetyLimits.from_model(so100.model, **motion)
+    limits = SafetyLimits.from_robot(so100, **motion)
     command = safe_command(targets, current, limits, dt_s)
     assert not (command.sent and command.rejected)
     assert set(command.sent) <= set(targets) & set(JOINTS)
@@ -139,7 +139,7 @@ def test_nothing_outside_the_envelope_is_ever_sent(so100, targets, current, dt_s
        moves=st.fixed_dictionaries({name: st.floats(-1.0, 1.0) for name in JOINTS}), motion=motion)
 def test_reasonable_commands_are_never_refused(so100, current, moves, motion):
     """Readings within the limits and finite targets always give a command: clamped, never refused."""
-    limits = SafetyLimits.from_model(so100.model, **motion)
+    limits = SafetyLimits.from_robot(so100, **motion)
     current = {name: min(max(value, limits.lower[name]), limits.upper[name]) for name, value in current.items()}
     targets = {name: current[name] + moves[name] for name in JOINTS}
     command = safe_command(targets, current, limits, dt_s=0.05)

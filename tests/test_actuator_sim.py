@@ -40,7 +40,7 @@ def test_sim_arm_reads_and_commands_in_the_calibrated_frame(world):
 
 
 def test_sim_arm_behind_the_safety_envelope(world, so100):
-    limits = SafetyLimits.from_model(so100.model, max_step_rad=0.05, max_velocity_rad_s=1.0)
+    limits = SafetyLimits.from_robot(so100, max_step_rad=0.05, max_velocity_rad_s=1.0)
     with SimArm(world) as arm:
         current = arm.read()
         command = safe_command({"shoulder_pan": 2.0}, current, limits, dt_s=0.1)

@@ -22,25 +22,24 @@ def test_mask_iou():
 
 
 def test_scores_of_a_perfect_and_an_off_estimate(so100):
-    model = so100.model
     angles = np.array([0.3, -1.2, 1.4, 0.6, -0.4, 0.5])
     camera = np.eye(4)
     camera[:3, 3] = [0.4, -0.3, 0.5]
     mask = np.ones((3, 3), bool)
-    perfect = score(model, angles, camera, mask, angles, camera, mask, 1.0)
+    perfect = score(so100, angles, camera, mask, angles, camera, mask, 1.0)
     assert perfect.joint_l2_rad == 0 and perfect.ee_trans_mm == 0 and perfect.cam_trans_mm == 0
     assert perfect.mask_iou == 1.0 and not failed(perfect, np.ones(6, bool))
     off = angles.copy()
     off[0] += np.radians(6)
     moved = camera.copy()
     moved[0, 3] += 0.01
-    wrong = score(model, angles, camera, mask, off, moved, mask, 1.0)
+    wrong = score(so100, angles, camera, mask, off, moved, mask, 1.0)
     assert wrong.cam_trans_mm == pytest.approx(10.0)
     assert wrong.joint_l2_rad == pytest.approx(np.radians(6))
     # Turning the pan by 6 deg moves the end effector along a circle of its distance to the pan axis.
     assert wrong.ee_trans_mm > 10
     assert failed(wrong, np.ones(6, bool)) and not failed(wrong, np.zeros(6, bool))
-    nothing = score(model, angles, camera, mask, None, None, None, 1.0)
+    nothing = score(so100, angles, camera, mask, None, None, None, 1.0)
     assert not nothing.answered and failed(nothing, np.zeros(6, bool))
 
 

@@ -26,7 +26,7 @@ def scene_files(so100, tmp_path_factory):
         scene = sample_scene(so100, rng)
         path = folder / f"scene{seed}.png"
         cv2.imwrite(str(path), render_scene(so100, scene, rng))
-        values, _ = simulated_encoders(scene.angles, rng)
+        values, _ = simulated_encoders(so100, scene.angles, rng)
         paths.append(path)
         readings.append(dict(zip(so100.model.joint_names, values.tolist())))
         scenes.append(scene)

@@ -97,7 +97,7 @@ class FakeServices:
 
 @pytest.fixture
 def limits(so100):
-    return SafetyLimits.from_model(so100.model)
+    return SafetyLimits.from_robot(so100)
 
 
 def test_ramp_toward_steps_by_at_most_max_step_and_lands_on_the_goal():

@@ -27,7 +27,7 @@ def logged(so100, tmp_path_factory):
         rng = np.random.default_rng([11, index])
         scene = sample_scene(so100, rng)
         image = render_scene(so100, scene, rng)
-        readings = dict(zip(so100.model.joint_names, simulated_encoders(scene.angles, rng)[0].tolist()))
+        readings = dict(zip(so100.model.joint_names, simulated_encoders(so100, scene.angles, rng)[0].tolist()))
         frames.append((scene, image, readings))
     camera = frames[0][0].camera
     blank = np.full_like(frames[0][1], 128)

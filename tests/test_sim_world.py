@@ -62,7 +62,7 @@ def posed(so100):
     The sensor is left perfect here: these tests check geometry, not the detector's noise tolerance.
     """
     rng = np.random.default_rng(0)
-    faults = ArmFaults.sample(rng, so100.model.joint_names)
+    faults = ArmFaults.sample(rng, so100.model.joint_names, so100.facts.gripper_joint)
     style = replace(SceneStyle.sample(rng), blur_sigma_px=0.0, noise_std=0.0)
     world = SimWorld(so100, rng, FULL_CAMERA, looking_at(ALL_BOARDS_EYE, ALL_BOARDS_LOOK_AT), faults=faults,
                      style=style, initial_angles=ALL_BOARDS_ANGLES)
@@ -89,7 +89,8 @@ def centre_pixel(camera_T_board):
 
 def test_link_poses_match_the_robot_model(so100):
     rng = np.random.default_rng(1)
-    with SimWorld(so100, rng, SMALL_CAMERA, np.eye(4), faults=ArmFaults.sample(rng, so100.model.joint_names),
+    with SimWorld(so100, rng, SMALL_CAMERA, np.eye(4),
+                  faults=ArmFaults.sample(rng, so100.model.joint_names, so100.facts.gripper_joint),
                   style=SceneStyle.plain()) as world:
         for _ in range(5):
             angles = rng.uniform(so100.model.lower, so100.model.upper)
@@ -117,7 +118,7 @@ def test_encoders_read_the_quantised_motor_minus_the_offset(so100):
 
 def test_gravity_sags_a_loaded_joint_through_the_play_and_the_controller(so100):
     rng = np.random.default_rng(3)
-    offsets = ArmFaults.sample(rng, so100.model.joint_names).offsets_rad
+    offsets = ArmFaults.sample(rng, so100.model.joint_names, so100.facts.gripper_joint).offsets_rad
     faults = ArmFaults(np.radians(np.full(6, 0.75)), offsets)
     servo = ServoModel()
     lift = so100.model.joint_index("shoulder_lift")

@@ -181,10 +181,10 @@ def test_unknown_hidden_board_is_refused(robot):
         synthetic.sample_scene(robot, np.random.default_rng(0), hidden_boards=("elbow",))
 
 
-def look_at_geometry(scene):
+def look_at_geometry(robot, scene):
     """Along-axis distance (m) and off-axis miss (m) of the nominal look-at point, and elevation (deg)."""
     eye, forward = scene.base_T_camera[:3, 3], scene.base_T_camera[:3, 2]
-    to_target = synthetic.LOOK_AT_BASE_M - eye
+    to_target = robot.facts.base_p_workspace - eye
     along = to_target @ forward
     miss = np.linalg.norm(to_target - along * forward)
     return along, miss, np.degrees(np.arcsin(-forward[2]))
@@ -197,7 +197,7 @@ def test_sampled_scenes_are_in_range(robot, upside_down):
     for seed in range(50):
         scene = synthetic.sample_scene(robot, np.random.default_rng(seed), upside_down=upside_down)
         assert len(synthetic.facing_boards(robot, scene)) >= 3
-        along, miss, elevation = look_at_geometry(scene)
+        along, miss, elevation = look_at_geometry(robot, scene)
         assert 0.45 - jitter <= along <= 0.8 + jitter
         assert miss <= jitter
         assert 30.0 - 1e-9 <= elevation <= 65.0 + 1e-9  # seen from the arm's side of its mount

@@ -73,7 +73,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     try:
         robot = load_robot(args.robot)
-        limits = SafetyLimits.from_model(robot.model, max_step_rad=args.max_step,
+        limits = SafetyLimits.from_robot(robot, max_step_rad=args.max_step,
                                          max_velocity_rad_s=args.max_velocity,
                                          command_stale_after_s=args.command_timeout,
                                          estimate_stale_after_s=args.estimate_timeout)

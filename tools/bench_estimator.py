@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.board_observation import group_by_board
-from fidex_graph.config import EstimatorConfig
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
@@ -39,12 +38,12 @@ from fidex_graph.transforms import invert, rotation_angle
 OBSERVABLE_BOUND_DEG = 1.0
 WRONG_BRANCH_DEG = 5.0
 
-METHODS = {
-    "corners_enc": (EstimatorConfig(formulation="corners"), True),
-    "corners_noenc": (EstimatorConfig(formulation="corners"), False),
-    "corners_noshift_enc": (EstimatorConfig(formulation="corners", model_corner_shift=False), True),
-    "pose_priors_enc": (EstimatorConfig(formulation="pose_priors"), True),
-    "pose_priors_noenc": (EstimatorConfig(formulation="pose_priors"), False),
+METHODS = {  # EstimatorConfig fields (beyond the robot's offset priors), and whether encoders are given
+    "corners_enc": ({"formulation": "corners"}, True),
+    "corners_noenc": ({"formulation": "corners"}, False),
+    "corners_noshift_enc": ({"formulation": "corners", "model_corner_shift": False}, True),
+    "pose_priors_enc": ({"formulation": "pose_priors"}, True),
+    "pose_priors_noenc": ({"formulation": "pose_priors"}, False),
 }
 
 
@@ -96,11 +95,11 @@ def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
         start = time.perf_counter()
         image = render_scene(robot, scene, rng)
         render_ms.append((time.perf_counter() - start) * 1e3)
-        readings, _ = simulated_encoders(scene.angles, rng)
+        readings, _ = simulated_encoders(robot, scene.angles, rng)
         encoders = dict(zip(model.joint_names, readings.tolist()))
         # The full path a user runs, image to JSON text, timed on the default method.
         start = time.perf_counter()
-        result = FramePipeline(robot, scene.camera).process(image, encoders)
+        result = FramePipeline(robot, scene.camera, robot.estimator_config()).process(image, encoders)
         json.dumps(frame_json("bench", robot.name, result))
         pipeline_ms.append((time.perf_counter() - start) * 1e3)
         observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
@@ -118,10 +117,10 @@ def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
                                 noise_px, recovered_noise_px).joint_sigmas
         observable = bound < np.radians(OBSERVABLE_BOUND_DEG)
         estimates = {}
-        for name, (config, with_encoders) in METHODS.items():
+        for name, (fields, with_encoders) in METHODS.items():
             estimates[name] = estimate_frame(model, observations, scene.camera,
                                              (scene.camera.width, scene.camera.height),
-                                             encoders if with_encoders else None, config)
+                                             encoders if with_encoders else None, robot.estimator_config(**fields))
             _score(tallies[name], estimates[name], scene, observable, bound, model)
         if frame_sink is not None:
             frame_sink(frame_record(index, observations, estimates, model))

@@ -130,7 +130,7 @@ def image_offsets(args, robot: Robot) -> list[JointOffset]:
         image = read_image(args.image)
     except ImageError as err:
         raise CalibrateError(str(err)) from None
-    estimate = FramePipeline(robot, camera).process(image, readings).estimate
+    estimate = FramePipeline(robot, camera, robot.estimator_config()).process(image, readings).estimate
     if estimate.offsets is None:
         raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")
     return [JointOffset(name, estimate.offsets[name], estimate.offset_sigmas[name],
@@ -215,7 +215,7 @@ def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLi
 
 def write_offsets(args, robot: Robot, offsets: list[JointOffset]) -> None:
     signs = read_motor_map(args.motor_map, robot)
-    chosen, skipped = writable(offsets, signs, SafetyLimits.from_model(robot.model), math.radians(args.max_sigma))
+    chosen, skipped = writable(offsets, signs, SafetyLimits.from_robot(robot), math.radians(args.max_sigma))
     for reason in skipped:
         print(f"not writing {reason}", file=sys.stderr)
     if not chosen:

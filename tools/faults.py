@@ -126,7 +126,7 @@ class Deployment:
         self.runs: dict[str, int] = defaultdict(int)  # starts per role
         self.current: dict[str, str] = {}  # role -> the child name of its current run
         self.commander = Commander(self)
-        self.limits = SafetyLimits.from_model(self.robot.model)
+        self.limits = SafetyLimits.from_robot(self.robot)
 
     @property
     def client_flags(self) -> list[str]:

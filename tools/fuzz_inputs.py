@@ -80,7 +80,7 @@ def _robot():
 
 @cache
 def _pipeline():
-    return FramePipeline(_robot(), None)
+    return FramePipeline(_robot(), None, _robot().estimator_config())
 
 
 def _write(scratch: Path, name: str, data: bytes) -> Path:

@@ -54,11 +54,12 @@ def robot_errors(robot, camera: CameraIntrinsics, estimated: CameraIntrinsics, s
     estimated through the true and through the calibrated intrinsics, with encoders."""
     canvas = lens_canvas(camera)
     results = {"true": ([], []), "calibrated": ([], [])}
-    pipelines = {"true": FramePipeline(robot, camera), "calibrated": FramePipeline(robot, estimated)}
+    pipelines = {"true": FramePipeline(robot, camera, robot.estimator_config()),
+                 "calibrated": FramePipeline(robot, estimated, robot.estimator_config())}
     for _ in range(scenes):
         scene = sample_scene(robot, rng, canvas.ideal)
         image = through_lens(canvas, render_scene(robot, scene, rng))
-        readings, _ = simulated_encoders(scene.angles, rng)
+        readings, _ = simulated_encoders(robot, scene.angles, rng)
         encoders = dict(zip(robot.model.joint_names, readings.tolist()))
         for name, pipeline in pipelines.items():
             estimate = pipeline.process(image, encoders).estimate

@@ -117,7 +117,7 @@ def run(args) -> int:
             except SourceError as err:
                 print(f"fidex serve: {err}", file=sys.stderr)
                 return 2
-            with source, EstimatorService(session, robot, source, settings=settings,
+            with source, EstimatorService(session, robot, source, config=robot.estimator_config(), settings=settings,
                                           refinement=args.refinement) as service:
                 try:
                     service.run(stop)

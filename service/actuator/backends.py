@@ -35,7 +35,7 @@ def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, 
     if (calibration is None) == (robot_id is None):
         raise BackendError("feetech: give exactly one of calibration (a file) and robot_id (LeRobot's robot id)")
     path = Path(calibration) if calibration is not None else calibration_path(robot_id)
-    return FeetechArm(port, load_calibration(path), baudrate=baudrate or DEFAULT_BAUDRATE,
+    return FeetechArm(port, load_calibration(path), robot.facts.motor_ids, baudrate=baudrate or DEFAULT_BAUDRATE,
                       write_calibration=write_calibration,
                       reply_timeout_ms=reply_timeout_ms or DEFAULT_REPLY_TIMEOUT_MS)
 
@@ -43,7 +43,8 @@ def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, 
 def _lerobot(robot: Robot, *, port: str, robot_id: str, calibration_dir: str | Path | None = None) -> ArmDevice:
     from fidex.service.actuator.lerobot_backend import so_follower_arm
 
-    return so_follower_arm(port, robot_id, None if calibration_dir is None else Path(calibration_dir))
+    return so_follower_arm(port, robot_id, robot.facts.motor_ids,
+                           None if calibration_dir is None else Path(calibration_dir))
 
 
 def _sim(robot: Robot, *, world) -> ArmDevice:

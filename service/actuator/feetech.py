@@ -83,20 +83,20 @@ class _Port(scs.PortHandler):
 
 
 class FeetechArm(ArmDevice):
-    """An SO-100 whose six servos answer on one serial port, read and driven through a LeRobot calibration.
+    """An SO-100 or SO-101 whose servos answer on one serial port, read and driven through a LeRobot calibration.
 
     port: the serial device (e.g. /dev/ttyACM0). calibration: the arm's LeRobot calibration, motors
-    named as the URDF joints at ids 1..6. The servos must hold that calibration in their registers
+    named as the URDF joints at the ids of `motor_ids` (robot.toml's `motors`). The servos must hold that calibration in their registers
     (LeRobot writes it when it calibrates); with `write_calibration` connect writes it into them
     first, with torque off, so the arm must be resting or supported. On disconnect torque goes off,
     as in LeRobot, unless `disable_torque_on_disconnect` is False. A servo that has not answered
     `reply_timeout_ms` (ms) after a request has gone out is taken as silent.
     """
 
-    def __init__(self, port: str, calibration: Mapping[str, MotorCalibration], *, baudrate: int = DEFAULT_BAUDRATE,
-                 write_calibration: bool = False, disable_torque_on_disconnect: bool = True,
-                 reply_timeout_ms: float = DEFAULT_REPLY_TIMEOUT_MS):
-        check_motor_map(calibration)
+    def __init__(self, port: str, calibration: Mapping[str, MotorCalibration], motor_ids: Mapping[str, int], *,
+                 baudrate: int = DEFAULT_BAUDRATE, write_calibration: bool = False,
+                 disable_torque_on_disconnect: bool = True, reply_timeout_ms: float = DEFAULT_REPLY_TIMEOUT_MS):
+        check_motor_map(calibration, motor_ids)
         self.port = port
         self.baudrate = baudrate
         self.reply_timeout_ms = reply_timeout_ms

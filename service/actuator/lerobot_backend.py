@@ -28,16 +28,18 @@ class LeRobotUnavailableError(DeviceError):
     """lerobot (or its SOFollower) cannot be imported."""
 
 
-def so_follower_arm(port: str, robot_id: str, calibration_dir: Path | None = None) -> "LeRobotArm":
-    """An SO-100 on `port` driven by LeRobot with its calibration `robot_id` (LeRobot's --robot.id);
-    `calibration_dir` defaults to LeRobot's own (<root>/robots/so_follower)."""
+def so_follower_arm(port: str, robot_id: str, motor_ids: Mapping[str, int],
+                    calibration_dir: Path | None = None) -> "LeRobotArm":
+    """An SO-100 or SO-101 on `port` driven by LeRobot with its calibration `robot_id` (LeRobot's
+    --robot.id), its motors at `motor_ids` (robot.toml's); `calibration_dir` defaults to LeRobot's own
+    (<root>/robots/so_follower)."""
     try:
         from lerobot.robots.so_follower import SOFollower, SOFollowerRobotConfig
     except ImportError as error:
         raise LeRobotUnavailableError(f"the lerobot backend needs LeRobot with lerobot.robots.so_follower: "
                                       f"pip install lerobot (import failed: {error})") from None
     config = SOFollowerRobotConfig(port=port, id=robot_id, calibration_dir=calibration_dir, use_degrees=True)
-    return LeRobotArm(SOFollower(config))
+    return LeRobotArm(SOFollower(config), motor_ids)
 
 
 def lerobot_to_rad(value: float, mode: str, motor: MotorCalibration) -> float:
@@ -65,8 +67,9 @@ class LeRobotArm(ArmDevice):
     """Wraps a not-yet-connected SOFollower (or anything with its connect / is_calibrated /
     calibration / bus.motors / get_observation / send_action / disconnect)."""
 
-    def __init__(self, robot):
+    def __init__(self, robot, motor_ids: Mapping[str, int]):
         self.robot = robot
+        self.motor_ids = dict(motor_ids)  # joint name -> bus id the calibration must give
         self.joint_names = tuple(robot.bus.motors)
         self._calibration: Calibration | None = None
 
@@ -80,7 +83,7 @@ class LeRobotArm(ArmDevice):
                                   f"{getattr(self.robot, 'id', '?')!r}: run lerobot-calibrate first")
             calibration = {name: MotorCalibration(c.id, c.drive_mode, c.homing_offset, c.range_min, c.range_max)
                            for name, c in self.robot.calibration.items()}
-            check_motor_map(calibration, source="LeRobot's calibration")
+            check_motor_map(calibration, self.motor_ids, source="LeRobot's calibration")
         except BaseException:
             self.robot.disconnect()
             raise

@@ -1,7 +1,7 @@
 """LeRobot's servo calibration files, their tick <-> radian conversion, and applying fidex's offsets.
 
-A file is JSON, one entry per motor, keyed by LeRobot's motor name (the SO-100's are fidex's URDF
-joint names):
+A file is JSON, one entry per motor, keyed by LeRobot's motor name (the SO-100's and SO-101's are
+fidex's URDF joint names; their bus ids are robot.toml's `motors`):
 
     {"shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": -1000, "range_min": 758, "range_max": 3292}, ...}
 
@@ -31,8 +31,6 @@ from pathlib import Path
 LEROBOT_TICKS_PER_TURN = 4095  # LeRobot's degrees mode scales by 4095 ticks per 360 deg (the encoder has 4096)
 ENCODER_TICKS = 4096  # present positions lie in 0 .. ENCODER_TICKS - 1
 HOMING_OFFSET_LIMIT = 2047  # sign-magnitude register, sign in bit 11
-SO100_MOTOR_IDS = {"shoulder_pan": 1, "shoulder_lift": 2, "elbow_flex": 3, "wrist_flex": 4, "wrist_roll": 5,
-                   "gripper": 6}  # LeRobot's SO-100 motor names, which are fidex's joint names, and bus ids
 ROBOT_TYPE = "so_follower"  # LeRobot's folder for SO-100/101 follower calibrations
 _FIELDS = ("id", "drive_mode", "homing_offset", "range_min", "range_max")
 
@@ -132,7 +130,7 @@ def apply_offsets(calibration: Mapping[str, MotorCalibration], offsets_rad: Mapp
     return out
 
 
-def check_motor_map(calibration: Mapping[str, MotorCalibration], motor_ids: Mapping[str, int] = SO100_MOTOR_IDS,
+def check_motor_map(calibration: Mapping[str, MotorCalibration], motor_ids: Mapping[str, int],
                     source: str = "calibration") -> None:
     """CalibrationError unless the calibration has exactly the motors of `motor_ids`, at those ids."""
     if set(calibration) != set(motor_ids):

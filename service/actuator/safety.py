@@ -14,10 +14,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.robots import Robot
 
 ARM_MAX_OFFSET_RAD = 0.25  # a fair LeRobot calibration leaves arm joints a few degrees off
-GRIPPER_JOINT = "gripper"
 GRIPPER_MAX_OFFSET_RAD = 1.0  # half-turn homing can leave the jaw ~0.8 rad off (FACTS.md "Servos")
 
 
@@ -58,11 +57,13 @@ class SafetyLimits:
         object.__setattr__(self, "max_offset_rad", offsets)
 
     @classmethod
-    def from_model(cls, model: RobotModel, *, max_offset_rad: Mapping[str, float] | None = None,
+    def from_robot(cls, robot: Robot, *, max_offset_rad: Mapping[str, float] | None = None,
                    **motion) -> "SafetyLimits":
         """The URDF's joint limits; offsets bounded by ARM_MAX_OFFSET_RAD, GRIPPER_MAX_OFFSET_RAD on the
-        gripper, unless `max_offset_rad` says otherwise per joint; `motion` sets the other fields."""
-        offsets = {name: GRIPPER_MAX_OFFSET_RAD if name == GRIPPER_JOINT else ARM_MAX_OFFSET_RAD
+        gripper joint (robot.toml's), unless `max_offset_rad` says otherwise per joint; `motion` sets the
+        other fields."""
+        model = robot.model
+        offsets = {name: GRIPPER_MAX_OFFSET_RAD if name == robot.facts.gripper_joint else ARM_MAX_OFFSET_RAD
                    for name in model.joint_names}
         offsets.update(max_offset_rad or {})
         return cls(dict(zip(model.joint_names, model.lower.tolist())),

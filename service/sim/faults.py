@@ -1,4 +1,4 @@
-"""What makes a real SO-100 hard to read: servo compliance, gear play, coarse encoders, bad calibration.
+"""What makes a real SO-100 or SO-101 hard to read: servo compliance, gear play, coarse encoders, bad calibration.
 
 Each joint is a motor joint turned by the servo's position controller, then a backlash joint
 between the motor and the link it carries (FACTS.md "Servos"). Angles are in radians:
@@ -23,7 +23,6 @@ import numpy as np
 from fidex_graph.synthetic import ARM_OFFSET_SIGMA_DEG, GRIPPER_OFFSET_MAX_RAD, TICKS_PER_TURN
 
 BACKLASH_RANGE_DEG = (0.5, 1.0)  # free play either way, per joint: spec <= 0.5 deg, measured ~1 deg
-GRIPPER_JOINT = "gripper"  # LeRobot's name; half-turn homing leaves this joint furthest off
 
 
 class FaultError(ValueError):
@@ -78,15 +77,15 @@ class ArmFaults:
         return cls(np.zeros(joint_count), np.zeros(joint_count))
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, joint_names: tuple[str, ...]) -> "ArmFaults":
+    def sample(cls, rng: np.random.Generator, joint_names: tuple[str, ...], gripper_joint: str | None) -> "ArmFaults":
         """Play uniform in BACKLASH_RANGE_DEG per joint; offsets as fidex_graph.synthetic draws them:
         normal with ARM_OFFSET_SIGMA_DEG per arm joint, uniform within +-GRIPPER_OFFSET_MAX_RAD on
-        the joint named GRIPPER_JOINT."""
+        `gripper_joint` (robot.toml's), where half-turn homing leaves it furthest off."""
         count = len(joint_names)
         backlash = np.radians(rng.uniform(*BACKLASH_RANGE_DEG, count))
         offsets = np.radians(rng.normal(0.0, ARM_OFFSET_SIGMA_DEG, count))
         for i, name in enumerate(joint_names):
-            if name == GRIPPER_JOINT:
+            if name == gripper_joint:
                 offsets[i] = rng.uniform(-GRIPPER_OFFSET_MAX_RAD, GRIPPER_OFFSET_MAX_RAD)
         return cls(backlash, offsets)
 

@@ -61,8 +61,8 @@ BOARD_THICKNESS_M = 0.002  # the printed board's thickness, behind its face
 # board z = 0) and the back's 4-7 (the same corners at z = -thickness).
 SLAB_TRIANGLES = np.array([[0, 3, 2], [0, 2, 1], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
                            [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-SURFACE_HALF_SIZE_M = (0.5, 0.4)  # the mounting surface around the base origin, base x and y
-SURFACE_CENTRE_M = (0.0, -0.1)  # base x, y; the arm works in front of its base (-y)
+SURFACE_HALF_SIZE_M = (0.5, 0.4)  # the mounting surface, along base x and y
+SURFACE_AHEAD_M = 0.1  # the surface's centre lies this far in front of the base origin (robot.toml workspace.front)
 SURFACE_DROP_M = 0.0005  # just below the base's bottom face, which lies on base z = 0
 SHADOW_MAP_PX = 2048
 ZNEAR_M, ZFAR_M = 0.01, 20.0  # clipping planes (the model's extent is 1 m, so these are in metres)
@@ -119,12 +119,16 @@ def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: Scene
     fovy = _f(fovy_deg(camera))
     for name in (MAIN_CAMERA, PROBE_CAMERA):
         ElementTree.SubElement(world, "camera", name=name, mode="fixed", fovy=fovy)
-    _add_surface(world, world_T_base)
+    _add_surface(world, world_T_base, SURFACE_AHEAD_M * robot.facts.base_front)
 
     bodies = {robot.model.root: _add_body(world, robot.model.root, world_T_base)}
+    frames = {frame.name: frame for frame in robot.model.frames}
     for link in robot.model.links:
         link_visuals = [v for v in visuals if v.link == link]
-        if link != robot.model.root:
+        if link in frames:  # a fixed joint's child: welded to its body (links lists frames after bodies)
+            bodies[link] = _add_body(bodies[frames[link].body], link, frames[link].body_T_frame)
+            _add_inertial(bodies[link], link_visuals)
+        elif link != robot.model.root:
             index = robot.model.joints_to(link)[-1]
             joint = joints[index]
             bodies[link] = _add_jointed_link(bodies[joint.parent], joint, float(faults.backlash_rad[index]), servo,
@@ -204,13 +208,7 @@ def _add_jointed_link(parent: ElementTree.Element, joint: Joint, backlash: float
     ElementTree.SubElement(rotor, "joint", name=f"{joint.name}/motor", type="hinge", axis=axis,
                            damping=_f(servo.damping), frictionloss=_f(servo.frictionloss), armature=_f(servo.armature))
     body = _add_body(rotor, joint.child, np.eye(4))
-    if visuals:
-        mass, centre, inertia = _link_mass(visuals)
-        ElementTree.SubElement(body, "inertial", pos=_f(*centre), mass=_f(mass),
-                               fullinertia=_f(*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]))
-    else:
-        ElementTree.SubElement(body, "inertial", pos="0 0 0", mass=_f(ROTOR_MASS_KG),
-                               diaginertia=_f(*[ROTOR_INERTIA] * 3))
+    _add_inertial(body, visuals)
     if backlash > 0:
         ElementTree.SubElement(body, "joint", name=f"{joint.name}/play", type="hinge", axis=axis,
                                range=_f(-backlash, backlash), damping=_f(servo.backlash_damping),
@@ -218,6 +216,17 @@ def _add_jointed_link(parent: ElementTree.Element, joint: Joint, backlash: float
                                solimplimit=_f(*PLAY_SOLIMP), solreffriction=_f(*PLAY_SOLREF),
                                solimpfriction=_f(*PLAY_SOLIMP))
     return body
+
+
+def _add_inertial(body: ElementTree.Element, visuals: list[_Visual]) -> None:
+    """The body's mass from its meshes; a body without any gets a rotor's token mass."""
+    if visuals:
+        mass, centre, inertia = _link_mass(visuals)
+        ElementTree.SubElement(body, "inertial", pos=_f(*centre), mass=_f(mass),
+                               fullinertia=_f(*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]))
+    else:
+        ElementTree.SubElement(body, "inertial", pos="0 0 0", mass=_f(ROTOR_MASS_KG),
+                               diaginertia=_f(*[ROTOR_INERTIA] * 3))
 
 
 def _add_mesh_geom(body: ElementTree.Element, asset: ElementTree.Element, assets: dict[str, bytes],
@@ -290,9 +299,10 @@ def _add_lights(world: ElementTree.Element, style: SceneStyle, upside_down: bool
                                castshadow="true" if style.shadows and k == 0 else "false")
 
 
-def _add_surface(world: ElementTree.Element, world_T_base: np.ndarray) -> None:
+def _add_surface(world: ElementTree.Element, world_T_base: np.ndarray, base_p_centre: np.ndarray) -> None:
+    """The mounting surface, centred on `base_p_centre` (m; its x and y), just below the base."""
     base_T_surface = np.eye(4)
-    base_T_surface[:3, 3] = (*SURFACE_CENTRE_M, -SURFACE_DROP_M)
+    base_T_surface[:3, 3] = (base_p_centre[0], base_p_centre[1], -SURFACE_DROP_M)
     world_T_surface = world_T_base @ base_T_surface
     ElementTree.SubElement(world, "geom", name="mounting_surface", type="plane",
                            size=_f(*SURFACE_HALF_SIZE_M, 0.01), pos=_f(*world_T_surface[:3, 3]),

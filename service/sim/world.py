@@ -1,4 +1,4 @@
-"""A simulated SO-100 on a table (or hanging from a ceiling), seen by one camera: the sim backend.
+"""A simulated arm (SO-100, SO-101) on a table (or hanging from a ceiling), seen by one camera: the sim backend.
 
 Frames and units as in fidex: metres, radians, 4x4 `parent_T_child` poses, the robot base
 frame for everything the caller sees, OpenCV camera frames (x right, y down, z forward).
@@ -51,7 +51,8 @@ class SimWorld:
         self.camera = camera
         self.servo = servo
         self.upside_down = upside_down
-        self.faults = ArmFaults.sample(rng, robot.model.joint_names) if faults is None else faults
+        self.faults = (ArmFaults.sample(rng, robot.model.joint_names, robot.facts.gripper_joint) if faults is None
+                       else faults)
         self.style = SceneStyle.sample(rng) if style is None else style
         self._sensor_rng = np.random.default_rng(rng.integers(2**63))  # the camera's own noise, per render
         self._sim: SimModel = build_model(robot, servo, self.faults, self.style, camera, world_T_base(upside_down))

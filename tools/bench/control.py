@@ -60,7 +60,7 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
         first = sample_scene(robot, rng)
         with SimWorld(robot, rng, first.camera, first.base_T_camera, initial_angles=first.angles) as world:
             world.settle()
-            pipeline = FramePipeline(robot, world.camera)
+            pipeline = FramePipeline(robot, world.camera, robot.estimator_config())
             calibration = _estimate(pipeline, world)(world.render())
             seen = observed_joints(calibration)
             offsets = {name: calibration.offsets[name] for name in seen} if calibration.offsets else {}
@@ -103,5 +103,5 @@ def _back_to(world: SimWorld, start: dict[str, float]) -> None:
 
 def _score(robot: Robot, world: SimWorld, scene, target_mask: np.ndarray, final: np.ndarray) -> FrameScore:
     mask = world.render_robot_mask_at(final, scene.base_T_camera)
-    return score(robot.model, scene.angles, scene.base_T_camera, target_mask, final, scene.base_T_camera, mask, 0.0)
+    return score(robot, scene.angles, scene.base_T_camera, target_mask, final, scene.base_T_camera, mask, 0.0)
 

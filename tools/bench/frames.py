@@ -15,7 +15,7 @@ import numpy as np
 from fidex_graph.board_observation import BoardObservation, group_by_board
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.robots import Robot
-from fidex_graph.synthetic import LOOK_AT_BASE_M, sample_scene
+from fidex_graph.synthetic import sample_scene
 from fidex.service.sim.world import SimWorld
 
 
@@ -76,6 +76,6 @@ def _frame(robot: Robot, world: SimWorld, scene, detector, index: int) -> SimFra
     world.set_camera(scene.base_T_camera)
     image = world.render()
     observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
-    look_at = np.linalg.norm(scene.base_T_camera[:3, 3] - LOOK_AT_BASE_M)
+    look_at = np.linalg.norm(scene.base_T_camera[:3, 3] - robot.facts.base_p_workspace)
     return SimFrame(world, index, world.link_angles(), scene.base_T_camera.copy(), world.encoder_readings(),
                     offsets.copy(), world.render_segmentation() >= 0, observations, float(look_at))

@@ -59,9 +59,9 @@ def latency(robot: Robot, seed: int, frames: int, progress) -> dict:
             (time.time(), StateMessage.from_json(sample.payload.to_bytes()))))
         encoder_subscriber = outside.declare_subscriber(protocol.encoders_key(robot.name),
                                                         lambda sample: encoder_arrivals.append(time.perf_counter()))
-        with ActuatorService(actuator_session, robot, arm, SafetyLimits.from_model(robot.model),
+        with ActuatorService(actuator_session, robot, arm, SafetyLimits.from_robot(robot),
                              ActuatorSettings(rate_hz=ENCODER_RATE_HZ, watch_estimator=False)) as actuator, \
-                EstimatorService(estimator_session, robot, source) as estimator:
+                EstimatorService(estimator_session, robot, source, config=robot.estimator_config()) as estimator:
             worker = threading.Thread(target=actuator.run, args=(stop,), daemon=True)
             worker.start()
             time.sleep(0.5)  # let the readings start flowing

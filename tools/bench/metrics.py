@@ -6,12 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.robots import Robot
 from fidex_graph.transforms import invert, rotation_angle
 
-# The end-effector point the reference code tracks, in the gripper (Fixed_Jaw) frame (m).
-GRIPPER_P_END_EFFECTOR = np.array([0.015, -0.08, 0.0])
-END_EFFECTOR_LINK = "gripper"
 WRONG_DEG = 5.0  # an observable joint this far off fails the frame
 WRONG_CAMERA_M = 0.020  # so does a camera this far off
 
@@ -34,22 +31,23 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.count_nonzero(a & b) / union) if union else 1.0
 
 
-def end_effector_error(model: RobotModel, true_angles, angles) -> tuple[float, float]:
-    """(mm, deg): how far the end-effector point and the gripper frame's rotation at joint angles
-    `angles` (rad) are from those at `true_angles`."""
-    true_ee = model.link_poses(np.asarray(true_angles, float))[END_EFFECTOR_LINK]
-    ee = model.link_poses(np.asarray(angles, float))[END_EFFECTOR_LINK]
-    ee_offset = (ee[:3, :3] @ GRIPPER_P_END_EFFECTOR + ee[:3, 3]) - (true_ee[:3, :3] @ GRIPPER_P_END_EFFECTOR
-                                                                      + true_ee[:3, 3])
+def end_effector_error(robot: Robot, true_angles, angles) -> tuple[float, float]:
+    """(mm, deg): how far the end-effector point and its link's rotation (robot.toml's end_effector)
+    at joint angles `angles` (rad) are from those at `true_angles`."""
+    link = robot.facts.end_effector_link
+    true_ee = robot.model.link_poses(np.asarray(true_angles, float))[link]
+    ee = robot.model.link_poses(np.asarray(angles, float))[link]
+    ee_offset = robot.base_p_end_effector(angles) - robot.base_p_end_effector(true_angles)
     return float(np.linalg.norm(ee_offset) * 1e3), float(np.degrees(rotation_angle(true_ee[:3, :3].T @ ee[:3, :3])))
 
 
-def score(model: RobotModel, true_angles, true_base_T_camera, true_mask, angles, base_T_camera,
+def score(robot: Robot, true_angles, true_base_T_camera, true_mask, angles, base_T_camera,
           estimate_mask, ms: float) -> FrameScore:
+    model = robot.model
     if angles is None:
         nan = float("nan")
         return FrameScore(False, 0.0, nan, nan, nan, np.full(len(model.joints), np.nan), nan, nan, ms)
-    ee_mm, ee_deg = end_effector_error(model, true_angles, angles)
+    ee_mm, ee_deg = end_effector_error(robot, true_angles, angles)
     camera = invert(true_base_T_camera) @ base_T_camera
     errors = np.asarray(angles) - true_angles
     return FrameScore(True, mask_iou(true_mask, estimate_mask), ee_mm, ee_deg, float(np.linalg.norm(errors)), errors,

@@ -11,6 +11,7 @@ from fidex_graph.board_observation import board_pose_hypotheses, group_by_board,
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.exoskeleton import BoardSpec
 from fidex_graph.robots import Robot
 from fidex_graph.synthetic import sample_scene
 from fidex_graph.transforms import invert, make_transform, rotation_angle
@@ -96,7 +97,7 @@ def _score_all(robot: Robot, methods: Methods, frame: SimFrame, names) -> dict[s
     for name in names:
         result = methods.run(name, frame)
         mask = None if result.angles is None else frame.world.render_robot_mask_at(result.angles, result.base_T_camera)
-        out[name] = score(robot.model, frame.angles, frame.base_T_camera, frame.true_mask, result.angles,
+        out[name] = score(robot, frame.angles, frame.base_T_camera, frame.true_mask, result.angles,
                           result.base_T_camera, mask, result.ms)
     return out
 
@@ -196,7 +197,7 @@ def extrinsics(robot: Robot, methods: Methods, seed: int, size: BenchSize, progr
     readings as the robot poses) against our single-image camera, in the same worlds."""
     detector = make_detector(robot.spec)
     errors = {name: [] for name in [*HAND_EYE_METHODS, "ours_single_image"]}
-    gripper = robot.spec.board("gripper")
+    gripper = hand_eye_board(robot)
     for w in range(size.hand_eye_worlds):
         rng = np.random.default_rng([seed, 3, w])
         first = sample_scene(robot, rng)
@@ -233,14 +234,24 @@ def _hand_eye_poses(robot, world: SimWorld, rng, detector, gripper) -> list[SimF
     return frames
 
 
+def hand_eye_board(robot: Robot) -> BoardSpec:
+    """The board that rides the end effector's link (robot.toml's end_effector), as a hand-eye target."""
+    hand = robot.model.body_of(robot.facts.end_effector_link)
+    boards = [board for board in robot.spec.boards if board.link == hand]
+    if not boards:
+        raise ValueError(f"{robot.name}: no board on {hand}, the end effector's link: no hand-eye target")
+    return max(boards, key=lambda board: len(board.ids))
+
+
 def _hand_eye(robot: Robot, frames: list[SimFrame], flag: int) -> np.ndarray:
     """base_T_camera from eye-to-hand calibration: the board rides the gripper, the camera stands still."""
     rotations_b2g, translations_b2g, rotations_t2c, translations_t2c = [], [], [], []
     camera_matrix = frames[0].world.camera.camera_matrix
+    target = hand_eye_board(robot)
     for frame in frames:
         readings = np.array([frame.encoders[n] for n in robot.model.joint_names])
-        gripper_T_base = invert(robot.model.link_poses(readings)["gripper"])
-        board = next(o for o in frame.observations if o.board.name == "gripper")
+        gripper_T_base = invert(robot.model.link_poses(readings)[target.link])
+        board = next(o for o in frame.observations if o.board.name == target.name)
         camera_T_board, _ = refined_pose(board, board_pose_hypotheses(board, camera_matrix)[0].camera_T_board,
                                          camera_matrix, 0.5)
         rotations_b2g.append(gripper_T_base[:3, :3])

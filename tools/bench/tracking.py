@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.config import TrackerConfig
 from fidex_graph.crlb import corner_crlb
 from fidex_graph.estimator import FAILED, OK
 from fidex_graph.pipeline import FramePipeline
@@ -103,14 +103,14 @@ def simulated_recording(robot: Robot, rng: np.random.Generator, seconds: float):
 
 
 def _best_seen_link_board(robot: Robot, world) -> str:
-    seen = FramePipeline(robot, world.camera).observe(world.render()).observations
+    seen = FramePipeline(robot, world.camera, robot.estimator_config()).observe(world.render()).observations
     links = [o for o in seen if o.board.link != robot.model.root]
     return max(links, key=lambda o: len(o.marker_ids)).board.name if links else robot.spec.boards[-1].name
 
 
 def _run_recording(robot: Robot, rng: np.random.Generator, seconds: float, scores: dict, progress) -> None:
     world, trajectory, events = simulated_recording(robot, rng, seconds)
-    config = EstimatorConfig()
+    config = robot.estimator_config()
     with world:
         estimators = {"per_frame": PerFrameEstimator(robot, world.camera, config, 0.01, "contour"),
                       "fixed_lag": FixedLagEstimator(robot, world.camera, config, TrackerConfig(), "contour")}
@@ -156,7 +156,7 @@ def _score_frame(robot: Robot, scores: _Scores, result, frame, observable) -> fl
     angles = np.array([estimate.joints[n] for n in names])
     scores.errors.append(angles - frame.true_angles)
     scores.sigmas.append(np.array([estimate.joint_sigmas[n] for n in names]))
-    scores.ee_mm.append(end_effector_error(robot.model, frame.true_angles, angles)[0])
+    scores.ee_mm.append(end_effector_error(robot, frame.true_angles, angles)[0])
     difference = invert(frame.true_base_T_camera) @ estimate.base_T_camera
     camera_mm = float(np.linalg.norm(difference[:3, 3]) * 1e3)
     scores.camera_mm.append(camera_mm)
@@ -244,7 +244,8 @@ def long_run(robot: Robot, seed: int, frames: int, progress) -> dict:
                                  offsets=np.radians(rng.normal(0, 2, len(robot.model.joints))),
                                  play=np.radians(rng.uniform(0.5, 1.0, len(robot.model.joints))))
     camera = scene.camera
-    tracker = FixedLagTracker(robot.model, camera, (camera.width, camera.height), EstimatorConfig(marker_corner_sigma_px=0.5))
+    tracker = FixedLagTracker(robot.model, camera, (camera.width, camera.height),
+                              robot.estimator_config(marker_corner_sigma_px=0.5))
     wall, cpu = [], []
     for k, frame in enumerate(recording.frames):
         started, started_cpu = time.perf_counter(), time.process_time()

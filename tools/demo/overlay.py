@@ -6,23 +6,21 @@ import cv2
 import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.robot_model import RobotModel
 from fidex_graph.projection import project
+from fidex_graph.robots import Robot
 from fidex_graph.transforms import invert, transform_points
-from fidex.tools.bench.metrics import END_EFFECTOR_LINK, GRIPPER_P_END_EFFECTOR
 
 TARGET_BGR = (60, 220, 60)  # green: where the arm was asked to go
 ESTIMATE_BGR = (230, 60, 230)  # magenta: where fidex sees it
 TILE_WIDTH_PX = 480
 
 
-def skeleton_pixels(model: RobotModel, angles: np.ndarray, base_T_camera: np.ndarray,
+def skeleton_pixels(robot: Robot, angles: np.ndarray, base_T_camera: np.ndarray,
                     camera: CameraIntrinsics) -> np.ndarray:
-    """(N, 2) px: every link origin from the root out, then the end-effector point."""
-    poses = model.link_poses(np.asarray(angles, float))
-    base_p = [pose[:3, 3] for pose in poses.values()]
-    gripper = poses[END_EFFECTOR_LINK]
-    base_p.append(gripper[:3, :3] @ GRIPPER_P_END_EFFECTOR + gripper[:3, 3])
+    """(N, 2) px: every body's origin from the root out, then the end-effector point."""
+    poses = robot.model.link_poses(np.asarray(angles, float))
+    base_p = [poses[link][:3, 3] for link in robot.model.links if robot.model.body_of(link) == link]
+    base_p.append(robot.base_p_end_effector(angles))
     camera_p = transform_points(invert(base_T_camera), np.array(base_p))
     return project(camera.camera_matrix, camera_p)
 
@@ -48,15 +46,15 @@ def crop_around(image: np.ndarray, pixels: np.ndarray, margin: float = 0.6) -> n
     return image[int(cv - half_h):int(cv + half_h), int(cu - half_w):int(cu + half_w)]
 
 
-def overlay(image: np.ndarray, model: RobotModel, camera: CameraIntrinsics, base_T_camera: np.ndarray,
+def overlay(image: np.ndarray, robot: Robot, camera: CameraIntrinsics, base_T_camera: np.ndarray,
             target: np.ndarray, estimate: np.ndarray | None, caption: str) -> np.ndarray:
     """`image` (BGR) around the arm, with the target's skeleton (green) and the estimate's
     (magenta), both drawn through `base_T_camera`, and `caption` along the top."""
     out = image.copy()
-    target_px = skeleton_pixels(model, target, base_T_camera, camera)
+    target_px = skeleton_pixels(robot, target, base_T_camera, camera)
     draw_skeleton(out, target_px, TARGET_BGR)
     if estimate is not None:
-        draw_skeleton(out, skeleton_pixels(model, estimate, base_T_camera, camera), ESTIMATE_BGR)
+        draw_skeleton(out, skeleton_pixels(robot, estimate, base_T_camera, camera), ESTIMATE_BGR)
     out = np.ascontiguousarray(crop_around(out, target_px))
     scale = out.shape[1] / TILE_WIDTH_PX  # the caption reads the same once tiled
     cv2.rectangle(out, (0, 0), (out.shape[1], int(24 * scale)), (0, 0, 0), -1)

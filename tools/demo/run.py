@@ -179,13 +179,13 @@ class DemoRun:
         state = self._observer.state_after(rested)
         estimate = np.array([state.joints[n] for n in self.robot.model.joint_names]) if state.joints else None
         joints = np.array([truth.joints[n] for n in self.robot.model.joint_names])
-        ee_mm, _ = end_effector_error(self.robot.model, target, joints)
-        image = overlay(self._observer.frame_after(rested), self.robot.model, self._camera, truth.base_T_camera,
+        ee_mm, _ = end_effector_error(self.robot, target, joints)
+        image = overlay(self._observer.frame_after(rested), self.robot, self._camera, truth.base_T_camera,
                         target, estimate, f"{label}: end effector {ee_mm:.1f} mm from the target")
         return _Look(joints, image)
 
     def _outcome(self, index: int, way: str, target: np.ndarray, look: _Look, corrections: int) -> Outcome:
-        ee_mm, ee_deg = end_effector_error(self.robot.model, target, look.joints)
+        ee_mm, ee_deg = end_effector_error(self.robot, target, look.joints)
         errors = dict(zip(self.robot.model.joint_names, np.degrees(look.joints - target).tolist()))
         return Outcome(index, way, ee_mm, ee_deg, errors, corrections, look.image)
 

@@ -1,0 +1,114 @@
+"""What fidex knows about a robot beyond its URDF and its boards: robot.toml (docs/robot-toml.md).
+
+The URDF gives kinematics and meshes, exoskeleton.toml the boards; robot.toml holds the rest
+that code would otherwise hard-code per arm: which joint is the gripper, the end-effector point,
+the servos' bus ids, the encoder-offset priors, the joint ranges the arm works in, and where it
+works (for simulated cameras). Values are SI: metres and radians, in the URDF's frames.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fidex_graph.robot_model import RobotModel
+
+
+class RobotFactsError(ValueError):
+    """robot.toml is malformed or does not fit the robot's URDF."""
+
+
+@dataclass(frozen=True)
+class RobotFacts:
+    gripper_joint: str | None  # the jaw's joint: half-turn homing can leave it far off; None without one
+    end_effector_link: str  # the link the end-effector point rides on
+    link_p_end_effector: np.ndarray = field(repr=False)  # (3,) that point in the link (m)
+    motor_ids: dict[str, int]  # joint name -> servo bus id (LeRobot's motor names are the joint names)
+    offset_prior_sigma_rad: tuple[float, ...]  # per joint, model order: prior on each encoder offset (rad)
+    working_lower_rad: np.ndarray = field(repr=False)  # (n,) joint ranges scenes are sampled from (rad),
+    working_upper_rad: np.ndarray = field(repr=False)  # within the URDF limits
+    base_front: np.ndarray = field(repr=False)  # (3,) unit, horizontal in the base: the side the arm works on
+    base_p_workspace: np.ndarray = field(repr=False)  # (3,) m: the middle of its reach, where cameras look
+
+
+def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
+    """Read and check robot.toml against the robot's model; RobotFactsError naming the file and key."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:
+        raise RobotFactsError(f"{path}: {err or type(err).__name__}") from None
+    return parse_robot_facts(data, model, str(path))
+
+
+def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml") -> RobotFacts:
+    names = model.joint_names
+    known = {"gripper_joint", "end_effector", "motors", "offset_prior_sigma_rad", "working_range_rad", "workspace"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise RobotFactsError(f"{source}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+    gripper = data.get("gripper_joint")
+    if gripper is not None and gripper not in names:
+        raise RobotFactsError(f"{source}: gripper_joint {gripper!r} is not a joint ({', '.join(names)})")
+    effector = _table(data, "end_effector", source)
+    link = effector.get("link")
+    if link not in model.links:
+        raise RobotFactsError(f"{source}: end_effector.link {link!r} is not a link ({', '.join(model.links)})")
+    point = _vector(effector.get("point"), f"{source}: end_effector.point")
+    motors = _per_joint(data, "motors", names, source)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 252 for v in motors.values()):
+        raise RobotFactsError(f"{source}: motors must be servo bus ids, whole numbers 0..252")
+    if len(set(motors.values())) != len(motors):
+        raise RobotFactsError(f"{source}: two joints share a motor id")
+    sigmas = _per_joint(data, "offset_prior_sigma_rad", names, source)
+    if not all(_number(v) and v > 0 for v in sigmas.values()):
+        raise RobotFactsError(f"{source}: offset_prior_sigma_rad must be positive numbers (rad)")
+    ranges = _per_joint(data, "working_range_rad", names, source)
+    lower, upper = model.lower.copy(), model.upper.copy()
+    for i, name in enumerate(names):
+        low_high = ranges[name]
+        if not (isinstance(low_high, list) and len(low_high) == 2 and all(map(_number, low_high))
+                and low_high[0] < low_high[1]):
+            raise RobotFactsError(f"{source}: working_range_rad.{name} must be [lower, upper] (rad), lower < upper")
+        lower[i], upper[i] = max(lower[i], low_high[0]), min(upper[i], low_high[1])
+        if not lower[i] < upper[i]:
+            raise RobotFactsError(f"{source}: working_range_rad.{name} lies outside the URDF's limits "
+                                  f"{model.lower[i]:.4g}..{model.upper[i]:.4g} rad")
+    workspace = _table(data, "workspace", source)
+    front = _vector(workspace.get("front"), f"{source}: workspace.front")
+    if abs(front[2]) > 1e-9 or not math.isclose(np.linalg.norm(front), 1.0, abs_tol=1e-6):
+        raise RobotFactsError(f"{source}: workspace.front must be a horizontal unit vector (z = 0) in the base")
+    centre = _vector(workspace.get("centre"), f"{source}: workspace.centre")
+    return RobotFacts(gripper, link, point, {name: motors[name] for name in names},
+                      tuple(float(sigmas[name]) for name in names), lower, upper, front, centre)
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _table(data: dict, key: str, source: str) -> dict:
+    value = data.get(key)
+    if not isinstance(value, dict):
+        raise RobotFactsError(f"{source}: needs a [{key}] table")
+    return value
+
+
+def _per_joint(data: dict, key: str, names: tuple[str, ...], source: str) -> dict:
+    """A [key] table with exactly one entry per joint."""
+    table = _table(data, key, source)
+    if set(table) != set(names):
+        missing, extra = sorted(set(names) - set(table)), sorted(set(table) - set(names))
+        raise RobotFactsError(f"{source}: [{key}] needs one entry per joint"
+                              + (f"; missing {', '.join(missing)}" if missing else "")
+                              + (f"; not joints: {', '.join(extra)}" if extra else ""))
+    return table
+
+
+def _vector(value, where: str) -> np.ndarray:
+    if not (isinstance(value, list) and len(value) == 3 and all(map(_number, value))):
+        raise RobotFactsError(f"{where} must be three finite numbers")
+    return np.array(value, float)

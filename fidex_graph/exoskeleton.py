@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.transforms import transform_from_xyz_rpy, transform_points
+from fidex_graph.transforms import matrix_to_rpy, transform_from_xyz_rpy, transform_points
 
 # The published boards are cut with a 2.5 mm margin around the marker grid.
 DEFAULT_MARGIN_M = 0.0025
@@ -124,6 +124,22 @@ def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec") -> Exos
         raise SpecError(f"{source}: no [[boards]]")
     _validate(boards, links, dictionary_size, source)
     return ExoskeletonSpec(dictionary_name, tuple(boards))
+
+
+def spec_toml(spec: ExoskeletonSpec, header: str = "") -> str:
+    """The spec as exoskeleton.toml text (docs/exoskeleton.md), `header` as leading comment lines;
+    lengths to 0.01 um and angles to 1e-9 rad, so it reads back as the same boards."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()] + [f'dictionary = "{spec.dictionary_name}"']
+    for board in spec.boards:
+        xyz = board.link_T_board[:3, 3]
+        rpy = matrix_to_rpy(board.link_T_board[:3, :3])
+        lines += ["", "[[boards]]", f'name = "{board.name}"', f'link = "{board.link}"', f"rows = {board.rows}",
+                  f"cols = {board.cols}", f"marker_length = {board.marker_length:.8g}",
+                  f"marker_separation = {board.marker_separation:.8g}",
+                  f"ids = [{', '.join(str(i) for i in board.ids)}]",
+                  f"xyz = [{', '.join(f'{v:.8f}' for v in xyz)}]", f"rpy = [{', '.join(f'{v:.9f}' for v in rpy)}]",
+                  f"outline = {board.outline:.8g}"]
+    return "\n".join(lines) + "\n"
 
 
 def _parse_board(entry: dict, source: str) -> BoardSpec:

@@ -54,18 +54,36 @@ def available_robots() -> list[str]:
 
 def load_robot(name_or_folder: str) -> Robot:
     """A robot shipped in robots/ by name (e.g. "so100"), or any folder laid out the same way."""
+    folder = _robot_folder(name_or_folder, DESCRIPTION_FILES)
+    model = _model(folder)
+    spec = _boards_on_bodies(load_spec(folder / "exoskeleton.toml", model.links), model)
+    return Robot(folder.name, folder, model, spec, load_robot_facts(folder / "robot.toml", model))
+
+
+def load_bare_robot(name_or_folder: str, dictionary: str = "DICT_6X6_250") -> Robot:
+    """A robot before it wears boards (what `fidex design` starts from): its URDF and robot.toml,
+    and an empty spec with `dictionary`; any exoskeleton.toml in the folder is not read."""
+    folder = _robot_folder(name_or_folder, ("robot.toml",))
+    model = _model(folder)
+    return Robot(folder.name, folder, model, ExoskeletonSpec(dictionary, ()), load_robot_facts(folder / "robot.toml",
+                                                                                               model))
+
+
+def _robot_folder(name_or_folder: str, needs: tuple[str, ...]) -> Path:
     folder = Path(name_or_folder)
-    if not _is_robot_folder(folder):
+    if not all((folder / name).is_file() for name in needs):
         folder = robots_root() / name_or_folder
-    if not _is_robot_folder(folder):
+    if not all((folder / name).is_file() for name in needs):
         raise UnknownRobotError(f"unknown robot {name_or_folder!r}: a robot folder holds one .urdf, "
-                                f"{' and '.join(DESCRIPTION_FILES)} (available: {', '.join(available_robots())})")
+                                f"{' and '.join(needs)} (available: {', '.join(available_robots())})")
+    return folder
+
+
+def _model(folder: Path) -> RobotModel:
     urdfs = sorted(folder.glob("*.urdf"))
     if len(urdfs) != 1:
         raise UnknownRobotError(f"{folder}: expected one .urdf file, found {len(urdfs)}")
-    model = RobotModel.from_urdf(urdfs[0])
-    spec = _boards_on_bodies(load_spec(folder / "exoskeleton.toml", model.links), model)
-    return Robot(folder.name, folder, model, spec, load_robot_facts(folder / "robot.toml", model))
+    return RobotModel.from_urdf(urdfs[0])
 
 
 def _boards_on_bodies(spec: ExoskeletonSpec, model: RobotModel) -> ExoskeletonSpec:

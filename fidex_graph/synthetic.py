@@ -118,7 +118,7 @@ def _look_at(base_p_eye: np.ndarray, base_p_target: np.ndarray, base_up: np.ndar
     return make_transform(base_R_camera, base_p_eye)
 
 
-def _sample_camera_pose(robot: Robot, rng: np.random.Generator, distance_range: tuple[float, float],
+def sample_camera_pose(robot: Robot, rng: np.random.Generator, distance_range: tuple[float, float],
                         elevation_deg_range: tuple[float, float], upside_down: bool) -> np.ndarray:
     """base_T_camera (4x4, m): on a sphere around a jittered look-at point (the robot's workspace
     centre), on the arm's front side, above the mounting plane.
@@ -168,7 +168,7 @@ def sample_scene(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
         raise SceneError(f"hidden_boards names unknown boards: {sorted(unknown)}")
     for _ in range(MAX_SAMPLING_ATTEMPTS):
         angles = sample_angles(robot, rng)
-        base_T_camera = _sample_camera_pose(robot, rng, distance_range, elevation_deg_range, upside_down)
+        base_T_camera = sample_camera_pose(robot, rng, distance_range, elevation_deg_range, upside_down)
         scene = Scene(angles, base_T_camera, camera, tuple(hidden_boards))
         if len(facing_boards(robot, scene)) >= MIN_FACING_BOARDS:
             return scene

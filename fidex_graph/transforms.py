@@ -23,6 +23,15 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     )
 
 
+def matrix_to_rpy(rotation: np.ndarray) -> np.ndarray:
+    """URDF roll, pitch, yaw (rad) of a rotation matrix: the inverse of rpy_to_matrix, with pitch in
+    [-pi/2, pi/2] (at +-pi/2 the roll is taken as zero)."""
+    pitch = np.arcsin(np.clip(-rotation[2, 0], -1.0, 1.0))
+    if abs(rotation[2, 0]) > 1 - 1e-12:
+        return np.array([0.0, pitch, np.arctan2(-rotation[0, 1], rotation[1, 1])])
+    return np.array([np.arctan2(rotation[2, 1], rotation[2, 2]), pitch, np.arctan2(rotation[1, 0], rotation[0, 0])])
+
+
 def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     """Rotation by `angle` (rad) about the unit vector `axis` (Rodrigues), written out for speed."""
     x, y, z = axis

@@ -1,6 +1,7 @@
 """Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
 
     python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json] [--frames frames.jsonl]
+                                          [--robot NAME]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
 camera 0.45-0.8 m away looking down 30-65 deg). Joint errors are taken over the joints the
@@ -82,9 +83,9 @@ class Tally:
         }
 
 
-def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
+def run(scenes: int, seed: int, progress, frame_sink=None, robot_name: str = "so100") -> dict:
     """The run's summary; `frame_sink`, if given, is called with each scene's record (frame_record)."""
-    robot = load_robot("so100")
+    robot = load_robot(robot_name)
     model = robot.model
     detector = make_detector(robot.spec)
     tallies = {name: Tally() for name in METHODS}
@@ -198,6 +199,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, help="also write the results as JSON here")
     parser.add_argument("--frames", type=Path, metavar="JSONL", help="also write every scene's detections and "
                         "estimates here, one JSON object a line (for fidex.tools.compare_runs)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     args = parser.parse_args(argv)
     if args.scenes < 1:
         parser.error("--scenes must be at least 1")
@@ -206,10 +208,11 @@ def main(argv=None) -> int:
         print(f"\rscene {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
     if args.frames is None:
-        results = run(args.scenes, args.seed, progress)
+        results = run(args.scenes, args.seed, progress, robot_name=args.robot)
     else:
         with args.frames.open("w") as frames:
-            results = run(args.scenes, args.seed, progress, lambda record: frames.write(json.dumps(record) + "\n"))
+            results = run(args.scenes, args.seed, progress, lambda record: frames.write(json.dumps(record) + "\n"),
+                          args.robot)
     print(markdown(results))
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))

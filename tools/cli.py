@@ -10,12 +10,13 @@ import argparse
 import logging
 import sys
 
-from fidex.tools import (actuate_command, bench_command, calibrate_command, certs_command, demo_command, estimate_command,
-                         intrinsics_command, move_command, printables_command, serve_command, sim_command)
+from fidex.tools import (actuate_command, bench_command, calibrate_command, certs_command, demo_command, design_command,
+                         estimate_command, intrinsics_command, move_command, printables_command, serve_command,
+                         sim_command)
 from fidex.tools.parent_watch import exit_with_parent
 
 SUBCOMMANDS = (demo_command, estimate_command, calibrate_command, bench_command, serve_command, actuate_command,
-               move_command, sim_command, certs_command, printables_command, intrinsics_command)
+               move_command, sim_command, certs_command, printables_command, intrinsics_command, design_command)
 
 
 def build_parser() -> argparse.ArgumentParser:

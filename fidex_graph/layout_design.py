@@ -20,7 +20,8 @@ The steps, each a function below:
    (fidex_graph.factors, as fidex_graph.crlb): over camera pose, joints and the corner shift, so
    a layout's information in a view is the sum over its boards, and the Cramér-Rao bound of each
    joint follows from one inverse.
-5. Choice: one board per link, by coordinate ascent from each link's most-seen candidate:
+5. Choice: one board per link, by coordinate ascent from each link's most-seen candidate and
+   from random layouts, the best end kept:
    maximise the share of views with every joint observable (bound under `observable_deg`), then
    minimise the geometric mean of the joint bounds over all views and joints (the median stops
    moving once most joints are unobserved in most views).
@@ -51,9 +52,10 @@ SWEEP_STEP_RAD = 0.05
 FACETS_PER_LINK = 24  # the largest flat regions tried on each link
 SAME_CANDIDATE_M, SAME_CANDIDATE_DEG = 0.008, 10.0  # closer than both: one candidate
 TABLE_DIRECTIONS_DEG = (-135.0, -90.0, -45.0, 45.0, 90.0, 135.0)  # root boards on the table, from the front
-TABLE_GAP_M = 0.01  # a table board's square keeps this far from the root link's footprint
+TABLE_GAP_M = 0.003  # a table board's square keeps this far from the root link's footprint (a mount reaches it)
 WEAK_PRIOR_SIGMA_RAD = 10.0  # as the estimator's weak joint prior: keeps unobserved joints finite
 BOARD_THICKNESS_M = 0.002  # the printed board, behind its face
+RESTARTS = 12  # random starting layouts of the choice, beside the most-seen one
 
 
 class DesignError(ValueError):
@@ -77,7 +79,7 @@ class DesignSettings:
     max_gap_m: float = 0.010
     supported_share: float = 0.15
     sweep_clearance_m: float = 0.002  # neighbours turned through their range keep this far from the board
-    views: int = 300
+    views: int = 1000
     corner_sigma_px: float = 0.5
     observable_deg: float = 1.0  # a joint is observable in a view when its bound is under this
     seed: int = 0
@@ -209,9 +211,10 @@ def side_candidates(link: str, mesh: trimesh.Trimesh, grid: int, settings: Desig
     return out
 
 
-def table_candidates(root: str, mesh: trimesh.Trimesh, front: np.ndarray, grid: int,
+def table_candidates(root: str, mesh: trimesh.Trimesh, front: np.ndarray, plane_z: float, grid: int,
                      settings: DesignSettings) -> list[Candidate]:
-    """Boards lying face up on the table (root z = standoff) around the root link, turned to face it."""
+    """Boards lying face up on the table (root z = plane_z, the mounting plane) around the root link,
+    `standoff_m` above it, turned to face the root."""
     half = settings.board_shape(grid)[2] / 2
     footprint = mesh.vertices[:, :2]
     centre = footprint.mean(axis=0)
@@ -225,7 +228,7 @@ def table_candidates(root: str, mesh: trimesh.Trimesh, front: np.ndarray, grid: 
         y_axis = np.array([-direction[0], -direction[1], 0.0])  # printed "up" points at the base
         x_axis = np.cross(y_axis, [0.0, 0.0, 1.0])
         link_T_board = make_transform(np.stack([x_axis, y_axis, [0.0, 0.0, 1.0]], axis=1),
-                                      np.array([position[0], position[1], settings.standoff_m]))
+                                      np.array([position[0], position[1], plane_z + settings.standoff_m]))
         out.append(Candidate(root, link_T_board, grid, f"table {np.degrees(angle):+.0f} deg"))
     return out
 
@@ -254,15 +257,36 @@ def clears_neighbours(candidate: Candidate, robot: Robot, surfaces: dict[str, np
     for j, neighbour in pairs:
         if neighbour not in surfaces:
             continue
+        points = _near_the_orbit(model, j, candidate, neighbour, surfaces[neighbour],
+                                 np.hypot(half, half) + abs(low))
         for angle in np.arange(lower[j], upper[j] + SWEEP_STEP_RAD / 2, SWEEP_STEP_RAD):
             angles = np.zeros(len(model.joints))
             angles[j] = angle
             poses = model.link_poses(angles)
             board_T_neighbour = invert(poses[candidate.link] @ candidate.link_T_board) @ poses[neighbour]
-            p = transform_points(board_T_neighbour, surfaces[neighbour])
+            p = transform_points(board_T_neighbour, points)
             if np.any((np.abs(p[:, 0]) <= half) & (np.abs(p[:, 1]) <= half) & (p[:, 2] >= low) & (p[:, 2] <= high)):
                 return False
     return True
+
+
+def _near_the_orbit(model, j: int, candidate: Candidate, neighbour: str, link_p: np.ndarray,
+                    radius: float) -> np.ndarray:
+    """The neighbour's points (its frame) that can come within `radius` of the board's centre as
+    joint j turns: turning about the axis keeps each point's distance from it and its place along it."""
+    joint = model.joints[j]
+    poses = model.link_poses(np.zeros(len(model.joints)))
+    child_T = invert(poses[joint.child])  # the axis is joint.axis through the child's origin, in its frame
+    centre = transform_points(child_T @ poses[candidate.link] @ candidate.link_T_board, np.zeros((1, 3)))[0]
+    points = transform_points(child_T @ poses[neighbour], link_p)
+
+    def cylinder(p):
+        along = p @ joint.axis
+        return along, np.linalg.norm(p - np.outer(along, joint.axis), axis=1)
+
+    (centre_along,), (centre_out,) = cylinder(centre[None])
+    along, out = cylinder(points)
+    return link_p[np.hypot(along - centre_along, out - centre_out) <= radius]
 
 
 def surface_points(mesh: trimesh.Trimesh, rng: np.random.Generator) -> np.ndarray:
@@ -286,10 +310,11 @@ def candidates(robot: Robot, meshes: dict[str, trimesh.Trimesh],
         found = _distinct(facet_candidates(link, meshes[link], grid, settings)
                           + side_candidates(link, meshes[link], grid, settings))
         if root:
-            found += table_candidates(link, meshes[link], robot.facts.base_front, grid, settings)
-        if root:  # nothing of a board on the root may reach below its mounting plane (root z = 0)
+            found += table_candidates(link, meshes[link], robot.facts.base_front, robot.facts.mounting_plane_z, grid,
+                                      settings)
+        if root:  # nothing of a board on the root may reach below its mounting plane
             found = [c for c in found if transform_points(c.link_T_board, _square_points(
-                settings.board_shape(grid)[2] / 2, 2))[:, 2].min() >= 0.0]
+                settings.board_shape(grid)[2] / 2, 2))[:, 2].min() >= robot.facts.mounting_plane_z]
         out[link] = [c for c in found if clears_neighbours(c, robot, surfaces, settings)]
     return out
 
@@ -446,13 +471,22 @@ class Design:
     considered: dict[str, int]  # link -> candidates that passed the checks
 
 
-def choose(info: np.ndarray, groups: dict[str, list[int]], joints: int, settings: DesignSettings,
-           sweeps: int = 4) -> dict[str, int]:
-    """One candidate index per link, by coordinate ascent on Figures.key from each link's most-seen one."""
+def choose(info: np.ndarray, groups: dict[str, list[int]], joints: int, settings: DesignSettings) -> dict[str, int]:
+    """One candidate index per link: coordinate ascent on Figures.key from each link's most-seen
+    candidate and from RESTARTS random choices (seeded), the best end kept."""
     seen = np.count_nonzero(np.abs(info).sum(axis=(2, 3)) > 0, axis=0)
-    chosen = {link: max(options, key=lambda k: seen[k]) for link, options in groups.items()}
+    rng = np.random.default_rng([settings.seed, 2])
+    starts = [{link: max(options, key=lambda k: seen[k]) for link, options in groups.items()}]
+    starts += [{link: int(rng.choice(options)) for link, options in groups.items()} for _ in range(RESTARTS)]
+    ends = [_ascend(info, groups, joints, settings, start) for start in starts]
+    return max(ends, key=lambda end: end[1])[0]
+
+
+def _ascend(info, groups, joints, settings, chosen: dict[str, int]) -> tuple[dict[str, int], tuple[float, float]]:
+    """Change one link's board at a time while that improves the key; the end and its key."""
     best = figures(info, list(chosen.values()), joints, settings).key()
-    for _ in range(sweeps):
+    improved = True
+    while improved:
         improved = False
         for link, options in groups.items():
             for k in options:
@@ -460,9 +494,7 @@ def choose(info: np.ndarray, groups: dict[str, list[int]], joints: int, settings
                 key = figures(info, list(trial.values()), joints, settings).key()
                 if key > best:
                     best, chosen, improved = key, trial, True
-        if not improved:
-            break
-    return chosen
+    return chosen, best
 
 
 def design_layout(robot: Robot, meshes: dict[str, trimesh.Trimesh], settings: DesignSettings = DesignSettings(),

@@ -33,6 +33,7 @@ class RobotFacts:
     working_upper_rad: np.ndarray = field(repr=False)  # within the URDF limits
     base_front: np.ndarray = field(repr=False)  # (3,) unit, horizontal in the base: the side the arm works on
     base_p_workspace: np.ndarray = field(repr=False)  # (3,) m: the middle of its reach, where cameras look
+    mounting_plane_z: float = 0.0  # base z (m) of the plane the base stands on (table or ceiling)
 
 
 def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
@@ -82,8 +83,11 @@ def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml")
     if abs(front[2]) > 1e-9 or not math.isclose(np.linalg.norm(front), 1.0, abs_tol=1e-6):
         raise RobotFactsError(f"{source}: workspace.front must be a horizontal unit vector (z = 0) in the base")
     centre = _vector(workspace.get("centre"), f"{source}: workspace.centre")
+    plane = workspace.get("mounting_plane_z", 0.0)
+    if not (_number(plane) and abs(plane) < 1):
+        raise RobotFactsError(f"{source}: workspace.mounting_plane_z must be a height in metres, under 1 m")
     return RobotFacts(gripper, link, point, {name: motors[name] for name in names},
-                      tuple(float(sigmas[name]) for name in names), lower, upper, front, centre)
+                      tuple(float(sigmas[name]) for name in names), lower, upper, front, centre, float(plane))
 
 
 def _number(value) -> bool:

@@ -89,8 +89,9 @@ def _base_p_keypoints(robot: Robot, angles: np.ndarray) -> np.ndarray:
 
 
 def is_above_mount(robot: Robot, angles: np.ndarray) -> bool:
-    """Whether every moving link origin and board centre is on the arm's side of its mounting plane (base z > 0)."""
-    return bool(np.all(_base_p_keypoints(robot, angles)[:, 2] > 0.0))
+    """Whether every moving link origin and board centre is on the arm's side of its mounting plane
+    (robot.toml's mounting_plane_z)."""
+    return bool(np.all(_base_p_keypoints(robot, angles)[:, 2] > robot.facts.mounting_plane_z))
 
 
 def sample_angles(robot: Robot, rng: np.random.Generator) -> np.ndarray:

@@ -19,7 +19,8 @@ out of the printed face; exoskeleton.toml):
 
 Links one joint away are swept through that joint's range and the space they pass is kept
 clear the same way, so a mount never stops a joint. A mount on the root link is trimmed to
-the robot's side of its mounting plane (base z = 0, the table the base stands on).
+the robot's side of its mounting plane (the table the base stands on: robot.toml's
+mounting_plane_z, base z = 0 for the SO-100).
 
 Growing the link by a ball is done on the depth map because exact Minkowski sums of the
 SO-100's links took 3-13 s each here, and a union of translated copies of the link leaves

@@ -1,4 +1,4 @@
-"""Every board of the shipped SO-100 spec sits on the outside of its link's mesh, facing away.
+"""Every board of the shipped specs (SO-100, SO-101) sits on the outside of its link's mesh, facing away.
 
 The geometry is done here in numpy, in each board's frame (board square: |x|, |y| <= outline/2,
 z = 0; +z out of the printed face), so the checks need no optional trimesh backend. Some link
@@ -158,19 +158,27 @@ def winding_number(point, triangles) -> float:
     return float(np.sum(2 * np.arctan2(numerator, denominator)) / (4 * np.pi))
 
 
-_SHIPPED = load_robot("so100")
-BOARD_NAMES = [board.name for board in _SHIPPED.spec.boards]
-MOVING_BOARD_NAMES = [board.name for board in _SHIPPED.spec.boards if board.link != _SHIPPED.model.root]
+_SHIPPED = {name: load_robot(name) for name in ("so100", "so101")}
+BOARD_NAMES = [(robot, board.name) for robot, shipped in _SHIPPED.items() for board in shipped.spec.boards]
+MOVING_BOARD_NAMES = [(robot, board.name) for robot, shipped in _SHIPPED.items() for board in shipped.spec.boards
+                      if board.link != shipped.model.root]
 
 
 @pytest.fixture(scope="module")
-def board_geometry(so100, link_meshes):
-    """board name -> (board, its link's triangles in the board frame, clearance in m, 0 if cut)."""
+def shipped_meshes():
+    return {name: load_link_meshes(robot) for name, robot in _SHIPPED.items()}
+
+
+@pytest.fixture(scope="module")
+def board_geometry(shipped_meshes):
+    """(robot, board name) -> (board, its link's triangles in the board frame, clearance in m, 0 if cut)."""
     out = {}
-    for board in so100.spec.boards:
-        triangles = board_frame_triangles(board, link_meshes[board.link])
-        half = board.outline / 2
-        out[board.name] = (board, triangles, 0.0 if square_cuts(triangles, half) else clearance(triangles, half))
+    for name, robot in _SHIPPED.items():
+        for board in robot.spec.boards:
+            triangles = board_frame_triangles(board, shipped_meshes[name][board.link])
+            half = board.outline / 2
+            out[name, board.name] = (board, triangles,
+                                     0.0 if square_cuts(triangles, half) else clearance(triangles, half))
     return out
 
 
@@ -179,38 +187,39 @@ def describe(board, gap, mesh):
             f"link mesh {'' if mesh.is_watertight else 'not '}watertight")
 
 
-@pytest.mark.parametrize("name", BOARD_NAMES)
-def test_board_faces_away_from_its_link(name, board_geometry, link_meshes):
-    board, triangles, gap = board_geometry[name]
+@pytest.mark.parametrize("robot, name", BOARD_NAMES)
+def test_board_faces_away_from_its_link(robot, name, board_geometry, shipped_meshes):
+    board, triangles, gap = board_geometry[robot, name]
     hits = segment_triangle_hits(np.zeros(3), np.array([0.0, 0.0, 1.0]), triangles, unbounded=True)
-    assert len(hits) == 0, (f"{describe(board, gap, link_meshes[board.link])}: the ray from the "
+    assert len(hits) == 0, (f"{describe(board, gap, shipped_meshes[robot][board.link])}: the ray from the "
                             f"board centre along +z hits the link at {np.sort(hits) * 1000} mm")
 
 
-@pytest.mark.parametrize("name", BOARD_NAMES)
-def test_board_square_does_not_cut_its_link(name, board_geometry, link_meshes):
-    board, triangles, gap = board_geometry[name]
+@pytest.mark.parametrize("robot, name", BOARD_NAMES)
+def test_board_square_does_not_cut_its_link(robot, name, board_geometry, shipped_meshes):
+    board, triangles, gap = board_geometry[robot, name]
     half = board.outline / 2
-    message = describe(board, gap, link_meshes[board.link])
+    message = describe(board, gap, shipped_meshes[robot][board.link])
     assert not triangle_edges_pierce_square(triangles, half), f"{message}: a mesh edge pierces the board square"
     assert not square_edges_pierce_triangles(triangles, half), f"{message}: a board edge pierces the mesh"
     # No triangle crosses the square, so it lies wholly inside or wholly outside the link.
     assert abs(winding_number(np.zeros(3), triangles)) < 0.5, f"{message}: the board lies inside its link"
 
 
-@pytest.mark.parametrize("name", BOARD_NAMES)
-def test_board_is_mounted_on_its_link(name, board_geometry, link_meshes):
+@pytest.mark.parametrize("robot, name", BOARD_NAMES)
+def test_board_is_mounted_on_its_link(robot, name, board_geometry, shipped_meshes):
     """The cut square comes within a mount's thickness (a few mm) of its link."""
-    board, triangles, gap = board_geometry[name]
-    assert gap <= 0.006, describe(board, gap, link_meshes[board.link])
+    board, triangles, gap = board_geometry[robot, name]
+    assert gap <= 0.006, describe(board, gap, shipped_meshes[robot][board.link])
 
 
-@pytest.mark.parametrize("name", MOVING_BOARD_NAMES)
-def test_board_clears_its_parent_link_over_the_joint_range(name, so100, link_meshes):
+@pytest.mark.parametrize("robot, name", MOVING_BOARD_NAMES)
+def test_board_clears_its_parent_link_over_the_joint_range(robot, name, shipped_meshes):
     """Turning the board's joint through its whole range (every ~0.05 rad) never drives the
-    board's square into the parent link's mesh; the jaw board comes closest (0.1 mm at 2.0 rad)."""
-    model = so100.model
-    board = so100.spec.board(name)
+    board's square into the parent link's mesh; the SO-100's jaw board comes closest (0.1 mm at 2.0 rad)."""
+    model = _SHIPPED[robot].model
+    link_meshes = shipped_meshes[robot]
+    board = _SHIPPED[robot].spec.board(name)
     joint = model.joints[model.joints_to(board.link)[-1]]
     index = model.joint_index(joint.name)
     half = board.outline / 2

@@ -14,6 +14,7 @@ EXAMPLES = """
 examples:
   fidex bench --quick                 a few minutes; results in bench-out/
   fidex bench --out /tmp/run --seed 3 the full run (about 20 minutes on 2 cores)
+  fidex bench --quick --robot so101   the same rows for the SO-101
 
 Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots.
 """
@@ -22,12 +23,13 @@ Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plo
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench", help="benchmark ours against the reference method, encoders alone and the Cramér–Rao bound",
-        description="Run every method on the same simulated SO-100 frames (MuJoCo, with backlash, sag, "
+        description="Run every method on the same simulated frames of an arm (MuJoCo, with backlash, sag, "
                     "quantised and miscalibrated encoders) and write results.json, REPORT.md and plots.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a small run (under 5 minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.set_defaults(run=run)
 
 
@@ -36,7 +38,10 @@ def run(args) -> int:
     try:
         import matplotlib  # noqa: F401  (the report's plots, imported late by write_plots)
 
-        from fidex_graph.robots import load_robot
+        from fidex_graph.exoskeleton import SpecError
+        from fidex_graph.robot_facts import RobotFactsError
+        from fidex_graph.robot_model import RobotModelError
+        from fidex_graph.robots import UnknownRobotError, load_robot
         from fidex.tools.bench.control import control
         from fidex.tools.bench.latency import latency
         from fidex.tools.bench.methods import Methods
@@ -47,12 +52,16 @@ def run(args) -> int:
         return 2
 
     try:
+        robot = load_robot(args.robot)
+    except (UnknownRobotError, SpecError, RobotFactsError, RobotModelError) as err:
+        print(f"fidex bench: {err}", file=sys.stderr)
+        return 2
+    try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         print(f"fidex bench: cannot create {args.out}: {err.strerror}", file=sys.stderr)
         return 2
     size = BenchSize.quick() if args.quick else BenchSize.full()
-    robot = load_robot("so100")
     methods = Methods(robot)
     start = time.perf_counter()
 
@@ -69,6 +78,7 @@ def run(args) -> int:
         "latency": latency(robot, args.seed, size.latency_frames, progress),
         "corner_noise_px": state.corner_noise_px,
         "recovered_corner_noise_px": state.recovered_noise_px,
+        "robot": robot.name,
         "seed": args.seed,
         "quick": args.quick,
         "machine": f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}",
@@ -76,7 +86,7 @@ def run(args) -> int:
         "seconds": round(time.perf_counter() - start, 1),
     }
     header = (f"{'Quick' if args.quick else 'Full'} run, seed {args.seed}, {results['date']}, {results['machine']}, "
-              f"{results['seconds']:.0f} s. Simulated SO-100 (MuJoCo), 1280x720, f = 900 px.")
+              f"{results['seconds']:.0f} s. Simulated {robot.name} (MuJoCo), 1280x720, f = 900 px.")
     paths = [write_results(args.out, results), write_report(args.out, results, header),
              *write_plots(args.out, state, methods.names)]
     print(open(paths[1]).read())

@@ -48,9 +48,10 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo", help="the whole system on the simulated arm: targets reached naive, calibrated and with delta "
                      "refinement",
-        description="Run the simulated SO-100, the actuator and the estimator as separate processes and move "
-                    "the arm to targets three ways, scored against the simulation's truth.",
+        description="Run the simulated arm (the SO-100 by default), the actuator and the estimator as separate "
+                    "processes and move the arm to targets three ways, scored against the simulation's truth.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--targets", type=int, default=3, help="targets to reach (default: %(default)s)")
     parser.add_argument("--seconds", type=float, metavar="N",
                         help="stop after N s, keeping the results so far (default: run every target)")
@@ -68,7 +69,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     try:
-        robot = load_robot("so100")
+        robot = load_robot(args.robot)
         if args.targets < 1 or (args.seconds is not None and args.seconds <= 0) or args.fps <= 0:
             raise ValueError("--targets must be >= 1, --seconds and --fps positive")
         config = zenoh_config(args)
@@ -113,10 +114,11 @@ def run(args) -> int:
 def _demo(args, robot, session, endpoint, children, check, say) -> int:
     client = ["-m", "client", "-e", endpoint] + (["--secure", str(args.secure.resolve())] if args.secure else [])
     say(f"Zenoh router on {endpoint}; logs in {args.out / 'logs'}")
-    for name, fidex_args in (("world", ["sim", "--seed", str(args.seed), "--resolution", args.resolution,
+    robot_arg = ["--robot", str(robot.folder)]
+    for name, fidex_args in (("world", ["sim", *robot_arg, "--seed", str(args.seed), "--resolution", args.resolution,
                                         "--fps", str(args.fps)]),
-                             ("actuator", ["actuate", "--backend", "sim-world"]),
-                             ("estimator", ["serve", "--camera-source", "zenoh"])):
+                             ("actuator", ["actuate", *robot_arg, "--backend", "sim-world"]),
+                             ("estimator", ["serve", *robot_arg, "--camera-source", "zenoh"])):
         child = children.start(name, [*fidex_args, *client])
         say(f"started the {name}: fidex {' '.join(fidex_args)} (pid {child.process.pid})")
     outcomes: list[Outcome] = []

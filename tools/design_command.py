@@ -80,6 +80,11 @@ def run(args) -> int:
         print(f"fidex design: {err}", file=sys.stderr)
         return 1
     compared = evaluate_spec(replace(robot, spec=published), published, meshes, settings) if published else None
+    # The same figures on views the choice never saw: what the design is worth beyond its own views.
+    held_out = replace(settings, seed=settings.seed + 1)
+    checked = evaluate_spec(replace(robot, spec=design.spec), design.spec, meshes, held_out)
+    compared_checked = (evaluate_spec(replace(robot, spec=published), published, meshes, held_out)
+                        if published else None)
     marker, separation, _ = settings.board_shape(settings.link_grid)
     header = (f"Proposed by `fidex design --robot {args.robot}` ({settings.views} views, seed {settings.seed}, "
               f"{settings.dictionary},\nmarkers {marker * 1e3:.1f} mm: {settings.min_marker_px:g} px at "
@@ -89,6 +94,10 @@ def run(args) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(spec_toml(design.spec, header))
     print(report(robot, design, compared, settings))
+    print("")
+    columns = [("designed", checked)] + ([("exoskeleton.toml", compared_checked)] if published else [])
+    print(figure_table(robot, columns, f"The same on {settings.views} held-out views (seed {held_out.seed}), "
+                                       "which the choice never saw"))
     print(f"wrote {args.out} in {time.perf_counter() - start:.0f} s", file=sys.stderr)
     return 0
 
@@ -97,14 +106,24 @@ def report(robot, design, compared, settings) -> str:
     """The boards chosen and the figures optimised, beside the folder's own layout when there is one."""
     lines = [f"{robot.name}: one board per link, chosen from "
              + ", ".join(f"{n} on {link}" for link, n in design.considered.items()) + " candidates", ""]
-    lines.append("{:<12} {:<16} {:>26} {:>20}".format("board", "link", "centre in link (mm)", "faces (link frame)"))
+    name_width = max(len("board"), *(len(b.name) for b in design.spec.boards))
+    link_width = max(len("link"), *(len(b.link) for b in design.spec.boards))
+    lines.append(f"{'board':<{name_width}} {'link':<{link_width}} {'centre in link (mm)':>26} "
+                 f"{'faces (link frame)':>20}")
     for board, candidate in zip(design.spec.boards, design.chosen.values()):
         centre = ", ".join(f"{v * 1e3:.1f}" for v in board.link_T_board[:3, 3])
         faces = ", ".join(f"{v:+.2f}" for v in board.link_T_board[:3, 2])
-        lines.append(f"{board.name:<12} {board.link:<16} {centre:>26} {faces:>20}  ({candidate.origin})")
+        lines.append(f"{board.name:<{name_width}} {board.link:<{link_width}} {centre:>26} {faces:>20}"
+                     f"  ({candidate.origin})")
     columns = [("designed", design.figures)] + ([("exoskeleton.toml", compared)] if compared else [])
-    lines += ["", f"Cramér–Rao bound of each joint over {settings.views} views, corners alone "
-                  f"(σ {settings.corner_sigma_px} px); observable: bound < {settings.observable_deg:g}°", ""]
+    title = (f"Cramér–Rao bound of each joint over {settings.views} views (seed {settings.seed}), corners alone "
+             f"(σ {settings.corner_sigma_px} px); observable: bound < {settings.observable_deg:g}°")
+    return "\n".join(lines + ["", figure_table(robot, columns, title)])
+
+
+def figure_table(robot, columns, title: str) -> str:
+    """Per joint, median bound and share of views observable, for each (name, Figures) column."""
+    lines = [title, ""]
     head = "{:<22}".format("") + "".join(f" {name:>34}" for name, _ in columns)
     sub = "{:<22}".format("joint") + "".join(f" {'median bound (°)':>18} {'observable':>15}" for _ in columns)
     lines += [head, sub]

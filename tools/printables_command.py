@@ -140,7 +140,9 @@ def _mount(mounts, robot, board, meshes, design):
     if board.link not in meshes:
         raise PrintablesError(f"board {board.name!r}: link {board.link!r} has no mesh in the URDF to fit a mount to")
     root = board.link == robot.model.root
-    return mounts.build_mount(board, meshes[board.link], design, link_T_mounting_plane=np.eye(4) if root else None,
+    plane = np.eye(4)
+    plane[2, 3] = robot.facts.mounting_plane_z  # the table the base stands on, in the root's frame
+    return mounts.build_mount(board, meshes[board.link], design, link_T_mounting_plane=plane if root else None,
                               moving=mounts.neighbours(robot.model, board.link, meshes))
 
 

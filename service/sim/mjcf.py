@@ -63,7 +63,7 @@ SLAB_TRIANGLES = np.array([[0, 3, 2], [0, 2, 1], [4, 5, 6], [4, 6, 7], [0, 1, 5]
                            [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
 SURFACE_HALF_SIZE_M = (0.5, 0.4)  # the mounting surface, along base x and y
 SURFACE_AHEAD_M = 0.1  # the surface's centre lies this far in front of the base origin (robot.toml workspace.front)
-SURFACE_DROP_M = 0.0005  # just below the base's bottom face, which lies on base z = 0
+SURFACE_DROP_M = 0.0005  # just below the base's bottom face, on robot.toml's mounting plane
 SHADOW_MAP_PX = 2048
 ZNEAR_M, ZFAR_M = 0.01, 20.0  # clipping planes (the model's extent is 1 m, so these are in metres)
 ROBOT_GROUPS = (0, 1)  # geom groups: 0 link meshes, 1 boards
@@ -119,7 +119,8 @@ def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: Scene
     fovy = _f(fovy_deg(camera))
     for name in (MAIN_CAMERA, PROBE_CAMERA):
         ElementTree.SubElement(world, "camera", name=name, mode="fixed", fovy=fovy)
-    _add_surface(world, world_T_base, SURFACE_AHEAD_M * robot.facts.base_front)
+    _add_surface(world, world_T_base, SURFACE_AHEAD_M * robot.facts.base_front
+                 + (0.0, 0.0, robot.facts.mounting_plane_z))
 
     bodies = {robot.model.root: _add_body(world, robot.model.root, world_T_base)}
     frames = {frame.name: frame for frame in robot.model.frames}
@@ -300,9 +301,9 @@ def _add_lights(world: ElementTree.Element, style: SceneStyle, upside_down: bool
 
 
 def _add_surface(world: ElementTree.Element, world_T_base: np.ndarray, base_p_centre: np.ndarray) -> None:
-    """The mounting surface, centred on `base_p_centre` (m; its x and y), just below the base."""
+    """The mounting surface, centred on `base_p_centre` (m), just below it."""
     base_T_surface = np.eye(4)
-    base_T_surface[:3, 3] = (base_p_centre[0], base_p_centre[1], -SURFACE_DROP_M)
+    base_T_surface[:3, 3] = (base_p_centre[0], base_p_centre[1], base_p_centre[2] - SURFACE_DROP_M)
     world_T_surface = world_T_base @ base_T_surface
     ElementTree.SubElement(world, "geom", name="mounting_surface", type="plane",
                            size=_f(*SURFACE_HALF_SIZE_M, 0.01), pos=_f(*world_T_surface[:3, 3]),

@@ -546,17 +546,9 @@ def _board_name(robot: Robot, link: str) -> str:
 def evaluate_spec(robot: Robot, spec: ExoskeletonSpec, meshes: dict[str, trimesh.Trimesh],
                   settings: DesignSettings = DesignSettings()) -> Figures:
     """The same figures for a given layout, on the same views (its boards as they are)."""
-    views = sample_views(robot, settings)
-    occluders = Occluders(robot, meshes)
-    info = np.concatenate([_spec_information(robot, spec, views[i:i + 25], occluders, settings)
-                           for i in range(0, len(views), 25)])
+    info = information(robot, sample_views(robot, settings), [_FixedCandidate(board) for board in spec.boards],
+                       Occluders(robot, meshes), settings)
     return figures(info, list(range(len(spec.boards))), len(robot.model.joints), settings)
-
-
-def _spec_information(robot, spec: ExoskeletonSpec, views, occluders, settings) -> np.ndarray:
-    """information() for boards given whole (their own sizes and ids)."""
-    fixed = [_FixedCandidate(board) for board in spec.boards]
-    return information(robot, views, fixed, occluders, settings)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -91,6 +92,8 @@ class DesignSettings:
             raise DesignError("distance_m must be (near, far) with 0 < near <= far")
         if self.link_grid < 1 or self.root_grid < 1:
             raise DesignError("link_grid and root_grid must be at least 1")
+        if not (self.dictionary.startswith("DICT_") and hasattr(cv2.aruco, self.dictionary)):
+            raise DesignError(f"{self.dictionary!r} is not an OpenCV predefined ArUco dictionary (e.g. DICT_6X6_250)")
 
     @property
     def marker_length(self) -> float:
@@ -530,6 +533,10 @@ def _chunks(total: int, size: int, progress):
 def layout_spec(robot: Robot, chosen: dict[str, Candidate], settings: DesignSettings) -> ExoskeletonSpec:
     """The chosen boards as a spec: named after their links, ids from 0, the root's board first."""
     order = [link for link in robot.model.links if link in chosen]
+    needed = sum(chosen[link].grid ** 2 for link in order)
+    available = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, settings.dictionary)).bytesList.shape[0]
+    if needed > available:
+        raise DesignError(f"the boards need {needed} ids; {settings.dictionary} has {available}")
     boards, next_id = [], 0
     for link in order:
         count = chosen[link].grid ** 2

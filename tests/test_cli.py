@@ -112,3 +112,16 @@ def test_demo_and_console_script():
     assert row["status"] == "ok" and "camera position error" in done.stderr
     helped = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--help"], capture_output=True, text=True)
     assert helped.returncode == 0 and "--encoders" in helped.stdout and "examples:" in helped.stdout
+
+
+def test_demo_of_the_so101():
+    """The SO-101's simulated world, detector and estimator through the command: an answer for
+    every joint, in its own joint names."""
+    done = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--demo", "--robot", "so101",
+                           "--seed", "1"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(done.stdout)
+    assert row["robot"] == "so101" and row["status"] in ("ok", "degraded")
+    assert list(row["joints"]) == ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll",
+                                   "gripper"]
+    assert "base" in row["boards"] and "camera position error" in done.stderr

@@ -16,6 +16,7 @@ import trimesh
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.pipeline import FramePipeline
+from fidex_graph.robots import load_robot
 from fidex_graph.synthetic import Scene, project_corners
 from fidex_graph.transforms import invert
 from fidex.service.sim import ArmFaults, SceneStyle, ServoModel, SimWorld, SimWorldError, sample_world
@@ -102,6 +103,22 @@ def test_link_poses_match_the_robot_model(so100):
         expected, actual = so100.model.link_poses(world.link_angles()), world.base_T_links()
         for link in so100.model.links:  # with the play taken up: link angle = motor + play
             np.testing.assert_allclose(actual[link], expected[link], atol=1e-6)
+
+
+def test_the_so101_world_places_every_link_and_its_tool_frame():
+    """The SO-101's fixed gripper frame is a body welded to gripper_link; every link, it included,
+    is where RobotModel puts it, and the detector finds its boards in a sampled world."""
+    so101 = load_robot("so101")
+    rng = np.random.default_rng(6)
+    with sample_world(so101, rng, FULL_CAMERA) as world:
+        for _ in range(3):
+            angles = rng.uniform(so101.model.lower, so101.model.upper)
+            expected, actual = so101.model.link_poses(angles), world.base_T_links_at(angles)
+            assert set(actual) == set(so101.model.links)
+            for link in so101.model.links:
+                np.testing.assert_allclose(actual[link], expected[link], atol=1e-6, err_msg=link)
+        seen = {d.marker_id for d in detect_markers(make_detector(so101.spec), world.render())}
+        assert seen & set(so101.spec.board("base").ids)
 
 
 def test_encoders_read_the_quantised_motor_minus_the_offset(so100):

@@ -120,7 +120,7 @@ def _look_at(base_p_eye: np.ndarray, base_p_target: np.ndarray, base_up: np.ndar
 
 
 def sample_camera_pose(robot: Robot, rng: np.random.Generator, distance_range: tuple[float, float],
-                        elevation_deg_range: tuple[float, float], upside_down: bool) -> np.ndarray:
+                       elevation_deg_range: tuple[float, float], upside_down: bool) -> np.ndarray:
     """base_T_camera (4x4, m): on a sphere around a jittered look-at point (the robot's workspace
     centre), on the arm's front side, above the mounting plane.
 

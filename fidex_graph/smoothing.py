@@ -29,7 +29,6 @@ from fidex_graph.robots import Robot
 from fidex_graph.tracker import BUMP_REASON, CAMERA_SETTLED_M, MISFIT_REASON, unseen_joints
 
 READING_UNITS = ("rad", "dataset")
-GRIPPER_JOINT = "gripper"  # LeRobot records it in percent of its range, the other joints in one unit
 KNOWN_SCALE_SHARE = 1e-6  # a scale taken as exactly a degree keeps this share of itself as its sigma
 REFIT_SCALE_SHARE = 0.05
 
@@ -124,7 +123,8 @@ class EpisodeSmoother:
         names = self.robot.model.joint_names
         angles = np.array([[e.joints.get(n, np.nan) for n in names] for e in causal])
         sigmas = np.array([[e.joint_sigmas.get(n, np.inf) for n in names] for e in causal])
-        free_scale = np.array([name == GRIPPER_JOINT for name in names])
+        # LeRobot records the gripper in percent of its range, the other joints in one unit.
+        free_scale = np.array([name == self.robot.facts.gripper_joint for name in names])
         return motor_map.fit(angles, sigmas, readings, self._trusted(causal), free_scale)
 
     def _trusted(self, causal: list[FrameEstimate]) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
 
     python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json] [--frames frames.jsonl]
+                                          [--robot NAME]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
 camera 0.45-0.8 m away looking down 30-65 deg). Joint errors are taken over the joints the
@@ -25,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.board_observation import group_by_board
-from fidex_graph.config import EstimatorConfig
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
@@ -39,12 +39,12 @@ from fidex_graph.transforms import invert, rotation_angle
 OBSERVABLE_BOUND_DEG = 1.0
 WRONG_BRANCH_DEG = 5.0
 
-METHODS = {
-    "corners_enc": (EstimatorConfig(formulation="corners"), True),
-    "corners_noenc": (EstimatorConfig(formulation="corners"), False),
-    "corners_noshift_enc": (EstimatorConfig(formulation="corners", model_corner_shift=False), True),
-    "pose_priors_enc": (EstimatorConfig(formulation="pose_priors"), True),
-    "pose_priors_noenc": (EstimatorConfig(formulation="pose_priors"), False),
+METHODS = {  # EstimatorConfig fields (beyond the robot's offset priors), and whether encoders are given
+    "corners_enc": ({"formulation": "corners"}, True),
+    "corners_noenc": ({"formulation": "corners"}, False),
+    "corners_noshift_enc": ({"formulation": "corners", "model_corner_shift": False}, True),
+    "pose_priors_enc": ({"formulation": "pose_priors"}, True),
+    "pose_priors_noenc": ({"formulation": "pose_priors"}, False),
 }
 
 
@@ -83,9 +83,9 @@ class Tally:
         }
 
 
-def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
+def run(scenes: int, seed: int, progress, frame_sink=None, robot_name: str = "so100") -> dict:
     """The run's summary; `frame_sink`, if given, is called with each scene's record (frame_record)."""
-    robot = load_robot("so100")
+    robot = load_robot(robot_name)
     model = robot.model
     detector = make_detector(robot.spec)
     tallies = {name: Tally() for name in METHODS}
@@ -96,11 +96,11 @@ def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
         start = time.perf_counter()
         image = render_scene(robot, scene, rng)
         render_ms.append((time.perf_counter() - start) * 1e3)
-        readings, _ = simulated_encoders(scene.angles, rng)
+        readings, _ = simulated_encoders(robot, scene.angles, rng)
         encoders = dict(zip(model.joint_names, readings.tolist()))
         # The full path a user runs, image to JSON text, timed on the default method.
         start = time.perf_counter()
-        result = FramePipeline(robot, scene.camera).process(image, encoders)
+        result = FramePipeline(robot, scene.camera, robot.estimator_config()).process(image, encoders)
         json.dumps(frame_json("bench", robot.name, result))
         pipeline_ms.append((time.perf_counter() - start) * 1e3)
         observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
@@ -118,10 +118,10 @@ def run(scenes: int, seed: int, progress, frame_sink=None) -> dict:
                                 noise_px, recovered_noise_px).joint_sigmas
         observable = bound < np.radians(OBSERVABLE_BOUND_DEG)
         estimates = {}
-        for name, (config, with_encoders) in METHODS.items():
+        for name, (fields, with_encoders) in METHODS.items():
             estimates[name] = estimate_frame(model, observations, scene.camera,
                                              (scene.camera.width, scene.camera.height),
-                                             encoders if with_encoders else None, config)
+                                             encoders if with_encoders else None, robot.estimator_config(**fields))
             _score(tallies[name], estimates[name], scene, observable, bound, model)
         if frame_sink is not None:
             frame_sink(frame_record(index, observations, estimates, model))
@@ -199,6 +199,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, help="also write the results as JSON here")
     parser.add_argument("--frames", type=Path, metavar="JSONL", help="also write every scene's detections and "
                         "estimates here, one JSON object a line (for fidex.tools.compare_runs)")
+    parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     args = parser.parse_args(argv)
     if args.scenes < 1:
         parser.error("--scenes must be at least 1")
@@ -207,10 +208,11 @@ def main(argv=None) -> int:
         print(f"\rscene {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
     if args.frames is None:
-        results = run(args.scenes, args.seed, progress)
+        results = run(args.scenes, args.seed, progress, robot_name=args.robot)
     else:
         with args.frames.open("w") as frames:
-            results = run(args.scenes, args.seed, progress, lambda record: frames.write(json.dumps(record) + "\n"))
+            results = run(args.scenes, args.seed, progress, lambda record: frames.write(json.dumps(record) + "\n"),
+                          args.robot)
     print(markdown(results))
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))

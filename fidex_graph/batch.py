@@ -9,7 +9,7 @@ play (re-homing does not happen within a recording); and, for readings in a reco
 units, one scale per joint (the motor map: angle = scale * reading + offset - play * side).
 The causal tracker's pass over the recording gives every variable its starting point.
 
-A recording longer than BatchConfig.window_frames is solved in overlapping windows so memory
+A recording longer than SmoothingOptions.window_frames (fidex_graph.smoothing) is solved in overlapping windows so memory
 stays flat: first the shared variables over keyframes spread across the whole recording, then
 each window with those as priors; each frame is reported from the window it lies deepest in.
 """

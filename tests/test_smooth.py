@@ -229,3 +229,35 @@ def test_bad_inputs_give_one_line_and_the_other_episodes_still_run(recording, vi
     truncated.write_bytes(source.read_bytes()[: source.stat().st_size // 2])
     run = fidex("smooth", str(truncated), "--camera", str(recording["camera_yaml"]), "--out", str(tmp_path / "cut"))
     assert run.returncode in (1, 2) and "Traceback" not in run.stderr and "cut.mp4" in run.stderr
+
+
+def numbers(value) -> list[float]:
+    """Every number in a JSON value, in order (strings and keys dropped)."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return []
+    if isinstance(value, (int, float)):
+        return [float(value)]
+    items = value.values() if isinstance(value, dict) else value
+    return [x for item in items for x in numbers(item)]
+
+
+def test_episodes_through_a_local_ray_give_the_states_of_worker_processes(recording, tmp_path):
+    readings = lerobot_readings(recording["readings"])
+    length = 8
+    root = tmp_path / "eight"
+    write_lerobot_dataset(root, [(recording["frames"][k * length:(k + 1) * length], readings[k * length:(k + 1) * length])
+                                 for k in range(8)], fps=RATE_HZ)
+    outs = {}
+    for name, args in (("workers", ["--workers", "2"]), ("ray", ["--ray", "auto"])):
+        outs[name] = tmp_path / name
+        run = fidex("smooth", str(root), "--camera", str(recording["camera_yaml"]), "--out", str(outs[name]), *args)
+        assert run.returncode == 0, run.stderr
+    for k in range(8):
+        episode = f"episode_{k:06d}"
+        by_workers, by_ray = (read_states(outs[name] / episode / "states.jsonl") for name in ("workers", "ray"))
+        assert len(by_workers) == len(by_ray) == length
+        for a, b in zip(by_workers, by_ray):
+            timings = ("detect_ms", "solve_ms", "estimate_ms", "total_ms")
+            a, b = ({key: v for key, v in s.items() if key not in timings} for s in (a, b))
+            assert [s["status"] for s in (a, b)] == [a["status"]] * 2
+            assert np.max(np.abs(np.subtract(numbers(a), numbers(b))), initial=0.0) <= 1e-9, episode

@@ -158,10 +158,11 @@ class EstimatorService:
 
     def __init__(self, session: zenoh.Session, robot: Robot, source: FrameSource, *,
                  config: EstimatorConfig = EstimatorConfig(), settings: ServiceSettings = ServiceSettings(),
-                 refinement: str = "contour"):
+                 refinement: str = "contour", view=None):
         self.robot = robot
         self.settings = settings
         self._source = source
+        self._view = view  # a fidex.service.rerun_view.RerunView, logged after each state is published
         if settings.smoothing == "fixed-lag":
             self._estimator = FixedLagEstimator(robot, source.camera, config, settings.tracking, refinement,
                                                 settings.guided_detection)
@@ -208,8 +209,8 @@ class EstimatorService:
             return None
         arrival, stamp = time.perf_counter(), time.time()
         reading = self._encoders.fresh(arrival, self.settings.max_encoder_age_s)
-        result, calibration_changed = self._estimator.process(
-            frame, self._encoders.at(frame.stamp, reading) if reading else None)
+        readings = self._encoders.at(frame.stamp, reading) if reading else None
+        result, calibration_changed = self._estimator.process(frame, readings)
         estimate = result.estimate
         calibration = self._estimator.calibration()
         angles = [estimate.joints[n] for n in self.robot.model.joint_names] if estimate.joints else None
@@ -233,6 +234,8 @@ class EstimatorService:
             self._publish_offsets(stamp, calibration)
         if self._ros2 is not None and estimate.joints:
             self._ros2.publish(stamp, estimate.joints)
+        if self._view is not None:
+            self._view.log_frame(self._seq, frame.image, result.observations, estimate, readings, stamp_s=frame.stamp)
         self._seq += 1
         self._window.add(published_ms, result.total_ms, estimate.status, reading is not None)
         if self._seq % self.settings.log_every == 0:

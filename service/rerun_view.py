@@ -56,6 +56,9 @@ MESH_RGB, BOARD_RGB = (200, 200, 205), (20, 20, 20)
 STATUS_LEVELS = {OK: "INFO", DEGRADED: "WARN", FAILED: "ERROR"}
 
 
+SPAWN_VIEWER = "spawn"  # what a bare `--rerun` stands for: spawn a viewer
+
+
 class RerunUnavailable(RuntimeError):
     """rerun-sdk is not installed, or the viewer or file cannot be reached (one line)."""
 
@@ -95,6 +98,13 @@ def open_recording(target: str | None, application_id: str = "fidex"):
         _check_listening(url)
         recording.connect_grpc(url)
     return recording
+
+
+def check_viewer(address: str | None) -> None:
+    """RerunUnavailable now if rerun-sdk is missing or (given an address) no viewer listens there."""
+    _rerun()
+    if address is not None:
+        _check_listening(viewer_url(address))
 
 
 def _check_listening(url: str) -> None:

@@ -10,6 +10,7 @@ import zenoh
 from fidex.service import protocol
 from fidex.service.protocol import OffsetsMessage, SimTruthMessage, StateMessage
 from fidex.tools.demo.processes import Children
+from rerun_reader import read_recording
 from zenoh_helpers import Inbox, free_endpoint, validate
 
 
@@ -33,7 +34,8 @@ def test_the_daemon_smooths_against_the_simulated_world(tmp_path, smooth):
         try:
             children.start("world", ["sim", *client])
             children.start("actuator", ["actuate", "--backend", "sim-world", *client])
-            children.start("estimator", ["serve", "--camera-source", "zenoh", "--smooth", smooth, *client])
+            children.start("estimator", ["serve", "--camera-source", "zenoh", "--smooth", smooth,
+                                         "--rerun", str(tmp_path / "serve.rrd"), *client])
             deadline = time.monotonic() + 90
             while len([s for s in list(states.samples) if StateMessage.from_json(s.payload.to_bytes()).offsets]) < 40:
                 children.check()
@@ -55,3 +57,8 @@ def test_the_daemon_smooths_against_the_simulated_world(tmp_path, smooth):
         assert abs(last.joints[name] - truth.joints[name]) < max(3 * last.joint_sigmas[name], np.radians(0.1)), name
     camera_error = np.linalg.norm(last.base_T_camera[:3, 3] - truth.base_T_camera[:3, 3])
     assert camera_error < 5e-3
+    view = read_recording(tmp_path / "serve.rrd")  # --rerun: every published state, logged at its seq
+    for name in observed:
+        assert view[f"/joints/{name}/estimate"]["Scalars:scalars"][last.seq][0] == pytest.approx(
+            np.degrees(last.joints[name]))
+    assert set(seqs) <= set(view["/world/camera/image"]["EncodedImage:blob"])

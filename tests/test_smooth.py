@@ -20,6 +20,7 @@ from fidex_graph.robots import load_robot
 from fidex.tools.bench.tracking import simulated_recording
 from fidex.service.sim.recorder import record
 from lerobot_dataset_fixture import STATE_NAMES, encode_video, write_lerobot_dataset
+from rerun_reader import read_recording
 
 SECONDS = 5.0
 RATE_HZ = 30
@@ -105,7 +106,7 @@ def smoothed_video(recording, video, tmp_path_factory):
     path, encoders = video
     out = tmp_path_factory.mktemp("smoothed")
     run = fidex("smooth", str(path), "--camera", str(recording["camera_yaml"]), "--encoders", str(encoders),
-                "--out", str(out), "--overlay")
+                "--out", str(out), "--overlay", "--rerun")
     assert run.returncode == 0, run.stderr
     return out, run
 
@@ -158,6 +159,21 @@ def test_the_overlay_is_a_video_of_every_frame(recording, smoothed_video):
     with av.open(str(out / "overlay.mp4")) as container:
         frames = sum(1 for _ in container.decode(video=0))
     assert frames == len(recording["frames"])
+
+
+def test_the_rerun_view_holds_every_frame_at_its_smoothed_state(recording, smoothed_video):
+    out, _ = smoothed_video
+    logged = read_recording(out / "rerun.rrd")
+    states = read_states(out / "states.jsonl")
+    frames = range(len(recording["frames"]))
+    assert set(logged["/world/camera/image"]["EncodedImage:blob"]) == set(frames)
+    for name in recording["robot"].model.joint_names:
+        series = logged[f"/joints/{name}/estimate"]["Scalars:scalars"]
+        assert [series[k][0] for k in frames] == pytest.approx([np.degrees(s["joints"][name]) for s in states])
+        j = recording["robot"].model.joint_names.index(name)
+        readings = logged[f"/joints/{name}/reading"]["Scalars:scalars"]  # the readings as angles: + the offsets
+        assert [readings[k][0] for k in frames] == pytest.approx(
+            np.degrees(recording["readings"][:, j] + states[-1]["offsets"][name]).tolist())
 
 
 def test_a_lerobot_dataset_gives_the_motor_map_and_a_copy_lerobot_reads(recording, tmp_path):

@@ -21,7 +21,7 @@ from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.report import frame_json
 from fidex_graph.robot_model import RobotModelError
 from fidex_graph.robots import UnknownRobotError, load_robot
-from fidex.service.rerun_view import RerunUnavailable, RerunView
+from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView
 from fidex.service.sim_loading import SimUnavailable, load_sim
 
 EXAMPLES = """
@@ -43,7 +43,6 @@ sigma, reading and offset over the images (docs/rerun.md). It takes FILE.rrd, HO
 rerun+http:// URL; a word after it that is none of these is read as an image, and a viewer spawned.
 """
 
-SPAWN_VIEWER = "spawn"  # --rerun given without a target
 
 
 def add_parser(subparsers) -> None:

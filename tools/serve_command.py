@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import threading
@@ -20,6 +21,7 @@ from fidex_graph.synthetic import scene_camera
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.state_estimators import SMOOTHING
 from fidex.service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
+from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView
 from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, topic_key
 from fidex.service.zenoh_args import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
 from fidex.tools.cli_shell import image_size, stop_on_signals
@@ -90,6 +92,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--ros2-domain", type=int, help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
     parser.add_argument("--ros2-type-hash", default=JOINT_STATE_TYPE_HASH,
                         help="type hash in the key (default: Jazzy's RIHS01 of JointState)")
+    parser.add_argument("--rerun", nargs="?", const=SPAWN_VIEWER, metavar="ADDRESS|FILE.rrd",
+                        help="also show every frame in Rerun: write FILE.rrd, send to a viewer at HOST:PORT or a "
+                             "rerun+http:// URL, or (bare) spawn one; pip install 'fidex[viz]' (docs/rerun.md)")
     add_zenoh_arguments(parser, identity="estimator")
     parser.set_defaults(run=run)
 
@@ -117,8 +122,19 @@ def run(args) -> int:
             except SourceError as err:
                 print(f"fidex serve: {err}", file=sys.stderr)
                 return 2
-            with source, EstimatorService(session, robot, source, config=robot.estimator_config(), settings=settings,
-                                          refinement=args.refinement) as service:
+            with contextlib.ExitStack() as closing:
+                closing.enter_context(source)
+                view = None
+                if args.rerun is not None:
+                    try:
+                        view = closing.enter_context(RerunView(
+                            robot, None if args.rerun == SPAWN_VIEWER else args.rerun, source.camera))
+                    except RerunUnavailable as err:
+                        print(f"fidex serve: {err}", file=sys.stderr)
+                        return 2
+                service = closing.enter_context(EstimatorService(
+                    session, robot, source, config=robot.estimator_config(), settings=settings,
+                    refinement=args.refinement, view=view))
                 try:
                     service.run(stop)
                 except CameraError as err:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fidex.tools.smooth import PER_EPISODE_RRD
+
 EXAMPLES = """
 examples:
   fidex smooth arm.mp4 --camera cam.yaml --encoders readings.jsonl --out smoothed/
@@ -19,6 +21,7 @@ examples:
   fidex smooth ~/lerobot/so100_pick --write-dataset ~/lerobot/so100_pick_fidex
   fidex smooth ~/lerobot/so100_pick --ray auto           episodes as Ray tasks (pip install 'fidex[ray]')
   fidex smooth arm.mp4 --camera cam.yaml --causal        the daemon's causal filter, frame by frame
+  fidex smooth arm.mp4 --camera cam.yaml --rerun         and smooth-out/rerun.rrd (`rerun smooth-out/rerun.rrd`)
 
 Each frame's state uses the whole recording (a batch solve), unless --causal. Writes, per
 episode: states.jsonl (one `fidex estimate` object a frame, with `frame` and `stamp`),
@@ -58,6 +61,10 @@ def add_parser(subparsers) -> None:
                         help="episodes at once, in processes on this machine (default: the cores, %(default)s)")
     parser.add_argument("--ray", metavar="ADDRESS", help="run episodes as Ray tasks on the cluster at ADDRESS, or "
                                                          "'auto' (a local one if none runs)")
+    parser.add_argument("--rerun", nargs="?", const=PER_EPISODE_RRD, metavar="ADDRESS|FILE.rrd",
+                        help="also a Rerun view of each episode: bare, rerun.rrd beside its states.jsonl; FILE.rrd "
+                             "(one episode); or sent to the viewer at HOST:PORT or a rerun+http:// URL "
+                             "(pip install 'fidex[viz]', docs/rerun.md)")
     parser.set_defaults(run=run)
 
 
@@ -67,6 +74,7 @@ def run(args) -> int:
     from fidex_graph.recordings import DATASET_UNITS, RecordingError, open_recording
     from fidex_graph.robot_model import RobotModelError
     from fidex_graph.robots import UnknownRobotError, load_robot
+    from fidex.service.rerun_view import RerunUnavailable
     from fidex.tools.smooth.episode import EpisodeJob
     from fidex.tools.smooth.progress import Progress
     from fidex.tools.smooth.runner import InProcess, Processes, Ray, SmoothFailure
@@ -81,18 +89,22 @@ def run(args) -> int:
         print("fidex smooth: needs matplotlib, which is not installed: pip install 'fidex[smooth]'", file=sys.stderr)
         return 2
     try:
+        _check_rerun(args.rerun)
         robot = load_robot(args.robot)
         if args.camera:
             load_camera_yaml(args.camera)  # a bad file is one line now, not one per episode later
         episodes = open_recording(args.input, encoders=args.encoders, video_key=args.video_key,
                                   episodes=args.episodes, fps=args.fps)
+        if args.rerun and args.rerun.endswith(".rrd") and args.rerun != PER_EPISODE_RRD and len(episodes) > 1:
+            raise RecordingError(f"--rerun {args.rerun}: {len(episodes)} episodes, one file; give --rerun alone "
+                                 "(rerun.rrd in each episode's folder) or a viewer's address")
         if args.write_dataset and not all(e.index is not None for e in episodes):
             raise RecordingError("--write-dataset needs a LeRobotDataset as input")
         if args.write_dataset and not (episodes[0].reading_names and episodes[0].reading_units == DATASET_UNITS):
             raise RecordingError(f"{args.input}: --write-dataset needs the dataset's named readings "
                                  "(observation.state) to map the smoothed angles into")
         args.out.mkdir(parents=True, exist_ok=True)
-    except (RecordingError, CameraError, UnknownRobotError, SpecError, RobotModelError) as err:
+    except (RecordingError, CameraError, UnknownRobotError, SpecError, RobotModelError, RerunUnavailable) as err:
         print(f"fidex smooth: {err}", file=sys.stderr)
         return 2
     except OSError as err:
@@ -100,7 +112,7 @@ def run(args) -> int:
         return 2
     dataset = any(e.index is not None for e in episodes)
     jobs = [EpisodeJob(e, args.robot, args.camera, args.out / e.name if dataset else args.out, args.causal,
-                       args.overlay, args.camera_motion) for e in episodes]
+                       args.overlay, args.camera_motion, rerun=args.rerun) for e in episodes]
     progress = Progress(sys.stderr, sum(e.frame_count for e in episodes), len(jobs))
     try:
         pool = Ray(args.ray) if args.ray else (Processes(min(args.workers, len(jobs))) if args.workers > 1 and
@@ -136,3 +148,12 @@ def run(args) -> int:
         "frames": int(np.sum([o.summary["frames"] for o in outcomes])) if outcomes else 0,
         "seconds": round(time.perf_counter() - started, 2)}, indent=2) + "\n")
     return 1 if failures else 0
+
+
+def _check_rerun(target: str | None) -> None:
+    """rerun-sdk installed and the viewer listening, before any work (RerunUnavailable: one line)."""
+    if target is None:
+        return
+    from fidex.service.rerun_view import check_viewer
+
+    check_viewer(None if target == PER_EPISODE_RRD or target.endswith(".rrd") else target)

@@ -24,7 +24,7 @@ from fidex_graph.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
 from fidex_graph.robots import load_robot
 from fidex_graph.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
-from fidex.tools.smooth import outputs
+from fidex.tools.smooth import PER_EPISODE_RRD, outputs
 
 LOOKAHEAD_FRAMES = 4  # decoded and detected frames waiting for the tracker at most
 
@@ -39,6 +39,7 @@ class EpisodeJob:
     overlay: bool = False
     camera_motion: str = "static"
     lag_s: float = TrackerConfig.lag_s
+    rerun: str | None = None  # a viewer's address, or PER_EPISODE_RRD: rerun.rrd in `out`; None: no Rerun view
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,9 @@ def smooth_episode(job: EpisodeJob, progress: Callable[[int], None] = lambda don
     outputs.plot_joints(job.out / "joints.png", robot, episode, smoothed)
     if job.overlay:
         outputs.write_overlay(job.out / "overlay.mp4", robot, episode, smoothed, camera)
+    if job.rerun is not None:
+        outputs.write_rerun(str(job.out / PER_EPISODE_RRD) if job.rerun == PER_EPISODE_RRD else job.rerun,
+                            robot, episode, smoothed, camera)
     names = robot.model.joint_names
     angles = np.array([[e.joints.get(n, np.nan) for n in names] for e in smoothed.estimates], float)
     sigmas = np.array([[e.joint_sigmas.get(n, np.nan) for n in names] for e in smoothed.estimates], float)

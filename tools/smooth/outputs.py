@@ -1,5 +1,5 @@
-"""What `fidex smooth` writes for an episode: states.jsonl, summary.json, joints.png and overlay.mp4
-(formats: docs/smooth.md)."""
+"""What `fidex smooth` writes for an episode: states.jsonl, summary.json, joints.png, overlay.mp4 and
+its Rerun view (formats: docs/smooth.md)."""
 
 from __future__ import annotations
 
@@ -153,3 +153,17 @@ def write_overlay(path: Path, robot: Robot, episode, smoothed: SmoothedEpisode, 
                                                             f"{frame.stamp:.2f} s  {estimate.status}")
     finally:
         writer.close()
+
+
+def write_rerun(target: str, robot: Robot, episode, smoothed: SmoothedEpisode, camera) -> None:
+    """The episode decoded again into a Rerun recording (FILE.rrd or a viewer's address): each
+    frame's image, its observations and smoothed state, and the readings as angles."""
+    from fidex.service.rerun_view import RerunView
+
+    names = robot.model.joint_names
+    mapped = _mapped_readings(robot, smoothed)
+    with RerunView(robot, target, camera) as view:
+        for frame in episode.frames():
+            k = frame.index
+            readings = None if mapped is None else {n: float(v) for n, v in zip(names, mapped[k]) if np.isfinite(v)}
+            view.log_frame(k, frame.image, smoothed.observations[k], smoothed.estimates[k], readings, stamp_s=frame.stamp)

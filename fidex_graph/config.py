@@ -70,9 +70,10 @@ class TrackerConfig:
     # The fixed-lag smoother keeps this much history (s) before marginalising it.
     lag_s: float = 0.5
     # `random_walk`: each angle moves from the last frame within speed x dt; `constant_velocity`:
-    # angle and velocity per joint, white-noise acceleration: a third off the p90 joint error for a
-    # fifth more time per frame (measured: docs/tracking.md).
-    motion_model: str = "constant_velocity"
+    # angle and velocity per joint, white-noise acceleration. Random walk is the default: constant
+    # velocity took a third off the tracker's p90 error but cost a fifth more per frame, doubled the
+    # batch solve and made its sigmas too small (measured: docs/tracking.md).
+    motion_model: str = "random_walk"
     # Random walk: the fastest a joint turns (rad/s); the SO-100 URDF's velocity limit is 6 rad/s.
     joint_speed_rad_s: float = 6.0
     # Constant velocity: power spectral density of the joints' acceleration (rad^2/s^3).

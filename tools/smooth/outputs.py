@@ -16,7 +16,7 @@ from fidex_graph.robots import Robot
 from fidex_graph.smoothing import SmoothedEpisode
 
 SUMMARY_SCHEMA = "fidex.smooth_summary/1"
-PLOT_VISION_POINTS = 40  # joints.png solves about this many frames alone (each costs a per-frame estimate)
+PLOT_VISION_POINTS = 20  # joints.png solves about this many frames alone (each costs a per-frame estimate)
 
 
 def write_states(path: Path, robot: str, episode: str, stamps: list[float], results: list[FrameResult]) -> None:

@@ -408,8 +408,21 @@ class FixedLagTracker:
     def _report(self, frame: TrackedFrame, t: int, reasons: list[str], seen: bool) -> FrameEstimate:
         smoother, names = self._window.isam, self.model.joint_names
         joint_keys = self._joint_keys(t)
+        reported = list(joint_keys) + [keys.camera_key(self._camera_segment)]
+        if self._estimate_focal:
+            reported.append(keys.focal_key())
+        if self._has_calibration:
+            reported += list(self._offset_keys(self._calibration_segment)) + \
+                list(self._play_keys(self._calibration_segment))
+        # One joint marginal of everything reported: they all sit in the root clique (window_smoother),
+        # and one query costs what each single one would.
+        marginal = smoother.jointMarginalCovariance(reported)
+
+        def sigma(key: int) -> float:
+            return float(np.sqrt(max(marginal.at(key, key)[0, 0], 0.0)))
+
         angles = np.array([smoother.calculateEstimateDouble(k) for k in joint_keys])
-        sigmas = np.array([_sigma(smoother, k) for k in joint_keys])
+        sigmas = np.array([sigma(k) for k in joint_keys])
         if self.tracking.motion_model == "constant_velocity":
             self._velocity = np.array([smoother.calculateEstimateDouble(keys.velocity_key(j, t))
                                        for j in range(self._n)])
@@ -421,7 +434,7 @@ class FixedLagTracker:
         estimate = FrameEstimate(OK, list(reasons), joints=dict(zip(names, angles.tolist())),
                                  joint_sigmas=dict(zip(names, sigmas.tolist())),
                                  base_T_camera=self._camera_estimate(),
-                                 camera_covariance=smoother.marginalCovariance(keys.camera_key(self._camera_segment)),
+                                 camera_covariance=marginal.at(reported[len(joint_keys)], reported[len(joint_keys)]),
                                  camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
                                  rejected_markers=list(getattr(self, "_rejected", [])), smoothed=True,
                                  lag_s=self.tracking.lag_s, predicted=not seen)
@@ -429,16 +442,16 @@ class FixedLagTracker:
         self._settled = estimate.base_T_camera if settled and self.tracking.camera_motion == "static" else None
         if self._estimate_focal:
             camera_matrix[0, 0] = camera_matrix[1, 1] = smoother.calculateEstimateDouble(keys.focal_key())
-            estimate.focal_sigma_px = _sigma(smoother, keys.focal_key())
+            estimate.focal_sigma_px = sigma(keys.focal_key())
         if seen and self.config.model_corner_shift:
             self._last_shift = estimate.corner_shift_px = smoother.calculateEstimateDouble(keys.shift_key(t))
         if self._has_calibration:
             segment = self._calibration_segment
             offset_keys, play_keys = self._offset_keys(segment), self._play_keys(segment)
             estimate.offsets = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in offset_keys]))
-            estimate.offset_sigmas = dict(zip(names, [_sigma(smoother, k) for k in offset_keys]))
+            estimate.offset_sigmas = dict(zip(names, [sigma(k) for k in offset_keys]))
             estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
-            estimate.play_sigmas = dict(zip(names, [_sigma(smoother, k) for k in play_keys]))
+            estimate.play_sigmas = dict(zip(names, [sigma(k) for k in play_keys]))
             self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
                 np.square(list(estimate.play_sigmas.values()))
             self._play_estimate = np.maximum(np.array(list(estimate.play.values())), 0.0)
@@ -554,10 +567,6 @@ def judge_smoothed(model: RobotModel, config: EstimatorConfig, estimate: FrameEs
                                 "or no board fixes it")
     if estimate.reasons:
         estimate.status = DEGRADED
-
-
-def _sigma(smoother: gtsam.ISAM2, key: int) -> float:
-    return float(np.sqrt(max(smoother.marginalCovariance(key)[0, 0], 0.0)))
 
 
 def _places_camera(lone: FrameEstimate) -> bool:

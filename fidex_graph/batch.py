@@ -31,8 +31,9 @@ from fidex_graph.estimator import OK, FrameEstimate
 from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.robot_model import RobotModel
-from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
-                                          chosen_sides, make_state_prior_factor, split_sigmas, stop_sigmas)
+from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
+                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas,
+                                          stop_sigmas)
 from fidex_graph.tracker import judge_smoothed, unseen_joints
 
 # A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's
@@ -139,7 +140,7 @@ class _Graph:
                 self.graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(pose), gtsam.noiseModel.Gaussian.Covariance(
                     _regularised(covariance))))
             if tracking.camera_motion == "moving" and t > 0:
-                dt = max(frame.stamp - self.frames[t - 1].stamp, 1e-6)
+                dt = frame_interval(frame.stamp, self.frames[t - 1].stamp)
                 sigmas = np.concatenate([np.full(3, tracking.camera_speed_rad_s * dt),
                                          np.full(3, tracking.camera_speed_m_s * dt)])
                 self.graph.add(gtsam.BetweenFactorPose3(self._camera_key(t - 1), key, gtsam.Pose3(),
@@ -200,7 +201,7 @@ class _Graph:
                 self.graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
         elif not constant_velocity:
             noise = gtsam.noiseModel.Isotropic.Sigma(1, tracking.joint_speed_rad_s *
-                                                     max(frame.stamp - self.frames[t - 1].stamp, 1e-6))
+                                                     frame_interval(frame.stamp, self.frames[t - 1].stamp))
             for j in range(self.n):
                 self.graph.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
         if frame.observations:
@@ -235,7 +236,7 @@ class _Graph:
     def _add_velocity(self, t: int, frame: BatchFrame) -> None:
         velocity_keys = [keys.velocity_key(j, t) for j in range(self.n)]
         if t + 1 < len(self.frames):
-            dt = max(self.frames[t + 1].stamp - frame.stamp, 1e-6)
+            dt = frame_interval(self.frames[t + 1].stamp, frame.stamp)
             velocities = (self.frames[t + 1].start_angles - frame.start_angles) / dt
         else:
             velocities = np.zeros(self.n)
@@ -246,7 +247,7 @@ class _Graph:
             for key in velocity_keys:
                 self.graph.add(gtsam.PriorFactorDouble(key, 0.0, still))
             return
-        dt = max(frame.stamp - self.frames[t - 1].stamp, 1e-6)
+        dt = frame_interval(frame.stamp, self.frames[t - 1].stamp)
         for j in range(self.n):
             self.graph.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
                                                          (keys.joint_key(j, t), velocity_keys[j]), dt,

@@ -30,6 +30,15 @@ from fidex_graph import keys
 from fidex_graph.factors import huber_loss_blocks, huber_weighted_blocks
 
 
+# Frames closer in time than this (s), a repeated stamp among them, count as this far apart: a
+# motion prior over a microsecond is so tight that the window's linear system becomes indeterminate.
+MIN_FRAME_INTERVAL_S = 1e-3
+
+
+def frame_interval(later: float, earlier: float) -> float:
+    """The time between two frames' stamps (s) for the motion model."""
+    return max(later - earlier, MIN_FRAME_INTERVAL_S)
+
 def encoder_play_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray, readings: np.ndarray,
                           sigma_rad: np.ndarray, scales: np.ndarray | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -36,8 +36,9 @@ from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_v
 from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.robot_model import RobotModel
-from fidex_graph.temporal_factors import (make_constant_velocity_factor, make_encoder_play_factor,
-                                          chosen_sides, make_state_prior_factor, split_sigmas, stop_sigmas)
+from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
+                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas,
+                                          stop_sigmas)
 from fidex_graph.transforms import rotation_angle
 from fidex_graph.window_smoother import WindowSmoother
 
@@ -62,6 +63,7 @@ CAMERA_SETTLED_M = 2e-3
 PREDICTED_REASON = "no boards seen: predicted from the motion model"
 BUMP_REASON = "camera moved: its pose re-estimated from this frame"
 LOST_REASON = "track lost: re-initialised from this frame"
+NUMERIC_RESTART_REASON = "the window's linear system was indeterminate: re-initialised from this frame"
 MISFIT_REASON = "corner residuals"
 
 
@@ -132,7 +134,13 @@ class FixedLagTracker:
         readings = encoder_vector(self.model, frame.readings)
         if self._window is not None and frame.stamp - self._last_stamp > self.tracking.max_gap_s:
             self._stop(keep_camera=True)
-        estimate = self._start(frame, readings, []) if self._window is None else self._track(frame, readings)
+        try:
+            estimate = self._start(frame, readings, []) if self._window is None else self._track(frame, readings)
+        except RuntimeError as err:  # gtsam's IndeterminateSystemException: start again, never stop serving
+            if "Indeterminate" not in str(err):
+                raise
+            self._window = None  # a failed update leaves iSAM2 unreadable: start from the frame and what was carried
+            estimate = self._start(frame, readings, [NUMERIC_RESTART_REASON])
         estimate.estimate_ms = (time.perf_counter() - start) * 1e3
         return estimate
 
@@ -247,7 +255,7 @@ class FixedLagTracker:
         self._frame += 1
         t = self._frame
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        dt = max(frame.stamp - self._last_stamp, 1e-6)
+        dt = frame_interval(frame.stamp, self._last_stamp)
         predicted = self._predicted_angles(frame.stamp)
         camera_before = self._settled  # the static camera's last reported pose, if it had settled
         self._add_motion(factors, values, t, dt)
@@ -276,7 +284,10 @@ class FixedLagTracker:
             self._stop(keep_camera=False)
             return self._start(frame, readings, [BUMP_REASON])
         estimate = self._report(frame, t, reasons, marker_index is not None)
-        if frame.stamp - self._window.started_at >= self.tracking.lag_s:
+        # A new static-camera segment leaves the old pose in the window tied to it by its walk alone;
+        # condensed at once, it goes (iSAM2 re-eliminating it later met an indeterminate system).
+        new_segment = self.tracking.camera_motion == "static" and self._camera_segment == t
+        if new_segment or frame.stamp - self._window.started_at >= self.tracking.lag_s:
             self._window = self._window.condensed(self._carried_forward(t))
         return estimate
 
@@ -427,7 +438,7 @@ class FixedLagTracker:
             self._velocity = np.array([smoother.calculateEstimateDouble(keys.velocity_key(j, t))
                                        for j in range(self._n)])
         elif self._track_length:
-            self._velocity = (angles - self._last_angles) / max(frame.stamp - self._last_angle_stamp, 1e-6)
+            self._velocity = (angles - self._last_angles) / frame_interval(frame.stamp, self._last_angle_stamp)
         self._last_angles, self._last_angle_stamp = angles, frame.stamp
         self._track_length += 1
         camera_matrix = self._image([]).camera_matrix.copy()

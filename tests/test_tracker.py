@@ -7,7 +7,7 @@ from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK
 from fidex_graph.synthetic import sample_scene
 from fidex_graph.synthetic_recording import corner_recording
-from fidex_graph.tracker import BUMP_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
+from fidex_graph.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
 from fidex_graph.trajectories import Trajectory, waypoint_trajectory
 from fidex_graph.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 
@@ -221,3 +221,44 @@ def test_the_window_stays_bounded(so100):
             live = sum(1 for i in range(graph.size()) if graph.exists(i))
             sizes.append((isam.size(), live))
     assert sizes[-1][0] <= sizes[1][0] and sizes[-1][1] <= sizes[1][1] + 5, sizes
+
+
+def test_frames_further_apart_than_the_lag_and_repeated_track_across_camera_segments(so100):
+    """A loaded daemon may see a frame every 0.3-0.7 s (longer than the lag, a new camera segment
+    every few frames) and the same stamp twice: both once made the window's system indeterminate."""
+    _, rec = recording(so100, 81, 12.0, noise_px=0.3)
+    gaps = np.random.default_rng(81).uniform(0.3, 0.7, 20)
+    picked, stamp = [], 0.0
+    for gap in gaps:
+        stamp += gap
+        picked.append(min(range(len(rec.frames)), key=lambda k: abs(rec.frames[k].stamp - stamp)))
+    picked += [picked[-1]] * 3
+    tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))
+    for k in picked:
+        f = rec.frames[k]
+        estimate = tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
+        assert estimate.status != FAILED and camera_error_m(estimate, f) < 2e-3, (k, estimate.reasons)
+        assert NUMERIC_RESTART_REASON not in estimate.reasons  # tracked, not restarted
+
+
+def test_an_indeterminate_window_restarts_the_track_instead_of_raising(so100, monkeypatch):
+    from fidex_graph import window_smoother
+
+    _, rec = recording(so100, 91, 1.0, noise_px=0.3)
+    tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))
+    for f in rec.frames[:10]:
+        tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
+    real = window_smoother.WindowSmoother.iterate
+
+    def fails_once(self):
+        monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", real)
+        raise RuntimeError("Indeterminate linear system detected while working near variable c0")
+
+    monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", fails_once)
+    f = rec.frames[10]
+    estimate = tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
+    assert NUMERIC_RESTART_REASON in estimate.reasons and estimate.status != FAILED
+    for f in rec.frames[11:]:
+        estimate = tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
+    assert camera_error_m(estimate, rec.frames[-1]) < 2e-3
+    assert NUMERIC_RESTART_REASON not in estimate.reasons

@@ -1,11 +1,13 @@
-"""The tracking table of `fidex bench`: each frame alone against the fixed-lag smoother.
+"""The tracking table of `fidex bench`: each frame alone, the fixed-lag smoother and the batch.
 
 Recordings of the simulated arm (fidex.service.sim.recorder): a waypoint trajectory driven
 through the miscalibrated servos with their play and yield, 30 frames a second of simulated
 time, the base board covered for a stretch, then the link board seen best, then the camera
-bumped. Both methods get the same images and readings, as the daemon gets them (the per-frame
-way with its offset fusion, `fidex serve --smooth off`; the smoother with guided detection).
-A long run of projected corners times the smoother's update over 10 000 frames.
+bumped. Every method gets the same images and readings: the two causal ones as the daemon gets
+them (the per-frame way with its offset fusion, `fidex serve --smooth off`; the smoother with
+guided detection), the batch as `fidex smooth` does (its causal pass, then one solve over the
+recording, fidex_graph.smoothing). A long run of projected corners times the smoother's update
+over 10 000 frames.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from fidex_graph.crlb import corner_crlb
 from fidex_graph.estimator import FAILED, OK
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robots import Robot
+from fidex_graph.smoothing import EpisodeSmoother
 from fidex_graph.synthetic import Scene, sample_scene
 from fidex_graph.synthetic_recording import corner_recording
 from fidex_graph.tracker import FixedLagTracker, TrackedFrame
@@ -31,7 +34,8 @@ from fidex.service.sim.world import sample_world
 from fidex.service.state_estimators import FixedLagEstimator, PerFrameEstimator
 from fidex.tools.bench.metrics import end_effector_error
 
-METHODS = ("per_frame", "fixed_lag")
+CAUSAL_METHODS = ("per_frame", "fixed_lag")
+METHODS = (*CAUSAL_METHODS, "batch")
 RATE_HZ = 30.0
 OBSERVABLE_BOUND_DEG = 1.0  # as in the state-estimation table
 CORNER_NOISE_PX = 0.25  # for the bound: the debiased corner noise measured on these renders (docs/detector.md)
@@ -48,7 +52,7 @@ class TrackingSize:
 
     @classmethod
     def quick(cls) -> "TrackingSize":
-        return cls(recordings=1, seconds=20.0, long_run_frames=2000)
+        return cls(recordings=1, seconds=12.0, long_run_frames=2000)
 
     @classmethod
     def full(cls) -> "TrackingSize":
@@ -68,12 +72,23 @@ class _Scores:
     base_covered: list[bool] = field(default_factory=list)
     predicted: list[bool] = field(default_factory=list)
     ok_but_camera_off: int = 0
-    ms: list[float] = field(default_factory=list)
+    ms: list[float] = field(default_factory=list)  # per frame; the batch: per recording, its solve's ms per frame
     guided: list[int] = field(default_factory=list)
     offset_errors: dict[str, list[np.ndarray]] = field(default_factory=lambda: {"after": [], "final": []})
     play_errors: list[np.ndarray] = field(default_factory=list)
     reacquired_frames: list[int | None] = field(default_factory=list)  # per recording: frames after the bump until
     # the camera is within 1 mm again (None: never)
+
+
+@dataclass(frozen=True)
+class _Truth:
+    """What scoring needs of a recorded frame once its image is gone."""
+
+    index: int
+    true_angles: np.ndarray
+    true_base_T_camera: np.ndarray
+    covered: tuple[str, ...]
+    observable: np.ndarray  # (n,) bool
 
 
 def tracking(robot: Robot, seed: int, size: TrackingSize, progress) -> dict:
@@ -111,41 +126,70 @@ def _best_seen_link_board(robot: Robot, world) -> str:
 def _run_recording(robot: Robot, rng: np.random.Generator, seconds: float, scores: dict, progress) -> None:
     world, trajectory, events = simulated_recording(robot, rng, seconds)
     config = robot.estimator_config()
+    names = robot.model.joint_names
     with world:
-        estimators = {"per_frame": PerFrameEstimator(robot, world.camera, config, 0.01, "contour"),
-                      "fixed_lag": FixedLagEstimator(robot, world.camera, config, TrackerConfig(), "contour")}
-        observer = FramePipeline(robot, world.camera, config)
+        camera = world.camera
+        estimators = {"per_frame": PerFrameEstimator(robot, camera, config, 0.01, "contour"),
+                      "fixed_lag": FixedLagEstimator(robot, camera, config, TrackerConfig(), "contour")}
+        smoother = EpisodeSmoother(robot, camera, (camera.width, camera.height), config=config)
+        observer = FramePipeline(robot, camera, config)  # the same detector as the smoother's first pass
         true_offsets, true_play = world.faults.offsets_rad, world.faults.backlash_rad
         total = int(trajectory.stamps[-1] * RATE_HZ) + 1
         bump_index = int(np.ceil(events.bump[0] * RATE_HZ))
         reacquired = dict.fromkeys(estimators)  # frames after the bump until the camera is within 1 mm
+        truths = []
         for frame in record(world, trajectory, RATE_HZ, events):
-            seen = observer.observe(frame.image).observations
-            bound = corner_crlb(robot.model, seen, world.camera.camera_matrix, frame.true_angles,
-                                frame.true_base_T_camera, CORNER_NOISE_PX).joint_sigmas if seen else None
-            observable = bound < np.radians(OBSERVABLE_BOUND_DEG) if bound is not None else np.zeros(len(true_offsets),
-                                                                                                      bool)
+            seen = observer.observe(frame.image)
+            found = seen.observations
+            bound = corner_crlb(robot.model, found, camera.camera_matrix, frame.true_angles,
+                                frame.true_base_T_camera, CORNER_NOISE_PX).joint_sigmas if found else None
+            observable = bound < np.radians(OBSERVABLE_BOUND_DEG) if bound is not None else np.zeros(len(names), bool)
+            truth = _Truth(frame.index, frame.true_angles, frame.true_base_T_camera, frame.covered, observable)
+            truths.append(truth)
             for name, estimator in estimators.items():
                 result, _ = estimator.process(Frame(frame.image, frame.stamp), frame.readings)
-                camera_mm = _score_frame(robot, scores[name], result, frame, observable)
+                scores[name].ms.append(result.estimate.estimate_ms)
+                camera_mm = _score_frame(robot, scores[name], result.estimate, result.guided_markers, truth)
                 if frame.index >= bump_index and reacquired[name] is None and camera_mm < 1.0:
                     reacquired[name] = frame.index - bump_index
-                if frame.index + 1 == OFFSETS_AFTER_FRAMES:
-                    _score_calibration(robot, scores[name], estimator, true_offsets, true_play, "after")
+            smoother.add(frame.image, frame.stamp, np.array([frame.readings[n] for n in names]), seen)
+            if frame.index + 1 == OFFSETS_AFTER_FRAMES:
+                for name, estimator in estimators.items():
+                    _score_calibration(robot, scores[name], _calibration_arrays(robot, estimator.calibration()),
+                                       true_offsets, true_play, "after")
+                early = smoother.finish().calibration  # the batch over the frames so far; the smoother goes on
+                _score_calibration(robot, scores["batch"], _batch_arrays(early), true_offsets, true_play, "after")
             progress(frame.index + 1, total)
         for name, estimator in estimators.items():
-            _score_calibration(robot, scores[name], estimator, true_offsets, true_play, "final")
+            _score_calibration(robot, scores[name], _calibration_arrays(robot, estimator.calibration()),
+                               true_offsets, true_play, "final")
             scores[name].reacquired_frames.append(reacquired[name])
+        started = time.perf_counter()
+        episode = smoother.finish()
+        solve_ms = (time.perf_counter() - started) * 1e3
+    _score_batch(robot, scores["batch"], episode, solve_ms, truths, bump_index)
+    _score_calibration(robot, scores["batch"], _batch_arrays(episode.calibration), true_offsets, true_play, "final")
 
 
-def _score_frame(robot: Robot, scores: _Scores, result, frame, observable) -> float:
+def _score_batch(robot: Robot, scores: _Scores, episode, solve_ms: float, truths: list[_Truth],
+                 bump_index: int) -> None:
+    """The batch's frames, scored as the causal methods' are; its time is the solve's over its frames
+    (the causal pass it starts from costs what the fixed_lag row's update does)."""
+    reacquired = None
+    scores.ms.append(solve_ms / len(truths))
+    for estimate, causal, truth in zip(episode.estimates, episode.results, truths):
+        camera_mm = _score_frame(robot, scores, estimate, causal.guided_markers, truth)
+        if truth.index >= bump_index and reacquired is None and camera_mm < 1.0:
+            reacquired = truth.index - bump_index
+    scores.reacquired_frames.append(reacquired)
+
+
+def _score_frame(robot: Robot, scores: _Scores, estimate, guided_markers: int, truth: _Truth) -> float:
     """Add one frame's numbers; its camera error (mm, nan when failed)."""
-    estimate = result.estimate
     names = robot.model.joint_names
-    scores.ms.append(estimate.estimate_ms)
-    scores.guided.append(result.guided_markers)
-    scores.observable.append(observable)
-    scores.base_covered.append("base" in frame.covered)
+    scores.guided.append(guided_markers)
+    scores.observable.append(truth.observable)
+    scores.base_covered.append("base" in truth.covered)
     scores.predicted.append(estimate.predicted)
     if estimate.status == FAILED:
         scores.errors.append(np.full(len(names), np.nan))
@@ -154,10 +198,10 @@ def _score_frame(robot: Robot, scores: _Scores, result, frame, observable) -> fl
             series.append(np.nan)
         return np.nan
     angles = np.array([estimate.joints[n] for n in names])
-    scores.errors.append(angles - frame.true_angles)
+    scores.errors.append(angles - truth.true_angles)
     scores.sigmas.append(np.array([estimate.joint_sigmas[n] for n in names]))
-    scores.ee_mm.append(end_effector_error(robot, frame.true_angles, angles)[0])
-    difference = invert(frame.true_base_T_camera) @ estimate.base_T_camera
+    scores.ee_mm.append(end_effector_error(robot, truth.true_angles, angles)[0])
+    difference = invert(truth.true_base_T_camera) @ estimate.base_T_camera
     camera_mm = float(np.linalg.norm(difference[:3, 3]) * 1e3)
     scores.camera_mm.append(camera_mm)
     scores.camera_deg.append(float(np.degrees(rotation_angle(difference[:3, :3]))))
@@ -166,15 +210,27 @@ def _score_frame(robot: Robot, scores: _Scores, result, frame, observable) -> fl
     return camera_mm
 
 
-def _score_calibration(robot: Robot, scores: _Scores, estimator, true_offsets, true_play, when: str) -> None:
-    calibration = estimator.calibration()
-    names = robot.model.joint_names
+def _calibration_arrays(robot: Robot, calibration) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """A daemon estimator's calibration as (offsets, play) in joint order (play None when it has none)."""
     if calibration is None:
-        scores.offset_errors[when].append(np.full(len(names), np.nan))
+        return None
+    names = robot.model.joint_names
+    offsets = np.array([calibration.offsets[n] for n in names])
+    return offsets, None if calibration.play is None else np.array([calibration.play[n] for n in names])
+
+
+def _batch_arrays(calibration) -> tuple[np.ndarray, np.ndarray] | None:
+    return None if calibration is None else (calibration.offsets, calibration.play)
+
+
+def _score_calibration(robot: Robot, scores: _Scores, calibration, true_offsets, true_play, when: str) -> None:
+    if calibration is None:
+        scores.offset_errors[when].append(np.full(len(robot.model.joint_names), np.nan))
         return
-    scores.offset_errors[when].append(np.array([calibration.offsets[n] for n in names]) - true_offsets)
-    if when == "final" and calibration.play is not None:
-        scores.play_errors.append(np.array([calibration.play[n] for n in names]) - true_play)
+    offsets, play = calibration
+    scores.offset_errors[when].append(offsets - true_offsets)
+    if when == "final" and play is not None:
+        scores.play_errors.append(play - true_play)
 
 
 def _row(name: str, s: _Scores) -> dict:
@@ -205,7 +261,7 @@ def _row(name: str, s: _Scores) -> dict:
         "play_error_deg": _offset_summary(s.play_errors) if s.play_errors else None,
         "play_errors_deg": [_deg_list(e) for e in s.play_errors],
         "update_ms_median": _median(s.ms),
-        "update_ms_p99": float(np.percentile(s.ms, 99)) if s.ms else None,
+        "update_ms_p99": float(np.percentile(s.ms, 99)) if s.ms and name in CAUSAL_METHODS else None,
         "guided_markers_per_frame": float(np.mean(s.guided)) if s.guided else None,
         "bump_reacquired_frames": list(s.reacquired_frames),
         "ok_with_camera_over_5mm": s.ok_but_camera_off,

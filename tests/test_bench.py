@@ -83,3 +83,36 @@ def test_latency_of_the_services_on_loopback(so100):
     assert 0 < measured["image_to_state_published_ms"] < 1000
     assert 0 <= measured["encoder_to_estimator_ms"] < 100
     assert measured["encoder_rate_hz"] > 50
+
+
+TRACKING_KEYS = {"joint_median_deg", "joint_p90_deg", "ee_median_mm", "camera_base_covered_mm", "answered",
+                 "within_3_sigma", "update_ms_median", "frames"}
+
+
+def test_the_tracking_table_in_results_and_report(so100, tmp_path: Path):
+    """A short recording (the base board covered, then a link board, then the camera bumped) through
+    every tracking row, written and read back as `fidex bench` does."""
+    from fidex.tools.bench.report import write_report, write_results
+    from fidex.tools.bench.tracking import METHODS, TrackingSize, tracking
+
+    size = TrackingSize(recordings=1, seconds=1.5, long_run_frames=40)
+    results = {"state_estimation": [], "robustness": [], "extrinsics": [], "corner_noise_px": 0.25,
+               "recovered_corner_noise_px": 0.4, "tracking": tracking(so100, 0, size, lambda *args: None)}
+    write_results(tmp_path, results)
+    write_report(tmp_path, results, "tiny")
+    loaded = json.loads((tmp_path / "results.json").read_text())["tracking"]
+    rows = {row["method"]: row for row in loaded["rows"]}
+    assert tuple(rows) == METHODS == ("per_frame", "fixed_lag", "batch")
+    for row in rows.values():
+        assert row["frames"] == loaded["frames"] > 40
+        assert all(np.isfinite(row[key]) for key in TRACKING_KEYS), row
+    # History carries the camera while the base board is covered; the batch answers every frame it was given.
+    assert rows["fixed_lag"]["answered"] == 1.0 and rows["batch"]["answered"] == 1.0
+    assert rows["fixed_lag"]["answered_base_covered"] == 1.0 and rows["batch"]["answered_base_covered"] == 1.0
+    assert rows["batch"]["camera_base_covered_mm"] < 2.0 and rows["fixed_lag"]["camera_base_covered_mm"] < 2.0
+    assert rows["batch"]["update_ms_p99"] is None and rows["fixed_lag"]["update_ms_p99"] > 0
+    assert len(rows["batch"]["offset_errors_final_deg"]) == 1 and len(rows["batch"]["play_errors_deg"]) == 1
+    long_run = loaded["long_run"]
+    assert long_run["frames"] == 40 and 0 < long_run["first_1000_median_ms"] and 0 < long_run["p99_ms"]
+    report = (tmp_path / "REPORT.md").read_text()
+    assert "## Tracking" in report and "| batch |" in report and "Long run (40 frames" in report

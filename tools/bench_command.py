@@ -11,9 +11,16 @@ import time
 from pathlib import Path
 
 EXAMPLES = """
+tables: state estimation (single images), robustness (occluded boards, the arm upside
+down, the base board hidden), extrinsics (against hand-eye calibration), control (delta
+refinement), latency (the services on loopback Zenoh) and tracking: simulated recordings at
+30 Hz with the base board covered, a link board covered and the camera bumped, scored for each
+frame alone (per_frame), the daemon's fixed-lag smoother (fixed_lag) and the batch solve of
+`fidex smooth` (batch), plus the smoother's update time over a long run of frames.
+
 examples:
-  fidex bench --quick                 a few minutes; results in bench-out/
-  fidex bench --out /tmp/run --seed 3 the full run (about 20 minutes on 2 cores)
+  fidex bench --quick                 about 5 minutes; results in bench-out/
+  fidex bench --out /tmp/run --seed 3 the full run (about 45 minutes on 2 cores)
   fidex bench --quick --robot so101   the same rows for the SO-101
 
 Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots.
@@ -23,10 +30,12 @@ Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plo
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench", help="benchmark ours against the reference method, encoders alone and the Cramér–Rao bound",
-        description="Run every method on the same simulated frames of an arm (MuJoCo, with backlash, sag, "
-                    "quantised and miscalibrated encoders) and write results.json, REPORT.md and plots.",
+        description="Run every method on the same simulated frames and recordings of an arm (MuJoCo, with "
+                    "backlash, sag, quantised and miscalibrated encoders) and write results.json, REPORT.md and "
+                    "plots.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="a small run (under 5 minutes)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a small run (about 5 minutes; tracking: one 12 s recording, a 2000-frame long run)")
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
@@ -47,6 +56,7 @@ def run(args) -> int:
         from fidex.tools.bench.methods import Methods
         from fidex.tools.bench.report import write_plots, write_report, write_results
         from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
+        from fidex.tools.bench.tracking import TrackingSize, tracking
     except ModuleNotFoundError as err:
         print(f"fidex bench: needs {err.name}, which is not installed: pip install 'fidex[bench]'", file=sys.stderr)
         return 2
@@ -62,6 +72,7 @@ def run(args) -> int:
         print(f"fidex bench: cannot create {args.out}: {err.strerror}", file=sys.stderr)
         return 2
     size = BenchSize.quick() if args.quick else BenchSize.full()
+    tracking_size = TrackingSize.quick() if args.quick else TrackingSize.full()
     methods = Methods(robot)
     start = time.perf_counter()
 
@@ -76,6 +87,7 @@ def run(args) -> int:
         "extrinsics": extrinsics(robot, methods, args.seed, size, progress),
         "control": control(robot, args.seed, size.control_worlds, size.control_targets_per_world, progress),
         "latency": latency(robot, args.seed, size.latency_frames, progress),
+        "tracking": tracking(robot, args.seed, tracking_size, progress),
         "corner_noise_px": state.corner_noise_px,
         "recovered_corner_noise_px": state.recovered_noise_px,
         "robot": robot.name,

@@ -19,6 +19,9 @@ PAPER = {
                "calibration (about -45 %)",
 }
 CONTROL_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "corrections", "frames")
+TRACKING_COLUMNS = ("joint_median_deg", "joint_p90_deg", "ee_median_mm", "camera_base_covered_mm", "answered",
+                    "within_3_sigma", "offset_error_after_deg", "offset_error_final_deg", "play_error_deg",
+                    "update_ms_median", "update_ms_p99", "bump_reacquired_frames", "ok_with_camera_over_5mm")
 STATE_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
                  "ms_per_frame", "fail_rate", "frames")
 
@@ -36,8 +39,12 @@ def _cell(value, key: str) -> str:
         return str(value)
     if key == "corrections":
         return f"{value:.1f}"
-    if key == "fail_rate" or key == "answered":
+    if key in ("fail_rate", "answered", "within_3_sigma"):
         return f"{value:.1%}"
+    if key == "bump_reacquired_frames":  # per recording; None: never
+        return ", ".join("never" if v is None else str(v) for v in value)
+    if key == "ok_with_camera_over_5mm":
+        return str(value)
     return f"{value:.4f}" if abs(value) < 1 else f"{value:.2f}"
 
 
@@ -89,10 +96,30 @@ def write_report(out: Path, results: dict, header: str) -> Path:
                   f"{_cell(latency['encoder_rate_hz'], 'hz')} Hz | {latency['frames']} |", "",
                   "`fidex serve`'s and `fidex actuate`'s services on loopback Zenoh, one simulated arm (1280x720) "
                   "shared in process, a third session subscribing.", ""]
+    if "tracking" in results:
+        lines += _tracking_section(results["tracking"])
     lines += ["Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _tracking_section(tracking: dict) -> list[str]:
+    long_run = tracking["long_run"]
+    return ["## Tracking", "", *_table(tracking["rows"], TRACKING_COLUMNS), "",
+            f"{tracking['recordings']} simulated recording(s) at 30 Hz, {tracking['frames']} frames, each with the base "
+            "board covered for a stretch, then the best-seen link board, then the camera bumped (1°, 5 mm). Joint "
+            "errors (deg) over the observable joints (bound under 1°), end effector (mm) and the camera while the "
+            "base board is covered (mm) are medians over frames; `answered` and `within_3_sigma` are shares of "
+            "frames and of joint errors; offsets (after 300 frames and at the end) and play are the median "
+            "|error| over the arm's joints (deg). per_frame and fixed_lag see each frame as it comes, as the "
+            "daemon does (update ms per frame); batch solves the whole recording after `fidex smooth`'s causal "
+            "pass (its solve's ms per frame). `bump_reacquired_frames`: frames after the bump until the camera is "
+            "within 1 mm again, per recording.", "",
+            f"Long run ({long_run['frames']} frames of projected corners, the fixed-lag update alone): median "
+            f"{_ms(long_run['median_ms'])}, p99 {_ms(long_run['p99_ms'])}; first 1000 frames "
+            f"{_ms(long_run['first_1000_median_ms'])}, last 1000 {_ms(long_run['last_1000_median_ms'])} "
+            f"(CPU {_ms(long_run['first_1000_median_cpu_ms'])} and {_ms(long_run['last_1000_median_cpu_ms'])}).", ""]
 
 
 def write_plots(out: Path, state: StateResults, names) -> list[Path]:

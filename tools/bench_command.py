@@ -19,8 +19,8 @@ frame alone (per_frame), the daemon's fixed-lag smoother (fixed_lag) and the bat
 `fidex smooth` (batch), plus the smoother's update time over a long run of frames.
 
 examples:
-  fidex bench --quick                 about 5 minutes; results in bench-out/
-  fidex bench --out /tmp/run --seed 3 the full run (about 45 minutes on 2 cores)
+  fidex bench --quick                 5-15 minutes on 2 cores; results in bench-out/
+  fidex bench --out /tmp/run --seed 3 the full run (30-60 minutes on 2 cores)
   fidex bench --quick --robot so101   the same rows for the SO-101
 
 Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots.
@@ -35,7 +35,7 @@ def add_parser(subparsers) -> None:
                     "plots.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true",
-                        help="a small run (about 5 minutes; tracking: one 12 s recording, a 2000-frame long run)")
+                        help="a small run (tracking: one 12 s recording and a 2000-frame long run)")
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")

@@ -107,7 +107,7 @@ def video_info(path: Path) -> dict:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         return {"video.height": stream.height, "video.width": stream.width, "video.codec": stream.codec.canonical_name,
-                "video.pix_fmt": stream.pix_fmt, "video.is_depth_map": False, "video.fps": int(stream.base_rate),
+                "video.pix_fmt": stream.pix_fmt, "video.is_depth_map": False, "video.fps": round(float(stream.base_rate)),
                 "video.channels": 3, "has_audio": False}
 
 

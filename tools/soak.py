@@ -130,8 +130,9 @@ def _fault(deployment: Deployment, role: str, say) -> dict:
 
 
 # States go out with CongestionControl.DROP (the freshest state matters, not every one), so a subscriber
-# starved of CPU may miss one; losing more than this share means the transport or the estimator is broken.
-STATE_LOSS_SHARE = 0.01
+# starved of CPU misses some (CI's 2 cores: 1 of 541, and 9 of 525 in a slower environment); losing more
+# than this share means the transport or the estimator is broken.
+STATE_LOSS_SHARE = 0.05
 
 
 def within_state_loss(results: dict) -> bool:

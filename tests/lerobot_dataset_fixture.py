@@ -69,10 +69,10 @@ def encode_video(path: Path, frames: Iterable[np.ndarray], fps: int, codec: str 
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, rate=fps, options=CODEC_OPTIONS.get(codec, {}) if options is None
                                       else options)
-        stream.pix_fmt = "yuv420p"
+        stream.codec_context.pix_fmt = "yuv420p"
         for image in frames:
             if count == 0:
-                stream.height, stream.width = image.shape[:2]
+                stream.codec_context.height, stream.codec_context.width = image.shape[:2]
             container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")))
             count += 1
         container.mux(stream.encode())
@@ -106,8 +106,9 @@ def concatenate_videos(parts: Sequence[Path], out: Path) -> None:
 def video_info(path: Path) -> dict:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
-        return {"video.height": stream.height, "video.width": stream.width, "video.codec": stream.codec.canonical_name,
-                "video.pix_fmt": stream.pix_fmt, "video.is_depth_map": False, "video.fps": round(float(stream.base_rate)),
+        context = stream.codec_context
+        return {"video.height": context.height, "video.width": context.width, "video.codec": context.codec.canonical_name,
+                "video.pix_fmt": context.pix_fmt, "video.is_depth_map": False, "video.fps": round(float(stream.base_rate)),
                 "video.channels": 3, "has_audio": False}
 
 

@@ -63,7 +63,8 @@ def encode(path: Path, frames: list[np.ndarray], fps: float, codec: str, options
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its configuration to stderr otherwise
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, rate=int(fps), options=options)
-        stream.pix_fmt, (stream.height, stream.width) = "yuv420p", frames[0].shape[:2]
+        context = stream.codec_context
+        context.pix_fmt, (context.height, context.width) = "yuv420p", frames[0].shape[:2]
         for image in frames:
             container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="bgr24")))
         container.mux(stream.encode())

@@ -45,10 +45,10 @@ def write_recording(folder: Path, seconds: float, seed: int) -> tuple[Path, Path
     with world, av.open(str(video), "w") as container, readings.open("w") as lines:
         save_camera_yaml(camera, world.camera)
         stream = container.add_stream("libx264", rate=Fraction(int(RATE_HZ)), options=H264_OPTIONS)
-        stream.pix_fmt = "yuv420p"
+        stream.codec_context.pix_fmt = "yuv420p"
         for frame in record(world, trajectory, RATE_HZ, events):
             if count == 0:
-                stream.height, stream.width = frame.image.shape[:2]
+                stream.codec_context.height, stream.codec_context.width = frame.image.shape[:2]
             container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame.image), format="bgr24")))
             lines.write(json.dumps({n: float(frame.readings[n]) for n in names}) + "\n")
             count += 1

@@ -48,7 +48,7 @@ def open_video(path: Path, thread_type: str = DECODE_THREAD_TYPE):
         if not container.streams.video:
             raise RecordingError(f"{path}: no video stream")
         stream = container.streams.video[0]
-        stream.thread_type = thread_type
+        stream.codec_context.thread_type = thread_type  # (PyAV 19 deprecates the stream's own attributes)
         yield container, stream
     finally:
         container.close()
@@ -61,10 +61,11 @@ def probe_video(path: Path) -> VideoInfo:
         rate = stream.average_rate or stream.guessed_rate or stream.base_rate
         if not rate and stream.duration and stream.time_base:
             rate = frame_count / float(stream.duration * stream.time_base)
-        if not rate or not stream.width:
-            raise RecordingError(f"{path}: the video stream gives no {'frame rate' if stream.width else 'image size'}")
+        width, height = stream.codec_context.width, stream.codec_context.height
+        if not rate or not width:
+            raise RecordingError(f"{path}: the video stream gives no {'frame rate' if width else 'image size'}")
         start = stream.start_time * stream.time_base if stream.start_time is not None else 0
-        return VideoInfo(stream.width, stream.height, float(rate), frame_count, float(start))
+        return VideoInfo(width, height, float(rate), frame_count, float(start))
 
 
 def _count_packets(container, stream, path: Path) -> int:

@@ -58,8 +58,8 @@ class OverlayWriter:
         self.hulls = link_hulls(robot)
         self._container = av.open(str(path), "w")
         self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-        self._stream.width, self._stream.height = size
-        self._stream.pix_fmt = "yuv420p"
+        self._stream.codec_context.width, self._stream.codec_context.height = size
+        self._stream.codec_context.pix_fmt = "yuv420p"
         self._stream.options = {"crf": "23", "preset": "veryfast"}
         self._av = av
 

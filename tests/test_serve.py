@@ -63,10 +63,16 @@ def step_until(service, done, max_steps=30):
     return any(done(service.step()) for _ in range(max_steps))
 
 
-def query(session, key):
-    replies = list(session.get(key, timeout=TIMEOUT_S))
-    assert len(replies) == 1
-    return replies[0]
+def query(session, key, tries=20):
+    """The one reply to a query; a queryable declared a moment ago may not have reached this
+    session yet (as subscriptions, see step_until), so an unanswered query is asked again."""
+    for _ in range(tries):
+        replies = list(session.get(key, timeout=TIMEOUT_S))
+        if replies:
+            assert len(replies) == 1
+            return replies[0]
+        time.sleep(0.1)
+    raise AssertionError(f"nothing answered {key} in {tries} tries")
 
 
 def test_a_subscriber_receives_valid_states(so100, sim, peers):

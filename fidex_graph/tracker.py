@@ -419,7 +419,8 @@ class FixedLagTracker:
     def _report(self, frame: TrackedFrame, t: int, reasons: list[str], seen: bool) -> FrameEstimate:
         smoother, names = self._window.isam, self.model.joint_names
         joint_keys = self._joint_keys(t)
-        reported = list(joint_keys) + [keys.camera_key(self._camera_segment)]
+        camera_key = keys.camera_key(self._camera_segment)
+        reported = [*joint_keys, camera_key]
         if self._estimate_focal:
             reported.append(keys.focal_key())
         if self._has_calibration:
@@ -445,7 +446,7 @@ class FixedLagTracker:
         estimate = FrameEstimate(OK, list(reasons), joints=dict(zip(names, angles.tolist())),
                                  joint_sigmas=dict(zip(names, sigmas.tolist())),
                                  base_T_camera=self._camera_estimate(),
-                                 camera_covariance=marginal.at(reported[len(joint_keys)], reported[len(joint_keys)]),
+                                 camera_covariance=marginal.at(camera_key, camera_key),
                                  camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
                                  rejected_markers=list(getattr(self, "_rejected", [])), smoothed=True,
                                  lag_s=self.tracking.lag_s, predicted=not seen)

@@ -236,7 +236,8 @@ def test_bad_inputs_give_one_line_and_the_other_episodes_still_run(recording, vi
     assert len(failed) == 1 and "episode_000000" in failed[0] and "Traceback" not in run.stderr
     assert (tmp_path / "out" / "episode_000001" / "states.jsonl").exists()
 
-    for args, words in ((["--episodes", "7"], "episode"), (["--video-key", "observation.images.wrist"], "wrist")):
+    for args, words in ((["--episodes", "7"], "episode"), (["--video-key", "observation.images.wrist"], "wrist"),
+                        (["--rerun", "rerun.rrd"], "one file")):
         run = fidex("smooth", str(root), *args, "--out", str(tmp_path / "bad"))
         assert run.returncode == 2 and "Traceback" not in run.stderr
         assert len(run.stderr.strip().splitlines()) == 1 and words in run.stderr, run.stderr

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex.tools.smooth import PER_EPISODE_RRD
+from fidex.tools.smooth import PER_EPISODE
 
 EXAMPLES = """
 examples:
@@ -61,7 +61,7 @@ def add_parser(subparsers) -> None:
                         help="episodes at once, in processes on this machine (default: the cores, %(default)s)")
     parser.add_argument("--ray", metavar="ADDRESS", help="run episodes as Ray tasks on the cluster at ADDRESS, or "
                                                          "'auto' (a local one if none runs)")
-    parser.add_argument("--rerun", nargs="?", const=PER_EPISODE_RRD, metavar="ADDRESS|FILE.rrd",
+    parser.add_argument("--rerun", nargs="?", const=PER_EPISODE, metavar="ADDRESS|FILE.rrd",
                         help="also a Rerun view of each episode: bare, rerun.rrd beside its states.jsonl; FILE.rrd "
                              "(one episode); or sent to the viewer at HOST:PORT or a rerun+http:// URL "
                              "(pip install 'fidex[viz]', docs/rerun.md)")
@@ -95,7 +95,7 @@ def run(args) -> int:
             load_camera_yaml(args.camera)  # a bad file is one line now, not one per episode later
         episodes = open_recording(args.input, encoders=args.encoders, video_key=args.video_key,
                                   episodes=args.episodes, fps=args.fps)
-        if args.rerun and args.rerun.endswith(".rrd") and args.rerun != PER_EPISODE_RRD and len(episodes) > 1:
+        if args.rerun and args.rerun.endswith(".rrd") and len(episodes) > 1:
             raise RecordingError(f"--rerun {args.rerun}: {len(episodes)} episodes, one file; give --rerun alone "
                                  "(rerun.rrd in each episode's folder) or a viewer's address")
         if args.write_dataset and not all(e.index is not None for e in episodes):
@@ -156,4 +156,4 @@ def _check_rerun(target: str | None) -> None:
         return
     from fidex.service.rerun_view import check_viewer
 
-    check_viewer(None if target == PER_EPISODE_RRD or target.endswith(".rrd") else target)
+    check_viewer(None if target == PER_EPISODE or target.endswith(".rrd") else target)

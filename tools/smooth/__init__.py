@@ -1,3 +1,4 @@
 """`fidex smooth`: recordings in, every frame's state and the calibration out (docs/smooth.md)."""
 
-PER_EPISODE_RRD = "rerun.rrd"  # `fidex smooth --rerun` bare: a recording file in each episode's folder
+PER_EPISODE = "per-episode"  # what a bare `fidex smooth --rerun` stands for: EPISODE_RRD in each episode's folder
+EPISODE_RRD = "rerun.rrd"

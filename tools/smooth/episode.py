@@ -24,7 +24,7 @@ from fidex_graph.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
 from fidex_graph.robots import load_robot
 from fidex_graph.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
-from fidex.tools.smooth import PER_EPISODE_RRD, outputs
+from fidex.tools.smooth import EPISODE_RRD, PER_EPISODE, outputs
 
 LOOKAHEAD_FRAMES = 4  # decoded and detected frames waiting for the tracker at most
 
@@ -39,7 +39,7 @@ class EpisodeJob:
     overlay: bool = False
     camera_motion: str = "static"
     lag_s: float = TrackerConfig.lag_s
-    rerun: str | None = None  # a viewer's address, or PER_EPISODE_RRD: rerun.rrd in `out`; None: no Rerun view
+    rerun: str | None = None  # FILE.rrd, a viewer's address, or PER_EPISODE: rerun.rrd in `out`; None: none
 
 
 @dataclass(frozen=True)
@@ -75,11 +75,9 @@ def smooth_episode(job: EpisodeJob, progress: Callable[[int], None] = lambda don
     summary = outputs.summary(robot, episode, smoothed, processing_s)
     (job.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     outputs.plot_joints(job.out / "joints.png", robot, episode, smoothed)
-    if job.overlay:
-        outputs.write_overlay(job.out / "overlay.mp4", robot, episode, smoothed, camera)
-    if job.rerun is not None:
-        outputs.write_rerun(str(job.out / PER_EPISODE_RRD) if job.rerun == PER_EPISODE_RRD else job.rerun,
-                            robot, episode, smoothed, camera)
+    if job.overlay or job.rerun is not None:
+        rerun = str(job.out / EPISODE_RRD) if job.rerun == PER_EPISODE else job.rerun
+        outputs.write_views(robot, episode, smoothed, camera, job.out / "overlay.mp4" if job.overlay else None, rerun)
     names = robot.model.joint_names
     angles = np.array([[e.joints.get(n, np.nan) for n in names] for e in smoothed.estimates], float)
     sigmas = np.array([[e.joint_sigmas.get(n, np.nan) for n in names] for e in smoothed.estimates], float)

@@ -138,32 +138,34 @@ def _mapped_readings(robot: Robot, smoothed: SmoothedEpisode) -> np.ndarray | No
     return smoothed.readings + offsets
 
 
-def write_overlay(path: Path, robot: Robot, episode, smoothed: SmoothedEpisode, camera) -> None:
-    """The episode decoded again with each frame's smoothed state drawn over it."""
-    from fidex.tools.smooth.overlay import OverlayWriter
+def write_views(robot: Robot, episode, smoothed: SmoothedEpisode, camera, overlay: Path | None,
+                rerun: str | None) -> None:
+    """The episode decoded once more, each frame at its smoothed state: drawn into `overlay` (MP4)
+    and logged to `rerun` (FILE.rrd or a viewer's address) with its observations and the readings
+    as angles; either may be None."""
+    from contextlib import ExitStack
+
     from fidex_graph.camera import CameraIntrinsics
-
-    writer = OverlayWriter(path, robot, episode.size, episode.fps)
-    try:
-        for frame in episode.frames():
-            estimate = smoothed.estimates[frame.index]
-            drawn_with = camera if camera is not None else CameraIntrinsics(
-                estimate.camera_matrix, np.zeros(0), *episode.size)
-            writer.write(frame.image, estimate, drawn_with, f"{episode.name}  frame {frame.index}  "
-                                                            f"{frame.stamp:.2f} s  {estimate.status}")
-    finally:
-        writer.close()
-
-
-def write_rerun(target: str, robot: Robot, episode, smoothed: SmoothedEpisode, camera) -> None:
-    """The episode decoded again into a Rerun recording (FILE.rrd or a viewer's address): each
-    frame's image, its observations and smoothed state, and the readings as angles."""
     from fidex.service.rerun_view import RerunView
+    from fidex.tools.smooth.overlay import OverlayWriter
 
     names = robot.model.joint_names
     mapped = _mapped_readings(robot, smoothed)
-    with RerunView(robot, target, camera) as view:
+    with ExitStack() as closing:
+        writer = view = None
+        if overlay is not None:
+            writer = OverlayWriter(overlay, robot, episode.size, episode.fps)
+            closing.callback(writer.close)
+        if rerun is not None:
+            view = closing.enter_context(RerunView(robot, rerun, camera))
         for frame in episode.frames():
-            k = frame.index
-            readings = None if mapped is None else {n: float(v) for n, v in zip(names, mapped[k]) if np.isfinite(v)}
-            view.log_frame(k, frame.image, smoothed.observations[k], smoothed.estimates[k], readings, stamp_s=frame.stamp)
+            k, estimate = frame.index, smoothed.estimates[frame.index]
+            if writer is not None:
+                drawn_with = camera if camera is not None else CameraIntrinsics(
+                    estimate.camera_matrix, np.zeros(0), *episode.size)
+                writer.write(frame.image, estimate, drawn_with, f"{episode.name}  frame {k}  "
+                                                                f"{frame.stamp:.2f} s  {estimate.status}")
+            if view is not None:
+                readings = None if mapped is None else {n: float(v) for n, v in zip(names, mapped[k])
+                                                        if np.isfinite(v)}
+                view.log_frame(k, frame.image, smoothed.observations[k], estimate, readings, stamp_s=frame.stamp)

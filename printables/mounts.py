@@ -40,7 +40,7 @@ from fidex_graph.exoskeleton import BoardSpec
 from fidex_graph.robot_model import RobotModel
 from fidex_graph.transforms import invert
 from fidex.printables.depth_map import first_crossings
-from fidex.printables.solids import box, closed_solid, to_trimesh, transform
+from fidex.printables.solids import SolidError, box, closed_solid, solid_or_reason, to_trimesh, transform
 
 # Approach axes: board axis index and sign, in order of preference when they tie.
 APPROACH_AXES = {"-z": (2, -1), "+x": (0, +1), "-x": (0, -1), "+y": (1, +1), "-y": (1, -1)}
@@ -315,10 +315,9 @@ def terrain_solid(grid: ColumnGrid, lengths: np.ndarray) -> manifold3d.Manifold:
         p, q = p[wall], q[wall]
         faces += [np.stack([p, p + n, q + n], 1), np.stack([p, q + n, q], 1)]
     used, faces = np.unique(np.concatenate(faces), return_inverse=True)
-    solid = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=vertices[used],
-                                                  tri_verts=faces.reshape(-1, 3).astype(np.uint64)))
-    if solid.status() != manifold3d.Error.NoError:
-        raise RuntimeError(f"column terrain is not a solid: {solid.status().name}")
+    solid, reason = solid_or_reason(vertices[used], faces.reshape(-1, 3))
+    if solid is None:
+        raise SolidError(f"column terrain is not a solid: {reason}")
     return transform(solid, grid.board_T_grid())  # manifold3d turns the faces over for a mirroring map
 
 

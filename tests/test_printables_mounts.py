@@ -4,6 +4,7 @@ mount can be worked out by hand."""
 
 import subprocess
 import sys
+from importlib import metadata
 
 import cv2
 import manifold3d
@@ -17,7 +18,7 @@ from fidex_graph.transforms import invert
 from fidex.printables.depth_map import first_crossings
 from fidex.printables.mounts import (SWEEP_STEP_RAD, MountDesign, build_mount, dilate_depths,
                                      mount_filename)
-from fidex.printables.solids import closed_solid, to_manifold, transform
+from fidex.printables.solids import SolidError, closed_solid, to_manifold, transform
 from fidex.tools.cli import main
 
 MM = 1e-3
@@ -205,6 +206,43 @@ def test_without_the_extra_one_line_says_what_to_install(tmp_path, monkeypatch, 
     assert main(["printables", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "'reportlab'" in err and "pip install 'fidex[printables]'" in err
+
+
+def test_a_mesh_refused_as_manifold3d_4_refuses_is_repaired():
+    """manifold3d 4 raises ManifoldError where 3.x returned an empty solid with a status; either
+    way a mesh with loose triangles on its faces is made a closed solid by dropping them."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    # A loose triangle lying on one of the ball's faces puts a third triangle on its edges.
+    loose = trimesh.Trimesh(ball.vertices[ball.faces[0]], [[0, 1, 2]], process=False)
+    raw = trimesh.util.concatenate([ball, loose])
+    with pytest.raises(SolidError, match="not a closed solid"):
+        to_manifold(raw, "raw")
+    assert closed_solid(raw, "raw").volume() == pytest.approx(ball.volume, rel=1e-9)
+
+
+class _RefusingManifold:
+    """manifold3d.Manifold as a dependency that refuses every mesh it is given."""
+
+    def __init__(self, *args, **kwargs):
+        raise getattr(manifold3d, "ManifoldError", RuntimeError)("Not manifold")  # 4.x's error, 3.x's words
+
+
+@pytest.mark.parametrize("failure", ["refused mesh", "thrown inside"])
+def test_a_dependency_failing_inside_the_command_gives_one_line(failure, tmp_path, monkeypatch, capsys):
+    from fidex.printables import mounts as mounts_module
+    from fidex.printables import solids
+
+    if failure == "refused mesh":
+        monkeypatch.setattr(solids.manifold3d, "Manifold", _RefusingManifold)
+    else:
+        monkeypatch.setattr(mounts_module, "column_lengths", lambda *args: np.linalg.inv(np.zeros((2, 2))))
+    assert main(["printables", "--out", str(tmp_path / "out"), "--no-previews"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert "robot 'so100'" in err and "board 'base' on link 'base'" in err
+    for package in ("manifold3d", "trimesh", "numpy"):
+        assert f"{package} {metadata.version(package)}" in err
+    assert ("Not manifold" in err) if failure == "refused mesh" else ("LinAlgError" in err)
 
 
 @pytest.mark.parametrize("argv, message", [

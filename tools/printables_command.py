@@ -4,8 +4,10 @@ generated from the robot's exoskeleton.toml and its URDF meshes."""
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +36,9 @@ mounts are made and checked.
 """
 
 EXTRA_HINT = "pip install 'fidex[printables]'"
+# What builds the mounts and sheets: named with their versions when one of them fails.
+GEOMETRY_PACKAGES = ("manifold3d", "trimesh", "numpy", "reportlab", "mujoco")
+log = logging.getLogger(__name__)
 APPROACH_WORDS = {"-z": "on the link behind the board", "+y": "on the link beyond the board's top edge",
                   "-y": "on the link beyond the board's bottom edge", "+x": "on the link beyond the board's right edge",
                   "-x": "on the link beyond the board's left edge"}
@@ -75,9 +80,10 @@ def run(args) -> int:
     except (PrintablesError, UnknownRobotError, SpecError, RobotModelError, MeshError) as err:
         print(f"fidex printables: {err}", file=sys.stderr)
         return 2
-    mounts = []
+    mounts, step = [], "the mounts"
     try:
         for board in robot.spec.boards:
+            step = f"the mount of board {board.name!r} on link {board.link!r}"
             began = time.perf_counter()
             mount = _mount(modules.mounts, robot, board, meshes, design)
             modules.mounts.export_stl_mm(mount.mesh_in_link(), args.out / modules.mounts.mount_filename(board))
@@ -85,14 +91,24 @@ def run(args) -> int:
             loose = f", {mount.dropped_volume * 1e9:.0f} mm3 of loose pieces left out" if mount.dropped_volume > 1e-9 else ""
             print(f"mount {board.name}: reaches the link along board {mount.approach}{loose}, "
                   f"{time.perf_counter() - began:.1f} s", file=sys.stderr, flush=True)
-    except (modules.solids.SolidError, ValueError) as err:
+        step = "the 3MF plate"
+        modules.mounts.build_plate_3mf(mounts, args.out / "mounts.3mf")
+        notes = {mount.board.name: mount_note(mount, modules.mounts.mount_filename(mount.board)) for mount in mounts}
+        step = "the board sheets"
+        placements = modules.sheets.write_board_sheets(args.out / "boards.pdf", robot.spec, robot.name, args.paper,
+                                                       notes)
+        step = "the ChArUco sheet"
+        modules.sheets.write_charuco_sheet(args.out / "charuco.pdf", DEFAULT_CHARUCO, args.paper)
+        step = "the previews"
+        previews = 0 if args.no_previews else _write_previews(modules, mounts, meshes, robot, args.out)
+    except PrintablesError as err:
         print(f"fidex printables: {err}", file=sys.stderr)
         return 1
-    modules.mounts.build_plate_3mf(mounts, args.out / "mounts.3mf")
-    notes = {mount.board.name: mount_note(mount, modules.mounts.mount_filename(mount.board)) for mount in mounts}
-    placements = modules.sheets.write_board_sheets(args.out / "boards.pdf", robot.spec, robot.name, args.paper, notes)
-    modules.sheets.write_charuco_sheet(args.out / "charuco.pdf", DEFAULT_CHARUCO, args.paper)
-    previews = 0 if args.no_previews else _write_previews(modules, mounts, meshes, robot, args.out)
+    except Exception as err:  # a dependency refusing a mesh or a file: one line, the traceback under -v
+        log.info("%s failed", step, exc_info=True)
+        print(f"fidex printables: robot {robot.name!r}: {step} failed: {type(err).__name__}: {err} "
+              f"({package_versions(GEOMETRY_PACKAGES)}; -v shows the traceback)", file=sys.stderr)
+        return 1
     print(_table(mounts, modules.mounts.mount_filename))
     pages = max(p.page for p in placements) + 1
     print(f"wrote boards.pdf ({pages} pages, {args.paper}), charuco.pdf, {len(mounts)} STL files, mounts.3mf"
@@ -105,6 +121,17 @@ class _Modules:
         from fidex.printables import mounts, sheets, solids
 
         self.mounts, self.sheets, self.solids = mounts, sheets, solids
+
+
+def package_versions(names) -> str:
+    """'name version, ...' of the installed packages among `names`."""
+    found = []
+    for name in names:
+        try:
+            found.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            pass
+    return ", ".join(found)
 
 
 def _load_modules() -> _Modules:
@@ -172,8 +199,10 @@ def _write_previews(modules, mounts, meshes, robot, folder: Path) -> int:
 
 
 def _table(mounts, filename) -> str:
-    lines = [f"{'board':<11}{'link':<11}{'approach':>9}{'contact mm2':>13}{'volume cm3':>12}   file"]
+    board_width = max([len("board")] + [len(m.board.name) for m in mounts]) + 2
+    link_width = max([len("link")] + [len(m.board.link) for m in mounts]) + 2
+    lines = [f"{'board':<{board_width}}{'link':<{link_width}}{'approach':>9}{'contact mm2':>13}{'volume cm3':>12}   file"]
     for mount in mounts:
-        lines.append(f"{mount.board.name:<11}{mount.board.link:<11}{mount.approach:>9}"
+        lines.append(f"{mount.board.name:<{board_width}}{mount.board.link:<{link_width}}{mount.approach:>9}"
                      f"{mount.contact_area * 1e6:>13.0f}{mount.solid.volume() * 1e6:>12.1f}   {filename(mount.board)}")
     return "\n".join(lines)

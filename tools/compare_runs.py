@@ -72,8 +72,12 @@ def compare(a: list[dict], b: list[dict]) -> Comparison:
             difference.compared += 1
             difference.joint_rad = max(difference.joint_rad,
                                        float(np.abs(np.subtract(ea["joints_rad"], eb["joints_rad"])).max()))
-            between = invert(np.array(ea["base_T_camera"])) @ np.array(eb["base_T_camera"])
-            difference.camera_mm = max(difference.camera_mm, float(np.linalg.norm(between[:3, 3]) * 1e3))
+            base_T_camera_a, base_T_camera_b = np.array(ea["base_T_camera"]), np.array(eb["base_T_camera"])
+            between = invert(base_T_camera_a) @ base_T_camera_b
+            # The camera's displacement from the translations themselves: inverting and multiplying
+            # leaves ~1e-13 m for two equal poses, as numpy 2.4's matmul rounds.
+            displacement = base_T_camera_b[:3, 3] - base_T_camera_a[:3, 3]
+            difference.camera_mm = max(difference.camera_mm, float(np.linalg.norm(displacement) * 1e3))
             difference.camera_deg = max(difference.camera_deg, float(np.degrees(rotation_angle(between[:3, :3]))))
     return Comparison(len(a), markers_a, markers_b, only_a, only_b, corner_px, methods)
 

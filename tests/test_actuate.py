@@ -23,6 +23,8 @@ from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessag
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
 from fidex.tools.actuate_command import SIM_IMAGE_SIZE
 
+pytestmark = pytest.mark.integration
+
 TIMEOUT_S = 10.0
 
 

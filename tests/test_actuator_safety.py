@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 from fidex.service.actuator.safety import (ARM_MAX_OFFSET_RAD, GRIPPER_MAX_OFFSET_RAD, SafetyConfigError, SafetyLimits,
                                      Watchdog, check_offsets, safe_command)
 
+pytestmark = pytest.mark.integration
+
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 
 

@@ -8,6 +8,8 @@ import pytest
 
 from fidex.tools.bench.metrics import failed, mask_iou, score
 
+pytestmark = pytest.mark.integration
+
 STATE_KEYS = {"method", "mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
               "ms_per_frame", "fail_rate", "frames"}
 

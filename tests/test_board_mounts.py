@@ -16,6 +16,8 @@ from fidex_graph.meshes import MeshError, load_link_meshes, resolve_mesh_filenam
 from fidex_graph.robots import load_robot
 from fidex_graph.transforms import invert, transform_points
 
+pytestmark = pytest.mark.integration
+
 EPS = 1e-12
 
 

@@ -12,6 +12,8 @@ from fidex_graph.camera import save_camera_yaml
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex.tools.cli import main
 
+pytestmark = pytest.mark.integration
+
 REQUIRED_KEYS = {"image", "status", "reason", "joints", "joint_sigmas", "base_T_camera", "boards", "solve_ms",
                  "total_ms", "camera_matrix"}
 

@@ -19,6 +19,8 @@ from fidex.tools.demo.overlay import crop_around, tile_strip
 from fidex.tools.demo.processes import Children
 from zenoh_helpers import REPO, Inbox, config, free_endpoint, validate
 
+pytestmark = pytest.mark.integration
+
 
 def demo(out, endpoint, *extra):
     return subprocess.Popen([sys.executable, "-m", "fidex.tools.cli", "demo", "--headless", "--out", str(out),

@@ -16,6 +16,8 @@ from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.protocol import ImageHeader
 from fidex.tools.faults import Deployment
 
+pytestmark = pytest.mark.integration
+
 STARTUP_S = 120.0  # a service's start on two busy cores, MuJoCo and gtsam imports included
 QUIET_S = 1.0  # a stream counts as stopped after this long without a sample
 HOLD = SafetyLimits.command_stale_after_s, SafetyLimits.estimate_stale_after_s

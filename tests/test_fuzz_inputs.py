@@ -6,6 +6,8 @@ import pytest
 
 from fidex.tools import fuzz_inputs
 
+pytestmark = pytest.mark.slow
+
 CASES = 150  # per parser, in CI; docs/reliability.md has the long run's 10 000
 
 

@@ -15,6 +15,8 @@ from fidex.service.control import move
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration, ramp_toward
 from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, StateMessage
 
+pytestmark = pytest.mark.integration
+
 JOINTS = ("shoulder_pan", "elbow_flex")
 TRUE_OFFSETS = {"shoulder_pan": 0.05, "elbow_flex": -0.04}
 SAG = 0.03  # the arm stops this fraction of its command short (gravity): what refinement removes

@@ -21,6 +21,8 @@ from fidex.printables.mounts import (SWEEP_STEP_RAD, MountDesign, build_mount, d
 from fidex.printables.solids import SolidError, closed_solid, to_manifold, transform
 from fidex.tools.cli import main
 
+pytestmark = pytest.mark.integration
+
 MM = 1e-3
 DESIGN = MountDesign()
 

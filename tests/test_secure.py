@@ -20,6 +20,8 @@ from fidex.service.zenoh_args import ZenohConfigError, add_zenoh_arguments, zeno
 from fidex.tools.demo.processes import Children
 from zenoh_helpers import REPO, free_endpoint
 
+pytestmark = pytest.mark.integration
+
 ROBOT = "so100"
 
 

@@ -27,6 +27,8 @@ from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage,
 from fidex.service.ros2 import topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
 
+pytestmark = pytest.mark.integration
+
 SIM_CAMERA = CameraIntrinsics.pinhole(450.0, 640, 360)
 SIM_SEED = 3
 @pytest.fixture(scope="module")

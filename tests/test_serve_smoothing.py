@@ -13,6 +13,8 @@ from fidex.tools.demo.processes import Children
 from rerun_reader import read_recording
 from zenoh_helpers import Inbox, free_endpoint, validate
 
+pytestmark = pytest.mark.integration
+
 
 def truth_of(session) -> SimTruthMessage:
     return SimTruthMessage.from_json(list(session.get(protocol.sim_truth_key("so100"), timeout=5))[0].ok

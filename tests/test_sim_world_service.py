@@ -19,6 +19,8 @@ from fidex.service.frame_sources import SourceError, ZenohSource
 from fidex.service.protocol import CameraInfoMessage, EncoderMessage, ImageHeader, SimTruthMessage
 from zenoh_helpers import REPO, Inbox, free_endpoint, validate
 
+pytestmark = pytest.mark.integration
+
 SEED = 16
 SIZE = (320, 180)  # small frames: rendering is the slow part
 

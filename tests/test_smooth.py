@@ -22,6 +22,8 @@ from fidex.service.sim.recorder import record
 from lerobot_dataset_fixture import STATE_NAMES, encode_video, write_lerobot_dataset
 from rerun_reader import read_recording
 
+pytestmark = pytest.mark.integration
+
 SECONDS = 5.0
 RATE_HZ = 30
 COUNTING_BACKWARDS = ("shoulder_lift", "wrist_flex")  # readings = -angle, as LeRobot's calibration gives some

@@ -6,8 +6,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from fidex.tools.soak import within_state_loss
 from zenoh_helpers import REPO
+
+pytestmark = pytest.mark.slow
 
 MINUTES = 2
 MEMORY_GROWTH_MB = 150  # per service run after the warm-up; a leak of a frame per frame would pass 1 GB

@@ -12,7 +12,9 @@ from fidex_graph import batch, keys, motor_map
 from fidex_graph.block_marginals import Layout, marginals
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import estimate_frame
-from test_tracker import SIZE, errors, recording, sigmas, track
+from fidex_graph.synthetic_recording import corner_recording
+from test_tracker import (SIZE, assert_camera_within_its_sigmas, errors, orbiting_camera, recording, sigmas, sway,
+                          track)
 
 
 @pytest.fixture
@@ -116,3 +118,45 @@ def test_the_batch_recovers_the_offsets_within_their_sigmas(so100, synthetic):
     rec, _, solved = synthetic
     error = solved.calibration.offsets - rec.offsets
     assert np.all(np.abs(error) <= 3 * solved.calibration.offset_sigmas + np.radians(0.02)), np.degrees(error)
+
+
+def batch_over(robot, rec, tracked, intrinsics=True, **tracking):
+    """The batch over `rec`, started from the tracker's pass as the smoother starts it."""
+    config = EstimatorConfig(marker_corner_sigma_px=0.3)
+    names = robot.model.joint_names
+    frames = [batch.BatchFrame(f.stamp, f.observations, np.array([f.readings[n] for n in names]),
+                               np.array([e.joints[n] for n in names]), e.base_T_camera, e.camera_covariance)
+              for f, e in zip(rec.frames, tracked)]
+    n = len(names)
+    prior = batch.ReadingModel(np.zeros(n), np.array(config.offset_prior_sigma_rad),
+                               np.full(n, TrackerConfig.play_prior_rad), np.full(n, TrackerConfig.play_prior_sigma_rad))
+    return batch.solve(robot.model, frames, rec.camera if intrinsics else None, SIZE, prior, config,
+                       TrackerConfig(**tracking))
+
+
+def test_the_batch_follows_a_moving_camera_within_its_sigmas(so100):
+    """camera_motion="moving" (test_tracker.orbiting_camera: 8 cm and 6 deg of camera travel): every
+    frame's camera pose from the batch agrees with the truth under its covariance, one per frame."""
+    rec = orbiting_camera(so100, 4, 3.0)
+    tracked = track(so100, rec, noise_px=0.3, camera_motion="moving")
+    solved = batch_over(so100, rec, tracked, camera_motion="moving")
+    assert_camera_within_its_sigmas(solved.estimates, rec, independent_frames=len(rec.frames) // 10)
+    z = (errors(so100, solved.estimates, rec) / sigmas(so100, solved.estimates))[:, :5]
+    assert np.mean(np.abs(z) < 3) > 0.95 and 0.4 < np.sqrt(np.mean(z**2)) < 1.4
+
+
+def test_the_batch_estimates_an_unknown_focal_length_within_its_sigma(so100):
+    """No intrinsics: one focal length for the recording, within 3 sigmas of the truth, and no less
+    sure than the causal tracker's last estimate (it holds every frame's information too)."""
+    scene, trajectory = sway(so100, 4, 3.0)
+    rec = corner_recording(so100, trajectory, scene, np.random.default_rng(5), noise_px=0.3,
+                           offsets=np.radians([1.0, -2.0, 0.5, 1.5, -1.0, 2.0]), play=np.full(6, np.radians(0.7)))
+    tracked = track(so100, rec, noise_px=0.3, intrinsics=False)
+    solved = batch_over(so100, rec, tracked, intrinsics=False)
+    truth = rec.camera.camera_matrix[0, 0]
+    focal = {e.camera_matrix[0, 0] for e in solved.estimates}
+    assert len(focal) == 1 and len({e.focal_sigma_px for e in solved.estimates}) == 1  # shared by every frame
+    focal, sigma = focal.pop(), solved.estimates[0].focal_sigma_px
+    assert abs(focal - truth) < 3 * sigma, ((focal - truth) / sigma, sigma)
+    assert sigma <= 1.1 * tracked[-1].focal_sigma_px
+    assert_camera_within_its_sigmas(solved.estimates, rec, independent_frames=None)

@@ -1,12 +1,16 @@
 """The fixed-lag tracker against synthetic corner-level recordings with known truth."""
 
+import gtsam
 import numpy as np
 import pytest
+from scipy import stats
 
+from fidex_graph.board_observation import group_by_board
 from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.detection import MarkerDetection
 from fidex_graph.estimator import DEGRADED, FAILED, OK
-from fidex_graph.synthetic import sample_scene
-from fidex_graph.synthetic_recording import corner_recording
+from fidex_graph.synthetic import TICKS_PER_TURN, Scene, project_corners, sample_scene
+from fidex_graph.synthetic_recording import CornerRecording, RecordedFrame, corner_recording, play_sides
 from fidex_graph.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
 from fidex_graph.trajectories import Trajectory, waypoint_trajectory
 from fidex_graph.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
@@ -23,9 +27,9 @@ def recording(robot, seed, seconds, *, offsets=None, play=None, **kwargs):
     return scene, corner_recording(robot, trajectory, scene, rng, offsets=offsets, play=play, **kwargs)
 
 
-def track(robot, rec, noise_px=0.5, readings=True, **tracking):
-    tracker = FixedLagTracker(robot.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=noise_px),
-                              TrackerConfig(**tracking))
+def track(robot, rec, noise_px=0.5, readings=True, intrinsics=True, **tracking):
+    tracker = FixedLagTracker(robot.model, rec.camera if intrinsics else None, SIZE,
+                              EstimatorConfig(marker_corner_sigma_px=noise_px), TrackerConfig(**tracking))
     return [tracker.update(TrackedFrame(f.stamp, f.observations, f.readings if readings else None))
             for f in rec.frames]
 
@@ -262,3 +266,84 @@ def test_an_indeterminate_window_restarts_the_track_instead_of_raising(so100, mo
         estimate = tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
     assert camera_error_m(estimate, rec.frames[-1]) < 2e-3
     assert NUMERIC_RESTART_REASON not in estimate.reasons
+
+
+def orbiting_camera(robot, seed, seconds, noise_px=0.3):
+    """The swaying arm (every board in view) seen by a camera that moves along a known path: a
+    0.5 Hz oscillation of 4 cm along one random axis and 3 deg about another, at up to 0.13 m/s
+    and 0.05 rad/s. Corners and readings as corner_recording makes them, each frame from its own
+    camera pose."""
+    scene, trajectory = sway(robot, seed, seconds)
+    rng = np.random.default_rng([seed, 1])
+    along, about = (axis / np.linalg.norm(axis) for axis in rng.normal(size=(2, 3)))
+    offsets, play = np.radians(rng.normal(0, 2, 6)), np.radians(rng.uniform(0.5, 1.0, 6))
+    tick = 2 * np.pi / TICKS_PER_TURN
+    frames = []
+    for stamp, angles, side in zip(trajectory.stamps, trajectory.angles, play_sides(trajectory.velocities)):
+        phase = np.sin(2 * np.pi * 0.5 * stamp)
+        base_T_camera = scene.base_T_camera @ make_transform(axis_angle_to_matrix(about, np.radians(3.0) * phase),
+                                                             0.04 * phase * along)
+        seen = Scene(angles, base_T_camera, scene.camera)
+        detections = [MarkerDetection(i, c + rng.normal(scale=noise_px, size=c.shape))
+                      for i, c in project_corners(robot, seen).items()]
+        readings = np.round((angles + play * side) / tick) * tick - offsets
+        frames.append(RecordedFrame(float(stamp), group_by_board(robot.spec, detections, scene.camera),
+                                    dict(zip(robot.model.joint_names, readings.tolist())), angles.copy(),
+                                    base_T_camera, side.copy()))
+    return CornerRecording(scene.camera, frames, offsets, play)
+
+
+def camera_mahalanobis2(estimates, rec) -> np.ndarray:
+    """Per frame, the squared Mahalanobis distance of the true camera pose from the estimate under its
+    reported covariance (gtsam's tangent at the estimate: truth = estimate * Exp(delta)); chi2(6)
+    when the sigmas are right."""
+    d2 = []
+    for estimate, frame in zip(estimates, rec.frames):
+        delta = gtsam.Pose3.Logmap(gtsam.Pose3(estimate.base_T_camera).between(gtsam.Pose3(frame.true_base_T_camera)))
+        d2.append(delta @ np.linalg.solve(estimate.camera_covariance, delta))
+    return np.array(d2)
+
+
+def assert_camera_within_its_sigmas(estimates, rec, independent_frames: int | None):
+    """Each frame's d2 is chi2(6) when the sigmas are right: at most 5 % of the frames beyond its
+    99.9 % point (0.1 % expected). Consecutive frames' errors are correlated; where the camera is a
+    variable per frame, taken to hold at least `independent_frames` frames' worth of independent
+    errors, the mean d2 / 6 lies within chi2(6 k) / (6 k)'s 99.9 % interval (sigmas neither under-
+    nor overstated). A static camera is one variable: its d2 is one draw, so no mean is checked."""
+    d2 = camera_mahalanobis2(estimates, rec)
+    assert np.mean(d2 < stats.chi2.ppf(0.999, 6)) >= 0.95, np.round(d2, 1)
+    if independent_frames is not None:
+        dof = 6 * independent_frames
+        low, high = stats.chi2.ppf([0.0005, 0.9995], dof) / dof
+        assert low < np.mean(d2) / 6 < high, (np.mean(d2) / 6, low, high)
+
+
+def test_a_moving_camera_is_followed_within_its_sigmas(so100):
+    """camera_motion="moving": one camera pose per frame. The camera sweeps 8 cm and 6 deg, far more
+    than its sigmas (sub-millimetre), so a camera that did not follow would be hundreds of sigmas off."""
+    rec = orbiting_camera(so100, 4, 3.0)
+    assert all({o.board.link for o in f.observations} == set(so100.model.links) for f in rec.frames)
+    estimates = track(so100, rec, noise_px=0.3, camera_motion="moving")
+    assert all(e.status == OK for e in estimates), {r for e in estimates for r in e.reasons}
+    # Each frame's pose rests mostly on its own corners (0.4 mm against the speed's 17 mm per frame).
+    assert_camera_within_its_sigmas(estimates, rec, independent_frames=len(rec.frames) // 10)
+    z = (errors(so100, estimates, rec) / sigmas(so100, estimates))[:, :5]
+    assert np.mean(np.abs(z) < 3) > 0.95 and 0.4 < np.sqrt(np.mean(z**2)) < 1.4
+
+
+def test_an_unknown_focal_length_is_estimated_within_its_sigma(so100):
+    """No intrinsics: the focal length is one more shared variable (principal point at the centre,
+    which the synthetic pinhole camera has). Its estimate lies within 3 of its sigmas of the truth
+    from the 10th frame on, and its sigma shrinks as frames add up."""
+    scene, trajectory = sway(so100, 4, 3.0)
+    rec = corner_recording(so100, trajectory, scene, np.random.default_rng(5), noise_px=0.3,
+                           offsets=np.radians([1.0, -2.0, 0.5, 1.5, -1.0, 2.0]), play=np.full(6, np.radians(0.7)))
+    estimates = track(so100, rec, noise_px=0.3, intrinsics=False)
+    truth = rec.camera.camera_matrix[0, 0]
+    focal = np.array([e.camera_matrix[0, 0] for e in estimates])
+    focal_sigma = np.array([e.focal_sigma_px for e in estimates])
+    assert all(e.status != FAILED and "intrinsics unknown: focal length estimated from the boards" in e.reasons
+               for e in estimates)
+    assert np.all(np.abs(focal - truth)[9:] < 3 * focal_sigma[9:]), (focal[9:] - truth) / focal_sigma[9:]
+    assert focal_sigma[-1] < 0.5 * focal_sigma[0]
+    assert_camera_within_its_sigmas(estimates, rec, independent_frames=None)

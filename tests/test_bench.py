@@ -76,13 +76,17 @@ def test_a_tiny_run_writes_every_output(so100, tmp_path: Path):
 
 
 def test_latency_of_the_services_on_loopback(so100):
-    from fidex.tools.bench.latency import latency
+    from fidex.tools.bench.latency import ENCODER_RATE_HZ, latency
 
     measured = latency(so100, 0, 3, lambda *args: None)
+    # Every frame stepped reached the outside subscriber, and at least one fused the actuator's readings.
     assert measured["frames"] == 3 and measured["frames_with_encoders"] >= 1
-    assert 0 < measured["image_to_state_published_ms"] < 1000
-    assert 0 <= measured["encoder_to_estimator_ms"] < 100
-    assert measured["encoder_rate_hz"] > 50
+    # Latencies are measured after what they start from, and a p90 is at least the median; how small
+    # they are is the bench's table, not a test.
+    assert 0 < measured["image_to_state_published_ms"] <= measured["image_to_state_published_p90_ms"]
+    assert 0 <= measured["encoder_to_estimator_ms"] <= measured["encoder_to_estimator_p90_ms"]
+    # The readings flowed, and no faster than the actuator's schedule (a slow machine only lowers it).
+    assert 0 < measured["encoder_rate_hz"] <= 1.1 * ENCODER_RATE_HZ
 
 
 TRACKING_KEYS = {"joint_median_deg", "joint_p90_deg", "ee_median_mm", "camera_base_covered_mm", "answered",
@@ -110,9 +114,15 @@ def test_the_tracking_table_in_results_and_report(so100, tmp_path: Path):
     assert rows["fixed_lag"]["answered"] == 1.0 and rows["batch"]["answered"] == 1.0
     assert rows["fixed_lag"]["answered_base_covered"] == 1.0 and rows["batch"]["answered_base_covered"] == 1.0
     assert rows["batch"]["camera_base_covered_mm"] < 2.0 and rows["fixed_lag"]["camera_base_covered_mm"] < 2.0
-    assert rows["batch"]["update_ms_p99"] is None and rows["fixed_lag"]["update_ms_p99"] > 0
+    # The batch is one solve, so it has no per-frame p99; a causal method's p99 is at least its median.
+    assert rows["batch"]["update_ms_p99"] is None
+    assert 0 < rows["fixed_lag"]["update_ms_median"] <= rows["fixed_lag"]["update_ms_p99"]
     assert len(rows["batch"]["offset_errors_final_deg"]) == 1 and len(rows["batch"]["play_errors_deg"]) == 1
     long_run = loaded["long_run"]
-    assert long_run["frames"] == 40 and 0 < long_run["first_1000_median_ms"] and 0 < long_run["p99_ms"]
+    # Under 1000 frames the first and last thousand are the whole run: one median, and the p99 above it.
+    assert long_run["frames"] == 40
+    assert long_run["first_1000_median_ms"] == long_run["last_1000_median_ms"] == long_run["median_ms"]
+    assert 0 < long_run["median_ms"] <= long_run["p99_ms"]
+    assert long_run["first_1000_median_cpu_ms"] == long_run["median_cpu_ms"] <= long_run["p99_cpu_ms"]
     report = (tmp_path / "REPORT.md").read_text()
     assert "## Tracking" in report and "| batch |" in report and "Long run (40 frames" in report

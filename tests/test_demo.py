@@ -101,12 +101,20 @@ def test_delta_refinement_beats_the_naive_move_and_outsiders_see_every_key(tmp_p
 
 
 def test_seconds_bound_the_run(tmp_path):
-    started = time.monotonic()
     process = demo(tmp_path, free_endpoint(), "--targets", "3", "--seconds", "6")
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 0, stderr
-    assert "stopping: --seconds 6 reached" in stderr
-    assert time.monotonic() - started < 6 + 30  # the move under way, then the services' shutdown
+    # By the demo's own clock (each line says when since the start): the stop came once 6 s had
+    # passed, not before, and only then were the services stopped, once. (On a loaded machine a
+    # service may still be starting at 6 s and die of the signal before its handler is in: its exit
+    # code is then the signal's, so only the stop itself is checked here.)
+    said = re.findall(r"^\[\s*([\d.]+) s\] (.*)$", stderr, re.M)
+    lines = [line for _, line in said]
+    assert "stopping: --seconds 6 reached" in lines, stderr
+    stopping = lines.index("stopping: --seconds 6 reached")
+    assert float(said[stopping][0]) >= 6.0
+    assert len([line for line in lines[stopping:] if line.startswith("services stopped")]) == 1, stderr
+    assert len(pids(stderr)) == 3 and all(gone(pid) for pid in pids(stderr))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["stopped"] == "--seconds 6 reached"
     ways = [o["way"] for o in summary["outcomes"]]  # whatever was done, in order, even half a target

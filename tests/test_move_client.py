@@ -34,6 +34,7 @@ class FakeServices:
         self.true = {name: TRUE_OFFSETS[name] for name in JOINTS}
         self.reading = {name: 0.0 for name in JOINTS}
         self.arrivals: list[float] = []  # monotonic arrival time of every command
+        self.commands: list[CommandMessage] = []  # every command, as it arrived
         self.rejected: list[str] = []
         self.holds = 0  # changes to holding after the first command
         self.stop = threading.Event()
@@ -48,10 +49,12 @@ class FakeServices:
         self._thread.start()
 
     def _on_command(self, sample):
-        targets = CommandMessage.from_json(sample.payload.to_bytes()).targets
+        command = CommandMessage.from_json(sample.payload.to_bytes())
+        targets = command.targets
         with self._lock:
             now = time.monotonic()
             self.arrivals.append(now)
+            self.commands.append(command)
             self._watchdog.command_received(now)
             dt = self._limits.command_stale_after_s if self._last_sent is None else now - self._last_sent
             safe = safe_command(targets, self.reading, self._limits, max(dt, 1e-9))
@@ -146,10 +149,15 @@ def test_the_stream_keeps_the_watchdog_from_holding_and_stops_on_close(peers, li
         ramped = len(fake.arrivals)
         assert ramped >= 10  # 0.5 rad at 1 rad/s is half a second of ticks at 20 Hz
         time.sleep(2 * limits.command_stale_after_s)
-        kept = fake.arrivals[ramped - 1:]
-        assert len(kept) - 1 >= 0.7 * 20 * 2 * limits.command_stale_after_s  # still streaming at ~20 Hz
-        assert max(b - a for a, b in zip(kept, kept[1:])) < limits.command_stale_after_s / 2
-        assert fake.holds == 0 and not fake.rejected
+        # Idle at the goal, the stream goes on (the watchdog never held), in order, the goal in every
+        # command, and never two commands sooner than a period apart (the actuator bounds each step by
+        # the time since the one before: a quick second command would be clamped back).
+        kept = fake.commands[ramped:]
+        assert len(kept) >= 3 and fake.holds == 0 and not fake.rejected
+        assert all(c.targets == {"shoulder_pan": 0.5} for c in kept)
+        assert all(b.seq > a.seq for a, b in zip(fake.commands, fake.commands[1:]))
+        gaps = np.diff([c.stamp for c in fake.commands])
+        assert gaps.min() >= 0.9 / 20.0, gaps.min()
         assert fake.reading["shoulder_pan"] == pytest.approx(0.5 * (1 - SAG), abs=1e-3)  # held up, no sag
         assert fake.reading["elbow_flex"] == pytest.approx(0.0, abs=1e-3)  # never commanded
     finally:

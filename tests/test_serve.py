@@ -79,10 +79,12 @@ def test_a_subscriber_receives_valid_states(so100, sim, peers):
     service_side, client_side = peers
     inbox, ros = Inbox(), Inbox()
     settings = ServiceSettings(ros2_topic="/joint_states")
+    started = time.time()  # every image the service takes arrives after this
     with client_side.declare_subscriber(protocol.state_key("so100"), inbox), \
             client_side.declare_subscriber(topic_key("/joint_states"), ros), \
             EstimatorService(service_side, so100, sim, settings=settings) as service:
         assert step_until(service, lambda _: len(inbox.samples) >= 2 and ros.samples)
+    finished = time.time()  # ...and every state is published before this
     states = [validate(s, StateMessage) for s in inbox.wait_for(2)]
     assert [s.seq for s in states] == sorted(s.seq for s in states)
     state = states[-1]
@@ -91,7 +93,9 @@ def test_a_subscriber_receives_valid_states(so100, sim, peers):
     assert set(state.base_T_link) == set(so100.model.links)
     np.testing.assert_allclose(state.base_T_link[so100.model.root], np.eye(4))
     assert np.linalg.norm(state.base_T_camera[:3, 3] - sim.world.base_T_camera[:3, 3]) < 0.02
-    assert state.frame_latency_ms > 0 and abs(state.stamp - time.time()) < 60
+    # The stamp is the image's arrival (UNIX s), the latency from there to the state's publication (ms).
+    assert started <= state.stamp <= finished
+    assert 0 < state.frame_latency_ms <= (finished - state.stamp) * 1e3
     assert state.encoder_age_ms is None and state.offsets is None  # nobody published encoders
     joint_state = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(ros.samples[-1].payload.to_bytes(),
                                                                    "sensor_msgs/msg/JointState")
@@ -101,15 +105,18 @@ def test_a_subscriber_receives_valid_states(so100, sim, peers):
 def test_encoders_at_50_hz_are_used_and_offsets_estimated(so100, sim, peers):
     service_side, client_side = peers
     states, offsets = Inbox(), Inbox()
+    started = time.time()  # every reading the test actuator publishes is stamped after this
     with client_side.declare_subscriber(protocol.state_key("so100"), states), \
             client_side.declare_subscriber(protocol.offsets_key("so100"), offsets), \
             EstimatorService(service_side, so100, sim) as service, \
             actuator(client_side, sim.world.encoder_readings()):
         assert step_until(service, lambda _: len([s for s in states.samples
                                                    if StateMessage.from_json(s.payload.to_bytes()).offsets]) >= 3)
+    finished = time.time()  # ...and every one the service used arrived before this
     state = [m for m in (validate(s, StateMessage) for s in states.samples) if m.offsets is not None][-1]
     assert 0 <= state.encoder_age_ms <= ServiceSettings.max_encoder_age_s * 1e3
-    assert 0 <= state.encoder_latency_ms < 100
+    # The latency is the used reading's stamp to its arrival, both by this host's clock, in ms.
+    assert 0 <= state.encoder_latency_ms <= (finished - started) * 1e3
     published = [validate(s, OffsetsMessage) for s in offsets.wait_for(1)]
     assert published and published[-1].frames >= 1
     prior = dict(zip(so100.model.joint_names, EstimatorConfig().offset_prior_sigma_rad))

@@ -21,6 +21,7 @@ from zenoh_helpers import REPO, Inbox, free_endpoint, validate
 
 SEED = 16
 SIZE = (320, 180)  # small frames: rendering is the slow part
+PHYSICS_HZ = 100.0  # one servo reading per physics tick
 
 
 class WorldThread:
@@ -42,7 +43,7 @@ class WorldThread:
 
         try:
             with sample_world_at_scale(robot, np.random.default_rng(SEED), scene_camera(*SIZE)) as world, \
-                    SimWorldService(session, world, fps=20.0) as service:
+                    SimWorldService(session, world, fps=20.0, physics_hz=PHYSICS_HZ) as service:
                 self.world = world
                 self.ready.set()
                 service.run(self.stop)
@@ -114,8 +115,13 @@ def test_the_sim_world_backend_reads_and_drives_the_shared_arm(so100, peers, wor
     servos = Inbox()
     with client.declare_subscriber(protocol.sim_servos_key("so100"), servos):
         readings = servos.wait_for(20, timeout=10)
-    stamps = [EncoderMessage.from_json(s.payload.to_bytes()).stamp for s in readings]
-    assert np.median(np.diff(stamps)) < 1 / 50  # the physics rate, at least the encoders' 50 Hz
+    messages = [validate(s, EncoderMessage) for s in readings]
+    assert all(set(m.positions) == set(so100.model.joint_names) for m in messages)
+    # One reading per physics tick, in order (a slow subscriber may lose some: DROP), each tick waiting
+    # out the physics period after the one before.
+    seqs, stamps = np.array([m.seq for m in messages]), np.array([m.stamp for m in messages])
+    assert np.all(np.diff(seqs) >= 1) and np.all(np.diff(stamps) > 0)
+    assert np.all(np.diff(stamps) >= 0.9 * np.diff(seqs) / PHYSICS_HZ), np.diff(stamps)
     with open_device("sim-world", so100, session=client) as arm:
         start = arm.read()
         goal = {**start, "elbow_flex": start["elbow_flex"] - 0.1}

@@ -140,7 +140,13 @@ def test_the_summary_reports_the_calibration_and_the_run(recording, smoothed_vid
     out, run = smoothed_video
     summary = json.loads((out / "summary.json").read_text())
     assert summary["schema"] == "fidex.smooth_summary/1" and summary["smoothing"] == "batch"
-    assert summary["frames"] == len(recording["frames"]) and summary["frames_per_s"] > 0
+    assert summary["frames"] == len(recording["frames"])
+    assert summary["seconds"] == pytest.approx((summary["frames"] - 1) / RATE_HZ, abs=1e-3)
+    # The rate is the frames over the processing time (each rounded as written), and the run says so.
+    assert summary["processing_s"] > 0
+    assert summary["frames_per_s"] == pytest.approx(summary["frames"] / summary["processing_s"], rel=1e-3, abs=0.01)
+    assert f"{summary['frames']} frames in {summary['processing_s']:.1f} s ({summary['frames_per_s']:.1f} frames/s)" \
+        in run.stderr
     assert sum(summary["status_counts"].values()) == summary["frames"]
     names = recording["robot"].model.joint_names
     error = np.array([summary["offsets"][n] - recording["offsets"][j] for j, n in enumerate(names)])

@@ -165,7 +165,7 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
     _write_results(args, outcomes, stopped)
     print(_table(summary_rows(outcomes)) if outcomes else "no target reached")
     say(f"wrote {args.out / 'demo.png'}, {args.out / 'summary.md'}, {args.out / 'summary.json'}"
-        if outcomes else f"no results to write in {args.out}")
+        if outcomes else f"wrote {args.out / 'summary.md'}, {args.out / 'summary.json'} (no target reached)")
     return 130 if stopped == "interrupted" else 0
 
 

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from fidex_graph.robots import Robot
 
 FORMULATIONS = ("corners", "pose_priors")
 
@@ -53,6 +57,13 @@ class EstimatorConfig:
                 raise ValueError(f"{name} must be positive")
         if any(s <= 0 for s in self.offset_prior_sigma_rad):
             raise ValueError("offset_prior_sigma_rad must be positive")
+
+    @classmethod
+    def for_robot(cls, robot: Robot, **fields) -> EstimatorConfig:
+        """The settings with this robot's encoder-offset priors (robot.toml); `fields` set the rest."""
+        fields.setdefault("offset_prior_sigma_rad", robot.facts.offset_prior_sigma_rad)
+        fields.setdefault("offset_prior_mean_rad", (0.0,) * len(robot.model.joints))
+        return cls(**fields)
 
 
 CAMERA_MOTIONS = ("static", "moving")

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.config import EstimatorConfig
 from fidex_graph.exoskeleton import ExoskeletonSpec, load_spec
 from fidex_graph.robot_facts import RobotFacts, load_robot_facts
 from fidex_graph.robot_model import RobotModel
@@ -27,12 +26,6 @@ class Robot:
     model: RobotModel
     spec: ExoskeletonSpec  # every board on a body link (a board given on a fixed frame is moved onto its body)
     facts: RobotFacts
-
-    def estimator_config(self, **fields) -> EstimatorConfig:
-        """EstimatorConfig with this robot's encoder-offset priors; `fields` set the rest."""
-        fields.setdefault("offset_prior_sigma_rad", self.facts.offset_prior_sigma_rad)
-        fields.setdefault("offset_prior_mean_rad", (0.0,) * len(self.model.joints))
-        return EstimatorConfig(**fields)
 
     def base_p_end_effector(self, angles: np.ndarray) -> np.ndarray:
         """The end-effector point (3,) in the base frame (m) at joint angles (rad)."""

@@ -5,6 +5,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.robot_facts import RobotFactsError, parse_robot_facts
 from fidex_graph.robots import UnknownRobotError, load_robot
 
@@ -23,7 +24,7 @@ def test_the_so100_facts_are_the_published_numbers(so100):
     # wrist_roll's +-pi is clipped to the URDF's +-3.14158
     np.testing.assert_allclose(facts.working_lower_rad, [-1.9, -3.4, 0.0, -1.8, -3.14158, 0.0])
     np.testing.assert_allclose(facts.working_upper_rad, [1.9, 0.1, 3.1, 1.7, 3.14158, 1.5])
-    assert so100.estimator_config().offset_prior_sigma_rad == facts.offset_prior_sigma_rad
+    assert EstimatorConfig.for_robot(so100).offset_prior_sigma_rad == facts.offset_prior_sigma_rad
 
 
 def test_the_working_range_is_clipped_to_the_urdf(so100):

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.board_observation import group_by_board
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
@@ -100,7 +101,7 @@ def run(scenes: int, seed: int, progress, frame_sink=None, robot_name: str = "so
         encoders = dict(zip(model.joint_names, readings.tolist()))
         # The full path a user runs, image to JSON text, timed on the default method.
         start = time.perf_counter()
-        result = FramePipeline(robot, scene.camera, robot.estimator_config()).process(image, encoders)
+        result = FramePipeline(robot, scene.camera, EstimatorConfig.for_robot(robot)).process(image, encoders)
         json.dumps(frame_json("bench", robot.name, result))
         pipeline_ms.append((time.perf_counter() - start) * 1e3)
         observations = group_by_board(robot.spec, detect_markers(detector, image), scene.camera)
@@ -121,7 +122,7 @@ def run(scenes: int, seed: int, progress, frame_sink=None, robot_name: str = "so
         for name, (fields, with_encoders) in METHODS.items():
             estimates[name] = estimate_frame(model, observations, scene.camera,
                                              (scene.camera.width, scene.camera.height),
-                                             encoders if with_encoders else None, robot.estimator_config(**fields))
+                                             encoders if with_encoders else None, EstimatorConfig.for_robot(robot, **fields))
             _score(tallies[name], estimates[name], scene, observable, bound, model)
         if frame_sink is not None:
             frame_sink(frame_record(index, observations, estimates, model))

@@ -13,6 +13,7 @@ from pathlib import Path
 import zenoh
 
 from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
@@ -133,7 +134,7 @@ def image_offsets(args, robot: Robot) -> list[JointOffset]:
         image = read_image(args.image)
     except ImageError as err:
         raise CalibrateError(str(err)) from None
-    estimate = FramePipeline(robot, camera, robot.estimator_config()).process(image, readings).estimate
+    estimate = FramePipeline(robot, camera, EstimatorConfig.for_robot(robot)).process(image, readings).estimate
     if estimate.offsets is None:
         raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")
     return [JointOffset(name, estimate.offsets[name], estimate.offset_sigmas[name],

@@ -103,7 +103,7 @@ def run(args) -> int:
     except (UnknownRobotError, SpecError, RobotModelError, CameraError, RecordingError) as err:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 2
-    config = robot.estimator_config(formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
+    config = EstimatorConfig.for_robot(robot, formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
     with ExitStack() as closing:
         view = None
         if args.rerun is not None:

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.exoskeleton import SpecError, load_spec
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
@@ -80,7 +81,7 @@ def _robot():
 
 @cache
 def _pipeline():
-    return FramePipeline(_robot(), None, _robot().estimator_config())
+    return FramePipeline(_robot(), None, EstimatorConfig.for_robot(_robot()))
 
 
 def _write(scratch: Path, name: str, data: bytes) -> Path:

@@ -21,6 +21,7 @@ import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.charuco import DEFAULT_CHARUCO
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.intrinsics import board_detector, calibrate, detect_view, screen_views
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robots import load_robot
@@ -54,8 +55,8 @@ def robot_errors(robot, camera: CameraIntrinsics, estimated: CameraIntrinsics, s
     estimated through the true and through the calibrated intrinsics, with encoders."""
     canvas = lens_canvas(camera)
     results = {"true": ([], []), "calibrated": ([], [])}
-    pipelines = {"true": FramePipeline(robot, camera, robot.estimator_config()),
-                 "calibrated": FramePipeline(robot, estimated, robot.estimator_config())}
+    pipelines = {"true": FramePipeline(robot, camera, EstimatorConfig.for_robot(robot)),
+                 "calibrated": FramePipeline(robot, estimated, EstimatorConfig.for_robot(robot))}
     for _ in range(scenes):
         scene = sample_scene(robot, rng, canvas.ideal)
         image = through_lens(canvas, render_scene(robot, scene, rng))

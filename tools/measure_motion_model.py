@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from fidex_graph.config import MOTION_MODELS, TrackerConfig
+from fidex_graph.config import MOTION_MODELS, EstimatorConfig, TrackerConfig
 from fidex_graph.robots import load_robot
 from fidex.service.frame_sources import Frame
 from fidex.service.sim.recorder import record
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     scores = {model: {"error_deg": [], "z": [], "ms": []} for model in MOTION_MODELS}
     for r in range(args.recordings):
         world, trajectory, events = simulated_recording(robot, np.random.default_rng([args.seed, 7, r]), args.seconds)
-        config = robot.estimator_config()
+        config = EstimatorConfig.for_robot(robot)
         with world:
             estimators = {model: FixedLagEstimator(robot, world.camera, config, TrackerConfig(motion_model=model),
                                                    "contour") for model in MOTION_MODELS}

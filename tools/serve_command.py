@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
-from fidex_graph.config import CAMERA_MOTIONS, TrackerConfig
+from fidex_graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
 from fidex_graph.detection import REFINEMENTS
 from fidex_graph.exoskeleton import SpecError
 from fidex_graph.robot_model import RobotModelError
@@ -133,7 +133,7 @@ def run(args) -> int:
                         print(f"fidex serve: {err}", file=sys.stderr)
                         return 2
                 service = closing.enter_context(EstimatorService(
-                    session, robot, source, config=robot.estimator_config(), settings=settings,
+                    session, robot, source, config=EstimatorConfig.for_robot(robot), settings=settings,
                     refinement=args.refinement, view=view))
                 try:
                     service.run(stop)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FrameEstimate
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.robots import Robot
@@ -60,7 +61,7 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
         first = sample_scene(robot, rng)
         with SimWorld(robot, rng, first.camera, first.base_T_camera, initial_angles=first.angles) as world:
             world.settle()
-            pipeline = FramePipeline(robot, world.camera, robot.estimator_config())
+            pipeline = FramePipeline(robot, world.camera, EstimatorConfig.for_robot(robot))
             calibration = _estimate(pipeline, world)(world.render())
             seen = observed_joints(calibration)
             offsets = {name: calibration.offsets[name] for name in seen} if calibration.offsets else {}

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import zenoh
 
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.robots import Robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits
@@ -61,7 +62,7 @@ def latency(robot: Robot, seed: int, frames: int, progress) -> dict:
                                                         lambda sample: encoder_arrivals.append(time.perf_counter()))
         with ActuatorService(actuator_session, robot, arm, SafetyLimits.from_robot(robot),
                              ActuatorSettings(rate_hz=ENCODER_RATE_HZ, watch_estimator=False)) as actuator, \
-                EstimatorService(estimator_session, robot, source, config=robot.estimator_config()) as estimator:
+                EstimatorService(estimator_session, robot, source, config=EstimatorConfig.for_robot(robot)) as estimator:
             worker = threading.Thread(target=actuator.run, args=(stop,), daemon=True)
             worker.start()
             time.sleep(0.5)  # let the readings start flowing

@@ -14,6 +14,7 @@ import numpy as np
 
 from fidex_graph.baseline import ReferenceMethod
 from fidex_graph.board_observation import board_pose_hypotheses, refined_pose
+from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.robots import Robot
 from fidex_graph.transforms import invert
@@ -34,7 +35,7 @@ class Methods:
 
     def __init__(self, robot: Robot):
         self.robot = robot
-        self.config = robot.estimator_config()
+        self.config = EstimatorConfig.for_robot(robot)
         self.reference = ReferenceMethod(robot.model)
 
     def run(self, name: str, frame: SimFrame) -> MethodResult:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.config import TrackerConfig
+from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.crlb import corner_crlb
 from fidex_graph.estimator import FAILED, OK
 from fidex_graph.pipeline import FramePipeline
@@ -118,14 +118,14 @@ def simulated_recording(robot: Robot, rng: np.random.Generator, seconds: float):
 
 
 def _best_seen_link_board(robot: Robot, world) -> str:
-    seen = FramePipeline(robot, world.camera, robot.estimator_config()).observe(world.render()).observations
+    seen = FramePipeline(robot, world.camera, EstimatorConfig.for_robot(robot)).observe(world.render()).observations
     links = [o for o in seen if o.board.link != robot.model.root]
     return max(links, key=lambda o: len(o.marker_ids)).board.name if links else robot.spec.boards[-1].name
 
 
 def _run_recording(robot: Robot, rng: np.random.Generator, seconds: float, scores: dict, progress) -> None:
     world, trajectory, events = simulated_recording(robot, rng, seconds)
-    config = robot.estimator_config()
+    config = EstimatorConfig.for_robot(robot)
     names = robot.model.joint_names
     with world:
         camera = world.camera
@@ -301,7 +301,7 @@ def long_run(robot: Robot, seed: int, frames: int, progress) -> dict:
                                  play=np.radians(rng.uniform(0.5, 1.0, len(robot.model.joints))))
     camera = scene.camera
     tracker = FixedLagTracker(robot.model, camera, (camera.width, camera.height),
-                              robot.estimator_config(marker_corner_sigma_px=0.5))
+                              EstimatorConfig.for_robot(robot, marker_corner_sigma_px=0.5))
     wall, cpu = [], []
     for k, frame in enumerate(recording.frames):
         started, started_cpu = time.perf_counter(), time.process_time()

@@ -19,8 +19,8 @@ import mujoco
 import numpy as np
 
 from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses
-from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.model.transforms import invert
 
 POSITION_COST = 1.0
 ORIENTATION_COST = 0.03

@@ -30,7 +30,7 @@ from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import OK, FrameEstimate
 from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
                                           make_encoder_play_factor, make_state_prior_factor, split_sigmas,
                                           stop_sigmas)

@@ -9,9 +9,9 @@ import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection
-from fidex_graph.exoskeleton import BoardSpec, ExoskeletonSpec
+from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
 from fidex_graph.projection import project_with_jacobian
-from fidex_graph.transforms import make_transform, skew_many, transform_points
+from fidex_graph.model.transforms import make_transform, skew_many, transform_points
 
 
 @dataclass(frozen=True)

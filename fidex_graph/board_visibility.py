@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.exoskeleton import BoardSpec, ExoskeletonSpec
-from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert, transform_points
+from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.model.transforms import invert, transform_points
 
 MAX_FACING_ANGLE_DEG = 80.0  # a board faces the camera when its +z is closer than this to the ray
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from fidex_graph.robots import Robot
+    from fidex_graph.model.robots import Robot
 
 FORMULATIONS = ("corners", "pose_priors")
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.projection import project
-from fidex_graph.transforms import transform_points
+from fidex_graph.model.transforms import transform_points
 
 
 def debiased_corner_errors(observations: list[BoardObservation], camera_matrix: np.ndarray,

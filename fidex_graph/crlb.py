@@ -14,7 +14,7 @@ import numpy as np
 
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.factors import corner_residual, corner_setup
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.robot_model import RobotModel
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fidex_graph.exoskeleton import ExoskeletonSpec
+from fidex_graph.model.exoskeleton import ExoskeletonSpec
 
 REFINEMENTS = {
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,

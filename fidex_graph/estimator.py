@@ -25,7 +25,7 @@ from fidex_graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerF
                                      add_joint_priors, add_marker_factor, add_shift_prior)
 from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
                                         link_hypotheses)
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.robot_model import RobotModel
 
 log = logging.getLogger(__name__)
 

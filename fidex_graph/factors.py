@@ -17,8 +17,9 @@ import numpy as np
 
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.projection import normalized, project, project_with_jacobian
-from fidex_graph.robot_model import Kinematics, RobotModel
-from fidex_graph.transforms import invert, skew_many, so3_log_many, so3_right_jacobian_inverse_many, transform_points
+from fidex_graph.model.robot_model import Kinematics, RobotModel
+from fidex_graph.model.transforms import (invert, skew_many, so3_log_many, so3_right_jacobian_inverse_many,
+                                          transform_points)
 
 
 class KinematicsCache:

@@ -21,8 +21,8 @@ from fidex_graph.config import EstimatorConfig
 from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
                                  make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.initialisation import pose_mismatch
-from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.model.transforms import invert
 
 @dataclass(frozen=True)
 class FrameKeys:

@@ -57,8 +57,8 @@ from fidex_graph import board_visibility
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import (RECOVERY_ERROR_CORRECTION_RATE, RECOVERY_MAX_CORNER_DISTANCE_PX, REFINEMENTS,
                                    TUNED_PARAMETERS, MarkerDetection, MarkerDetector)
-from fidex_graph.exoskeleton import BoardSpec, ExoskeletonSpec
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
+from fidex_graph.model.robot_model import RobotModel
 
 # OpenCV drops candidates within 3 px of the image border (DetectorParameters.minDistanceToBorder).
 EDGE_MARGIN_PX = 3.0

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.board_observation import BoardObservation, PoseHypothesis
-from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import best_angle_about_axis, invert, rotation_angle
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.model.transforms import best_angle_about_axis, invert, rotation_angle
 
 # Boards with fewer markers than this place no link by PnP.
 MIN_PNP_MARKERS = 2

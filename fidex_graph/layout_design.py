@@ -41,11 +41,11 @@ import trimesh
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.board_visibility import board_marker_pixels, cos_view_angle
 from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.exoskeleton import DEFAULT_MARGIN_M, BoardSpec, ExoskeletonSpec
+from fidex_graph.model.exoskeleton import DEFAULT_MARGIN_M, BoardSpec, ExoskeletonSpec
 from fidex_graph.factors import corner_residual, corner_setup
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import DEFAULT_DISTANCE_M, sample_angles, sample_camera_pose
-from fidex_graph.transforms import invert, make_transform, transform_points
+from fidex_graph.model.transforms import invert, make_transform, transform_points
 
 SQUARE_SAMPLES = 7  # rays per side of a board square when fitting it to its link
 SURFACE_SPACING_M = 0.0015  # neighbour meshes are sampled this densely for the sweep check

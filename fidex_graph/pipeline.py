@@ -19,7 +19,7 @@ from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.estimator import FrameEstimate, estimate_frame
 from fidex_graph.guided_detection import expected_markers, guided_detect
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.tracker import FixedLagTracker, TrackedFrame
 
 

@@ -25,7 +25,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import FAILED, FrameEstimate
 from fidex_graph.pipeline import FrameResult, ImageObservations, TrackingPipeline
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.tracker import BUMP_REASON, CAMERA_SETTLED_M, MISFIT_REASON, unseen_joints
 
 READING_UNITS = ("rad", "dataset")

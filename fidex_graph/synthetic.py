@@ -27,10 +27,10 @@ import numpy as np
 from fidex_graph import board_visibility
 from fidex_graph.board_visibility import board_marker_pixels, cos_view_angle, faces_camera
 from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.exoskeleton import BoardSpec
+from fidex_graph.model.exoskeleton import BoardSpec
 from fidex_graph.projection import project
-from fidex_graph.robots import Robot
-from fidex_graph.transforms import axis_angle_to_matrix, make_transform, transform_points
+from fidex_graph.model.robots import Robot
+from fidex_graph.model.transforms import axis_angle_to_matrix, make_transform, transform_points
 
 # The joint ranges scenes are drawn from, the arm's front and the point cameras look at are the
 # robot's (robot.toml: working_range_rad, workspace).

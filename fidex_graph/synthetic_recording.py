@@ -15,7 +15,7 @@ import numpy as np
 from fidex_graph.board_observation import BoardObservation, group_by_board
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import TICKS_PER_TURN, Scene, project_corners
 from fidex_graph.trajectories import Trajectory
 

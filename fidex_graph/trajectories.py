@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import MIN_FACING_BOARDS, MAX_SAMPLING_ATTEMPTS, Scene, SceneError, facing_boards, \
     sample_angles
 

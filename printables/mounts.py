@@ -36,9 +36,9 @@ import numpy as np
 import trimesh
 from numpy.lib.stride_tricks import sliding_window_view
 
-from fidex_graph.exoskeleton import BoardSpec
-from fidex_graph.robot_model import RobotModel
-from fidex_graph.transforms import invert
+from fidex_graph.model.exoskeleton import BoardSpec
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.model.transforms import invert
 from fidex.printables.depth_map import first_crossings
 from fidex.printables.solids import box, closed_solid, to_trimesh, transform
 

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from fidex_graph.exoskeleton import BoardSpec
-from fidex_graph.transforms import transform_points
+from fidex_graph.model.exoskeleton import BoardSpec
+from fidex_graph.model.transforms import transform_points
 from fidex.service.sim_loading import load_sim
 
 LINK_RGBA = (0.72, 0.72, 0.75, 1.0)

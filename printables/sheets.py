@@ -21,7 +21,7 @@ from reportlab.pdfbase.pdfmetrics import stringWidth
 from reportlab.pdfgen.canvas import Canvas
 
 from fidex_graph.charuco import CharucoSpec
-from fidex_graph.exoskeleton import BoardSpec, ExoskeletonSpec
+from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
 
 PAPERS = {"a4": A4, "letter": LETTER}  # (width, height) in points, portrait
 POINTS_PER_M = 72 / 0.0254

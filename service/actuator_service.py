@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.actuator import ArmDevice, DeviceError, SafetyLimits, Watchdog, check_offsets, safe_command
 from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, ProtocolError

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 
 from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
 from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage

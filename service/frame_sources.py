@@ -18,7 +18,7 @@ import zenoh
 
 from fidex_graph.camera import CameraError, CameraIntrinsics
 from fidex_graph.opencv_compat import opencv_log_silenced
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.protocol import CameraInfoMessage, ProtocolError
 from fidex.service.sim_loading import SimUnavailable, load_sim

@@ -20,7 +20,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import FAILED
 from fidex_graph.pipeline import FramePipeline, FrameResult, TrackingPipeline
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service.frame_sources import Frame
 from fidex.service.offset_tracker import OffsetTracker, Republication
 

@@ -8,7 +8,7 @@ import zenoh
 # MuJoCo picks its graphics backend at first import; headless CPU rendering needs EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from zenoh_helpers import config, free_endpoint
 
 

@@ -9,7 +9,7 @@ with mid = (range_min + range_max) / 2.
 import math
 
 from fidex.service.actuator.lerobot_calibration import MotorCalibration
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from servo_bus_emulator import HOMING_OFFSET, MAX_LIMIT, MIN_LIMIT, EmulatedServo
 
 SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids

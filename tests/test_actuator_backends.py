@@ -7,7 +7,7 @@ import pytest
 from fidex.service.actuator import BACKENDS, BackendError, open_device
 from fidex.service.actuator.feetech import FeetechArm
 from fidex.service.actuator.lerobot_backend import LeRobotUnavailableError
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 
 SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 

@@ -14,7 +14,7 @@ from fidex.service.actuator.lerobot_calibration import (CalibrationError, MotorC
                                                   apply_offsets, calibration_path, calibration_root,
                                                   check_motor_map, load_calibration, rad_to_ticks,
                                                   save_calibration, ticks_to_rad)
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 
 SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 

@@ -14,7 +14,7 @@ from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.lerobot_backend import (LeRobotArm, LeRobotUnavailableError, lerobot_to_rad, rad_to_lerobot,
                                               so_follower_arm)
 from fidex.service.actuator.lerobot_calibration import MotorCalibration
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 
 SO100_MOTOR_IDS = load_robot("so100").facts.motor_ids  # robot.toml's bus ids
 RANGES = {"shoulder_pan": (758, 3292), "shoulder_lift": (822, 3140), "elbow_flex": (850, 3080),

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from fidex_graph.meshes import MeshError, load_link_meshes, resolve_mesh_filename
-from fidex_graph.robots import load_robot
-from fidex_graph.transforms import invert, transform_points
+from fidex_graph.model.meshes import MeshError, load_link_meshes, resolve_mesh_filename
+from fidex_graph.model.robots import load_robot
+from fidex_graph.model.transforms import invert, transform_points
 
 EPS = 1e-12
 

@@ -7,7 +7,7 @@ from corner_scenes import angle_errors, camera_error_m, corner_frame, frame_wher
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK, estimate_frame
-from fidex_graph.transforms import rotation_angle, invert
+from fidex_graph.model.transforms import rotation_angle, invert
 
 SIZE = (1280, 720)
 
@@ -157,7 +157,7 @@ def test_joint_at_its_limit_is_reported(so100):
     j = model.joint_index("gripper")
     # Pretend the true jaw angle is the model's lower limit by tightening the limit to it.
     from dataclasses import replace
-    from fidex_graph.robot_model import RobotModel
+    from fidex_graph.model.robot_model import RobotModel
     joints = list(model.joints)
     joints[j] = replace(joints[j], lower=float(frame.scene.angles[j]))
     tight = RobotModel(model.name, model.root, tuple(joints))

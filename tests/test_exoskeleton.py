@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.exoskeleton import SpecError, load_spec, parse_spec, squares_intersect
-from fidex_graph.robots import load_robot
+from fidex_graph.model.exoskeleton import SpecError, load_spec, parse_spec, squares_intersect
+from fidex_graph.model.robots import load_robot
 
 LINK_BOARD = {"rows": 3, "cols": 3, "marker_length": 0.0140625, "marker_separation": 0.00140625}
 LINKS = ("base", "arm")

@@ -17,7 +17,7 @@ from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, GuidedSettings, _near_prediction,
                                           expected_markers, guided_detect)
-from fidex_graph.transforms import invert
+from fidex_graph.model.transforms import invert
 
 MIN_GUIDED = 15
 DISTORTED = CameraIntrinsics(np.array([[900.0, 0.0, 640.3], [0.0, 905.0, 358.9], [0.0, 0.0, 1.0]]),

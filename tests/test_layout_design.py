@@ -7,11 +7,11 @@ import trimesh
 from fidex_graph import layout_design as ld
 from fidex_graph.board_observation import BoardObservation
 from fidex_graph.crlb import corner_crlb
-from fidex_graph.exoskeleton import load_spec
-from fidex_graph.meshes import load_link_meshes
-from fidex_graph.robots import load_bare_robot
+from fidex_graph.model.exoskeleton import load_spec
+from fidex_graph.model.meshes import load_link_meshes
+from fidex_graph.model.robots import load_bare_robot
 from fidex_graph.synthetic import camera_T_boards, project_corners, sample_scene
-from fidex_graph.transforms import make_transform
+from fidex_graph.model.transforms import make_transform
 from fidex.tools.cli import main
 
 SETTINGS = ld.DesignSettings()

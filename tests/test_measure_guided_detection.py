@@ -3,7 +3,7 @@ on real MuJoCo renders."""
 
 import numpy as np
 
-from fidex_graph.transforms import invert, rotation_angle
+from fidex_graph.model.transforms import invert, rotation_angle
 from fidex.tools import measure_guided_detection as tool
 
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from fidex_graph.exoskeleton import BoardSpec
-from fidex_graph.meshes import load_link_meshes, resolve_mesh_filename
-from fidex_graph.transforms import invert
+from fidex_graph.model.exoskeleton import BoardSpec
+from fidex_graph.model.meshes import load_link_meshes, resolve_mesh_filename
+from fidex_graph.model.transforms import invert
 from fidex.printables.depth_map import first_crossings
 from fidex.printables.mounts import (SWEEP_STEP_RAD, MountDesign, build_mount, dilate_depths,
                                      mount_filename)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.meshes import load_link_meshes
+from fidex_graph.model.meshes import load_link_meshes
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex.service.rerun_view import RerunUnavailable, RerunView, open_recording, reprojected_corners, viewer_url

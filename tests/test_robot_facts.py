@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.robot_facts import RobotFactsError, parse_robot_facts
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.robot_facts import RobotFactsError, parse_robot_facts
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 
 
 def so100_facts_data():

@@ -9,8 +9,8 @@ so no angle offset appears anywhere here.
 import numpy as np
 import pytest
 
-from fidex_graph.robot_model import RobotModel, RobotModelError
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robot_model import RobotModel, RobotModelError
+from fidex_graph.model.robots import load_robot
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 LINKS = ("base", "shoulder", "upper_arm", "lower_arm", "wrist", "gripper", "jaw")

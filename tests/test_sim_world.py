@@ -16,9 +16,9 @@ import trimesh
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.pipeline import FramePipeline
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import Scene, project_corners
-from fidex_graph.transforms import invert
+from fidex_graph.model.transforms import invert
 from fidex.service.sim import ArmFaults, SceneStyle, ServoModel, SimWorld, SimWorldError, sample_world
 from fidex.service.sim.camera import SimCameraError, fovy_deg
 from fidex.service.sim.faults import quantise

@@ -16,7 +16,7 @@ import pytest
 
 from fidex_graph.camera import save_camera_yaml
 from fidex_graph.recordings import open_recording
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex.tools.bench.tracking import simulated_recording
 from fidex.service.sim.recorder import record
 from lerobot_dataset_fixture import STATE_NAMES, encode_video, write_lerobot_dataset

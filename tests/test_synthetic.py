@@ -12,8 +12,8 @@ import pytest
 
 from fidex_graph import synthetic
 from fidex_graph.projection import project
-from fidex_graph.robots import load_robot
-from fidex_graph.transforms import transform_points
+from fidex_graph.model.robots import load_robot
+from fidex_graph.model.transforms import transform_points
 
 DETECTION_SEEDS = range(6)
 

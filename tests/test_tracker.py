@@ -9,7 +9,7 @@ from fidex_graph.synthetic import sample_scene
 from fidex_graph.synthetic_recording import corner_recording
 from fidex_graph.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
 from fidex_graph.trajectories import Trajectory, waypoint_trajectory
-from fidex_graph.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
+from fidex_graph.model.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 
 SIZE = (1280, 720)
 

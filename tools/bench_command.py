@@ -47,10 +47,10 @@ def run(args) -> int:
     try:
         import matplotlib  # noqa: F401  (the report's plots, imported late by write_plots)
 
-        from fidex_graph.exoskeleton import SpecError
-        from fidex_graph.robot_facts import RobotFactsError
-        from fidex_graph.robot_model import RobotModelError
-        from fidex_graph.robots import UnknownRobotError, load_robot
+        from fidex_graph.model.exoskeleton import SpecError
+        from fidex_graph.model.robot_facts import RobotFactsError
+        from fidex_graph.model.robot_model import RobotModelError
+        from fidex_graph.model.robots import UnknownRobotError, load_robot
         from fidex.tools.bench.control import control
         from fidex.tools.bench.latency import latency
         from fidex.tools.bench.methods import Methods

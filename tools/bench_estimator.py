@@ -33,9 +33,9 @@ from fidex_graph.detection import detect_markers, make_detector
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.report import frame_json
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
-from fidex_graph.transforms import invert, rotation_angle
+from fidex_graph.model.transforms import invert, rotation_angle
 
 OBSERVABLE_BOUND_DEG = 1.0
 WRONG_BRANCH_DEG = 5.0

@@ -14,13 +14,13 @@ import zenoh
 
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.exoskeleton import SpecError
+from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import Robot, UnknownRobotError, load_robot
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import Robot, UnknownRobotError, load_robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration

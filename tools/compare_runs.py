@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.transforms import invert, rotation_angle
+from fidex_graph.model.transforms import invert, rotation_angle
 
 
 @dataclass

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.frame_sources import SourceError, camera_info
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
 from fidex.service.zenoh_args import ZenohConfigError, add_zenoh_arguments, default_listen, describe_error, zenoh_config

@@ -49,12 +49,12 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from fidex_graph.exoskeleton import SpecError, spec_toml
+    from fidex_graph.model.exoskeleton import SpecError, spec_toml
     from fidex_graph.layout_design import DesignError, DesignSettings, design_layout, evaluate_spec
-    from fidex_graph.meshes import MeshError, load_link_meshes
-    from fidex_graph.robot_facts import RobotFactsError
-    from fidex_graph.robot_model import RobotModelError
-    from fidex_graph.robots import UnknownRobotError, load_bare_robot, load_robot
+    from fidex_graph.model.meshes import MeshError, load_link_meshes
+    from fidex_graph.model.robot_facts import RobotFactsError
+    from fidex_graph.model.robot_model import RobotModelError
+    from fidex_graph.model.robots import UnknownRobotError, load_bare_robot, load_robot
 
     start = time.perf_counter()
     try:

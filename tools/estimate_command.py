@@ -14,13 +14,13 @@ import numpy as np
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.config import FORMULATIONS, EstimatorConfig
 from fidex_graph.detection import REFINEMENTS
-from fidex_graph.exoskeleton import SpecError
+from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.report import frame_json
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView
 from fidex.service.sim_loading import SimUnavailable, load_sim
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from fidex_graph.robots import Robot, load_robot
+from fidex_graph.model.robots import Robot, load_robot
 from fidex.service import protocol
 from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.protocol import CommandMessage, ImageHeader, ProtocolError, SimTruthMessage, StateMessage

@@ -34,11 +34,11 @@ import numpy as np
 
 from fidex_graph.camera import CameraError, load_camera_yaml
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.exoskeleton import SpecError, load_spec
+from fidex_graph.model.exoskeleton import SpecError, load_spec
 from fidex_graph.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
-from fidex_graph.robot_model import RobotModel, RobotModelError
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robot_model import RobotModel, RobotModelError
+from fidex_graph.model.robots import load_robot
 from fidex.service import protocol
 from fidex.service.actuator.lerobot_calibration import CalibrationError, load_calibration
 from fidex.service.protocol import ProtocolError

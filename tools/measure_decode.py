@@ -32,7 +32,7 @@ import numpy as np
 
 from fidex_graph.recordings.lerobot_dataset import DatasetEpisode, EpisodeEntry
 from fidex_graph.recordings.video import VideoEpisode, probe_video
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex.service.sim_loading import load_sim
 
 THREAD_TYPES = ("NONE", "SLICE", "FRAME", "AUTO")

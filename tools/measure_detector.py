@@ -40,8 +40,8 @@ import numpy as np
 from fidex_graph import synthetic
 from fidex_graph.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
 from fidex_graph.projection import project
-from fidex_graph.robots import Robot, load_robot
-from fidex_graph.transforms import transform_points
+from fidex_graph.model.robots import Robot, load_robot
+from fidex_graph.model.transforms import transform_points
 
 WRONG_PLACE_PX = 3.0  # a detection this far off (mean over its corners) found something else
 SETTINGS = {"default render (blur 0.6 px, noise 2)": {},

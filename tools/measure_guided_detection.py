@@ -51,8 +51,8 @@ from fidex_graph.corner_noise import debiased_corner_errors
 from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.guided_detection import (GUIDED_MAX_VIEW_ANGLE_DEG, GUIDED_PARAMETERS, GuidedSettings,
                                           expected_markers, guided_detect)
-from fidex_graph.robots import Robot, load_robot
-from fidex_graph.transforms import axis_angle_to_matrix, invert
+from fidex_graph.model.robots import Robot, load_robot
+from fidex_graph.model.transforms import axis_angle_to_matrix, invert
 
 WRONG_PLACE_PX = 3.0  # as tools/measure_detector.py
 VISIBLE_SEEN_FRACTION = 0.99  # of a marker's pixels showing its own board; the rest allows for pixel rounding

@@ -28,7 +28,7 @@ import av
 import numpy as np
 
 from fidex_graph.camera import save_camera_yaml
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex.service.sim.recorder import record
 from fidex.tools.bench.tracking import RATE_HZ, simulated_recording
 

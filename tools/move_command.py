@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import zenoh
 
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.control import move
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
 from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.charuco import DEFAULT_CHARUCO
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.meshes import MeshError, load_link_meshes
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.meshes import MeshError, load_link_meshes
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 
 EXAMPLES = """
 examples:

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import project_corners, render_scene, sample_scene
 
 

@@ -14,9 +14,9 @@ import numpy as np
 from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
 from fidex_graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
 from fidex_graph.detection import REFINEMENTS
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic import scene_camera
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.state_estimators import SMOOTHING

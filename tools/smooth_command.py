@@ -70,10 +70,10 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from fidex_graph.camera import CameraError, load_camera_yaml
-    from fidex_graph.exoskeleton import SpecError
+    from fidex_graph.model.exoskeleton import SpecError
     from fidex_graph.recordings import DATASET_UNITS, RecordingError, open_recording
-    from fidex_graph.robot_model import RobotModelError
-    from fidex_graph.robots import UnknownRobotError, load_robot
+    from fidex_graph.model.robot_model import RobotModelError
+    from fidex_graph.model.robots import UnknownRobotError, load_robot
     from fidex.service.rerun_view import RerunUnavailable
     from fidex.tools.smooth.episode import EpisodeJob
     from fidex.tools.smooth.progress import Progress

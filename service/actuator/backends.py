@@ -14,7 +14,7 @@ import inspect
 from collections.abc import Callable
 from pathlib import Path
 
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service.actuator.device import ArmDevice
 from fidex.service.actuator.lerobot_calibration import calibration_path, load_calibration
 
@@ -64,7 +64,7 @@ BACKENDS: dict[str, Callable[..., ArmDevice]] = {"feetech": _feetech, "lerobot":
 
 
 def open_device(backend: str, robot: Robot, **options) -> ArmDevice:
-    """The (not yet connected) device of `backend` for `robot` (fidex_graph.robots.Robot), built from
+    """The (not yet connected) device of `backend` for `robot` (fidex_graph.model.robots.Robot), built from
     the backend's `options`; BackendError for an unknown backend, bad options, or a device whose
     joints are not the robot's."""
     factory = BACKENDS.get(backend)

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 
 ARM_MAX_OFFSET_RAD = 0.25  # a fair LeRobot calibration leaves arm joints a few degrees off
 GRIPPER_MAX_OFFSET_RAD = 1.0  # half-turn homing can leave the jaw ~0.8 rad off (FACTS.md "Servos")

@@ -1,7 +1,7 @@
 """The MuJoCo model of a robot wearing its exoskeleton, built from the project's own data.
 
 Kinematics come from the URDF through `RobotModel`, meshes through the URDF's visuals
-(fidex_graph.meshes resolves their files), boards from exoskeleton.toml. Nothing is copied
+(fidex_graph.model.meshes resolves their files), boards from exoskeleton.toml. Nothing is copied
 from another model; the MJCF is generated as a string and every mesh and texture is handed
 to MuJoCo in memory.
 
@@ -36,10 +36,10 @@ import trimesh  # noqa: E402
 import yourdfpy  # noqa: E402
 
 from fidex_graph.camera import CameraIntrinsics  # noqa: E402
-from fidex_graph.exoskeleton import BoardSpec  # noqa: E402
-from fidex_graph.meshes import MeshError, resolve_mesh_filename  # noqa: E402
-from fidex_graph.robot_model import Joint  # noqa: E402
-from fidex_graph.robots import Robot  # noqa: E402
+from fidex_graph.model.exoskeleton import BoardSpec  # noqa: E402
+from fidex_graph.model.meshes import MeshError, resolve_mesh_filename  # noqa: E402
+from fidex_graph.model.robot_model import Joint  # noqa: E402
+from fidex_graph.model.robots import Robot  # noqa: E402
 from fidex.service.sim.camera import fovy_deg  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, FaultError, ServoModel  # noqa: E402
 from fidex.service.sim.style import SceneStyle  # noqa: E402

@@ -17,7 +17,7 @@ import numpy as np
 
 from fidex_graph.projection import project
 from fidex_graph.trajectories import Trajectory
-from fidex_graph.transforms import invert, transform_points
+from fidex_graph.model.transforms import invert, transform_points
 from fidex.service.sim.world import SimWorld
 
 COMMAND_RATE_HZ = 120.0  # targets sent this often between frames

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fidex_graph.exoskeleton import BoardSpec
+from fidex_graph.model.exoskeleton import BoardSpec
 
 MAX_TEXEL_M = 0.0002  # texels no larger than this: a pixel covers 0.5 mm of a board at 0.45 m with f = 900 px
 MAX_TEXELS_PER_MODULE = 64

@@ -19,9 +19,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fidex_graph.camera import CameraIntrinsics  # noqa: E402
-from fidex_graph.robots import Robot  # noqa: E402
+from fidex_graph.model.robots import Robot  # noqa: E402
 from fidex_graph.synthetic import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
-from fidex_graph.transforms import invert  # noqa: E402
+from fidex_graph.model.transforms import invert  # noqa: E402
 from fidex.service.sim.camera import mujoco_camera_pose  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
 from fidex.service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model  # noqa: E402

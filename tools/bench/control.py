@@ -21,7 +21,7 @@ import numpy as np
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FrameEstimate
 from fidex_graph.pipeline import FramePipeline
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import sample_scene
 from fidex.service.control import move, observed_joints
 from fidex.service.sim.world import SimWorld

@@ -16,7 +16,7 @@ import numpy as np
 import zenoh
 
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits
 from fidex.service.actuator.sim_backend import SimArm

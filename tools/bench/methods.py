@@ -16,8 +16,8 @@ from fidex_graph.baseline import ReferenceMethod
 from fidex_graph.board_observation import board_pose_hypotheses, refined_pose
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FAILED, estimate_frame
-from fidex_graph.robots import Robot
-from fidex_graph.transforms import invert
+from fidex_graph.model.robots import Robot
+from fidex_graph.model.transforms import invert
 from fidex.tools.bench.frames import SimFrame
 
 

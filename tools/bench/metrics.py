@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.robots import Robot
-from fidex_graph.transforms import invert, rotation_angle
+from fidex_graph.model.robots import Robot
+from fidex_graph.model.transforms import invert, rotation_angle
 
 WRONG_DEG = 5.0  # an observable joint this far off fails the frame
 WRONG_CAMERA_M = 0.020  # so does a camera this far off

@@ -11,10 +11,10 @@ from fidex_graph.board_observation import board_pose_hypotheses, group_by_board,
 from fidex_graph.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.crlb import corner_crlb, efficiency
 from fidex_graph.detection import detect_markers, make_detector
-from fidex_graph.exoskeleton import BoardSpec
-from fidex_graph.robots import Robot
+from fidex_graph.model.exoskeleton import BoardSpec
+from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import sample_scene
-from fidex_graph.transforms import invert, make_transform, rotation_angle
+from fidex_graph.model.transforms import invert, make_transform, rotation_angle
 from fidex.service.sim.world import SimWorld
 from fidex.tools.bench.frames import SimFrame, simulated_frames
 from fidex.tools.bench.methods import Methods

@@ -21,13 +21,13 @@ from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.crlb import corner_crlb
 from fidex_graph.estimator import FAILED, OK
 from fidex_graph.pipeline import FramePipeline
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.smoothing import EpisodeSmoother
 from fidex_graph.synthetic import Scene, sample_scene
 from fidex_graph.synthetic_recording import corner_recording
 from fidex_graph.tracker import FixedLagTracker, TrackedFrame
 from fidex_graph.trajectories import waypoint_trajectory
-from fidex_graph.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
+from fidex_graph.model.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
 from fidex.service.frame_sources import Frame
 from fidex.service.sim.recorder import COMMAND_RATE_HZ, RecordingEvents, record
 from fidex.service.sim.world import sample_world

@@ -7,8 +7,8 @@ import numpy as np
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.projection import project
-from fidex_graph.robots import Robot
-from fidex_graph.transforms import invert, transform_points
+from fidex_graph.model.robots import Robot
+from fidex_graph.model.transforms import invert, transform_points
 
 TARGET_BGR = (60, 220, 60)  # green: where the arm was asked to go
 ESTIMATE_BGR = (230, 60, 230)  # magenta: where fidex sees it

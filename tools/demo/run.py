@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.control import move
 from fidex.service.move_client import StateWatch, ZenohArm, drop_once

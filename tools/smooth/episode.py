@@ -22,7 +22,7 @@ from fidex_graph.camera import load_camera_yaml
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
-from fidex_graph.robots import load_robot
+from fidex_graph.model.robots import load_robot
 from fidex_graph.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
 from fidex.tools.smooth import EPISODE_RRD, PER_EPISODE, outputs
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from fidex_graph import motor_map
 from fidex_graph.recordings import write_dataset_copy
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 
 FIDEX_COLUMN = "observation.state.fidex"
 SIGMA_COLUMN = "observation.state.fidex_sigma"

@@ -12,7 +12,7 @@ import numpy as np
 from fidex_graph.estimator import estimate_frame
 from fidex_graph.pipeline import FrameResult
 from fidex_graph.report import frame_json
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 from fidex_graph.smoothing import SmoothedEpisode
 
 SUMMARY_SCHEMA = "fidex.smooth_summary/1"

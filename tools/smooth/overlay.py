@@ -17,9 +17,9 @@ import yourdfpy
 
 from fidex_graph.camera import CameraIntrinsics
 from fidex_graph.estimator import FrameEstimate
-from fidex_graph.meshes import resolve_mesh_filename
-from fidex_graph.robots import Robot
-from fidex_graph.transforms import invert, transform_points
+from fidex_graph.model.meshes import resolve_mesh_filename
+from fidex_graph.model.robots import Robot
+from fidex_graph.model.transforms import invert, transform_points
 
 LINK_BGR = (230, 60, 230)  # magenta: where fidex sees each link
 BOARD_BGR = (60, 220, 60)  # green: the board outlines

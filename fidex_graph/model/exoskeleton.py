@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.transforms import matrix_to_rpy, transform_from_xyz_rpy, transform_points
+from fidex_graph.model.transforms import matrix_to_rpy, transform_from_xyz_rpy, transform_points
 
 # The published boards are cut with a 2.5 mm margin around the marker grid.
 DEFAULT_MARGIN_M = 0.0025

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.exoskeleton import ExoskeletonSpec, load_spec
-from fidex_graph.robot_facts import RobotFacts, load_robot_facts
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.exoskeleton import ExoskeletonSpec, load_spec
+from fidex_graph.model.robot_facts import RobotFacts, load_robot_facts
+from fidex_graph.model.robot_model import RobotModel
 
 DESCRIPTION_FILES = ("exoskeleton.toml", "robot.toml")
 

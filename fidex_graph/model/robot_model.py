@@ -21,7 +21,7 @@ import numpy as np
 import yourdfpy
 from lxml import etree
 
-from fidex_graph.transforms import axis_angle_to_matrix, skew, transform_points
+from fidex_graph.model.transforms import axis_angle_to_matrix, skew, transform_points
 
 
 class RobotModelError(ValueError):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.robot_model import RobotModel
+from fidex_graph.model.robot_model import RobotModel
 
 
 class RobotFactsError(ValueError):

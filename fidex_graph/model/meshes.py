@@ -16,7 +16,7 @@ import numpy as np
 import trimesh
 import yourdfpy
 
-from fidex_graph.robots import Robot
+from fidex_graph.model.robots import Robot
 
 PACKAGE_PREFIX = "package://"
 

@@ -18,7 +18,7 @@ import mink
 import mujoco
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses
+from fidex_graph.vision.board_observation import BoardObservation, board_pose_hypotheses
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
 

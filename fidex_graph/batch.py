@@ -24,16 +24,15 @@ import numpy as np
 
 from fidex_graph import keys
 from fidex_graph.block_marginals import Layout, Marginals, marginals as block_marginals
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import OK, FrameEstimate
 from fidex_graph.factors import make_joint_limit_factor
 from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas,
-                                          stop_sigmas)
+                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas, stop_sigmas)
 from fidex_graph.tracker import judge_smoothed, unseen_joints
 
 # A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's

@@ -17,10 +17,10 @@ import gtsam
 import numpy as np
 
 from fidex_graph import keys
-from fidex_graph.board_observation import BoardObservation, board_pose_hypotheses
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation, board_pose_hypotheses
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.focal import focal_from_boards
+from fidex_graph.vision.focal import focal_from_boards
 from fidex_graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
                                      add_joint_priors, add_marker_factor, add_shift_prior)
 from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,

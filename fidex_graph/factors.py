@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.projection import normalized, project, project_with_jacobian
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.projection import normalized, project, project_with_jacobian
 from fidex_graph.model.robot_model import Kinematics, RobotModel
 from fidex_graph.model.transforms import (invert, skew_many, so3_log_many, so3_right_jacobian_inverse_many,
                                           transform_points)

@@ -16,10 +16,10 @@ import gtsam
 import numpy as np
 
 from fidex_graph import keys
-from fidex_graph.board_observation import BoardObservation, PoseHypothesis, refined_pose
+from fidex_graph.vision.board_observation import BoardObservation, PoseHypothesis, refined_pose
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
-                                 make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
+from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm, make_corner_factor,
+                                 make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.initialisation import pose_mismatch
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert

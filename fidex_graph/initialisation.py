@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, PoseHypothesis
+from fidex_graph.vision.board_observation import BoardObservation, PoseHypothesis
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import best_angle_about_axis, invert, rotation_angle
 

@@ -38,9 +38,9 @@ import cv2
 import numpy as np
 import trimesh
 
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.board_visibility import board_marker_pixels, cos_view_angle
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.board_visibility import board_marker_pixels, cos_view_angle
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import DEFAULT_MARGIN_M, BoardSpec, ExoskeletonSpec
 from fidex_graph.factors import corner_residual, corner_setup
 from fidex_graph.model.robots import Robot

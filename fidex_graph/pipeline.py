@@ -3,7 +3,7 @@
 `FramePipeline` estimates each image on its own. `TrackingPipeline` feeds stamped frames, in
 time order, to the fixed-lag tracker (fidex_graph.tracker), and before each one asks the
 tracker where the boards should be, to look again for markers the detector missed there
-(fidex_graph.guided_detection).
+(fidex_graph.vision.guided_detection).
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, group_by_board
-from fidex_graph.camera import CameraError, CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation, group_by_board
+from fidex_graph.vision.camera import CameraError, CameraIntrinsics
 from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
+from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.estimator import FrameEstimate, estimate_frame
-from fidex_graph.guided_detection import expected_markers, guided_detect
+from fidex_graph.vision.guided_detection import expected_markers, guided_detect
 from fidex_graph.model.robots import Robot
 from fidex_graph.tracker import FixedLagTracker, TrackedFrame
 

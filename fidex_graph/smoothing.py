@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fidex_graph import batch, motor_map
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import FAILED, FrameEstimate
 from fidex_graph.pipeline import FrameResult, ImageObservations, TrackingPipeline

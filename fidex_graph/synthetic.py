@@ -24,11 +24,11 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from fidex_graph import board_visibility
-from fidex_graph.board_visibility import board_marker_pixels, cos_view_angle, faces_camera
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision import board_visibility
+from fidex_graph.vision.board_visibility import board_marker_pixels, cos_view_angle, faces_camera
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import BoardSpec
-from fidex_graph.projection import project
+from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import axis_angle_to_matrix, make_transform, transform_points
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.charuco import CharucoSpec
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.charuco import CharucoSpec
 from fidex_graph.model.transforms import axis_angle_to_matrix, make_transform
 
 MIN_TEXELS_PER_MODULE = 12

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, group_by_board
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.detection import MarkerDetection
+from fidex_graph.vision.board_observation import BoardObservation, group_by_board
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import TICKS_PER_TURN, Scene, project_corners
 from fidex_graph.trajectories import Trajectory

@@ -20,7 +20,7 @@ from reportlab.lib.pagesizes import A4, LETTER
 from reportlab.pdfbase.pdfmetrics import stringWidth
 from reportlab.pdfgen.canvas import Canvas
 
-from fidex_graph.charuco import CharucoSpec
+from fidex_graph.vision.charuco import CharucoSpec
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
 
 PAPERS = {"a4": A4, "letter": LETTER}  # (width, height) in points, portrait

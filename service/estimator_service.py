@@ -131,7 +131,7 @@ class ServiceSettings:
     smoothing: str = "fixed-lag"
     # The smoother's temporal model (camera motion, lag); its per-image sigmas are the EstimatorConfig's.
     tracking: TrackerConfig = TrackerConfig()
-    # Look again where the track expects markers the detector missed (fidex_graph.guided_detection).
+    # Look again where the track expects markers the detector missed (fidex_graph.vision.guided_detection).
     guided_detection: bool = True
     # Also publish joints as a ROS 2 JointState on this topic (rmw_zenoh keys); None: off.
     ros2_topic: str | None = None

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import zenoh
 
-from fidex_graph.camera import CameraError, CameraIntrinsics
-from fidex_graph.opencv_compat import opencv_log_silenced
+from fidex_graph.vision.camera import CameraError, CameraIntrinsics
+from fidex_graph.vision.opencv_compat import opencv_log_silenced
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.protocol import CameraInfoMessage, ProtocolError

@@ -37,11 +37,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate
 from fidex_graph.model.meshes import MeshError, load_link_meshes
-from fidex_graph.projection import project
+from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert, transform_points
 

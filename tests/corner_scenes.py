@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, group_by_board
-from fidex_graph.detection import MarkerDetection
+from fidex_graph.vision.board_observation import BoardObservation, group_by_board
+from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.synthetic import Scene, project_corners, sample_scene
 
 

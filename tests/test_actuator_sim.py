@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex.service.actuator.device import DeviceError
 from fidex.service.actuator.safety import SafetyLimits, safe_command
 from fidex.service.actuator.sim_backend import SimArm

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.vision.camera import CameraError, load_camera_yaml
 from fidex.service import protocol
 from fidex.service.protocol import EncoderMessage, ProtocolError
 from zenoh_helpers import REPO

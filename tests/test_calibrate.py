@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from fidex_graph import motor_map
-from fidex_graph.camera import save_camera_yaml
+from fidex_graph.vision.camera import save_camera_yaml
 from fidex_graph.motor_map import JointMap
 from fidex.service import protocol
 from fidex.service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration

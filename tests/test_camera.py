@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 
 K = np.array([[900.0, 0, 641.3], [0, 903.0, 358.2], [0, 0, 1]])
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.camera import save_camera_yaml
+from fidex_graph.vision.camera import save_camera_yaml
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex.tools.cli import main
 

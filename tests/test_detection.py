@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fidex_graph import synthetic
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex.tools.measure_detector import UpscaledDetector
 
 SEEDS = range(6)

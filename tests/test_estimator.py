@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from corner_scenes import angle_errors, camera_error_m, corner_frame, frame_where, sees_every_link
 
-from fidex_graph.board_observation import BoardObservation
+from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK, estimate_frame
 from fidex_graph.model.transforms import rotation_angle, invert
@@ -96,8 +96,8 @@ def test_upside_down_arm(so100):
 
 
 def test_unknown_marker_ids_are_ignored(so100):
-    from fidex_graph.board_observation import group_by_board
-    from fidex_graph.detection import MarkerDetection
+    from fidex_graph.vision.board_observation import group_by_board
+    from fidex_graph.vision.detection import MarkerDetection
     from fidex_graph.synthetic import project_corners
     frame = frame_where(so100, sees_every_link, noise_px=0.3)
     corners = project_corners(so100, frame.scene)

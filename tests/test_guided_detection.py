@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from fidex_graph import synthetic
-from fidex_graph.board_visibility import MAX_FACING_ANGLE_DEG, cos_view_angle, faces_camera
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
-from fidex_graph.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, GuidedSettings, _near_prediction,
-                                          expected_markers, guided_detect)
+from fidex_graph.vision.board_visibility import MAX_FACING_ANGLE_DEG, cos_view_angle, faces_camera
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
+from fidex_graph.vision.guided_detection import (EDGE_MARGIN_PX, GUIDED_MAX_VIEW_ANGLE_DEG, GuidedSettings,
+                                                 _near_prediction, expected_markers, guided_detect)
 from fidex_graph.model.transforms import invert
 
 MIN_GUIDED = 15

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from fidex_graph import layout_design as ld
-from fidex_graph.board_observation import BoardObservation
+from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.crlb import corner_crlb
 from fidex_graph.model.exoskeleton import load_spec
 from fidex_graph.model.meshes import load_link_meshes

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.charuco import DEFAULT_CHARUCO, CharucoSpec, CharucoSpecError, parse_charuco_spec
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.vision.charuco import DEFAULT_CHARUCO, CharucoSpec, CharucoSpecError, parse_charuco_spec
+from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex.printables.sheets import PAPERS, write_board_sheets, write_charuco_sheet
 
 DPI = 600

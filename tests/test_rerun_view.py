@@ -134,8 +134,8 @@ def test_a_failed_frame_shows_its_image_and_status_and_moves_nothing(logged):
 
 
 def test_reprojection_of_the_truth_lands_on_the_ideal_corners(so100):
-    from fidex_graph.board_observation import group_by_board
-    from fidex_graph.detection import MarkerDetection
+    from fidex_graph.vision.board_observation import group_by_board
+    from fidex_graph.vision.detection import MarkerDetection
     from fidex_graph.estimator import FrameEstimate
     from fidex_graph.synthetic import project_corners
 

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.config import EstimatorConfig
 from fidex.service import protocol
 from fidex.service.estimator_service import EstimatorService, ServiceSettings

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import Scene, project_corners

@@ -14,7 +14,7 @@ import av
 import numpy as np
 import pytest
 
-from fidex_graph.camera import save_camera_yaml
+from fidex_graph.vision.camera import save_camera_yaml
 from fidex_graph.recordings import open_recording
 from fidex_graph.model.robots import load_robot
 from fidex.tools.bench.tracking import simulated_recording

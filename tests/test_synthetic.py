@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fidex_graph import synthetic
-from fidex_graph.projection import project
+from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import load_robot
 from fidex_graph.model.transforms import transform_points
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import zenoh
 
-from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.vision.camera import CameraError, load_camera_yaml
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.model.exoskeleton import SpecError
-from fidex_graph.images import ImageError, read_image
+from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders

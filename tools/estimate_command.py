@@ -11,11 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraError, load_camera_yaml
+from fidex_graph.vision.camera import CameraError, load_camera_yaml
 from fidex_graph.config import FORMULATIONS, EstimatorConfig
-from fidex_graph.detection import REFINEMENTS
+from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
-from fidex_graph.images import ImageError, read_image
+from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.report import frame_json

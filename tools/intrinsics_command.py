@@ -9,10 +9,10 @@ from pathlib import Path
 
 import cv2
 
-from fidex_graph.camera import save_camera_yaml
-from fidex_graph.charuco import DEFAULT_CHARUCO, CharucoSpecError, parse_charuco_spec
-from fidex_graph.intrinsics import (MIN_VIEWS, CalibrationError, board_detector, calibrate, camera_info_yaml,
-                                    coverage, coverage_picture, detect_view, screen_views)
+from fidex_graph.vision.camera import save_camera_yaml
+from fidex_graph.vision.charuco import DEFAULT_CHARUCO, CharucoSpecError, parse_charuco_spec
+from fidex_graph.vision.intrinsics import (MIN_VIEWS, CalibrationError, board_detector, calibrate, camera_info_yaml,
+                                           coverage, coverage_picture, detect_view, screen_views)
 
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
 

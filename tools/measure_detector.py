@@ -4,7 +4,7 @@
 
 Scene i is sampled from numpy.random.default_rng([seed, i]) by fidex_graph.synthetic and
 rendered at 1280x720 twice: with the default settings (blur 0.6 px, noise 2) and harder (blur
-1.0 px, noise 4). Every configuration is a fidex_graph.detection.make_detector call (run on
+1.0 px, noise 4). Every configuration is a fidex_graph.vision.detection.make_detector call (run on
 an enlarged image for the upscale rows): first one factor at a time around OpenCV's defaults
 with CONTOUR refinement and no board recovery, then the winners added one at a time, the
 library's default, and what else was tried on top of it.
@@ -38,8 +38,8 @@ import cv2
 import numpy as np
 
 from fidex_graph import synthetic
-from fidex_graph.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
-from fidex_graph.projection import project
+from fidex_graph.vision.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
+from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot, load_robot
 from fidex_graph.model.transforms import transform_points
 

@@ -6,8 +6,8 @@
 Scene i is fidex.service.sim.sample_world(robot, default_rng([seed, i])) at 1280x720, f = 900 px
 (the last --hanging of them on a ceiling), at rest. Truth comes from the world: link poses
 (base_T_links), camera pose, and MuJoCo's per-pixel geom ids for occlusion. The first pass is
-fidex_graph.detection's default detector (board recovery on); guided detection
-(fidex_graph.guided_detection) then searches from a predicted state: the true one, and the
+fidex_graph.vision.detection's default detector (board recovery on); guided detection
+(fidex_graph.vision.guided_detection) then searches from a predicted state: the true one, and the
 true one perturbed as a tracker's prediction would be (SETTINGS: joints normal with the given
 sigma, the camera moved by the given distance and turned by the given angle, random directions,
 default_rng([seed, i, setting])).
@@ -44,13 +44,13 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from fidex_graph.board_observation import group_by_board
-from fidex_graph.board_visibility import MAX_FACING_ANGLE_DEG, board_marker_pixels, cos_view_angle, faces_camera
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.corner_noise import debiased_corner_errors
-from fidex_graph.detection import MarkerDetection, detect_markers, make_detector
-from fidex_graph.guided_detection import (GUIDED_MAX_VIEW_ANGLE_DEG, GUIDED_PARAMETERS, GuidedSettings,
-                                          expected_markers, guided_detect)
+from fidex_graph.vision.board_observation import group_by_board
+from fidex_graph.vision.board_visibility import MAX_FACING_ANGLE_DEG, board_marker_pixels, cos_view_angle, faces_camera
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.corner_noise import debiased_corner_errors
+from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
+from fidex_graph.vision.guided_detection import (GUIDED_MAX_VIEW_ANGLE_DEG, GUIDED_PARAMETERS, GuidedSettings,
+                                                 expected_markers, guided_detect)
 from fidex_graph.model.robots import Robot, load_robot
 from fidex_graph.model.transforms import axis_angle_to_matrix, invert
 

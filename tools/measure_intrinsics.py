@@ -19,15 +19,14 @@ import time
 
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.charuco import DEFAULT_CHARUCO
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.charuco import DEFAULT_CHARUCO
 from fidex_graph.config import EstimatorConfig
-from fidex_graph.intrinsics import board_detector, calibrate, detect_view, screen_views
+from fidex_graph.vision.intrinsics import board_detector, calibrate, detect_view, screen_views
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
-from fidex_graph.synthetic_charuco import (board_texture, lens_canvas, render_board_view, sample_board_pose,
-                                           through_lens)
+from fidex_graph.synthetic_charuco import board_texture, lens_canvas, render_board_view, sample_board_pose, through_lens
 
 SIZE = (1280, 720)
 K_TRUE = np.array([[905.0, 0.0, 652.3], [0.0, 900.0, 347.8], [0.0, 0.0, 1.0]])

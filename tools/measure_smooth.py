@@ -27,7 +27,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from fidex_graph.camera import save_camera_yaml
+from fidex_graph.vision.camera import save_camera_yaml
 from fidex_graph.model.robots import load_robot
 from fidex.service.sim.recorder import record
 from fidex.tools.bench.tracking import RATE_HZ, simulated_recording

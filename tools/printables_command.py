@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.charuco import DEFAULT_CHARUCO
+from fidex_graph.vision.charuco import DEFAULT_CHARUCO
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.model.meshes import MeshError, load_link_meshes
 from fidex_graph.model.robot_model import RobotModelError

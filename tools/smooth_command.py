@@ -69,7 +69,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from fidex_graph.camera import CameraError, load_camera_yaml
+    from fidex_graph.vision.camera import CameraError, load_camera_yaml
     from fidex_graph.model.exoskeleton import SpecError
     from fidex_graph.recordings import DATASET_UNITS, RecordingError, open_recording
     from fidex_graph.model.robot_model import RobotModelError

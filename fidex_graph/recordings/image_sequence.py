@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.images import ImageError, read_image
+from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.recordings.encoders import read_encoders, readings_array
 from fidex_graph.recordings.episode import RADIANS, Episode, EpisodeFrame, RecordingError
 

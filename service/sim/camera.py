@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render on the CPU through
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fidex_graph.camera import CameraIntrinsics  # noqa: E402
+from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 
 PIXEL_TOLERANCE = 1e-6  # how far (px) the principal point may sit off the centre, and fx off fy
 OPENCV_R_MUJOCO = np.diag([1.0, -1.0, -1.0])

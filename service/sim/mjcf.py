@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 import yourdfpy  # noqa: E402
 
-from fidex_graph.camera import CameraIntrinsics  # noqa: E402
+from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.exoskeleton import BoardSpec  # noqa: E402
 from fidex_graph.model.meshes import MeshError, resolve_mesh_filename  # noqa: E402
 from fidex_graph.model.robot_model import Joint  # noqa: E402

@@ -15,7 +15,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from fidex_graph.projection import project
+from fidex_graph.vision.projection import project
 from fidex_graph.trajectories import Trajectory
 from fidex_graph.model.transforms import invert, transform_points
 from fidex.service.sim.world import SimWorld

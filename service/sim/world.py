@@ -18,7 +18,7 @@ import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fidex_graph.camera import CameraIntrinsics  # noqa: E402
+from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.robots import Robot  # noqa: E402
 from fidex_graph.synthetic import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
 from fidex_graph.model.transforms import invert  # noqa: E402

@@ -12,8 +12,8 @@ from typing import Iterator
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation, group_by_board
-from fidex_graph.detection import detect_markers, make_detector
+from fidex_graph.vision.board_observation import BoardObservation, group_by_board
+from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import sample_scene
 from fidex.service.sim.world import SimWorld

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.baseline import ReferenceMethod
-from fidex_graph.board_observation import board_pose_hypotheses, refined_pose
+from fidex_graph.vision.board_observation import board_pose_hypotheses, refined_pose
 from fidex_graph.config import EstimatorConfig
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.model.robots import Robot

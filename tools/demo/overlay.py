@@ -5,8 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.projection import project
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert, transform_points
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.control import move

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import Scene, facing_boards, is_above_mount, working_range
 

@@ -145,7 +145,7 @@ def write_views(robot: Robot, episode, smoothed: SmoothedEpisode, camera, overla
     as angles; either may be None."""
     from contextlib import ExitStack
 
-    from fidex_graph.camera import CameraIntrinsics
+    from fidex_graph.vision.camera import CameraIntrinsics
     from fidex.service.rerun_view import RerunView
     from fidex.tools.smooth.overlay import OverlayWriter
 

@@ -15,7 +15,7 @@ import numpy as np
 import trimesh
 import yourdfpy
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.estimator import FrameEstimate
 from fidex_graph.model.meshes import resolve_mesh_filename
 from fidex_graph.model.robots import Robot

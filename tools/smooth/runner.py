@@ -29,7 +29,7 @@ class SmoothFailure(RuntimeError):
 def run_job(job: EpisodeJob, progress: Callable[[int], None] = lambda done: None) -> EpisodeOutcome:
     """One episode, its expected failures (a truncated video, a bad camera file) as a SmoothFailure
     that pickles across processes and Ray; anything else is a bug and propagates."""
-    from fidex_graph.camera import CameraError
+    from fidex_graph.vision.camera import CameraError
     from fidex_graph.recordings import RecordingError
 
     try:

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.charuco import CharucoSpec
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.charuco import CharucoSpec
 
 MODELS = {"standard": 0, "rational": cv2.CALIB_RATIONAL_MODEL}
 RATIONAL_MARGIN = 0.02  # the rational model must lower the held-out error by 2 % to be chosen

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
+from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert, transform_points

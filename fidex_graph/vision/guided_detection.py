@@ -53,10 +53,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fidex_graph import board_visibility
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.detection import (RECOVERY_ERROR_CORRECTION_RATE, RECOVERY_MAX_CORNER_DISTANCE_PX, REFINEMENTS,
-                                   TUNED_PARAMETERS, MarkerDetection, MarkerDetector)
+from fidex_graph.vision import board_visibility
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.detection import (RECOVERY_ERROR_CORRECTION_RATE, RECOVERY_MAX_CORNER_DISTANCE_PX, REFINEMENTS,
+                                          TUNED_PARAMETERS, MarkerDetection, MarkerDetector)
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
 from fidex_graph.model.robot_model import RobotModel
 

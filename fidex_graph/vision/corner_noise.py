@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.projection import project
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.vision.projection import project
 from fidex_graph.model.transforms import transform_points
 
 

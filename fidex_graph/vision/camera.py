@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.projection import project
+from fidex_graph.vision.projection import project
 
 
 MAX_IMAGE_SIDE_PX = 65535  # larger than any camera; bounds what a camera file may claim

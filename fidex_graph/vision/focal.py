@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from fidex_graph.board_observation import BoardObservation
+from fidex_graph.vision.board_observation import BoardObservation
 
 MIN_POINTS = 12
 

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraIntrinsics
-from fidex_graph.detection import MarkerDetection
+from fidex_graph.vision.camera import CameraIntrinsics
+from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
-from fidex_graph.projection import project_with_jacobian
+from fidex_graph.vision.projection import project_with_jacobian
 from fidex_graph.model.transforms import make_transform, skew_many, transform_points
 
 

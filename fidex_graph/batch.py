@@ -1,7 +1,7 @@
 """The batch smoother: one graph over a recording, each frame solved with every other.
 
-The same per-image factors (fidex_graph.frame_graph) and the same motion and reading factors
-(fidex_graph.temporal_factors) as the fixed-lag tracker, over all frames at once and solved by
+The same per-image factors (fidex_graph.graph.frame_graph) and the same motion and reading factors
+(fidex_graph.graph.temporal_factors) as the fixed-lag tracker, over all frames at once and solved by
 Levenberg-Marquardt, so each frame's state rests on the frames after it as well as before.
 Shared by the frames: the camera, one pose per static segment (the causal pass starts a new
 segment where it found a bump) or one per frame (moving); one set of encoder offsets and gear
@@ -22,17 +22,18 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
-from fidex_graph.block_marginals import Layout, Marginals, marginals as block_marginals
+from fidex_graph.graph import keys
+from fidex_graph.graph.block_marginals import Layout, Marginals, marginals as block_marginals
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import OK, FrameEstimate
-from fidex_graph.factors import make_joint_limit_factor
-from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.graph.factors import make_joint_limit_factor
+from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas, stop_sigmas)
+from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
+                                                make_encoder_play_factor, make_state_prior_factor, split_sigmas,
+                                                stop_sigmas)
 from fidex_graph.tracker import judge_smoothed, unseen_joints
 
 # A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's

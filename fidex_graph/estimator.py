@@ -1,6 +1,6 @@
 """The per-frame estimate: one GTSAM graph per image, solved by Levenberg-Marquardt.
 
-Variables (fidex_graph.keys): the camera pose in the base frame, one angle per joint, one
+Variables (fidex_graph.graph.keys): the camera pose in the base frame, one angle per joint, one
 encoder offset per joint when readings are given, the focal length when the intrinsics are
 unknown, and the detector's inward corner shift. Factors: marker factors per board (corner
 reprojection or PnP pose priors) through the kinematic chain, encoder factors
@@ -16,15 +16,15 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
+from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation, board_pose_hypotheses
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.focal import focal_from_boards
-from fidex_graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
-                                     add_joint_priors, add_marker_factor, add_shift_prior)
-from fidex_graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
-                                        link_hypotheses)
+from fidex_graph.graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
+                                           add_joint_priors, add_marker_factor, add_shift_prior)
+from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
+                                              link_hypotheses)
 from fidex_graph.model.robot_model import RobotModel
 
 log = logging.getLogger(__name__)

@@ -17,7 +17,7 @@ The steps, each a function below:
    `max_view_angle_deg`, each marker is in the image, spans at least `detect_px` and no link
    mesh hides its centre (ray cast against every link at that pose).
 4. Information: per view and candidate, J^T J of the whitened corner residuals at the true state
-   (fidex_graph.factors, as fidex_graph.crlb): over camera pose, joints and the corner shift, so
+   (fidex_graph.graph.factors, as fidex_graph.graph.crlb): over camera pose, joints and the corner shift, so
    a layout's information in a view is the sum over its boards, and the Cramér-Rao bound of each
    joint follows from one inverse.
 5. Choice: one board per link, by coordinate ascent from each link's most-seen candidate and
@@ -42,7 +42,7 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.board_visibility import board_marker_pixels, cos_view_angle
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import DEFAULT_MARGIN_M, BoardSpec, ExoskeletonSpec
-from fidex_graph.factors import corner_residual, corner_setup
+from fidex_graph.graph.factors import corner_residual, corner_setup
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import DEFAULT_DISTANCE_M, sample_angles, sample_camera_pose
 from fidex_graph.model.transforms import invert, make_transform, transform_points

@@ -15,7 +15,7 @@ import numpy as np
 
 from fidex_graph.vision.board_observation import BoardObservation, group_by_board
 from fidex_graph.vision.camera import CameraError, CameraIntrinsics
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.estimator import FrameEstimate, estimate_frame
 from fidex_graph.vision.guided_detection import expected_markers, guided_detect

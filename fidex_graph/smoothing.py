@@ -22,7 +22,7 @@ import numpy as np
 from fidex_graph import batch, motor_map
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import FAILED, FrameEstimate
 from fidex_graph.pipeline import FrameResult, ImageObservations, TrackingPipeline
 from fidex_graph.model.robots import Robot

@@ -2,7 +2,7 @@
 
 Fast (no rendering) and exactly the trackers' measurement model, so a recording of any length
 can check what they recover against the truth. The servos are modelled as in
-fidex_graph.temporal_factors: reading = quantise(angle + play * side) - offset, where the side
+fidex_graph.graph.temporal_factors: reading = quantise(angle + play * side) - offset, where the side
 the link rests on follows the sign of its velocity and stays put while the joint is still.
 """
 

@@ -1,9 +1,9 @@
 """The fixed-lag tracker: every frame's state from the frames up to it, one iSAM2 update a frame.
 
 Per frame t the graph gains the frame's joint angles (and velocities with the constant-velocity
-model), its corner shift, its marker factor (fidex_graph.frame_graph: the same factors as one
+model), its corner shift, its marker factor (fidex_graph.graph.frame_graph: the same factors as one
 image's), soft joint limits, a motion factor from frame t-1 and, with readings, an encoder factor
-with the gear play (fidex_graph.temporal_factors). Shared by the frames: the camera pose
+with the gear play (fidex_graph.graph.temporal_factors). Shared by the frames: the camera pose
 (`static`: one pose per segment of TrackerConfig.segment_s tied by a slow random walk; `moving`:
 one per frame), the encoder offsets and the play (one value per segment, random walk), and the
 focal length when the intrinsics are unknown. A WindowSmoother (iSAM2 eliminating in time
@@ -28,18 +28,19 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
+from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_vector, estimate_frame
-from fidex_graph.factors import make_joint_limit_factor
-from fidex_graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.graph.factors import make_joint_limit_factor
+from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                          make_encoder_play_factor, make_state_prior_factor, split_sigmas, stop_sigmas)
+from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
+                                                make_encoder_play_factor, make_state_prior_factor, split_sigmas,
+                                                stop_sigmas)
 from fidex_graph.model.transforms import rotation_angle
-from fidex_graph.window_smoother import WindowSmoother
+from fidex_graph.graph.window_smoother import WindowSmoother
 
 # A variable is relinearised when its estimate moves this far from where its factors were linearised
 # (rad, m or px); below it the linearisation error is far under the corner noise.

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource

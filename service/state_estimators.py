@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import FAILED
 from fidex_graph.pipeline import FramePipeline, FrameResult, TrackingPipeline
 from fidex_graph.model.robots import Robot

@@ -3,8 +3,8 @@
 import numpy as np
 from corner_scenes import frame_where, sees_every_link
 
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.crlb import corner_crlb
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.graph.crlb import corner_crlb
 from fidex_graph.estimator import estimate_frame
 
 

@@ -5,7 +5,7 @@ import pytest
 from corner_scenes import angle_errors, camera_error_m, corner_frame, frame_where, sees_every_link
 
 from fidex_graph.vision.board_observation import BoardObservation
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK, estimate_frame
 from fidex_graph.model.transforms import rotation_angle, invert
 

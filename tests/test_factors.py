@@ -4,11 +4,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from fidex_graph import keys
+from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation
-from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_residual, corner_setup, huber_loss_blocks,
-                                 huber_weighted_blocks, huber_whitened_norm, joint_limit_residual, make_corner_factor,
-                                 make_joint_limit_factor, make_pose_prior_factor, pose_prior_residuals)
+from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_residual, corner_setup,
+                                       huber_loss_blocks, huber_weighted_blocks, huber_whitened_norm,
+                                       joint_limit_residual, make_corner_factor, make_joint_limit_factor,
+                                       make_pose_prior_factor, pose_prior_residuals)
 from fidex_graph.model.transforms import so3_log_many, so3_right_jacobian_inverse_many
 
 STEP = 1e-6

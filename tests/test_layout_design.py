@@ -6,7 +6,7 @@ import trimesh
 
 from fidex_graph import layout_design as ld
 from fidex_graph.vision.board_observation import BoardObservation
-from fidex_graph.crlb import corner_crlb
+from fidex_graph.graph.crlb import corner_crlb
 from fidex_graph.model.exoskeleton import load_spec
 from fidex_graph.model.meshes import load_link_meshes
 from fidex_graph.model.robots import load_bare_robot
@@ -64,7 +64,7 @@ def test_the_sweep_catches_a_board_a_neighbour_turns_into(so100_bare, so100):
 
 def test_the_bound_is_the_cramer_rao_bound_of_the_seen_corners(so100):
     """Without occluders and with the scenes' visibility rules, a layout's per-view bound equals
-    fidex_graph.crlb's for the same corners (weak joint prior as the design uses)."""
+    fidex_graph.graph.crlb's for the same corners (weak joint prior as the design uses)."""
     settings = ld.DesignSettings(detect_px=0.0, max_view_angle_deg=80.0)
     rng = np.random.default_rng(4)
     scene = sample_scene(so100, rng)

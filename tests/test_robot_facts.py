@@ -5,7 +5,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.robot_facts import RobotFactsError, parse_robot_facts
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 

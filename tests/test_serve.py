@@ -19,7 +19,7 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex.service import protocol
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.frame_sources import Frame, FrameSource, SimSource, SourceError, VideoSource

@@ -3,9 +3,9 @@
 import gtsam
 import numpy as np
 
-from fidex_graph.temporal_factors import (constant_velocity_residual, encoder_play_residual,
-                                          make_constant_velocity_factor, make_encoder_play_factor,
-                                          make_state_prior_factor, white_acceleration_covariance)
+from fidex_graph.graph.temporal_factors import (constant_velocity_residual, encoder_play_residual,
+                                                make_constant_velocity_factor, make_encoder_play_factor,
+                                                make_state_prior_factor, white_acceleration_covariance)
 
 STEP = 1e-7
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.estimator import DEGRADED, FAILED, OK
 from fidex_graph.synthetic import sample_scene
 from fidex_graph.synthetic_recording import corner_recording
@@ -242,7 +242,7 @@ def test_frames_further_apart_than_the_lag_and_repeated_track_across_camera_segm
 
 
 def test_an_indeterminate_window_restarts_the_track_instead_of_raising(so100, monkeypatch):
-    from fidex_graph import window_smoother
+    from fidex_graph.graph import window_smoother
 
     _, rec = recording(so100, 91, 1.0, noise_px=0.3)
     tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.vision.board_observation import group_by_board
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.corner_noise import debiased_corner_errors, pooled_noise
-from fidex_graph.crlb import corner_crlb, efficiency
+from fidex_graph.graph.crlb import corner_crlb, efficiency
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.estimator import FAILED, estimate_frame
 from fidex_graph.pipeline import FramePipeline

@@ -13,7 +13,7 @@ from pathlib import Path
 import zenoh
 
 from fidex_graph.vision.camera import CameraError, load_camera_yaml
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA

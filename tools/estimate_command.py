@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from fidex_graph.vision.camera import CameraError, load_camera_yaml
-from fidex_graph.config import FORMULATIONS, EstimatorConfig
+from fidex_graph.graph.config import FORMULATIONS, EstimatorConfig
 from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.vision.images import ImageError, read_image

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from fidex_graph.vision.camera import CameraError, load_camera_yaml
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.exoskeleton import SpecError, load_spec
 from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.pipeline import FramePipeline

@@ -21,7 +21,7 @@ import numpy as np
 
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.charuco import DEFAULT_CHARUCO
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.intrinsics import board_detector, calibrate, detect_view, screen_views
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot

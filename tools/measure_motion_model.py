@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from fidex_graph.config import MOTION_MODELS, EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import MOTION_MODELS, EstimatorConfig, TrackerConfig
 from fidex_graph.model.robots import load_robot
 from fidex.service.frame_sources import Frame
 from fidex.service.sim.recorder import record

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from fidex_graph.vision.camera import CameraError, CameraIntrinsics, load_camera_yaml
-from fidex_graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.model.robot_model import RobotModelError

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.estimator import FrameEstimate
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot

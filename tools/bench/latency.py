@@ -15,7 +15,7 @@ import time
 import numpy as np
 import zenoh
 
-from fidex_graph.config import EstimatorConfig
+from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits

@@ -9,7 +9,7 @@ import numpy as np
 
 from fidex_graph.vision.board_observation import board_pose_hypotheses, group_by_board, refined_pose
 from fidex_graph.vision.corner_noise import debiased_corner_errors, pooled_noise
-from fidex_graph.crlb import corner_crlb, efficiency
+from fidex_graph.graph.crlb import corner_crlb, efficiency
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.model.exoskeleton import BoardSpec
 from fidex_graph.model.robots import Robot

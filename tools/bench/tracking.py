@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.crlb import corner_crlb
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.crlb import corner_crlb
 from fidex_graph.estimator import FAILED, OK
 from fidex_graph.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot

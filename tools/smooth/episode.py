@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from fidex_graph.vision.camera import load_camera_yaml
-from fidex_graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
 from fidex_graph.model.robots import load_robot

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
+from fidex_graph.graph import keys
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ the session's one pose or this frame's own; the corner shift this frame's own) a
 image's factors with `add_marker_factor` (and `add_shift_prior`), `add_joint_priors` and, with encoder
 readings and a per-frame calibration, `add_encoder_factors`. The per-frame estimator (fidex_graph.estimator)
 then solves one image; the tracker and the batch smoother tie many images together with their
-own motion and calibration factors (fidex_graph.temporal_factors).
+own motion and calibration factors (fidex_graph.graph.temporal_factors).
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
+from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation, PoseHypothesis, refined_pose
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm, make_corner_factor,
-                                 make_joint_limit_factor, make_pose_prior_factor)
-from fidex_graph.initialisation import pose_mismatch
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
+                                       make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
+from fidex_graph.graph.initialisation import pose_mismatch
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.vision.board_observation import BoardObservation
-from fidex_graph.factors import corner_residual, corner_setup
+from fidex_graph.graph.factors import corner_residual, corner_setup
 from fidex_graph.model.robot_model import RobotModel
 
 

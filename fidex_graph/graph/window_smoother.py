@@ -21,8 +21,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
-from fidex_graph.temporal_factors import make_state_prior_factor
+from fidex_graph.graph import keys
+from fidex_graph.graph.temporal_factors import make_state_prior_factor
 
 
 class WindowSmoother:

@@ -26,8 +26,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fidex_graph import keys
-from fidex_graph.factors import huber_loss_blocks, huber_weighted_blocks
+from fidex_graph.graph import keys
+from fidex_graph.graph.factors import huber_loss_blocks, huber_weighted_blocks
 
 
 # Frames closer in time than this (s), a repeated stamp among them, count as this far apart: a

@@ -21,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
-from fidex_graph.estimator import FAILED, FrameEstimate
+from fidex_graph.solve.estimator import FAILED, FrameEstimate
 
 
 class Plant(Protocol):

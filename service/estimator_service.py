@@ -127,7 +127,7 @@ class ServiceSettings:
     # No offset sigma goes below this (rad) without smoothing: about the gear play, which frames of one
     # pose share.
     offset_sigma_floor_rad: float = 0.01
-    # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.tracker); `off`: each frame alone.
+    # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.solve.tracker); `off`: each frame alone.
     smoothing: str = "fixed-lag"
     # The smoother's temporal model (camera motion, lag); its per-image sigmas are the EstimatorConfig's.
     tracking: TrackerConfig = TrackerConfig()

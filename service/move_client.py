@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 import zenoh
 
-from fidex_graph.estimator import FrameEstimate
+from fidex_graph.solve.estimator import FrameEstimate
 from fidex.service import protocol
 from fidex.service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
 

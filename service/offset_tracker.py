@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.estimator import FAILED, FrameEstimate
+from fidex_graph.solve.estimator import FAILED, FrameEstimate
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, FrameEstimate
 from fidex_graph.model.meshes import MeshError, load_link_meshes
 from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot

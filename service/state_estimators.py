@@ -18,8 +18,8 @@ import numpy as np
 
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import FAILED
-from fidex_graph.pipeline import FramePipeline, FrameResult, TrackingPipeline
+from fidex_graph.solve.estimator import FAILED
+from fidex_graph.solve.pipeline import FramePipeline, FrameResult, TrackingPipeline
 from fidex_graph.model.robots import Robot
 from fidex.service.frame_sources import Frame
 from fidex.service.offset_tracker import OffsetTracker, Republication

@@ -1,5 +1,5 @@
-"""The batch solve over a whole recording (fidex_graph.batch), its linear-time marginals
-(fidex_graph.graph.block_marginals) and the motor-map fit (fidex_graph.motor_map), against ground truth
+"""The batch solve over a whole recording (fidex_graph.solve.batch), its linear-time marginals
+(fidex_graph.graph.block_marginals) and the motor-map fit (fidex_graph.solve.motor_map), against ground truth
 from synthetic recordings and against gtsam's own marginals."""
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from fidex_graph import batch, motor_map
+from fidex_graph.solve import batch, motor_map
 from fidex_graph.graph import keys
 from fidex_graph.graph.block_marginals import Layout, marginals
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import estimate_frame
+from fidex_graph.solve.estimator import estimate_frame
 from test_tracker import SIZE, errors, recording, sigmas, track
 
 

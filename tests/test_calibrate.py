@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from fidex_graph import motor_map
+from fidex_graph.solve import motor_map
 from fidex_graph.vision.camera import save_camera_yaml
-from fidex_graph.motor_map import JointMap
+from fidex_graph.solve.motor_map import JointMap
 from fidex.service import protocol
 from fidex.service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
 from fidex.service.protocol import ErrorMessage, OffsetsMessage

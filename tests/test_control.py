@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fidex_graph.estimator import FAILED, OK, FrameEstimate
+from fidex_graph.solve.estimator import FAILED, OK, FrameEstimate
 from fidex.service.control import (APPROACH_RAD, approach_point, calibrated_command, delta_refinement_step, move,
                              observed_joints)
 

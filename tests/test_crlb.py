@@ -5,7 +5,7 @@ from corner_scenes import frame_where, sees_every_link
 
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.crlb import corner_crlb
-from fidex_graph.estimator import estimate_frame
+from fidex_graph.solve.estimator import estimate_frame
 
 
 def test_bound_matches_the_estimators_own_covariance_on_clean_corners(so100):

@@ -6,7 +6,7 @@ from corner_scenes import angle_errors, camera_error_m, corner_frame, frame_wher
 
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.estimator import DEGRADED, FAILED, OK, estimate_frame
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, estimate_frame
 from fidex_graph.model.transforms import rotation_angle, invert
 
 SIZE = (1280, 720)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fidex_graph.model.meshes import load_link_meshes
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex.service.rerun_view import RerunUnavailable, RerunView, open_recording, reprojected_corners, viewer_url
 from fidex.tools import cli
@@ -136,7 +136,7 @@ def test_a_failed_frame_shows_its_image_and_status_and_moves_nothing(logged):
 def test_reprojection_of_the_truth_lands_on_the_ideal_corners(so100):
     from fidex_graph.vision.board_observation import group_by_board
     from fidex_graph.vision.detection import MarkerDetection
-    from fidex_graph.estimator import FrameEstimate
+    from fidex_graph.solve.estimator import FrameEstimate
     from fidex_graph.synthetic import project_corners
 
     scene = sample_scene(so100, np.random.default_rng(5))

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import DEGRADED, FAILED, OK
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK
 from fidex_graph.synthetic import sample_scene
 from fidex_graph.synthetic_recording import corner_recording
-from fidex_graph.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
+from fidex_graph.solve.tracker import (BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker,
+                                       TrackedFrame)
 from fidex_graph.trajectories import Trajectory, waypoint_trajectory
 from fidex_graph.model.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 
@@ -120,7 +121,7 @@ def test_errors_agree_with_reported_sigmas(so100):
 
 
 def test_tracking_beats_frames_alone_and_learns_the_play(so100):
-    from fidex_graph.estimator import estimate_frame
+    from fidex_graph.solve.estimator import estimate_frame
     _, rec = recording(so100, 21, 8.0, noise_px=0.3)
     estimates = track(so100, rec, noise_px=0.3)
     config = EstimatorConfig(marker_corner_sigma_px=0.3)

@@ -30,9 +30,9 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.corner_noise import debiased_corner_errors, pooled_noise
 from fidex_graph.graph.crlb import corner_crlb, efficiency
 from fidex_graph.vision.detection import detect_markers, make_detector
-from fidex_graph.estimator import FAILED, estimate_frame
-from fidex_graph.pipeline import FramePipeline
-from fidex_graph.report import frame_json
+from fidex_graph.solve.estimator import FAILED, estimate_frame
+from fidex_graph.solve.pipeline import FramePipeline
+from fidex_graph.solve.report import frame_json
 from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex_graph.model.transforms import invert, rotation_angle

@@ -16,8 +16,8 @@ from fidex_graph.vision.camera import CameraError, load_camera_yaml
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.vision.images import ImageError, read_image
-from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import Robot, UnknownRobotError, load_robot

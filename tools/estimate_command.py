@@ -16,9 +16,9 @@ from fidex_graph.graph.config import FORMULATIONS, EstimatorConfig
 from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.vision.images import ImageError, read_image
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
-from fidex_graph.report import frame_json
+from fidex_graph.solve.report import frame_json
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView

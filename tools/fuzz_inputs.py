@@ -36,7 +36,7 @@ from fidex_graph.vision.camera import CameraError, load_camera_yaml
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.exoskeleton import SpecError, load_spec
 from fidex_graph.vision.images import ImageError, read_image
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robot_model import RobotModel, RobotModelError
 from fidex_graph.model.robots import load_robot
 from fidex.service import protocol

@@ -23,7 +23,7 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.charuco import DEFAULT_CHARUCO
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.intrinsics import board_detector, calibrate, detect_view, screen_views
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
 from fidex_graph.synthetic_charuco import board_texture, lens_canvas, render_board_view, sample_board_pose, through_lens

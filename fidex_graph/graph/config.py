@@ -72,7 +72,7 @@ MOTION_MODELS = ("random_walk", "constant_velocity")
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """The temporal model of the trackers (fidex_graph.tracker, fidex_graph.batch); the per-image
+    """The temporal model of the trackers (fidex_graph.solve.tracker, fidex_graph.solve.batch); the per-image
     factors keep EstimatorConfig's sigmas. Rates are per second, random walks per sqrt(second)."""
 
     # `static`: one camera pose for the session (a camera beside a robot), allowed a slow random walk;

@@ -3,7 +3,7 @@
 A caller decides which variables an image's factors act on (`FrameKeys`: the camera pose may be
 the session's one pose or this frame's own; the corner shift this frame's own) and adds the
 image's factors with `add_marker_factor` (and `add_shift_prior`), `add_joint_priors` and, with encoder
-readings and a per-frame calibration, `add_encoder_factors`. The per-frame estimator (fidex_graph.estimator)
+readings and a per-frame calibration, `add_encoder_factors`. The per-frame estimator (fidex_graph.solve.estimator)
 then solves one image; the tracker and the batch smoother tie many images together with their
 own motion and calibration factors (fidex_graph.graph.temporal_factors).
 """

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.estimator import FrameEstimate
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.estimator import FrameEstimate
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic import sample_scene
 from fidex.service.control import move, observed_joints

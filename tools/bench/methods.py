@@ -15,7 +15,7 @@ import numpy as np
 from fidex_graph.baseline import ReferenceMethod
 from fidex_graph.vision.board_observation import board_pose_hypotheses, refined_pose
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.estimator import FAILED, estimate_frame
+from fidex_graph.solve.estimator import FAILED, estimate_frame
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert
 from fidex.tools.bench.frames import SimFrame

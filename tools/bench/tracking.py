@@ -6,7 +6,7 @@ time, the base board covered for a stretch, then the link board seen best, then 
 bumped. Every method gets the same images and readings: the two causal ones as the daemon gets
 them (the per-frame way with its offset fusion, `fidex serve --smooth off`; the smoother with
 guided detection), the batch as `fidex smooth` does (its causal pass, then one solve over the
-recording, fidex_graph.smoothing). A long run of projected corners times the smoother's update
+recording, fidex_graph.solve.smoothing). A long run of projected corners times the smoother's update
 over 10 000 frames.
 """
 
@@ -19,13 +19,13 @@ import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.graph.crlb import corner_crlb
-from fidex_graph.estimator import FAILED, OK
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.solve.estimator import FAILED, OK
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
-from fidex_graph.smoothing import EpisodeSmoother
+from fidex_graph.solve.smoothing import EpisodeSmoother
 from fidex_graph.synthetic import Scene, sample_scene
 from fidex_graph.synthetic_recording import corner_recording
-from fidex_graph.tracker import FixedLagTracker, TrackedFrame
+from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
 from fidex_graph.trajectories import waypoint_trajectory
 from fidex_graph.model.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
 from fidex.service.frame_sources import Frame

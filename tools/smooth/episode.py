@@ -20,10 +20,10 @@ import numpy as np
 
 from fidex_graph.vision.camera import load_camera_yaml
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.pipeline import FrameResult
+from fidex_graph.solve.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
 from fidex_graph.model.robots import load_robot
-from fidex_graph.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
+from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
 from fidex.tools.smooth import EPISODE_RRD, PER_EPISODE, outputs
 
 LOOKAHEAD_FRAMES = 4  # decoded and detected frames waiting for the tracker at most
@@ -47,7 +47,7 @@ class EpisodeOutcome:
     name: str
     index: int | None
     summary: dict
-    motor_map: list | None  # per joint a fidex_graph.motor_map.JointMap or None
+    motor_map: list | None  # per joint a fidex_graph.solve.motor_map.JointMap or None
     angles: np.ndarray  # (frames, joints) the smoothed angles (rad), URDF order: the dataset copy's source
     angle_sigmas: np.ndarray  # (frames, joints) rad
     reading_columns: list[int | None] | None  # per joint, its column in the episode's readings

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph import motor_map
+from fidex_graph.solve import motor_map
 from fidex_graph.recordings import write_dataset_copy
 from fidex_graph.model.robots import Robot
 

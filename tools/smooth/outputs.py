@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.estimator import estimate_frame
-from fidex_graph.pipeline import FrameResult
-from fidex_graph.report import frame_json
+from fidex_graph.solve.estimator import estimate_frame
+from fidex_graph.solve.pipeline import FrameResult
+from fidex_graph.solve.report import frame_json
 from fidex_graph.model.robots import Robot
-from fidex_graph.smoothing import SmoothedEpisode
+from fidex_graph.solve.smoothing import SmoothedEpisode
 
 SUMMARY_SCHEMA = "fidex.smooth_summary/1"
 PLOT_VISION_POINTS = 20  # joints.png solves about this many frames alone (each costs a per-frame estimate)

@@ -16,7 +16,7 @@ import trimesh
 import yourdfpy
 
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex_graph.estimator import FrameEstimate
+from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.model.meshes import resolve_mesh_filename
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert, transform_points

@@ -59,7 +59,8 @@ class FrameEstimate:
     iterations: int = 0
     solve_ms: float = 0.0  # Levenberg-Marquardt alone, summed over every starting point tried
     estimate_ms: float = 0.0  # board observations to this estimate: PnP, initialisation, solves, covariance
-    # Set by the trackers (fidex_graph.tracker, fidex_graph.batch); a lone image leaves them at their defaults.
+    # Set by the trackers (fidex_graph.solve.tracker, fidex_graph.solve.batch); a lone image leaves them at their
+    # defaults.
     smoothed: bool = False  # the estimate rests on other frames too
     lag_s: float | None = None  # the fixed-lag smoother's history (s); None for one image or a whole recording
     predicted: bool = False  # no board was seen: the motion model (and the encoders) carried the frame

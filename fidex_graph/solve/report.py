@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fidex_graph.pipeline import FrameResult
+from fidex_graph.solve.pipeline import FrameResult
 
 SCHEMA = "fidex.estimate/1"
 

@@ -4,11 +4,11 @@
 track expects markers (guided detection) and run through the fixed-lag tracker, the same filter
 as `fidex serve`'s; what the batch needs of it is kept (its observations and readings, the
 track's estimate as a starting point), never the image. `finish` then solves every frame with
-all the others (fidex_graph.batch), or returns the causal estimates with `causal=True`.
+all the others (fidex_graph.solve.batch), or returns the causal estimates with `causal=True`.
 
 Readings come in radians in fidex's convention (true = reading + offset - play * side), or in
 the recording's own units (a LeRobot dataset's `observation.state`): then the tracker runs on
-vision alone, a motor map is fitted from its angles (fidex_graph.motor_map), and the batch solve
+vision alone, a motor map is fitted from its angles (fidex_graph.solve.motor_map), and the batch solve
 refines the map's scales and offsets with everything else.
 """
 
@@ -19,14 +19,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph import batch, motor_map
+from fidex_graph.solve import batch, motor_map
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import FAILED, FrameEstimate
-from fidex_graph.pipeline import FrameResult, ImageObservations, TrackingPipeline
+from fidex_graph.solve.estimator import FAILED, FrameEstimate
+from fidex_graph.solve.pipeline import FrameResult, ImageObservations, TrackingPipeline
 from fidex_graph.model.robots import Robot
-from fidex_graph.tracker import BUMP_REASON, CAMERA_SETTLED_M, MISFIT_REASON, unseen_joints
+from fidex_graph.solve.tracker import BUMP_REASON, CAMERA_SETTLED_M, MISFIT_REASON, unseen_joints
 
 READING_UNITS = ("rad", "dataset")
 KNOWN_SCALE_SHARE = 1e-6  # a scale taken as exactly a degree keeps this share of itself as its sigma

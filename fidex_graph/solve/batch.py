@@ -9,9 +9,10 @@ play (re-homing does not happen within a recording); and, for readings in a reco
 units, one scale per joint (the motor map: angle = scale * reading + offset - play * side).
 The causal tracker's pass over the recording gives every variable its starting point.
 
-A recording longer than SmoothingOptions.window_frames (fidex_graph.smoothing) is solved in overlapping windows so memory
-stays flat: first the shared variables over keyframes spread across the whole recording, then
-each window with those as priors; each frame is reported from the window it lies deepest in.
+A recording longer than SmoothingOptions.window_frames (fidex_graph.solve.smoothing) is solved in
+overlapping windows so memory stays flat: first the shared variables over keyframes spread across
+the whole recording, then each window with those as priors; each frame is reported from the window
+it lies deepest in.
 """
 
 from __future__ import annotations
@@ -27,14 +28,14 @@ from fidex_graph.graph.block_marginals import Layout, Marginals, marginals as bl
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import OK, FrameEstimate
+from fidex_graph.solve.estimator import OK, FrameEstimate
 from fidex_graph.graph.factors import make_joint_limit_factor
 from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
                                                 make_encoder_play_factor, make_state_prior_factor, split_sigmas,
                                                 stop_sigmas)
-from fidex_graph.tracker import judge_smoothed, unseen_joints
+from fidex_graph.solve.tracker import judge_smoothed, unseen_joints
 
 # A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's
 # covariance widened by this.
@@ -260,7 +261,7 @@ class _Graph:
         params.setMaxIterations(self.config.max_iterations)
         params.setRelativeErrorTol(1e-6)
         params.setAbsoluteErrorTol(1e-10)
-        params.setlambdaUpperBound(1e12)  # as the per-frame solve: see fidex_graph.estimator
+        params.setlambdaUpperBound(1e12)  # as the per-frame solve: see fidex_graph.solve.estimator
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
         return optimizer.optimize(), optimizer.iterations()
 

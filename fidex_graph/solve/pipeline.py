@@ -1,7 +1,7 @@
 """Images in, estimates out: detection -> board observations -> graph.
 
 `FramePipeline` estimates each image on its own. `TrackingPipeline` feeds stamped frames, in
-time order, to the fixed-lag tracker (fidex_graph.tracker), and before each one asks the
+time order, to the fixed-lag tracker (fidex_graph.solve.tracker), and before each one asks the
 tracker where the boards should be, to look again for markers the detector missed there
 (fidex_graph.vision.guided_detection).
 """
@@ -17,10 +17,10 @@ from fidex_graph.vision.board_observation import BoardObservation, group_by_boar
 from fidex_graph.vision.camera import CameraError, CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
-from fidex_graph.estimator import FrameEstimate, estimate_frame
+from fidex_graph.solve.estimator import FrameEstimate, estimate_frame
 from fidex_graph.vision.guided_detection import expected_markers, guided_detect
 from fidex_graph.model.robots import Robot
-from fidex_graph.tracker import FixedLagTracker, TrackedFrame
+from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
 
 
 @dataclass(frozen=True)

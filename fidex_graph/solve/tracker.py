@@ -14,7 +14,7 @@ variables tie every frame together).
 
 A new frame starts from the prediction. Markers far off the updated fit are wrong detections
 and leave the graph. A frame whose corners still fit badly is solved alone
-(fidex_graph.estimator): if the lone solution fits and puts the camera elsewhere, the camera
+(fidex_graph.solve.estimator): if the lone solution fits and puts the camera elsewhere, the camera
 was bumped; if it fits otherwise, the track was lost; either way the smoother restarts from
 the lone solution, keeping what it knew of everything else (the camera too, unless bumped). The
 first frame, and the first after a gap longer than TrackerConfig.max_gap_s, start the same way.
@@ -32,7 +32,7 @@ from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_vector, estimate_frame
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_vector, estimate_frame
 from fidex_graph.graph.factors import make_joint_limit_factor
 from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
 from fidex_graph.model.robot_model import RobotModel

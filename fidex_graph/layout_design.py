@@ -12,7 +12,7 @@ The steps, each a function below:
    neither neighbour link comes within `sweep_clearance_m` of the board. The root also gets
    boards lying on the table beside the base.
 3. Views: camera poses and joint angles drawn as the simulated scenes draw them
-   (fidex_graph.synthetic: a sphere of views around the arm's front, over its working ranges).
+   (fidex_graph.synthetic.scenes: a sphere of views around the arm's front, over its working ranges).
    A candidate's markers count in a view when the board faces the camera within
    `max_view_angle_deg`, each marker is in the image, spans at least `detect_px` and no link
    mesh hides its centre (ray cast against every link at that pose).
@@ -44,7 +44,7 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import DEFAULT_MARGIN_M, BoardSpec, ExoskeletonSpec
 from fidex_graph.graph.factors import corner_residual, corner_setup
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import DEFAULT_DISTANCE_M, sample_angles, sample_camera_pose
+from fidex_graph.synthetic.scenes import DEFAULT_DISTANCE_M, sample_angles, sample_camera_pose
 from fidex_graph.model.transforms import invert, make_transform, transform_points
 
 SQUARE_SAMPLES = 7  # rays per side of a board square when fitting it to its link
@@ -332,7 +332,7 @@ class View:
 
 
 def sample_views(robot: Robot, settings: DesignSettings) -> list[View]:
-    """Camera poses and joint angles as the simulated scenes draw them (fidex_graph.synthetic)."""
+    """Camera poses and joint angles as the simulated scenes draw them (fidex_graph.synthetic.scenes)."""
     rng = np.random.default_rng([settings.seed, 1])
     bare = replace(robot, spec=ExoskeletonSpec(settings.dictionary, ()))  # above the mount: links only
     return [View(sample_angles(bare, rng), sample_camera_pose(robot, rng, settings.distance_m, (30.0, 65.0), False))

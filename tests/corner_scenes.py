@@ -12,7 +12,7 @@ import numpy as np
 
 from fidex_graph.vision.board_observation import BoardObservation, group_by_board
 from fidex_graph.vision.detection import MarkerDetection
-from fidex_graph.synthetic import Scene, project_corners, sample_scene
+from fidex_graph.synthetic.scenes import Scene, project_corners, sample_scene
 
 
 @dataclass(frozen=True)

@@ -109,7 +109,7 @@ def test_encoders_arrive_at_50_hz_or_more_with_a_valid_schema(so100, limits, pee
 
 
 def test_a_command_moves_the_simulated_arm_in_bounded_steps(so100, limits, peers):
-    from fidex_graph.synthetic import scene_camera
+    from fidex_graph.synthetic.scenes import scene_camera
     from fidex.service.sim import sample_world_at_scale
 
     service_side, client_side = peers

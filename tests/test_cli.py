@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fidex_graph.vision.camera import save_camera_yaml
-from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
 from fidex.tools.cli import main
 
 REQUIRED_KEYS = {"image", "status", "reason", "joints", "joint_sigmas", "base_T_camera", "boards", "solve_ms",

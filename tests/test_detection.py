@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph import synthetic
+from fidex_graph.synthetic import scenes as synthetic
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex.tools.measure_detector import UpscaledDetector
 

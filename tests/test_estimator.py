@@ -98,7 +98,7 @@ def test_upside_down_arm(so100):
 def test_unknown_marker_ids_are_ignored(so100):
     from fidex_graph.vision.board_observation import group_by_board
     from fidex_graph.vision.detection import MarkerDetection
-    from fidex_graph.synthetic import project_corners
+    from fidex_graph.synthetic.scenes import project_corners
     frame = frame_where(so100, sees_every_link, noise_px=0.3)
     corners = project_corners(so100, frame.scene)
     strays = [MarkerDetection(i, np.array([[10, 10], [30, 10], [30, 30], [10, 30]]) + 40.0 * i) for i in (3, 40, 249)]

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph import synthetic
+from fidex_graph.synthetic import scenes
 from fidex_graph.vision.board_visibility import MAX_FACING_ANGLE_DEG, cos_view_angle, faces_camera
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
@@ -32,10 +32,10 @@ def expect(robot, scene, **options):
 def hard(so100):
     """A far, blurred, noisy scene: (scene, image, true corners, first-pass detections)."""
     rng = np.random.default_rng(0)
-    scene = synthetic.sample_scene(so100, rng, distance_range=(0.7, 0.8))
-    image = synthetic.render_scene(so100, scene, rng, blur_sigma_px=1.0, noise_std=4.0)
+    scene = scenes.sample_scene(so100, rng, distance_range=(0.7, 0.8))
+    image = scenes.render_scene(so100, scene, rng, blur_sigma_px=1.0, noise_std=4.0)
     detector = make_detector(so100.spec)
-    return scene, image, synthetic.project_corners(so100, scene), detector, detect_markers(detector, image)
+    return scene, image, scenes.project_corners(so100, scene), detector, detect_markers(detector, image)
 
 
 def inward_shift(detections, truth):
@@ -53,9 +53,9 @@ def inward_shift(detections, truth):
 
 def test_expected_markers_are_the_projected_corners_on_a_pinhole_camera(so100):
     for seed in range(5):
-        scene = synthetic.sample_scene(so100, np.random.default_rng(seed))
+        scene = scenes.sample_scene(so100, np.random.default_rng(seed))
         expected = expect(so100, scene, max_view_angle_deg=MAX_FACING_ANGLE_DEG, margin_px=0.0)
-        truth = synthetic.project_corners(so100, scene)
+        truth = scenes.project_corners(so100, scene)
         assert set(expected) == set(truth) and truth
         for marker_id, corners in truth.items():
             np.testing.assert_allclose(expected[marker_id], corners, atol=1e-9)
@@ -64,7 +64,7 @@ def test_expected_markers_are_the_projected_corners_on_a_pinhole_camera(so100):
 def test_expected_markers_project_through_the_lens_distortion(so100):
     checked = 0
     for seed in range(5):
-        scene = synthetic.sample_scene(so100, np.random.default_rng(seed), DISTORTED)
+        scene = scenes.sample_scene(so100, np.random.default_rng(seed), DISTORTED)
         expected = expect(so100, scene)
         camera_T_base = invert(scene.base_T_camera)
         poses = so100.model.link_poses(scene.angles)
@@ -86,7 +86,7 @@ def test_expected_markers_project_through_the_lens_distortion(so100):
         assert set(expected) == wanted
     assert checked > 100
     # The distortion matters at these corners: the pinhole projection is pixels away from it.
-    pinhole = expect(so100, synthetic.Scene(scene.angles, scene.base_T_camera,
+    pinhole = expect(so100, scenes.Scene(scene.angles, scene.base_T_camera,
                                             CameraIntrinsics(DISTORTED.camera_matrix, np.zeros(0), 1280, 720)))
     shared = set(pinhole) & set(expected)
     assert max(np.abs(pinhole[i] - expected[i]).max() for i in shared) > 2.0
@@ -94,8 +94,8 @@ def test_expected_markers_project_through_the_lens_distortion(so100):
 
 def test_boards_turned_too_far_from_the_camera_are_not_expected(so100):
     for seed in range(10):
-        scene = synthetic.sample_scene(so100, np.random.default_rng(seed))
-        poses = synthetic.camera_T_boards(so100, scene)
+        scene = scenes.sample_scene(so100, np.random.default_rng(seed))
+        poses = scenes.camera_T_boards(so100, scene)
         expected = set(expect(so100, scene, max_view_angle_deg=60.0))
         for board in so100.spec.boards:
             turned = np.degrees(np.arccos(cos_view_angle(poses[board.name])))

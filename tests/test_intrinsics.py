@@ -9,7 +9,7 @@ import yaml
 from fidex_graph.vision.camera import CameraIntrinsics, load_camera_yaml
 from fidex_graph.vision.charuco import DEFAULT_CHARUCO
 from fidex_graph.vision.intrinsics import board_detector, detect_view, edge_blur_px, is_repeat
-from fidex_graph.synthetic_charuco import board_texture, lens_canvas, render_board_view, sample_board_pose
+from fidex_graph.synthetic.charuco import board_texture, lens_canvas, render_board_view, sample_board_pose
 from fidex.tools.cli import main
 
 SIZE = (1280, 720)

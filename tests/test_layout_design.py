@@ -10,7 +10,7 @@ from fidex_graph.graph.crlb import corner_crlb
 from fidex_graph.model.exoskeleton import load_spec
 from fidex_graph.model.meshes import load_link_meshes
 from fidex_graph.model.robots import load_bare_robot
-from fidex_graph.synthetic import camera_T_boards, project_corners, sample_scene
+from fidex_graph.synthetic.scenes import camera_T_boards, project_corners, sample_scene
 from fidex_graph.model.transforms import make_transform
 from fidex.tools.cli import main
 

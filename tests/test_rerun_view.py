@@ -9,7 +9,7 @@ import pytest
 
 from fidex_graph.model.meshes import load_link_meshes
 from fidex_graph.solve.pipeline import FramePipeline
-from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
 from fidex.service.rerun_view import RerunUnavailable, RerunView, open_recording, reprojected_corners, viewer_url
 from fidex.tools import cli
 from fidex.tools.estimate_command import rerun_target
@@ -137,7 +137,7 @@ def test_reprojection_of_the_truth_lands_on_the_ideal_corners(so100):
     from fidex_graph.vision.board_observation import group_by_board
     from fidex_graph.vision.detection import MarkerDetection
     from fidex_graph.solve.estimator import FrameEstimate
-    from fidex_graph.synthetic import project_corners
+    from fidex_graph.synthetic.scenes import project_corners
 
     scene = sample_scene(so100, np.random.default_rng(5))
     truth = project_corners(so100, scene)

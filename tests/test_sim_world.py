@@ -17,7 +17,7 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot
-from fidex_graph.synthetic import Scene, project_corners
+from fidex_graph.synthetic.scenes import Scene, project_corners
 from fidex_graph.model.transforms import invert
 from fidex.service.sim import ArmFaults, SceneStyle, ServoModel, SimWorld, SimWorldError, sample_world
 from fidex.service.sim.camera import SimCameraError, fovy_deg

@@ -12,7 +12,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service import protocol
 from fidex.service.actuator import DeviceError, open_device
 from fidex.service.frame_sources import SourceError, ZenohSource

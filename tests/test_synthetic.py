@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph import synthetic
+from fidex_graph.synthetic import scenes
 from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import load_robot
 from fidex_graph.model.transforms import transform_points
@@ -89,8 +89,8 @@ def raster_area_centroid(values, raster):
 def test_sampling_and_rendering_are_deterministic(robot):
     def scene_and_image(seed):
         rng = np.random.default_rng(seed)
-        scene = synthetic.sample_scene(robot, rng)
-        return scene, synthetic.render_scene(robot, scene, rng)
+        scene = scenes.sample_scene(robot, rng)
+        return scene, scenes.render_scene(robot, scene, rng)
 
     (scene_a, image_a), (scene_b, image_b) = scene_and_image(7), scene_and_image(7)
     np.testing.assert_array_equal(scene_a.angles, scene_b.angles)
@@ -102,8 +102,8 @@ def test_sampling_and_rendering_are_deterministic(robot):
 
 def test_image_format(robot):
     rng = np.random.default_rng(0)
-    scene = synthetic.sample_scene(robot, rng)
-    image = synthetic.render_scene(robot, scene, rng)
+    scene = scenes.sample_scene(robot, rng)
+    image = scenes.render_scene(robot, scene, rng)
     assert image.shape == (720, 1280, 3) and image.dtype == np.uint8
 
 
@@ -112,15 +112,15 @@ def test_rasterized_boards_land_on_their_projection(robot):
     dictionary = robot.spec.dictionary
     checked = 0
     for seed in range(3):
-        scene = synthetic.sample_scene(robot, np.random.default_rng(seed))
+        scene = scenes.sample_scene(robot, np.random.default_rng(seed))
         for board in robot.spec.boards:
-            camera_T_board = synthetic.camera_T_boards(robot, scene)[board.name]
+            camera_T_board = scenes.camera_T_boards(robot, scene)[board.name]
             outline = project(scene.camera.camera_matrix,
                                         transform_points(camera_T_board, board.outline_corners()))
             image_size = np.array([scene.camera.width, scene.camera.height])
-            if not synthetic.faces_camera(camera_T_board) or np.any(outline < 0) or np.any(outline > image_size - 1):
+            if not scenes.faces_camera(camera_T_board) or np.any(outline < 0) or np.any(outline > image_size - 1):
                 continue  # the analytic areas below assume nothing is clipped by the image border
-            raster = synthetic.rasterize_board(board, camera_T_board, scene.camera, dictionary, 4)
+            raster = scenes.rasterize_board(board, camera_T_board, scene.camera, dictionary, 4)
             outline_area, outline_centroid = polygon_area_centroid(outline)
             area, centroid = raster_area_centroid(raster.coverage, raster)
             assert area == pytest.approx(abs(outline_area), rel=1e-3)
@@ -138,9 +138,9 @@ def test_detections_match_projected_corners(robot):
     found, expected, errors, shifts = 0, 0, [], []
     for seed in DETECTION_SEEDS:
         rng = np.random.default_rng(seed)
-        scene = synthetic.sample_scene(robot, rng)
-        truth = synthetic.project_corners(robot, scene)
-        detected = detect(robot, synthetic.render_scene(robot, scene, rng))
+        scene = scenes.sample_scene(robot, rng)
+        truth = scenes.project_corners(robot, scene)
+        detected = detect(robot, scenes.render_scene(robot, scene, rng))
         assert set(detected) <= set(truth)
         found, expected = found + len(detected), expected + len(truth)
         error, shift = corner_errors(detected, truth)
@@ -156,9 +156,9 @@ def test_clean_render_agrees_after_removing_the_detector_bias(robot):
     raw, debiased = [], []
     for seed in DETECTION_SEEDS:
         rng = np.random.default_rng(seed)
-        scene = synthetic.sample_scene(robot, rng)
-        truth = synthetic.project_corners(robot, scene)
-        detected = detect(robot, synthetic.render_scene(robot, scene, rng, blur_sigma_px=0.0, noise_std=0.0))
+        scene = scenes.sample_scene(robot, rng)
+        truth = scenes.project_corners(robot, scene)
+        detected = detect(robot, scenes.render_scene(robot, scene, rng, blur_sigma_px=0.0, noise_std=0.0))
         assert set(detected) <= set(truth)
         raw.append(corner_errors(detected, truth)[0])
         debiased.append(debiased_errors(detected, truth))
@@ -171,14 +171,14 @@ def test_hidden_boards_are_not_detected(robot):
     hidden_ids = {i for name in hidden for i in robot.spec.board(name).ids}
     for seed in range(3):
         rng = np.random.default_rng(seed)
-        scene = synthetic.sample_scene(robot, rng, hidden_boards=hidden)
-        assert not hidden_ids & set(synthetic.project_corners(robot, scene))
-        assert not hidden_ids & set(detect(robot, synthetic.render_scene(robot, scene, rng)))
+        scene = scenes.sample_scene(robot, rng, hidden_boards=hidden)
+        assert not hidden_ids & set(scenes.project_corners(robot, scene))
+        assert not hidden_ids & set(detect(robot, scenes.render_scene(robot, scene, rng)))
 
 
 def test_unknown_hidden_board_is_refused(robot):
-    with pytest.raises(synthetic.SceneError, match="elbow"):
-        synthetic.sample_scene(robot, np.random.default_rng(0), hidden_boards=("elbow",))
+    with pytest.raises(scenes.SceneError, match="elbow"):
+        scenes.sample_scene(robot, np.random.default_rng(0), hidden_boards=("elbow",))
 
 
 def look_at_geometry(robot, scene):
@@ -192,25 +192,25 @@ def look_at_geometry(robot, scene):
 
 @pytest.mark.parametrize("upside_down", [False, True])
 def test_sampled_scenes_are_in_range(robot, upside_down):
-    jitter = synthetic.LOOK_AT_JITTER_M * np.sqrt(3)
-    world_T_base = synthetic.world_T_base(upside_down)
+    jitter = scenes.LOOK_AT_JITTER_M * np.sqrt(3)
+    world_T_base = scenes.world_T_base(upside_down)
     for seed in range(50):
-        scene = synthetic.sample_scene(robot, np.random.default_rng(seed), upside_down=upside_down)
-        assert len(synthetic.facing_boards(robot, scene)) >= 3
+        scene = scenes.sample_scene(robot, np.random.default_rng(seed), upside_down=upside_down)
+        assert len(scenes.facing_boards(robot, scene)) >= 3
         along, miss, elevation = look_at_geometry(robot, scene)
         assert 0.45 - jitter <= along <= 0.8 + jitter
         assert miss <= jitter
         assert 30.0 - 1e-9 <= elevation <= 65.0 + 1e-9  # seen from the arm's side of its mount
-        assert synthetic.is_above_mount(robot, scene.angles)
+        assert scenes.is_above_mount(robot, scene.angles)
         assert np.all(robot.model.lower <= scene.angles) and np.all(scene.angles <= robot.model.upper)
         world_R_camera = world_T_base[:3, :3] @ scene.base_T_camera[:3, :3]
         assert world_R_camera[2, 1] < 0  # image down is world down
-        assert abs(world_R_camera[2, 0]) <= np.sin(np.radians(synthetic.ROLL_JITTER_DEG)) + 1e-9
+        assert abs(world_R_camera[2, 0]) <= np.sin(np.radians(scenes.ROLL_JITTER_DEG)) + 1e-9
 
 
 def test_upside_down_arm_hangs_below_its_mount(robot):
-    scene = synthetic.sample_scene(robot, np.random.default_rng(3), upside_down=True)
-    world_T_base = synthetic.world_T_base(True)
+    scene = scenes.sample_scene(robot, np.random.default_rng(3), upside_down=True)
+    world_T_base = scenes.world_T_base(True)
     poses = robot.model.link_poses(scene.angles)
     world_z = [(world_T_base @ pose)[2, 3] for link, pose in poses.items() if link != robot.model.root]
     assert max(world_z) < 0.0
@@ -218,21 +218,21 @@ def test_upside_down_arm_hangs_below_its_mount(robot):
 
 def test_upside_down_image_is_the_upright_image_turned_over(robot):
     """A ceiling mount only turns the camera half a revolution about its axis, relative to the arm."""
-    upright = synthetic.sample_scene(robot, np.random.default_rng(4))
-    flipped = synthetic.sample_scene(robot, np.random.default_rng(4), upside_down=True)
+    upright = scenes.sample_scene(robot, np.random.default_rng(4))
+    flipped = scenes.sample_scene(robot, np.random.default_rng(4), upside_down=True)
     centre = upright.camera.camera_matrix[:2, 2]
-    truth_upright = synthetic.project_corners(robot, upright)
-    truth_flipped = synthetic.project_corners(robot, flipped)
+    truth_upright = scenes.project_corners(robot, upright)
+    truth_flipped = scenes.project_corners(robot, flipped)
     assert set(truth_upright) == set(truth_flipped)
     for marker_id, corners in truth_upright.items():
         np.testing.assert_allclose(truth_flipped[marker_id], 2 * centre - corners, atol=1e-6)
 
 
 def test_project_corners_follow_the_pinhole_convention(robot):
-    scene = synthetic.sample_scene(robot, np.random.default_rng(5))
-    camera_T_boards = synthetic.camera_T_boards(robot, scene)
+    scene = scenes.sample_scene(robot, np.random.default_rng(5))
+    camera_T_boards = scenes.camera_T_boards(robot, scene)
     k = scene.camera.camera_matrix
-    for marker_id, pixels in synthetic.project_corners(robot, scene).items():
+    for marker_id, pixels in scenes.project_corners(robot, scene).items():
         board_index, marker_index = robot.spec.marker_lookup()[marker_id]
         board = robot.spec.boards[board_index]
         camera_p = transform_points(camera_T_boards[board.name], board.marker_corners()[marker_index])

@@ -12,7 +12,7 @@ import numpy as np
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service.actuator import BACKENDS, BackendError, DeviceError, SafetyLimits, open_device
 from fidex.service.actuator.lerobot_calibration import CalibrationError
 from fidex.service.actuator.safety import SafetyConfigError

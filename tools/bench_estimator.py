@@ -34,7 +34,7 @@ from fidex_graph.solve.estimator import FAILED, estimate_frame
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.solve.report import frame_json
 from fidex_graph.model.robots import load_robot
-from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
 from fidex_graph.model.transforms import invert, rotation_angle
 
 OBSERVABLE_BOUND_DEG = 1.0

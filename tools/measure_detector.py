@@ -2,7 +2,7 @@
 
     python -m fidex.tools.measure_detector [--scenes N] [--seed S] [--only TEXT ...]
 
-Scene i is sampled from numpy.random.default_rng([seed, i]) by fidex_graph.synthetic and
+Scene i is sampled from numpy.random.default_rng([seed, i]) by fidex_graph.synthetic.scenes and
 rendered at 1280x720 twice: with the default settings (blur 0.6 px, noise 2) and harder (blur
 1.0 px, noise 4). Every configuration is a fidex_graph.vision.detection.make_detector call (run on
 an enlarged image for the upscale rows): first one factor at a time around OpenCV's defaults
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fidex_graph import synthetic
+from fidex_graph.synthetic import scenes as synthetic
 from fidex_graph.vision.detection import TUNED_PARAMETERS, MarkerDetector, detect_markers, make_detector
 from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot, load_robot

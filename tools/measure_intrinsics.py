@@ -1,8 +1,8 @@
 """Measure `fidex intrinsics` on simulated ChArUco captures through lenses with known distortion.
 
-For each lens: 20 views of the printed ChArUco board at 1280x720 (fidex_graph.synthetic_charuco:
+For each lens: 20 views of the printed ChArUco board at 1280x720 (fidex_graph.synthetic.charuco:
 an ideal pinhole render resampled through the lens), calibrated by the same code the command
-runs; then held-out robot scenes (fidex_graph.synthetic, rendered the same way through the
+runs; then held-out robot scenes (fidex_graph.synthetic.scenes, rendered the same way through the
 lens) estimated by FramePipeline with the calibrated intrinsics and with the true ones.
 
     python -m fidex.tools.measure_intrinsics [--views 20] [--scenes 12] [--seed 0]
@@ -25,8 +25,8 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.intrinsics import board_detector, calibrate, detect_view, screen_views
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import load_robot
-from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
-from fidex_graph.synthetic_charuco import board_texture, lens_canvas, render_board_view, sample_board_pose, through_lens
+from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
+from fidex_graph.synthetic.charuco import board_texture, lens_canvas, render_board_view, sample_board_pose, through_lens
 
 SIZE = (1280, 720)
 K_TRUE = np.array([[905.0, 0.0, 652.3], [0.0, 900.0, 347.8], [0.0, 0.0, 1.0]])

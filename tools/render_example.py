@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from fidex_graph.model.robots import load_robot
-from fidex_graph.synthetic import project_corners, render_scene, sample_scene
+from fidex_graph.synthetic.scenes import project_corners, render_scene, sample_scene
 
 
 def main(argv: list[str] | None = None) -> None:

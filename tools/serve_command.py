@@ -17,7 +17,7 @@ from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.state_estimators import SMOOTHING
 from fidex.service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source

@@ -12,7 +12,7 @@ import numpy as np
 from fidex_graph.model.exoskeleton import SpecError
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service.sim_loading import SimUnavailable, load_sim
 from fidex.service.zenoh_args import ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
 from fidex.tools.cli_shell import image_size, stop_on_signals

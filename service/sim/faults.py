@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.synthetic import ARM_OFFSET_SIGMA_DEG, GRIPPER_OFFSET_MAX_RAD, TICKS_PER_TURN
+from fidex_graph.synthetic.scenes import ARM_OFFSET_SIGMA_DEG, GRIPPER_OFFSET_MAX_RAD, TICKS_PER_TURN
 
 BACKLASH_RANGE_DEG = (0.5, 1.0)  # free play either way, per joint: spec <= 0.5 deg, measured ~1 deg
 
@@ -78,7 +78,7 @@ class ArmFaults:
 
     @classmethod
     def sample(cls, rng: np.random.Generator, joint_names: tuple[str, ...], gripper_joint: str | None) -> "ArmFaults":
-        """Play uniform in BACKLASH_RANGE_DEG per joint; offsets as fidex_graph.synthetic draws them:
+        """Play uniform in BACKLASH_RANGE_DEG per joint; offsets as fidex_graph.synthetic.scenes draws them:
         normal with ARM_OFFSET_SIGMA_DEG per arm joint, uniform within +-GRIPPER_OFFSET_MAX_RAD on
         `gripper_joint` (robot.toml's), where half-turn homing leaves it furthest off."""
         count = len(joint_names)

@@ -12,7 +12,7 @@ Bodies, per joint j with child link c:
 
 so the link angle in the URDF convention is qpos[motor] + qpos[play]. A joint without play
 has no "<j>/play" hinge: its link is welded to the rotor. The base link is fixed in the world
-at world_T_base (fidex_graph.synthetic: z up, the base turned over when hanging from a
+at world_T_base (fidex_graph.synthetic.scenes: z up, the base turned over when hanging from a
 ceiling). The mounting surface (table or ceiling) is the plane base z = 0.
 
 Link mass properties come from the meshes (trimesh), at PRINTED_DENSITY for printed parts and

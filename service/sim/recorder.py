@@ -1,6 +1,6 @@
 """Recordings of the simulated arm: a trajectory driven through the servos, seen by the camera.
 
-The arm follows a fidex_graph.trajectories.Trajectory the way a calibrated user would send it
+The arm follows a fidex_graph.synthetic.trajectories.Trajectory the way a calibrated user would send it
 (target = intended angle - true offset) with the servos' play, yield and quantised encoders
 acting; frames are rendered at a fixed rate of simulated time. Boards can be covered for a
 stretch (a flat patch drawn over them, as a hand or a sticker would hide them) and the camera
@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from fidex_graph.vision.projection import project
-from fidex_graph.trajectories import Trajectory
+from fidex_graph.synthetic.trajectories import Trajectory
 from fidex_graph.model.transforms import invert, transform_points
 from fidex.service.sim.world import SimWorld
 

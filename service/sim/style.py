@@ -1,7 +1,7 @@
 """How a simulated scene looks: lights, table, background and colours, drawn from a seeded rng.
 
 Colours are linear RGB in [0, 1]. Directions are unit vectors in the gravity-aligned world
-frame (z up, origin at the robot base; see fidex_graph.synthetic.world_T_base), pointing the
+frame (z up, origin at the robot base; see fidex_graph.synthetic.scenes.world_T_base), pointing the
 way the light travels.
 """
 

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.robots import Robot  # noqa: E402
-from fidex_graph.synthetic import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
+from fidex_graph.synthetic.scenes import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
 from fidex_graph.model.transforms import invert  # noqa: E402
 from fidex.service.sim.camera import mujoco_camera_pose  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
@@ -258,7 +258,7 @@ def sample_world(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsic
                  upside_down: bool = False, faults: ArmFaults | None = None, style: SceneStyle | None = None,
                  distance_range: tuple[float, float] = DEFAULT_DISTANCE_M,
                  elevation_deg_range: tuple[float, float] = (30.0, 65.0), settle_seconds: float = 3.0) -> SimWorld:
-    """A seeded world like fidex_graph.synthetic's scenes, at rest.
+    """A seeded world like fidex_graph.synthetic.scenes's scenes, at rest.
 
     synthetic.sample_scene draws the intended link angles and a camera that sees at least three
     boards; the arm starts there, is commanded to hold them (targets = angles - true offsets, as a

@@ -1,7 +1,7 @@
 """The control table of `fidex bench`: reaching target poses through miscalibrated servos.
 
 Each world (its own offsets and backlash) is calibrated from one image at its start pose; then
-for each target, drawn with its camera like fidex_graph.synthetic's scenes so the boards are
+for each target, drawn with its camera like fidex_graph.synthetic.scenes's scenes so the boards are
 seen, the arm starts from that same start pose for every method:
 
 - naive_move: the target angles sent as they are;
@@ -22,7 +22,7 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import sample_scene
+from fidex_graph.synthetic.scenes import sample_scene
 from fidex.service.control import move, observed_joints
 from fidex.service.sim.world import SimWorld
 from fidex.tools.bench.metrics import FrameScore, score

@@ -2,7 +2,7 @@
 
 A world keeps its faults (calibration offsets, backlash) across its poses, as a real arm
 does between calibrations; each pose is a new arm configuration and camera placement drawn
-like fidex_graph.synthetic's scenes, commanded through the miscalibrated servos and settled.
+like fidex_graph.synthetic.scenes's scenes, commanded through the miscalibrated servos and settled.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from fidex_graph.vision.board_observation import BoardObservation, group_by_board
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import sample_scene
+from fidex_graph.synthetic.scenes import sample_scene
 from fidex.service.sim.world import SimWorld
 
 

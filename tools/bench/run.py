@@ -13,7 +13,7 @@ from fidex_graph.graph.crlb import corner_crlb, efficiency
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex_graph.model.exoskeleton import BoardSpec
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import sample_scene
+from fidex_graph.synthetic.scenes import sample_scene
 from fidex_graph.model.transforms import invert, make_transform, rotation_angle
 from fidex.service.sim.world import SimWorld
 from fidex.tools.bench.frames import SimFrame, simulated_frames

@@ -23,10 +23,10 @@ from fidex_graph.solve.estimator import FAILED, OK
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
 from fidex_graph.solve.smoothing import EpisodeSmoother
-from fidex_graph.synthetic import Scene, sample_scene
-from fidex_graph.synthetic_recording import corner_recording
+from fidex_graph.synthetic.scenes import Scene, sample_scene
+from fidex_graph.synthetic.recording import corner_recording
 from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
-from fidex_graph.trajectories import waypoint_trajectory
+from fidex_graph.synthetic.trajectories import waypoint_trajectory
 from fidex_graph.model.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
 from fidex.service.frame_sources import Frame
 from fidex.service.sim.recorder import COMMAND_RATE_HZ, RecordingEvents, record

@@ -6,7 +6,7 @@ import numpy as np
 
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import Scene, facing_boards, is_above_mount, working_range
+from fidex_graph.synthetic.scenes import Scene, facing_boards, is_above_mount, working_range
 
 REACH_RAD = 0.3  # each joint of a target lies within this of the start
 ATTEMPTS = 2000

@@ -16,8 +16,8 @@ from fidex_graph.vision.board_observation import BoardObservation, group_by_boar
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import TICKS_PER_TURN, Scene, project_corners
-from fidex_graph.trajectories import Trajectory
+from fidex_graph.synthetic.scenes import TICKS_PER_TURN, Scene, project_corners
+from fidex_graph.synthetic.trajectories import Trajectory
 
 STILL_RAD_S = 1e-3  # a joint slower than this keeps the side its play rests on
 

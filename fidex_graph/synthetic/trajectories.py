@@ -1,7 +1,7 @@
 """Smooth joint trajectories for recordings: random waypoints joined by minimum-jerk moves.
 
 A waypoint is a pose in the robot's working range with the arm above its mount
-(fidex_graph.synthetic.sample_angles), optionally one that a given camera sees well; the arm
+(fidex_graph.synthetic.scenes.sample_angles), optionally one that a given camera sees well; the arm
 moves between waypoints along minimum-jerk profiles (zero velocity and acceleration at both
 ends) no faster than a speed limit, and rests a while at some of them. Angles in radians,
 times in seconds.
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.model.robots import Robot
-from fidex_graph.synthetic import MIN_FACING_BOARDS, MAX_SAMPLING_ATTEMPTS, Scene, SceneError, facing_boards, \
+from fidex_graph.synthetic.scenes import MIN_FACING_BOARDS, MAX_SAMPLING_ATTEMPTS, Scene, SceneError, facing_boards, \
     sample_angles
 
 # Minimum-jerk peak speed over mean speed: max of d/dtau (10 tau^3 - 15 tau^4 + 6 tau^5).

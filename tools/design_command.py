@@ -1,4 +1,4 @@
-"""`fidex design`: propose an exoskeleton.toml for an arm from its URDF and meshes (fidex_graph.layout_design)."""
+"""`fidex design`: propose an exoskeleton.toml for an arm from its URDF and meshes (fidex_graph.design)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ views drawn as the simulated scenes draw them. docs/design.md says how the board
 
 
 def add_parser(subparsers) -> None:
-    from fidex_graph.layout_design import DesignSettings
+    from fidex_graph.design import DesignSettings
 
     defaults = DesignSettings()
     parser = subparsers.add_parser(
@@ -50,7 +50,7 @@ def run(args) -> int:
     from dataclasses import replace
 
     from fidex_graph.model.exoskeleton import SpecError, spec_toml
-    from fidex_graph.layout_design import DesignError, DesignSettings, design_layout, evaluate_spec
+    from fidex_graph.design import DesignError, DesignSettings, design_layout, evaluate_spec
     from fidex_graph.model.meshes import MeshError, load_link_meshes
     from fidex_graph.model.robot_facts import RobotFactsError
     from fidex_graph.model.robot_model import RobotModelError

@@ -3,7 +3,7 @@
 import numpy as np
 from corner_scenes import corner_frame, frame_where, sees_every_link
 
-from fidex_graph.baseline import ReferenceMethod, kinematic_mjcf
+from fidex.tools.bench.baseline import ReferenceMethod, kinematic_mjcf
 
 
 def test_kinematic_model_matches_our_forward_kinematics(so100):

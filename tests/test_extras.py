@@ -37,7 +37,7 @@ def test_the_feetech_backend_names_the_feetech_extra(monkeypatch, so100, tmp_pat
 def test_fidex_bench_names_the_bench_extra(monkeypatch, capsys, tmp_path):
     from fidex.tools import bench_command
 
-    hide(monkeypatch, "mink", "fidex_graph.baseline", "fidex.tools.bench")
+    hide(monkeypatch, "mink", "fidex.tools.bench")
     code = bench_command.run(argparse.Namespace(quick=True, out=tmp_path, seed=0))
     assert code == 2
     assert capsys.readouterr().err == "fidex bench: needs mink, which is not installed: pip install 'fidex[bench]'\n"

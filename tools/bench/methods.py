@@ -2,7 +2,7 @@
 
 - ours_enc / ours_noenc: the per-frame GTSAM estimator with and without encoder readings;
 - just_enc: forward kinematics of the raw readings, camera from the base board's PnP alone;
-- fidex_baseline: the released reference method rebuilt (fidex_graph/baseline.py), from zeros.
+- fidex_baseline: the released reference method rebuilt (tools/bench/baseline.py), from zeros.
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fidex_graph.baseline import ReferenceMethod
 from fidex_graph.vision.board_observation import board_pose_hypotheses, refined_pose
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.solve.estimator import FAILED, estimate_frame
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert
+from fidex.tools.bench.baseline import ReferenceMethod
 from fidex.tools.bench.frames import SimFrame
 
 

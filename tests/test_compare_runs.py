@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from fidex.tools import bench_estimator, compare_runs
+from scripts import bench_estimator, compare_runs
 
 
 @pytest.fixture(scope="module")

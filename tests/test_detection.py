@@ -1,6 +1,6 @@
 """The tuned marker detector against the exact corners of rendered scenes.
 
-The thresholds sit a little under what tools/measure_detector.py measured (docs/detector.md):
+The thresholds sit a little under what scripts/measure_detector.py measured (docs/detector.md):
 on these six scenes the tuned detector finds 80 % of the projected markers, OpenCV's
 defaults 58 %.
 """
@@ -11,7 +11,7 @@ import pytest
 
 from fidex_graph.synthetic import scenes as synthetic
 from fidex_graph.vision.detection import detect_markers, make_detector
-from fidex.tools.measure_detector import UpscaledDetector
+from scripts.measure_detector import UpscaledDetector
 
 SEEDS = range(6)
 

@@ -1,7 +1,7 @@
-"""Faults injected into the whole system while the arm moves (fidex.tools.faults): each process of
+"""Faults injected into the whole system while the arm moves (scripts.fault_drills): each process of
 the demo SIGKILLed and started again, a frozen subscriber, garbage and stale camera frames. The
 others keep running, the actuator holds when its commander or estimator goes silent, and every
-flow comes back. Deadlines are generous; tools/soak.py measures how long recoveries take."""
+flow comes back. Deadlines are generous; scripts/soak.py measures how long recoveries take."""
 
 import signal
 import subprocess
@@ -14,7 +14,7 @@ import pytest
 from fidex.service import protocol
 from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.protocol import ImageHeader
-from fidex.tools.faults import Deployment
+from scripts.fault_drills import Deployment
 
 STARTUP_S = 120.0  # a service's start on two busy cores, MuJoCo and gtsam imports included
 QUIET_S = 1.0  # a stream counts as stopped after this long without a sample

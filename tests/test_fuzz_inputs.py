@@ -1,10 +1,10 @@
-"""Every parser of outside data, fuzzed (the fast subset; `python -m fidex.tools.fuzz_inputs` is the
+"""Every parser of outside data, fuzzed (the fast subset; `python -m scripts.fuzz_inputs` is the
 long run): each input is accepted or refused with the parser's own error, never anything else.
 The saved corpus in tests/fuzz_corpus/ is replayed first, every run."""
 
 import pytest
 
-from fidex.tools import fuzz_inputs
+from scripts import fuzz_inputs
 
 CASES = 150  # per parser, in CI; docs/reliability.md has the long run's 10 000
 

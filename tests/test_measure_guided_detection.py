@@ -1,10 +1,10 @@
-"""tools/measure_guided_detection.py: its visibility test, its perturbed predictions, and a short run
+"""scripts/measure_guided_detection.py: its visibility test, its perturbed predictions, and a short run
 on real MuJoCo renders."""
 
 import numpy as np
 
 from fidex_graph.model.transforms import invert, rotation_angle
-from fidex.tools import measure_guided_detection as tool
+from scripts import measure_guided_detection as tool
 
 
 def test_seen_fraction_counts_the_pixels_inside_the_quad_that_show_the_board():

@@ -1,4 +1,4 @@
-"""The bounded soak (2 minutes here; `python -m fidex.tools.soak --minutes N` by hand): the whole
+"""The bounded soak (2 minutes here; `python -m scripts.soak --minutes N` by hand): the whole
 system with random moves, a process killed and restarted every 25 s and garbage on every key."""
 
 import json
@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from fidex.tools.soak import within_state_loss
+from scripts.soak import within_state_loss
 from zenoh_helpers import REPO
 
 MINUTES = 2
@@ -14,7 +14,7 @@ MEMORY_GROWTH_MB = 150  # per service run after the warm-up; a leak of a frame p
 
 
 def test_two_minutes_of_faults_and_garbage_crash_nothing(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "fidex.tools.soak", "--minutes", str(MINUTES), "--out",
+    result = subprocess.run([sys.executable, "-m", "scripts.soak", "--minutes", str(MINUTES), "--out",
                              str(tmp_path), "--json", str(tmp_path / "soak.json")], cwd=REPO,
                             env={**os.environ, "MUJOCO_GL": "egl"}, capture_output=True, text=True,
                             timeout=60 * MINUTES + 600)

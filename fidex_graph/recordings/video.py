@@ -2,7 +2,7 @@
 
 Frames come out one at a time in presentation order, converted to BGR only when kept. A frame's
 time is its pts in the stream's time base. Decoding runs on FFmpeg's threads
-(DECODE_THREAD_TYPE, chosen by tools/measure_decode.py: docs/recordings.md).
+(DECODE_THREAD_TYPE, chosen by scripts/measure_decode.py: docs/recordings.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """ArUco marker detection, tuned for small, tightly packed exoskeleton markers.
 
-The defaults were chosen by measurement with tools/measure_detector.py (full tables in
+The defaults were chosen by measurement with scripts/measure_detector.py (full tables in
 docs/detector.md): 30 rendered SO-100 scenes at 1280x720 with markers of 14-25 px and ~2 px
 gaps, scored against the exact projected corners, on a 2-core x86_64 machine with OpenCV 5.1.
 Adding the defaults one at a time (found: detected / projected markers, occluded ones

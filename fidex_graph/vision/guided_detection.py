@@ -17,7 +17,7 @@ off) it raised the share of visible markers found from 62-66 % to 84-85 % (88-94
 within 65 deg of face-on), with no false id and corners as accurate as the first pass's.
 
 Each board with missing markers is searched once (every step measured on MuJoCo renders with
-tools/measure_guided_detection.py; docs/detector.md has the tables and the command):
+scripts/measure_guided_detection.py; docs/detector.md has the tables and the command):
 
 1. The board's predictions follow its first-pass markers: they move by the median offset
    between those markers' detected and predicted corners, since most of a state error moves a

@@ -1,6 +1,6 @@
 """Measure `fidex smooth` end to end: frames per second and peak memory, a recording and one 10x longer.
 
-    python -m fidex.tools.measure_smooth [--seconds S] [--longer K] [--seed N] [--keep DIR]
+    python -m scripts.measure_smooth [--seconds S] [--longer K] [--seed N] [--keep DIR]
 
 Renders the bench's tracking recordings of the simulated SO-100 (1280x720, 30 Hz: covered
 boards, a camera bump; fidex.tools.bench.tracking.simulated_recording) of S and K*S seconds,

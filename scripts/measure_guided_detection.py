@@ -1,6 +1,6 @@
 """Measure guided detection on MuJoCo renders: recall of visible markers, false ids, corners, time.
 
-    python -m fidex.tools.measure_guided_detection [--scenes N] [--hanging N] [--seed S] [--repeats R]
+    python -m scripts.measure_guided_detection [--scenes N] [--hanging N] [--seed S] [--repeats R]
                                                    [--no-ablation]
 
 Scene i is fidex.service.sim.sample_world(robot, default_rng([seed, i])) at 1280x720, f = 900 px
@@ -54,7 +54,7 @@ from fidex_graph.vision.guided_detection import (GUIDED_MAX_VIEW_ANGLE_DEG, GUID
 from fidex_graph.model.robots import Robot, load_robot
 from fidex_graph.model.transforms import axis_angle_to_matrix, invert
 
-WRONG_PLACE_PX = 3.0  # as tools/measure_detector.py
+WRONG_PLACE_PX = 3.0  # as scripts/measure_detector.py
 VISIBLE_SEEN_FRACTION = 0.99  # of a marker's pixels showing its own board; the rest allows for pixel rounding
 
 

@@ -1,6 +1,6 @@
 """Render one synthetic scene of a robot's fiducial boards to a PNG, for a human to look at.
 
-Run from the repository root: python -m fidex.tools.render_example --seed 3 --out /tmp/scene.png
+Run from the repository root: python -m scripts.render_example --seed 3 --out /tmp/scene.png
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Measure the tracker's motion models against each other on the same rendered recordings.
 
-    python -m fidex.tools.measure_motion_model [--seconds S] [--recordings N] [--seed K]
+    python -m scripts.measure_motion_model [--seconds S] [--recordings N] [--seed K]
 
 Renders N recordings of the simulated SO-100 (fidex.tools.bench.tracking.simulated_recording: a
 waypoint trajectory through miscalibrated servos with play, the base and a link board covered

@@ -1,6 +1,6 @@
 """Measure ArUco detector configurations on rendered exoskeleton scenes against exact corners.
 
-    python -m fidex.tools.measure_detector [--scenes N] [--seed S] [--only TEXT ...]
+    python -m scripts.measure_detector [--scenes N] [--seed S] [--only TEXT ...]
 
 Scene i is sampled from numpy.random.default_rng([seed, i]) by fidex_graph.synthetic.scenes and
 rendered at 1280x720 twice: with the default settings (blur 0.6 px, noise 2) and harder (blur

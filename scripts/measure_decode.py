@@ -1,6 +1,6 @@
 """Measure video decoding for recordings: PyAV's per-frame cost for H.264 and AV1 at 1280x720.
 
-    python -m fidex.tools.measure_decode [--seconds S] [--fps F] [--seed N] [--repeats R]
+    python -m scripts.measure_decode [--seconds S] [--fps F] [--seed N] [--repeats R]
 
 Renders S seconds of the simulated SO-100 moving (fidex.service.sim, 1280x720, the arm commanded
 along sinusoids, one render per 1/F s of physics), encodes them as LeRobot does (yuv420p, GOP 2,

@@ -5,7 +5,7 @@ an ideal pinhole render resampled through the lens), calibrated by the same code
 runs; then held-out robot scenes (fidex_graph.synthetic.scenes, rendered the same way through the
 lens) estimated by FramePipeline with the calibrated intrinsics and with the true ones.
 
-    python -m fidex.tools.measure_intrinsics [--views 20] [--scenes 12] [--seed 0]
+    python -m scripts.measure_intrinsics [--views 20] [--scenes 12] [--seed 0]
 
 Prints one table row per lens: focal and principal-point errors, held-out reprojection RMS and
 the model chosen, and the median joint and camera errors of the robot estimates through each

@@ -1,6 +1,6 @@
 """Benchmark of the per-frame estimator on rendered scenes: accuracy, honesty, speed.
 
-    python -m fidex.tools.bench_estimator [--scenes N] [--seed S] [--out results.json] [--frames frames.jsonl]
+    python -m scripts.bench_estimator [--scenes N] [--seed S] [--out results.json] [--frames frames.jsonl]
                                           [--robot NAME]
 
 Every method runs on the same detections of the same rendered images (1280x720, f = 900 px,
@@ -9,7 +9,7 @@ detected corners make observable: those whose Cramér-Rao bound at the true stat
 corner noise measured in the same run, is under OBSERVABLE_BOUND_DEG (so a 5 deg error is
 at least a 5-sigma event for any method). Prints markdown tables; docs/estimator.md keeps a
 run's numbers. --frames writes every scene's detections and estimates, one JSON object a line,
-for `python -m fidex.tools.compare_runs` to set two runs side by side (docs/install.md compares
+for `python -m scripts.compare_runs` to set two runs side by side (docs/install.md compares
 OpenCV 4.x with 5.x that way).
 """
 
@@ -193,13 +193,13 @@ def markdown(results: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fidex.tools.bench_estimator", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m scripts.bench_estimator", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=200, help="rendered scenes (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene sequence (default: %(default)s)")
     parser.add_argument("--out", type=Path, help="also write the results as JSON here")
     parser.add_argument("--frames", type=Path, metavar="JSONL", help="also write every scene's detections and "
-                        "estimates here, one JSON object a line (for fidex.tools.compare_runs)")
+                        "estimates here, one JSON object a line (for scripts.compare_runs)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     args = parser.parse_args(argv)
     if args.scenes < 1:

@@ -5,7 +5,7 @@ A Deployment is `fidex demo`'s topology run by hand: a Zenoh router (this proces
 and a commander: `fidex move` runs, one after another, to random targets near the arm's pose.
 Any of the four can be SIGKILLed and started again while the arm moves. A Recorder on the router
 keeps the arrival time of every state, reading, command, goal and frame, and of every
-liveliness change, so tests can check behaviour and tools/soak.py can measure recoveries.
+liveliness change, so tests can check behaviour and scripts/soak.py can measure recoveries.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Two runs of the estimator benchmark side by side, scene by scene.
 
-    python -m fidex.tools.compare_runs A.jsonl B.jsonl
+    python -m scripts.compare_runs A.jsonl B.jsonl
 
-A and B are `python -m fidex.tools.bench_estimator --frames` files of the same scenes (same
+A and B are `python -m scripts.bench_estimator --frames` files of the same scenes (same
 --scenes and --seed) run in two environments, e.g. OpenCV 4.x and 5.x. Prints, as markdown, how
 the detections differ (markers found by one run only, the largest corner difference between
 markers both found) and, per method, how the estimates differ (answers with another status,
@@ -96,7 +96,7 @@ def markdown(comparison: Comparison, name_a: str, name_b: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fidex.tools.compare_runs", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m scripts.compare_runs", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("a", type=Path, help="frames file of the first run (bench_estimator --frames)")
     parser.add_argument("b", type=Path, help="frames file of the second run")

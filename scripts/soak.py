@@ -1,10 +1,10 @@
 """Soak the whole system: random targets, random process kills and restarts, garbage on every key.
 
-    python -m fidex.tools.soak --minutes 30                 by hand (docs/reliability.md)
-    python -m fidex.tools.soak --minutes 2 --json out.json  what CI runs (tests/test_soak.py)
-    python -m fidex.tools.soak --minutes 5 --secure certs   the same over mutual TLS (fidex certs certs)
+    python -m scripts.soak --minutes 30                 by hand (docs/reliability.md)
+    python -m scripts.soak --minutes 2 --json out.json  what CI runs (tests/test_soak.py)
+    python -m scripts.soak --minutes 5 --secure certs   the same over mutual TLS (fidex certs certs)
 
-The deployment is fidex.tools.faults.Deployment (world, actuator, estimator, and `fidex move`
+The deployment is scripts.fault_drills.Deployment (world, actuator, estimator, and `fidex move`
 runs as the commander). Every --fault-every seconds one process, chosen at random, is SIGKILLed
 and started again; every few seconds a burst of malformed payloads goes to the keys the services
 read. At the end it prints one table: crashes (services that exited by themselves, tracebacks in
@@ -31,7 +31,7 @@ from fidex.service import protocol
 from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.protocol import ImageHeader
 from fidex.tools.demo.processes import ChildFailed
-from fidex.tools.faults import ROLES, Deployment
+from scripts.fault_drills import ROLES, Deployment
 
 WARM_UP_S = 20.0  # memory is compared from here on: imports and first allocations are done
 FIRST_OUTPUT = {"world": "frame", "actuator": "encoders", "estimator": "state", "commander": "command"}
@@ -194,7 +194,7 @@ def table(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fidex.tools.soak", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m scripts.soak", description=__doc__.split("\n\n")[0],
                                      epilog="\n\n".join(__doc__.split("\n\n")[1:]),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--minutes", type=float, default=2.0, help="soak length (default: %(default)s)")

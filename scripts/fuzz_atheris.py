@@ -1,6 +1,6 @@
-"""Coverage-guided fuzzing of one fidex.tools.fuzz_inputs target with atheris (libFuzzer).
+"""Coverage-guided fuzzing of one scripts.fuzz_inputs target with atheris (libFuzzer).
 
-    python -m fidex.tools.fuzz_atheris TARGET SECONDS      (or fuzz_inputs --atheris SECONDS --target TARGET)
+    python -m scripts.fuzz_atheris TARGET SECONDS      (or fuzz_inputs --atheris SECONDS --target TARGET)
 
 fidex's own modules and the standard parsers they lean on are imported instrumented, so libFuzzer
 keeps the inputs that reach new code in tests/fuzz_corpus/TARGET/. Needs `pip install atheris`.
@@ -14,11 +14,11 @@ except ImportError:
     sys.exit("fuzz_atheris: atheris is not installed (pip install 'fidex[fuzz]')")
 
 with atheris.instrument_imports(include=["fidex_graph", "fidex", "json", "tomllib", "yourdfpy"]):
-    from fidex.tools import fuzz_inputs
+    from scripts import fuzz_inputs
 
 if __name__ == "__main__":
     if len(sys.argv) != 3 or sys.argv[1] not in fuzz_inputs.targets() or not sys.argv[2].isdigit():
-        sys.exit(f"usage: python -m fidex.tools.fuzz_atheris TARGET SECONDS (targets: "
+        sys.exit(f"usage: python -m scripts.fuzz_atheris TARGET SECONDS (targets: "
                  f"{', '.join(fuzz_inputs.targets())})")
     target = fuzz_inputs.targets()[sys.argv[1]]
     target.check(fuzz_inputs.seeds(target.name)[0], fuzz_inputs.Path(fuzz_inputs.tempfile.mkdtemp()))  # lazy imports

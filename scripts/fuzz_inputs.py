@@ -1,8 +1,8 @@
 """Fuzz every parser of outside data: each must accept its input or refuse it with its own error.
 
-    python -m fidex.tools.fuzz_inputs --cases 10000              every parser, a table at the end
-    python -m fidex.tools.fuzz_inputs --cases 500 --target image camera_yaml
-    python -m fidex.tools.fuzz_inputs --atheris 600 --target urdf   coverage-guided, grows the corpus
+    python -m scripts.fuzz_inputs --cases 10000              every parser, a table at the end
+    python -m scripts.fuzz_inputs --cases 500 --target image camera_yaml
+    python -m scripts.fuzz_inputs --atheris 600 --target urdf   coverage-guided, grows the corpus
 
 A target is one parser with the one exception type it may raise for bad input (its refusal);
 any other exception is a crash and fails the run. Inputs come from hypothesis strategies
@@ -418,7 +418,7 @@ def run_atheris(target: Target, seconds: int) -> None:
     """libFuzzer on one target for `seconds`, growing tests/fuzz_corpus/<name>/; exits when done.
 
     Call it from a process that imported this module under atheris.instrument_imports
-    (fidex.tools.fuzz_atheris), so libFuzzer sees the parsers' coverage.
+    (scripts.fuzz_atheris), so libFuzzer sees the parsers' coverage.
     """
     import atheris
 
@@ -448,7 +448,7 @@ def _table(chosen: list[Target], seconds: dict[str, float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m fidex.tools.fuzz_inputs", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m scripts.fuzz_inputs", description=__doc__.split("\n\n")[0],
                                      epilog="\n\n".join(__doc__.split("\n\n")[1:]),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", type=int, default=10_000, help="generated inputs per parser (default: %(default)s)")
@@ -469,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
             print("fuzz_inputs: --atheris runs one --target at a time", file=sys.stderr)
             return 2
         # A fresh interpreter that imports the parsers instrumented for coverage.
-        os.execv(sys.executable, [sys.executable, "-m", "fidex.tools.fuzz_atheris", chosen[0].name, str(args.atheris)])
+        os.execv(sys.executable, [sys.executable, "-m", "scripts.fuzz_atheris", chosen[0].name, str(args.atheris)])
     scratch = Path(tempfile.mkdtemp(prefix="fidex-fuzz-"))
     seconds = {}
     for target in chosen:

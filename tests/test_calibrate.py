@@ -2,7 +2,6 @@
 from a stand-in estimator's queryable on loopback Zenoh, and the guards around writing LeRobot's
 calibration file."""
 
-import argparse
 import io
 import json
 import math
@@ -19,16 +18,14 @@ from fidex.service import protocol
 from fidex.service.actuator.lerobot_calibration import MotorCalibration, load_calibration, save_calibration
 from fidex.service.protocol import ErrorMessage, OffsetsMessage
 from zenoh_helpers import config, free_endpoint
-from fidex.tools import calibrate_command
+from fidex.tools import cli
 from fidex.tools.calibrate_command import CalibrateError, read_motor_map
 
 SEED = 16  # `fidex estimate --demo`'s scene: five boards in view
 
 
 def fidex_calibrate(*argv):
-    parser = argparse.ArgumentParser()
-    calibrate_command.add_parser(parser.add_subparsers())
-    args = parser.parse_args(["calibrate", *argv])
+    args = cli.build_parser("calibrate").parse_args(["calibrate", *argv])
     return args.run(args)
 
 

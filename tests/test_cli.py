@@ -1,6 +1,9 @@
-"""`fidex estimate` as a user runs it: files in, JSON Lines out, one clear line per mistake."""
+"""`fidex estimate` as a user runs it: files in, JSON Lines out, one clear line per mistake; and
+`fidex --help`, which loads no subcommand."""
 
+import importlib
 import json
+import re
 import subprocess
 import sys
 
@@ -10,8 +13,9 @@ import pytest
 
 from fidex_graph.vision.camera import save_camera_yaml
 from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
-from fidex.tools.cli import main
+from fidex.tools.cli import COMMANDS, build_parser, main
 
+HEAVY_MODULES = {"zenoh", "cv2", "gtsam", "mujoco"}  # what the subcommands import, most of fidex's start-up time
 REQUIRED_KEYS = {"image", "status", "reason", "joints", "joint_sigmas", "base_T_camera", "boards", "solve_ms",
                  "total_ms", "camera_matrix"}
 
@@ -125,3 +129,26 @@ def test_demo_of_the_so101():
     assert list(row["joints"]) == ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll",
                                    "gripper"]
     assert "base" in row["boards"] and "camera position error" in done.stderr
+
+
+def test_fidex_help_lists_every_command_and_imports_none_of_their_heavy_modules():
+    done = subprocess.run([sys.executable, "-X", "importtime", "-m", "fidex.tools.cli", "--help"], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert all(re.search(rf"^ +{name} ", done.stdout, re.M) for name in COMMANDS)
+    # -X importtime writes one line per module imported: "import time: self | cumulative | name"
+    imported = {line.rsplit("|", 1)[1].strip().split(".")[0] for line in done.stderr.splitlines()
+                if line.startswith("import time:")}
+    assert not imported & HEAVY_MODULES
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_each_command_help_shows_its_description_options_and_examples(command, capsys):
+    module = importlib.import_module(COMMANDS[command][0])
+    with pytest.raises(SystemExit) as exited:
+        build_parser(command).parse_args([command, "--help"])
+    shown = capsys.readouterr().out
+    assert exited.value.code == 0 and shown.startswith(f"usage: fidex {command} ")
+    assert " ".join(module.DESCRIPTION.split()[:4]) in " ".join(shown.split())
+    assert module.EXAMPLES.strip().splitlines()[0] in shown
+    assert len(re.findall(r"^ +-", shown, re.M)) > 1  # its own options besides -h

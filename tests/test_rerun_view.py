@@ -160,9 +160,9 @@ def test_viewer_addresses():
 
 
 def test_an_image_after_a_bare_rerun_is_an_image():
-    args = cli.build_parser().parse_args(["estimate", "--rerun", "photo.png", "more.png"])
+    args = cli.build_parser("estimate").parse_args(["estimate", "--rerun", "photo.png", "more.png"])
     assert rerun_target(args) is None and [str(p) for p in args.images] == ["photo.png", "more.png"]
-    args = cli.build_parser().parse_args(["estimate", "photo.png", "--rerun", "out.rrd"])
+    args = cli.build_parser("estimate").parse_args(["estimate", "photo.png", "--rerun", "out.rrd"])
     assert rerun_target(args) == "out.rrd" and [str(p) for p in args.images] == ["photo.png"]
 
 

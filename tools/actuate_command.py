@@ -42,12 +42,11 @@ SIGTERM holds the position and stops. See docs/actuator.md.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "actuate", help="run the actuator: servo readings out and safe commands in on Zenoh",
-        description="Own the arm's servos: publish their readings on fidex/<robot>/encoders and apply the "
-                    "commands on fidex/<robot>/command through the safety envelope.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Own the arm's servos: publish their readings on fidex/<robot>/encoders and apply the "
+               "commands on fidex/<robot>/command through the safety envelope.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=sorted(BACKENDS), required=True, help="the device behind the arm")
     parser.add_argument("--port", help="serial port of the servo bus (feetech, lerobot), e.g. /dev/ttyACM0")
     parser.add_argument("--calibration", help="LeRobot calibration JSON of the arm (feetech)")
@@ -67,7 +66,6 @@ def add_parser(subparsers) -> None:
                         help="let commands through without a running estimator")
     parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
     add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="actuator")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -27,19 +27,17 @@ Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plo
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "bench", help="benchmark ours against the reference method, encoders alone and the Cramér–Rao bound",
-        description="Run every method on the same simulated frames and recordings of an arm (MuJoCo, with "
-                    "backlash, sag, quantised and miscalibrated encoders) and write results.json, REPORT.md and "
-                    "plots.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Run every method on the same simulated frames and recordings of an arm (MuJoCo, with "
+               "backlash, sag, quantised and miscalibrated encoders) and write results.json, REPORT.md and "
+               "plots.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="a small run (tracking: one 12 s recording and a 2000-frame long run)")
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

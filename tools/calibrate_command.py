@@ -62,12 +62,11 @@ class JointOffset:
     observed: bool | None  # whether the image pins the joint down; None: the source does not say
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "calibrate", help="encoder offsets from one image or a running estimator; optionally into LeRobot's file",
-        description="Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
-                    "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
+               "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("image", nargs="?", type=Path, help="image file (PNG, JPEG, ...); not with --live")
     parser.add_argument("--camera", type=Path, help="OpenCV calibration YAML of the image's camera")
     parser.add_argument("--encoders", type=Path, help="JSON object of the encoder readings (rad) at the image")
@@ -85,7 +84,6 @@ def add_parser(subparsers) -> None:
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
     add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="observer")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -24,12 +24,11 @@ folder's CA is reused, so certificates added later still join the same network.
 DEFAULT_DAYS = 365
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "certs", help="make a CA and one TLS certificate per process for a secured deployment (--secure DIR)",
-        description="Make the certificates a secured fidex network runs on: mutual TLS between every process, "
-                    "and an identity per certificate that the access-control list grants commands by.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Make the certificates a secured fidex network runs on: mutual TLS between every process, "
+               "and an identity per certificate that the access-control list grants commands by.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dir", type=Path, help="folder for the certificates and keys (created if missing)")
     parser.add_argument("--names", nargs="+", default=list(IDENTITIES), metavar="NAME",
                         help=f"identities to make (default: {' '.join(IDENTITIES)})")
@@ -38,7 +37,6 @@ def add_parser(subparsers) -> None:
                              "localhost (repeatable)")
     parser.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity (default: %(default)s)")
     parser.add_argument("--force", action="store_true", help="replace existing certificates of these names")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -44,13 +44,11 @@ Ctrl-C stops the run and every process cleanly; the results so far are kept.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "demo", help="the whole system on the simulated arm: targets reached naive, calibrated and with delta "
-                     "refinement",
-        description="Run the simulated arm (the SO-100 by default), the actuator and the estimator as separate "
-                    "processes and move the arm to targets three ways, scored against the simulation's truth.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Run the simulated arm (the SO-100 by default), the actuator and the estimator as separate "
+               "processes and move the arm to targets three ways, scored against the simulation's truth.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--targets", type=int, default=3, help="targets to reach (default: %(default)s)")
     parser.add_argument("--seconds", type=float, metavar="N",
@@ -64,7 +62,6 @@ def add_parser(subparsers) -> None:
                         help="camera image size (default: %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="camera frame-rate cap (default: %(default)s)")
     add_zenoh_arguments(parser, mode="router", identity="commander")  # the services connect to it as clients
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -20,16 +20,15 @@ views drawn as the simulated scenes draw them. docs/design.md says how the board
 """
 
 
-def add_parser(subparsers) -> None:
+DESCRIPTION = ("Find flat places on each link's mesh that fit a board and clear the neighbouring links over "
+               "the joints' working range, then choose one board per link that makes every joint best "
+               "observed (Cramér–Rao bound) over a sphere of simulated camera views.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     from fidex_graph.design import DesignSettings
 
     defaults = DesignSettings()
-    parser = subparsers.add_parser(
-        "design", help="propose where an arm's boards go (writes an exoskeleton.toml)",
-        description="Find flat places on each link's mesh that fit a board and clear the neighbouring links over "
-                    "the joints' working range, then choose one board per link that makes every joint best "
-                    "observed (Cramér–Rao bound) over a sphere of simulated camera views.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--robot", required=True,
                         help="robot name under robots/ or a folder with a URDF and robot.toml")
     parser.add_argument("--out", type=Path, required=True, metavar="FILE", help="the exoskeleton.toml to write")
@@ -43,7 +42,6 @@ def add_parser(subparsers) -> None:
                         help="the farthest working distance (default: %(default)s m)")
     parser.add_argument("--min-marker-px", type=float, default=defaults.min_marker_px, metavar="PX",
                         help="a marker spans at least this at --far (default: %(default)s px)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

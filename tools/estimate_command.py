@@ -45,13 +45,12 @@ rerun+http:// URL; a word after it that is none of these is read as an image, an
 
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "estimate", help="estimate camera pose, joint angles and encoder offsets from images",
-        description="Estimate the camera pose in the robot base frame, every joint angle with its sigma and, "
-                    "given encoder readings, each encoder's offset, from single images. Prints one JSON object "
-                    "per image (docs/estimate-json.md).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate the camera pose in the robot base frame, every joint angle with its sigma and, "
+               "given encoder readings, each encoder's offset, from single images. Prints one JSON object "
+               "per image (docs/estimate-json.md).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="*", type=Path, help="image files (PNG, JPEG, ...)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder with a URDF and "
                         "exoskeleton.toml (default: so100)")
@@ -73,7 +72,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--rerun", nargs="?", const=SPAWN_VIEWER, metavar="ADDRESS|FILE.rrd",
                         help="also show the estimates in Rerun: write FILE.rrd, send to a viewer at HOST:PORT, "
                         "or spawn a viewer when given alone")
-    parser.set_defaults(run=run)
 
 
 def rerun_target(args) -> str | None:

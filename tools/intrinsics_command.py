@@ -38,13 +38,12 @@ class IntrinsicsError(ValueError):
     """A bad input: one line for the user."""
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "intrinsics", help="camera intrinsics from views of the ChArUco board (OpenCV and ROS YAML)",
-        description="Calibrate a camera from images or a video of a ChArUco board: standard or rational "
-                    "distortion, whichever predicts views left out of the fit better. Reports each view's error and "
-                    "how well the views cover the image.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Calibrate a camera from images or a video of a ChArUco board: standard or rational "
+               "distortion, whichever predicts views left out of the fit better. Reports each view's error and "
+               "how well the views cover the image.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES...|VIDEO",
                         help="image files, or one video file")
     parser.add_argument("--out", type=Path, required=True, metavar="CAMERA.yaml", help="OpenCV calibration YAML")
@@ -59,7 +58,6 @@ def add_parser(subparsers) -> None:
                         help="set aside views whose corners moved less than this from a kept one (default: %(default)s px)")
     parser.add_argument("--model", choices=("auto", "standard", "rational"), default="auto",
                         help="distortion model (default: auto, by held-out error)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -26,12 +26,11 @@ command minus the error the estimator sees. Joints not named keep their targets.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "move", help="move the arm to a target with calibration and delta refinement (needs serve + actuate)",
-        description="Command a target through the running actuator, look with the running estimator, and "
-                    "correct by the observed error until within tolerance (the paper's delta refinement).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Command a target through the running actuator, look with the running estimator, and "
+               "correct by the observed error until within tolerance (the paper's delta refinement).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("target", help="JSON object {joint: angle}, true link angles (rad, or deg with --degrees)")
     parser.add_argument("--degrees", action="store_true", help="the target is in degrees")
     parser.add_argument("--robot", default="so100", help="robot name (default: %(default)s)")
@@ -40,7 +39,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
                         help="wait this long for readings, states and answers (default: %(default)s)")
     add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="commander")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

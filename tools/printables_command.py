@@ -48,13 +48,12 @@ class PrintablesError(ValueError):
     """A bad input or a missing package: one line for the user."""
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "printables", help="board sheets (PDF), mounts (STL, 3MF) and the ChArUco sheet for a robot",
-        description="Generate everything to print for a robot's fiducial exoskeleton from its exoskeleton.toml "
-                    "and URDF meshes: board sheets at exact scale, one mount per board that seats on its link, "
-                    "a 3MF plate of all mounts, and the ChArUco calibration board.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Generate everything to print for a robot's fiducial exoskeleton from its exoskeleton.toml "
+               "and URDF meshes: board sheets at exact scale, one mount per board that seats on its link, "
+               "a 3MF plate of all mounts, and the ChArUco calibration board.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder with a URDF and "
                         "exoskeleton.toml (default: so100)")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write into (made if needed)")
@@ -66,7 +65,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--sheet-thickness", type=float, default=0.2, metavar="MM",
                         help="printed sheet plus glue; the recess depth (default: %(default)s mm)")
     parser.add_argument("--no-previews", action="store_true", help="skip the rendered pictures")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -48,13 +48,12 @@ Jazzy's (and later); give --ros2-type-hash {TYPE_HASH_NOT_SUPPORTED} for Humble.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "serve", help="run the estimator daemon: camera in, robot state out on Zenoh",
-        description="Estimate the robot's state from every camera frame and publish it on Zenoh "
-                    "(fidex/<robot>/state), fusing the actuator's encoder readings and tracking their "
-                    "calibration offsets (fidex/<robot>/offsets).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate the robot's state from every camera frame and publish it on Zenoh "
+               "(fidex/<robot>/state), fusing the actuator's encoder readings and tracking their "
+               "calibration offsets (fidex/<robot>/offsets).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-source", required=True, metavar="SOURCE",
                         help=f"OpenCV VideoCapture source (device index, video file or stream URL), "
                              f"'{SIM_SOURCE}' for an in-process simulated arm, or '{ZENOH_SOURCE}' for frames on "
@@ -96,7 +95,6 @@ def add_parser(subparsers) -> None:
                         help="also show every frame in Rerun: write FILE.rrd, send to a viewer at HOST:PORT or a "
                              "rerun+http:// URL, or (bare) spawn one; pip install 'fidex[viz]' (docs/rerun.md)")
     add_zenoh_arguments(parser, identity="estimator")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -34,12 +34,11 @@ fidex/<robot>/sim/truth. Physics runs in real time. Ctrl-C or SIGTERM stops it.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "sim", help="run the simulated arm as a process: camera frames and a servo bus on Zenoh",
-        description="Simulate the SO-100 with its faults in real time and put its camera and servos on Zenoh, "
-                    "so `fidex serve` and `fidex actuate` in other processes share one arm.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Simulate the SO-100 with its faults in real time and put its camera and servos on Zenoh, "
+               "so `fidex serve` and `fidex actuate` in other processes share one arm.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="world seed (default: %(default)s)")
     parser.add_argument("--resolution", default="1280x720", metavar="WxH",
@@ -50,7 +49,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
     add_zenoh_arguments(parser, identity="world")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

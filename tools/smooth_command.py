@@ -31,12 +31,12 @@ that `fidex calibrate --motor-map` reads. Formats: docs/smooth.md.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "smooth", help="smooth a recording (video, images or a LeRobot dataset): every frame's state",
-        description="Estimate every frame of a recording with all the others: joint angles, the camera, the "
-                    "encoder offsets and the gears' play, and for a LeRobot dataset the motor map of its "
-                    "readings.", epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate every frame of a recording with all the others: joint angles, the camera, the "
+               "encoder offsets and the gears' play, and for a LeRobot dataset the motor map of its "
+               "readings.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help="a video (MP4, MKV, MOV, AVI), a folder or glob of images, or a "
                                       "LeRobotDataset root")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
@@ -65,7 +65,6 @@ def add_parser(subparsers) -> None:
                         help="also a Rerun view of each episode: bare, rerun.rrd beside its states.jsonl; FILE.rrd "
                              "(one episode); or sent to the viewer at HOST:PORT or a rerun+http:// URL "
                              "(pip install 'fidex[viz]', docs/rerun.md)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -2,6 +2,9 @@
 of stamped frames (open_recording), and a dataset written back with added columns
 (write_dataset_copy). Formats and timing rules: docs/recordings.md.
 
+Beside the data flow: the solves take frames already read, so only the tools and scripts import
+this (`fidex estimate`, `calibrate`, `smooth`); it imports PyAV, pyarrow and vision's image reader.
+
 The names below load their modules on first use (PEP 562), so that commands needing only the
 encoder-file reader (`fidex estimate`, `fidex calibrate`) do not pay for importing PyAV and pyarrow.
 """

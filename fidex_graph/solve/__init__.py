@@ -1,14 +1,17 @@
 """From factors to an estimate: the solves, and the pipelines that run images through them.
 
-The last arrow of the data flow (frame factors → solves → estimate). `estimate_frame` solves one
-image on its own; `FixedLagTracker` keeps a window of recent frames (what `fidex serve` runs);
-`EpisodeSmoother` makes a causal pass over a recording and then one batch solve over all of its
-frames (`fidex smooth`); `fit_motor_map` turns a recording's raw servo readings into angles.
-`FramePipeline` and `TrackingPipeline` run images through detection and a solve, and `frame_json`
-reports an estimate. Imports every layer below (model, vision, graph); nothing imports it but the
-tools and the service.
+The last arrow of the data flow (frame factors → solves → estimate), through five entry points:
+`estimate_frame` solves one image on its own; `FixedLagTracker` keeps a window of recent frames,
+one iSAM2 update a frame (what `fidex serve` runs); `solve_batch` solves every frame of a
+recording in one graph; `EpisodeSmoother` makes the tracker's causal pass over a recording and
+then the batch solve, in windows when it is long (`fidex smooth`); `fit_motor_map` turns a
+recording's raw servo readings into angles. `FramePipeline` and `TrackingPipeline` run images
+through detection and a solve, and `frame_json` reports an estimate. Imports every layer below
+(model, vision, graph); nothing imports it but the tools and the service.
 """
 
+from fidex_graph.solve.batch import BatchFrame, ReadingModel
+from fidex_graph.solve.batch import solve as solve_batch
 from fidex_graph.solve.estimator import FrameEstimate, estimate_frame
 from fidex_graph.solve.motor_map import JointMap
 from fidex_graph.solve.motor_map import fit as fit_motor_map
@@ -17,5 +20,5 @@ from fidex_graph.solve.report import frame_json
 from fidex_graph.solve.smoothing import EpisodeSmoother
 from fidex_graph.solve.tracker import FixedLagTracker
 
-__all__ = ["EpisodeSmoother", "FixedLagTracker", "FrameEstimate", "FramePipeline", "JointMap", "TrackingPipeline",
-           "estimate_frame", "fit_motor_map", "frame_json"]
+__all__ = ["BatchFrame", "EpisodeSmoother", "FixedLagTracker", "FrameEstimate", "FramePipeline", "JointMap",
+           "ReadingModel", "TrackingPipeline", "estimate_frame", "fit_motor_map", "frame_json", "solve_batch"]

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.robots import Robot
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
 from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
@@ -127,11 +127,11 @@ class ServiceSettings:
     # No offset sigma goes below this (rad) without smoothing: about the gear play, which frames of one
     # pose share.
     offset_sigma_floor_rad: float = 0.01
-    # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.tracker); `off`: each frame alone.
+    # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.solve.tracker); `off`: each frame alone.
     smoothing: str = "fixed-lag"
     # The smoother's temporal model (camera motion, lag); its per-image sigmas are the EstimatorConfig's.
     tracking: TrackerConfig = TrackerConfig()
-    # Look again where the track expects markers the detector missed (fidex_graph.guided_detection).
+    # Look again where the track expects markers the detector missed (fidex_graph.vision.guided_detection).
     guided_detection: bool = True
     # Also publish joints as a ROS 2 JointState on this topic (rmw_zenoh keys); None: off.
     ros2_topic: str | None = None

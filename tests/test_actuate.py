@@ -118,7 +118,7 @@ def test_encoders_are_published_on_the_settings_schedule_with_a_valid_schema(so1
 
 
 def test_a_command_moves_the_simulated_arm_in_bounded_steps(so100, limits, peers):
-    from fidex_graph.synthetic import scene_camera
+    from fidex_graph.synthetic.scenes import scene_camera
     from fidex.service.sim import sample_world_at_scale
 
     service_side, client_side = peers

@@ -1,5 +1,5 @@
-"""The batch solve over a whole recording (fidex_graph.batch), its linear-time marginals
-(fidex_graph.block_marginals) and the motor-map fit (fidex_graph.motor_map), against ground truth
+"""The batch solve over a whole recording (fidex_graph.solve.batch), its linear-time marginals
+(fidex_graph.graph.block_marginals) and the motor-map fit (fidex_graph.solve.motor_map), against ground truth
 from synthetic recordings and against gtsam's own marginals."""
 
 from __future__ import annotations
@@ -8,13 +8,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from fidex_graph import batch, keys, motor_map
-from fidex_graph.block_marginals import Layout, marginals
-from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.estimator import estimate_frame
-from fidex_graph.pipeline import ImageObservations
-from fidex_graph.smoothing import EpisodeSmoother, SmoothingOptions
-from fidex_graph.synthetic_recording import corner_recording
+from fidex_graph.solve import batch, motor_map
+from fidex_graph.graph import keys
+from fidex_graph.graph.block_marginals import Layout, marginals
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.solve.estimator import estimate_frame
+from fidex_graph.solve.pipeline import ImageObservations
+from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
+from fidex_graph.synthetic.recording import corner_recording
 from test_tracker import (SIZE, assert_camera_within_its_sigmas, errors, orbiting_camera, recording, sigmas, sway,
                           track)
 
@@ -165,7 +166,7 @@ def test_the_batch_estimates_an_unknown_focal_length_within_its_sigma(so100):
 
 
 def smoothed_in_windows(robot, rec, noise_px, window_frames, overlap_frames):
-    """rec through the smoother (fidex_graph.smoothing) as a recording's corners, no images: guided
+    """rec through the smoother (fidex_graph.solve.smoothing) as a recording's corners, no images: guided
     detection is off, so the images are never looked at. Returned: the episode solved in windows
     of `window_frames`, and the same causal pass solved as one batch."""
     smoother = EpisodeSmoother(robot, rec.camera, SIZE, SmoothingOptions(window_frames=window_frames,

@@ -7,9 +7,9 @@ import numpy as np
 from corner_scenes import frame_where, sees_every_link
 from scipy import stats
 
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.crlb import corner_crlb
-from fidex_graph.estimator import estimate_frame
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.graph.crlb import corner_crlb
+from fidex_graph.solve.estimator import estimate_frame
 
 CORNER_SIGMA_PX = 0.3
 RUNS = 800

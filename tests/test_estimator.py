@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from corner_scenes import angle_errors, camera_error_m, corner_frame, frame_where, sees_every_link
 
-from fidex_graph.board_observation import BoardObservation
-from fidex_graph.config import EstimatorConfig
-from fidex_graph.estimator import DEGRADED, FAILED, OK, estimate_frame
-from fidex_graph.transforms import rotation_angle, invert
+from fidex_graph.vision.board_observation import BoardObservation
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, estimate_frame
+from fidex_graph.model.transforms import rotation_angle, invert
 
 SIZE = (1280, 720)
 
@@ -96,9 +96,9 @@ def test_upside_down_arm(so100):
 
 
 def test_unknown_marker_ids_are_ignored(so100):
-    from fidex_graph.board_observation import group_by_board
-    from fidex_graph.detection import MarkerDetection
-    from fidex_graph.synthetic import project_corners
+    from fidex_graph.vision.board_observation import group_by_board
+    from fidex_graph.vision.detection import MarkerDetection
+    from fidex_graph.synthetic.scenes import project_corners
     frame = frame_where(so100, sees_every_link, noise_px=0.3)
     corners = project_corners(so100, frame.scene)
     strays = [MarkerDetection(i, np.array([[10, 10], [30, 10], [30, 30], [10, 30]]) + 40.0 * i) for i in (3, 40, 249)]
@@ -157,7 +157,7 @@ def test_joint_at_its_limit_is_reported(so100):
     j = model.joint_index("gripper")
     # Pretend the true jaw angle is the model's lower limit by tightening the limit to it.
     from dataclasses import replace
-    from fidex_graph.robot_model import RobotModel
+    from fidex_graph.model.robot_model import RobotModel
     joints = list(model.joints)
     joints[j] = replace(joints[j], lower=float(frame.scene.angles[j]))
     tight = RobotModel(model.name, model.root, tuple(joints))

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from fidex_graph.meshes import load_link_meshes
-from fidex_graph.pipeline import FramePipeline
-from fidex_graph.synthetic import render_scene, sample_scene, simulated_encoders
+from fidex_graph.model.meshes import load_link_meshes
+from fidex_graph.solve.pipeline import FramePipeline
+from fidex_graph.synthetic.scenes import render_scene, sample_scene, simulated_encoders
 from fidex.service.rerun_view import RerunUnavailable, RerunView, open_recording, reprojected_corners, viewer_url
 from fidex.tools import cli
 from fidex.tools.estimate_command import rerun_target
@@ -134,10 +134,10 @@ def test_a_failed_frame_shows_its_image_and_status_and_moves_nothing(logged):
 
 
 def test_reprojection_of_the_truth_lands_on_the_ideal_corners(so100):
-    from fidex_graph.board_observation import group_by_board
-    from fidex_graph.detection import MarkerDetection
-    from fidex_graph.estimator import FrameEstimate
-    from fidex_graph.synthetic import project_corners
+    from fidex_graph.vision.board_observation import group_by_board
+    from fidex_graph.vision.detection import MarkerDetection
+    from fidex_graph.solve.estimator import FrameEstimate
+    from fidex_graph.synthetic.scenes import project_corners
 
     scene = sample_scene(so100, np.random.default_rng(5))
     truth = project_corners(so100, scene)
@@ -160,9 +160,9 @@ def test_viewer_addresses():
 
 
 def test_an_image_after_a_bare_rerun_is_an_image():
-    args = cli.build_parser().parse_args(["estimate", "--rerun", "photo.png", "more.png"])
+    args = cli.build_parser("estimate").parse_args(["estimate", "--rerun", "photo.png", "more.png"])
     assert rerun_target(args) is None and [str(p) for p in args.images] == ["photo.png", "more.png"]
-    args = cli.build_parser().parse_args(["estimate", "photo.png", "--rerun", "out.rrd"])
+    args = cli.build_parser("estimate").parse_args(["estimate", "photo.png", "--rerun", "out.rrd"])
     assert rerun_target(args) == "out.rrd" and [str(p) for p in args.images] == ["photo.png"]
 
 

@@ -5,15 +5,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from fidex_graph.board_observation import group_by_board
-from fidex_graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.detection import MarkerDetection
-from fidex_graph.estimator import DEGRADED, FAILED, OK
-from fidex_graph.synthetic import TICKS_PER_TURN, Scene, project_corners, sample_scene
-from fidex_graph.synthetic_recording import CornerRecording, RecordedFrame, corner_recording, play_sides
-from fidex_graph.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
-from fidex_graph.trajectories import Trajectory, waypoint_trajectory
-from fidex_graph.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
+from fidex_graph.vision.board_observation import group_by_board
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.vision.detection import MarkerDetection
+from fidex_graph.solve.estimator import DEGRADED, FAILED, OK
+from fidex_graph.synthetic.scenes import TICKS_PER_TURN, Scene, project_corners, sample_scene
+from fidex_graph.synthetic.recording import CornerRecording, RecordedFrame, corner_recording, play_sides
+from fidex_graph.solve.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
+from fidex_graph.synthetic.trajectories import Trajectory, waypoint_trajectory
+from fidex_graph.model.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 
 SIZE = (1280, 720)
 
@@ -124,7 +124,7 @@ def test_errors_agree_with_reported_sigmas(so100):
 
 
 def test_tracking_beats_frames_alone_and_learns_the_play(so100):
-    from fidex_graph.estimator import estimate_frame
+    from fidex_graph.solve.estimator import estimate_frame
     _, rec = recording(so100, 21, 8.0, noise_px=0.3)
     estimates = track(so100, rec, noise_px=0.3)
     config = EstimatorConfig(marker_corner_sigma_px=0.3)
@@ -246,7 +246,7 @@ def test_frames_further_apart_than_the_lag_and_repeated_track_across_camera_segm
 
 
 def test_an_indeterminate_window_restarts_the_track_instead_of_raising(so100, monkeypatch):
-    from fidex_graph import window_smoother
+    from fidex_graph.graph import window_smoother
 
     _, rec = recording(so100, 91, 1.0, noise_px=0.3)
     tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))

@@ -12,14 +12,15 @@ from pathlib import Path
 
 import zenoh
 
-from fidex_graph.camera import CameraError, load_camera_yaml
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.images import ImageError, read_image
-from fidex_graph.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.vision.camera import CameraError, load_camera_yaml
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.vision.images import ImageError, read_image
+from fidex_graph.solve.motor_map import SCHEMA as MOTOR_MAP_SCHEMA
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import Robot, UnknownRobotError, load_robot
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import Robot, UnknownRobotError, load_robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
@@ -61,12 +62,11 @@ class JointOffset:
     observed: bool | None  # whether the image pins the joint down; None: the source does not say
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "calibrate", help="encoder offsets from one image or a running estimator; optionally into LeRobot's file",
-        description="Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
-                    "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
+               "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("image", nargs="?", type=Path, help="image file (PNG, JPEG, ...); not with --live")
     parser.add_argument("--camera", type=Path, help="OpenCV calibration YAML of the image's camera")
     parser.add_argument("--encoders", type=Path, help="JSON object of the encoder readings (rad) at the image")
@@ -84,7 +84,6 @@ def add_parser(subparsers) -> None:
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
     add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="observer")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:
@@ -133,7 +132,7 @@ def image_offsets(args, robot: Robot) -> list[JointOffset]:
         image = read_image(args.image)
     except ImageError as err:
         raise CalibrateError(str(err)) from None
-    estimate = FramePipeline(robot, camera, robot.estimator_config()).process(image, readings).estimate
+    estimate = FramePipeline(robot, camera, EstimatorConfig.for_robot(robot)).process(image, readings).estimate
     if estimate.offsets is None:
         raise CalibrateError(f"{args.image}: no estimate ({estimate.status}: {'; '.join(estimate.reasons)})")
     return [JointOffset(name, estimate.offsets[name], estimate.offset_sigmas[name],

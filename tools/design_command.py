@@ -1,4 +1,4 @@
-"""`fidex design`: propose an exoskeleton.toml for an arm from its URDF and meshes (fidex_graph.layout_design)."""
+"""`fidex design`: propose an exoskeleton.toml for an arm from its URDF and meshes (fidex_graph.design)."""
 
 from __future__ import annotations
 
@@ -20,16 +20,15 @@ views drawn as the simulated scenes draw them. docs/design.md says how the board
 """
 
 
-def add_parser(subparsers) -> None:
-    from fidex_graph.layout_design import DesignSettings
+DESCRIPTION = ("Find flat places on each link's mesh that fit a board and clear the neighbouring links over "
+               "the joints' working range, then choose one board per link that makes every joint best "
+               "observed (Cramér–Rao bound) over a sphere of simulated camera views.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from fidex_graph.design import DesignSettings
 
     defaults = DesignSettings()
-    parser = subparsers.add_parser(
-        "design", help="propose where an arm's boards go (writes an exoskeleton.toml)",
-        description="Find flat places on each link's mesh that fit a board and clear the neighbouring links over "
-                    "the joints' working range, then choose one board per link that makes every joint best "
-                    "observed (Cramér–Rao bound) over a sphere of simulated camera views.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--robot", required=True,
                         help="robot name under robots/ or a folder with a URDF and robot.toml")
     parser.add_argument("--out", type=Path, required=True, metavar="FILE", help="the exoskeleton.toml to write")
@@ -43,18 +42,17 @@ def add_parser(subparsers) -> None:
                         help="the farthest working distance (default: %(default)s m)")
     parser.add_argument("--min-marker-px", type=float, default=defaults.min_marker_px, metavar="PX",
                         help="a marker spans at least this at --far (default: %(default)s px)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:
     from dataclasses import replace
 
-    from fidex_graph.exoskeleton import SpecError, spec_toml
-    from fidex_graph.layout_design import DesignError, DesignSettings, design_layout, evaluate_spec
-    from fidex_graph.meshes import MeshError, load_link_meshes
-    from fidex_graph.robot_facts import RobotFactsError
-    from fidex_graph.robot_model import RobotModelError
-    from fidex_graph.robots import UnknownRobotError, load_bare_robot, load_robot
+    from fidex_graph.model.exoskeleton import SpecError, spec_toml
+    from fidex_graph.design import DesignError, DesignSettings, design_layout, evaluate_spec
+    from fidex_graph.model.meshes import MeshError, load_link_meshes
+    from fidex_graph.model.robot_facts import RobotFactsError
+    from fidex_graph.model.robot_model import RobotModelError
+    from fidex_graph.model.robots import UnknownRobotError, load_bare_robot, load_robot
 
     start = time.perf_counter()
     try:

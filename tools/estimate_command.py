@@ -11,16 +11,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fidex_graph.camera import CameraError, load_camera_yaml
-from fidex_graph.config import FORMULATIONS, EstimatorConfig
-from fidex_graph.detection import REFINEMENTS
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.images import ImageError, read_image
-from fidex_graph.pipeline import FramePipeline
+from fidex_graph.vision.camera import CameraError, load_camera_yaml
+from fidex_graph.graph.config import FORMULATIONS, EstimatorConfig
+from fidex_graph.vision.detection import REFINEMENTS
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.vision.images import ImageError, read_image
+from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
-from fidex_graph.report import frame_json
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
+from fidex_graph.solve.report import frame_json
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView
 from fidex.service.sim_loading import SimUnavailable, load_sim
 
@@ -45,13 +45,12 @@ rerun+http:// URL; a word after it that is none of these is read as an image, an
 
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "estimate", help="estimate camera pose, joint angles and encoder offsets from images",
-        description="Estimate the camera pose in the robot base frame, every joint angle with its sigma and, "
-                    "given encoder readings, each encoder's offset, from single images. Prints one JSON object "
-                    "per image (docs/estimate-json.md).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate the camera pose in the robot base frame, every joint angle with its sigma and, "
+               "given encoder readings, each encoder's offset, from single images. Prints one JSON object "
+               "per image (docs/estimate-json.md).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="*", type=Path, help="image files (PNG, JPEG, ...)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder with a URDF and "
                         "exoskeleton.toml (default: so100)")
@@ -73,7 +72,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--rerun", nargs="?", const=SPAWN_VIEWER, metavar="ADDRESS|FILE.rrd",
                         help="also show the estimates in Rerun: write FILE.rrd, send to a viewer at HOST:PORT, "
                         "or spawn a viewer when given alone")
-    parser.set_defaults(run=run)
 
 
 def rerun_target(args) -> str | None:
@@ -103,7 +101,7 @@ def run(args) -> int:
     except (UnknownRobotError, SpecError, RobotModelError, CameraError, RecordingError) as err:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 2
-    config = robot.estimator_config(formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
+    config = EstimatorConfig.for_robot(robot, formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
     with ExitStack() as closing:
         view = None
         if args.rerun is not None:

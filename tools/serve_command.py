@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex_graph.camera import CameraError, CameraIntrinsics, load_camera_yaml
-from fidex_graph.config import CAMERA_MOTIONS, TrackerConfig
-from fidex_graph.detection import REFINEMENTS
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.vision.camera import CameraError, CameraIntrinsics, load_camera_yaml
+from fidex_graph.graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
+from fidex_graph.vision.detection import REFINEMENTS
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.state_estimators import SMOOTHING
 from fidex.service.frame_sources import SIM_SOURCE, ZENOH_SOURCE, SourceError, open_source
@@ -48,13 +48,12 @@ Jazzy's (and later); give --ros2-type-hash {TYPE_HASH_NOT_SUPPORTED} for Humble.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "serve", help="run the estimator daemon: camera in, robot state out on Zenoh",
-        description="Estimate the robot's state from every camera frame and publish it on Zenoh "
-                    "(fidex/<robot>/state), fusing the actuator's encoder readings and tracking their "
-                    "calibration offsets (fidex/<robot>/offsets).",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate the robot's state from every camera frame and publish it on Zenoh "
+               "(fidex/<robot>/state), fusing the actuator's encoder readings and tracking their "
+               "calibration offsets (fidex/<robot>/offsets).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-source", required=True, metavar="SOURCE",
                         help=f"OpenCV VideoCapture source (device index, video file or stream URL), "
                              f"'{SIM_SOURCE}' for an in-process simulated arm, or '{ZENOH_SOURCE}' for frames on "
@@ -96,7 +95,6 @@ def add_parser(subparsers) -> None:
                         help="also show every frame in Rerun: write FILE.rrd, send to a viewer at HOST:PORT or a "
                              "rerun+http:// URL, or (bare) spawn one; pip install 'fidex[viz]' (docs/rerun.md)")
     add_zenoh_arguments(parser, identity="estimator")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:
@@ -133,7 +131,7 @@ def run(args) -> int:
                         print(f"fidex serve: {err}", file=sys.stderr)
                         return 2
                 service = closing.enter_context(EstimatorService(
-                    session, robot, source, config=robot.estimator_config(), settings=settings,
+                    session, robot, source, config=EstimatorConfig.for_robot(robot), settings=settings,
                     refinement=args.refinement, view=view))
                 try:
                     service.run(stop)

@@ -9,10 +9,10 @@ import threading
 
 import numpy as np
 
-from fidex_graph.exoskeleton import SpecError
-from fidex_graph.robot_model import RobotModelError
-from fidex_graph.robots import UnknownRobotError, load_robot
-from fidex_graph.synthetic import scene_camera
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.robot_model import RobotModelError
+from fidex_graph.model.robots import UnknownRobotError, load_robot
+from fidex_graph.synthetic.scenes import scene_camera
 from fidex.service.sim_loading import SimUnavailable, load_sim
 from fidex.service.zenoh_args import ZenohSessionError, add_zenoh_arguments, open_session, zenoh_config
 from fidex.tools.cli_shell import image_size, stop_on_signals
@@ -34,12 +34,11 @@ fidex/<robot>/sim/truth. Physics runs in real time. Ctrl-C or SIGTERM stops it.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "sim", help="run the simulated arm as a process: camera frames and a servo bus on Zenoh",
-        description="Simulate the SO-100 with its faults in real time and put its camera and servos on Zenoh, "
-                    "so `fidex serve` and `fidex actuate` in other processes share one arm.",
-        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Simulate the SO-100 with its faults in real time and put its camera and servos on Zenoh, "
+               "so `fidex serve` and `fidex actuate` in other processes share one arm.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="world seed (default: %(default)s)")
     parser.add_argument("--resolution", default="1280x720", metavar="WxH",
@@ -50,7 +49,6 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
     add_zenoh_arguments(parser, identity="world")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:

@@ -31,12 +31,12 @@ that `fidex calibrate --motor-map` reads. Formats: docs/smooth.md.
 """
 
 
-def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "smooth", help="smooth a recording (video, images or a LeRobot dataset): every frame's state",
-        description="Estimate every frame of a recording with all the others: joint angles, the camera, the "
-                    "encoder offsets and the gears' play, and for a LeRobot dataset the motor map of its "
-                    "readings.", epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+DESCRIPTION = ("Estimate every frame of a recording with all the others: joint angles, the camera, the "
+               "encoder offsets and the gears' play, and for a LeRobot dataset the motor map of its "
+               "readings.")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help="a video (MP4, MKV, MOV, AVI), a folder or glob of images, or a "
                                       "LeRobotDataset root")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
@@ -65,15 +65,14 @@ def add_parser(subparsers) -> None:
                         help="also a Rerun view of each episode: bare, rerun.rrd beside its states.jsonl; FILE.rrd "
                              "(one episode); or sent to the viewer at HOST:PORT or a rerun+http:// URL "
                              "(pip install 'fidex[viz]', docs/rerun.md)")
-    parser.set_defaults(run=run)
 
 
 def run(args) -> int:
-    from fidex_graph.camera import CameraError, load_camera_yaml
-    from fidex_graph.exoskeleton import SpecError
+    from fidex_graph.vision.camera import CameraError, load_camera_yaml
+    from fidex_graph.model.exoskeleton import SpecError
     from fidex_graph.recordings import DATASET_UNITS, RecordingError, open_recording
-    from fidex_graph.robot_model import RobotModelError
-    from fidex_graph.robots import UnknownRobotError, load_robot
+    from fidex_graph.model.robot_model import RobotModelError
+    from fidex_graph.model.robots import UnknownRobotError, load_robot
     from fidex.service.rerun_view import RerunUnavailable
     from fidex.tools.smooth.episode import EpisodeJob
     from fidex.tools.smooth.progress import Progress

@@ -6,7 +6,7 @@ time, the base board covered for a stretch, then the link board seen best, then 
 bumped. Every method gets the same images and readings: the two causal ones as the daemon gets
 them (the per-frame way with its offset fusion, `fidex serve --smooth off`; the smoother with
 guided detection), the batch as `fidex smooth` does (its causal pass, then one solve over the
-recording, fidex_graph.smoothing). A long run of projected corners times the smoother's update
+recording, fidex_graph.solve.smoothing). A long run of projected corners times the smoother's update
 over 10 000 frames.
 """
 
@@ -17,17 +17,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.config import TrackerConfig
-from fidex_graph.crlb import corner_crlb
-from fidex_graph.estimator import FAILED, OK
-from fidex_graph.pipeline import FramePipeline
-from fidex_graph.robots import Robot
-from fidex_graph.smoothing import EpisodeSmoother
-from fidex_graph.synthetic import Scene, sample_scene
-from fidex_graph.synthetic_recording import corner_recording
-from fidex_graph.tracker import FixedLagTracker, TrackedFrame
-from fidex_graph.trajectories import waypoint_trajectory
-from fidex_graph.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.crlb import corner_crlb
+from fidex_graph.solve.estimator import FAILED, OK
+from fidex_graph.solve.pipeline import FramePipeline
+from fidex_graph.model.robots import Robot
+from fidex_graph.solve.smoothing import EpisodeSmoother
+from fidex_graph.synthetic.scenes import Scene, sample_scene
+from fidex_graph.synthetic.recording import corner_recording
+from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
+from fidex_graph.synthetic.trajectories import waypoint_trajectory
+from fidex_graph.model.transforms import axis_angle_to_matrix, invert, make_transform, rotation_angle
 from fidex.service.frame_sources import Frame
 from fidex.service.sim.recorder import COMMAND_RATE_HZ, RecordingEvents, record
 from fidex.service.sim.world import sample_world
@@ -118,14 +118,14 @@ def simulated_recording(robot: Robot, rng: np.random.Generator, seconds: float):
 
 
 def _best_seen_link_board(robot: Robot, world) -> str:
-    seen = FramePipeline(robot, world.camera, robot.estimator_config()).observe(world.render()).observations
+    seen = FramePipeline(robot, world.camera, EstimatorConfig.for_robot(robot)).observe(world.render()).observations
     links = [o for o in seen if o.board.link != robot.model.root]
     return max(links, key=lambda o: len(o.marker_ids)).board.name if links else robot.spec.boards[-1].name
 
 
 def _run_recording(robot: Robot, rng: np.random.Generator, seconds: float, scores: dict, progress) -> None:
     world, trajectory, events = simulated_recording(robot, rng, seconds)
-    config = robot.estimator_config()
+    config = EstimatorConfig.for_robot(robot)
     names = robot.model.joint_names
     with world:
         camera = world.camera
@@ -301,7 +301,7 @@ def long_run(robot: Robot, seed: int, frames: int, progress) -> dict:
                                  play=np.radians(rng.uniform(0.5, 1.0, len(robot.model.joints))))
     camera = scene.camera
     tracker = FixedLagTracker(robot.model, camera, (camera.width, camera.height),
-                              robot.estimator_config(marker_corner_sigma_px=0.5))
+                              EstimatorConfig.for_robot(robot, marker_corner_sigma_px=0.5))
     wall, cpu = [], []
     for k, frame in enumerate(recording.frames):
         started, started_cpu = time.perf_counter(), time.process_time()

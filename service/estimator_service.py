@@ -157,8 +157,9 @@ class EstimatorService:
     The session and the source stay the caller's."""
 
     def __init__(self, session: zenoh.Session, robot: Robot, source: FrameSource, *,
-                 config: EstimatorConfig = EstimatorConfig(), settings: ServiceSettings = ServiceSettings(),
+                 config: EstimatorConfig | None = None, settings: ServiceSettings = ServiceSettings(),
                  refinement: str = "contour", view=None):
+        config = config or EstimatorConfig.for_robot(robot)  # the robot's offset priors (robot.toml)
         self.robot = robot
         self.settings = settings
         self._source = source

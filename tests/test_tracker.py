@@ -7,8 +7,8 @@ from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import DEGRADED, FAILED, OK
 from fidex_graph.synthetic.scenes import sample_scene
 from fidex_graph.synthetic.recording import corner_recording
-from fidex_graph.solve.tracker import (BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker,
-                                       TrackedFrame)
+from fidex_graph.solve.policy import PREDICTED_REASON
+from fidex_graph.solve.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, FixedLagTracker, TrackedFrame
 from fidex_graph.synthetic.trajectories import Trajectory, waypoint_trajectory
 from fidex_graph.model.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 

@@ -26,8 +26,9 @@ class EstimatorConfig:
     model_corner_shift: bool = True
     # Prior on that shift (px): it is ~0.6-0.9 px on real detections.
     corner_shift_prior_sigma_px: float = 2.0
-    # Encoder reading noise: backlash (~1 deg free play) plus quantisation (rad).
-    encoder_sigma_rad: float = 0.01
+    # A lone image's reading model has no play variable: its reading sigma covers the backlash (~1 deg
+    # free play) plus quantisation (rad). The trackers model the play (TrackerConfig.reading_at_stop_sigma_rad).
+    reading_with_play_sigma_rad: float = 0.01
     # Prior on each encoder offset (rad), joint order; the gripper's half-turn homing can be 0.8 rad off.
     offset_prior_sigma_rad: tuple[float, ...] = (0.1, 0.1, 0.1, 0.1, 0.1, 0.8)
     # Keeps joints nothing observes defined without biasing observed ones (rad).
@@ -50,7 +51,8 @@ class EstimatorConfig:
     def __post_init__(self):
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, not {self.formulation!r}")
-        positive = ("marker_corner_sigma_px", "recovered_corner_sigma_scale", "corner_shift_prior_sigma_px", "encoder_sigma_rad",
+        positive = ("marker_corner_sigma_px", "recovered_corner_sigma_scale", "corner_shift_prior_sigma_px",
+                    "reading_with_play_sigma_rad",
                     "weak_joint_prior_sigma_rad", "joint_limit_sigma_rad", "huber_k", "outlier_threshold")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -105,7 +107,7 @@ class TrackerConfig:
     # Keeps the play >= 0 (rad): a negative play would swap the stops' names.
     play_floor_sigma_rad: float = 1e-4
     # A reading at a stop: half a tick of quantisation and the link's settling (rad).
-    encoder_sigma_rad: float = 0.002
+    reading_at_stop_sigma_rad: float = 0.002
     # Huber threshold on a reading's whitened residual: a link crossing its play is up to 2 b off a stop.
     encoder_huber_k: float = 2.0
     # A reading that moved more than this since the frame before (rad; two STS3215 ticks) is of a
@@ -132,7 +134,7 @@ class TrackerConfig:
             raise ValueError(f"motion_model must be one of {MOTION_MODELS}, not {self.motion_model!r}")
         positive = ("lag_s", "joint_speed_rad_s", "acceleration_psd", "camera_walk_rad", "camera_walk_m",
                     "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
-                    "play_prior_sigma_rad", "play_floor_sigma_rad", "encoder_sigma_rad", "encoder_huber_k",
+                    "play_prior_sigma_rad", "play_floor_sigma_rad", "reading_at_stop_sigma_rad", "encoder_huber_k",
                     "moving_reading_rad",
                     "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis", "camera_jump_m", "camera_jump_rad")
         for name in positive:

@@ -1,11 +1,12 @@
 """What one image contributes to a graph: the seam the per-frame, fixed-lag and batch solves share.
 
 A caller decides which variables an image's factors act on (`FrameKeys`: the camera pose may be
-the session's one pose or this frame's own; the corner shift this frame's own) and adds the
-image's factors with `add_marker_factor` (and `add_shift_prior`), `add_joint_priors` and, with encoder
-readings and a per-frame calibration, `add_encoder_factors`. The per-frame estimator (fidex_graph.solve.estimator)
-then solves one image; the tracker and the batch smoother tie many images together with their
-own motion and calibration factors (fidex_graph.graph.temporal_factors).
+the session's one pose or this frame's own; the corner shift this frame's own) and adds everything
+the image contributes with `add_frame_factors`: its joint angles with their soft limits, its corner
+shift and its prior, its marker factor. The per-frame estimator (fidex_graph.solve.estimator) adds
+weak joint priors and, with readings, `add_encoder_factors`, and solves one image; the tracker and
+the batch smoother tie many images together with their own motion and calibration factors
+(fidex_graph.graph.temporal_factors).
 """
 
 from __future__ import annotations
@@ -125,13 +126,36 @@ class PosePriorFormulation:
 FORMULATIONS = {f.name: f for f in (CornerFormulation(), PosePriorFormulation())}
 
 
+def add_frame_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, model: RobotModel,
+                      image: ImageData, frame_keys: FrameKeys, config: EstimatorConfig, angles: np.ndarray,
+                      shift_px: float = 0.0, guess_base_T_camera: np.ndarray | None = None,
+                      formulation: str = "corners") -> MarkerFactor | None:
+    """Everything one image contributes, added to `graph`, its new variables to `values`: the joint
+    angles (started at `angles`, brought within the limits) with their soft limits and, when boards
+    were seen, the corner shift (started at `shift_px`) with its prior and the marker factor, the
+    last factor added and returned (None when no board was seen). The camera's, the focal length's
+    and the calibration's variables are the caller's: frames share them.
+
+    The guess matters only to the pose-prior formulation, which picks each board's IPPE pose by it;
+    the tracker and the batch use corners only (they reject wrong detections marker by marker).
+    """
+    for key, angle, lower, upper in zip(frame_keys.joints, angles, model.lower, model.upper):
+        values.insert(key, float(np.clip(angle, lower, upper)))
+    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, frame_keys.joints))
+    if not image.observations:
+        return None
+    if frame_keys.shift is not None:
+        values.insert(frame_keys.shift, float(shift_px))
+        graph.add(gtsam.PriorFactorDouble(frame_keys.shift, 0.0,
+                                          gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
+    return add_marker_factor(graph, model, image, frame_keys, config, guess_base_T_camera, angles, formulation)
+
+
 def add_marker_factor(graph: gtsam.NonlinearFactorGraph, model: RobotModel, image: ImageData,
                       frame_keys: FrameKeys, config: EstimatorConfig, guess_base_T_camera: np.ndarray | None = None,
                       guess_angles: np.ndarray | None = None, formulation: str = "corners") -> MarkerFactor:
-    """The image's marker factor, added to `graph`.
-
-    The guess matters only to the pose-prior formulation, which picks each board's IPPE pose by it.
-    """
+    """The image's marker factor, added to `graph` (also to replace a frame's marker factor once its
+    wrong detections are out)."""
     cache = KinematicsCache(model)
     marker = FORMULATIONS[formulation].factor(model, cache, image, frame_keys, config, guess_base_T_camera,
                                               guess_angles)
@@ -139,19 +163,13 @@ def add_marker_factor(graph: gtsam.NonlinearFactorGraph, model: RobotModel, imag
     return marker
 
 
-def add_shift_prior(graph: gtsam.NonlinearFactorGraph, shift_key: int, config: EstimatorConfig) -> None:
-    """The prior of one image's inward corner shift."""
-    graph.add(gtsam.PriorFactorDouble(shift_key, 0.0,
-                                      gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
-
-
-def add_joint_priors(graph: gtsam.NonlinearFactorGraph, model: RobotModel, joint_keys: tuple[int, ...],
-                     config: EstimatorConfig) -> None:
-    """One frame's soft joint limits, and weak priors that keep joints nothing observes defined."""
+def add_weak_joint_priors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int, ...],
+                          config: EstimatorConfig) -> None:
+    """Priors that keep joints nothing observes defined without biasing observed ones (a lone image,
+    or the first frame of a track)."""
     weak = gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)
     for key in joint_keys:
         graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
-    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, joint_keys))
 
 
 def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int, ...],
@@ -160,7 +178,7 @@ def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int
     (which covers the gear play), and the offsets' prior."""
     if len(config.offset_prior_sigma_rad) != len(joint_keys):
         raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.encoder_sigma_rad)
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.reading_with_play_sigma_rad)
     for j, (joint, offset, reading) in enumerate(zip(joint_keys, offset_keys, readings)):
         graph.add(gtsam.BetweenFactorDouble(offset, joint, float(reading), noise))  # (angle - offset) - reading
         graph.add(gtsam.PriorFactorDouble(offset, float(config.offset_prior_mean_rad[j]),

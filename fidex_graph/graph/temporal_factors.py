@@ -60,7 +60,7 @@ def encoder_play_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.nda
     return residual, jacobian * known[:, None], side
 
 
-def stop_sigmas(encoder_sigma_rad: float, calibration_variance: np.ndarray, play: np.ndarray,
+def stop_sigmas(reading_sigma_rad: float, calibration_variance: np.ndarray, play: np.ndarray,
                 moving: np.ndarray, unseen: np.ndarray) -> np.ndarray:
     """Each joint's stop width (rad) for a frame's readings: the reading's own sigma and what is not
     yet known of its offset and play (`calibration_variance`, rad^2); for a joint whose reading
@@ -70,7 +70,7 @@ def stop_sigmas(encoder_sigma_rad: float, calibration_variance: np.ndarray, play
     whose mixture spreads b, so that the frame tells the offset and the play nothing it cannot
     know."""
     spread = np.where(unseen, np.square(play), np.where(moving, np.square(play) / 3.0, 0.0))
-    return np.sqrt(encoder_sigma_rad**2 + calibration_variance + spread)
+    return np.sqrt(reading_sigma_rad**2 + calibration_variance + spread)
 
 
 def split_sigmas(offset_sigmas: np.ndarray, play_sigmas: np.ndarray, side_counts: np.ndarray, play_prior: float,

@@ -28,18 +28,17 @@ from fidex_graph.graph.block_marginals import Layout, Marginals, marginals as bl
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.solve.estimator import OK, FrameEstimate
+from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.graph.factors import make_joint_limit_factor
-from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
+                                           add_weak_joint_priors)
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
                                                 make_encoder_play_factor, make_state_prior_factor, split_sigmas,
                                                 stop_sigmas)
-from fidex_graph.solve.tracker import judge_smoothed, unseen_joints
+from fidex_graph.solve.policy import (OK, borrowed_camera_covariance, borrowed_focal_sigma, judge_smoothed, lm_params,
+                                      regularised, unseen_joints, without_markers, wrong_detections)
 
-# A camera pose's prior when nothing else fixes it (no base board in a segment): the causal pass's
-# covariance widened by this.
-CAMERA_PRIOR_VARIANCE_SCALE = 100.0
 # A scale's prior (a share of its starting value): wide, so the recording decides.
 SCALE_PRIOR_SHARE = 0.2
 CAMERA_SEGMENT_REASON = "camera moved: a new camera pose from this frame"
@@ -135,11 +134,12 @@ class _Graph:
                 continue
             start = frame if tracking.camera_motion == "moving" else self._surest_camera(frame.camera_segment)
             self.values.insert(key, gtsam.Pose3(start.start_base_T_camera))
-            pose, covariance = priors.get(frame.camera_segment, (start.start_base_T_camera,
-                                                                  start.start_camera_covariance * CAMERA_PRIOR_VARIANCE_SCALE))
+            # The keyframe solve's camera (a window inside a long recording), else the causal pass's, widened.
+            pose, covariance = priors[frame.camera_segment] if frame.camera_segment in priors else \
+                (start.start_base_T_camera, borrowed_camera_covariance(start.start_camera_covariance))
             if tracking.camera_motion == "static" or t == 0:
                 self.graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(pose), gtsam.noiseModel.Gaussian.Covariance(
-                    _regularised(covariance))))
+                    regularised(covariance))))
             if tracking.camera_motion == "moving" and t > 0:
                 dt = frame_interval(frame.stamp, self.frames[t - 1].stamp)
                 sigmas = np.concatenate([np.full(3, tracking.camera_speed_rad_s * dt),
@@ -165,7 +165,7 @@ class _Graph:
         for key, value in zip(self.calibration_keys(), mean):
             self.values.insert(key, float(value))
             means.insert(key, float(value))
-        self.graph.add(make_state_prior_factor(self.calibration_keys(), means, _regularised(covariance)))
+        self.graph.add(make_state_prior_factor(self.calibration_keys(), means, regularised(covariance)))
         self.graph.add(make_joint_limit_factor(np.zeros(self.n), np.full(self.n, np.inf),
                                                self.tracking.play_floor_sigma_rad,
                                                tuple(keys.play_key(j) for j in range(self.n))))
@@ -173,7 +173,8 @@ class _Graph:
     def _add_focal(self) -> None:
         focal = float(max(self.image_size))
         self.values.insert(keys.focal_key(), focal)
-        self.graph.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(1, focal)))
+        self.graph.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(
+            1, borrowed_focal_sigma(focal, None))))
 
     def _image(self, observations: list[BoardObservation]) -> ImageData:
         if self.camera is not None:
@@ -189,29 +190,20 @@ class _Graph:
     def _add_frame(self, t: int, frame: BatchFrame) -> None:
         model, config, tracking = self.model, self.config, self.tracking
         frame_keys = self.frame_keys(t)
-        for key, angle in zip(frame_keys.joints, frame.start_angles):
-            self.values.insert(key, float(angle))
-        self.graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad,
-                                               frame_keys.joints))
+        marker = add_frame_factors(self.graph, self.values, model, self._image(frame.observations), frame_keys, config,
+                                   frame.start_angles)
+        if marker is not None:
+            self.markers[t] = (self.graph.size() - 1, marker)
         constant_velocity = tracking.motion_model == "constant_velocity"
         if constant_velocity:
             self._add_velocity(t, frame)
         if t == 0:
-            weak = gtsam.noiseModel.Isotropic.Sigma(1, config.weak_joint_prior_sigma_rad)
-            for key in frame_keys.joints:
-                self.graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
+            add_weak_joint_priors(self.graph, frame_keys.joints, config)
         elif not constant_velocity:
             noise = gtsam.noiseModel.Isotropic.Sigma(1, tracking.joint_speed_rad_s *
                                                      frame_interval(frame.stamp, self.frames[t - 1].stamp))
             for j in range(self.n):
                 self.graph.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
-        if frame.observations:
-            if frame_keys.shift is not None:
-                self.values.insert(frame_keys.shift, 0.0)
-                add_shift_prior(self.graph, frame_keys.shift, config)
-            index = self.graph.size()
-            self.markers[t] = (index, add_marker_factor(self.graph, model, self._image(frame.observations), frame_keys,
-                                                        config))
         if frame.readings is not None:
             scales = tuple(keys.scale_key(j) for j in range(self.n)) if self.calibration.scales is not None else None
             self.graph.add(make_encoder_play_factor(frame_keys.joints, tuple(keys.offset_key(j) for j in range(self.n)),
@@ -231,7 +223,7 @@ class _Graph:
         """Frame t's stop widths: a joint whose reading moves may be crossing its play, and one no seen
         board moves fits either stop."""
         spread = np.maximum(self.calibration.play, self.tracking.play_prior_rad)  # as the tracker's
-        return stop_sigmas(self.tracking.encoder_sigma_rad, np.zeros(self.n), spread, self._moving(t),
+        return stop_sigmas(self.tracking.reading_at_stop_sigma_rad, np.zeros(self.n), spread, self._moving(t),
                            unseen_joints(self.model, self.frames[t].observations))
 
     def _add_velocity(self, t: int, frame: BatchFrame) -> None:
@@ -257,28 +249,19 @@ class _Graph:
     # -------------------------------------------------------------- solving
 
     def optimise(self, values: gtsam.Values) -> tuple[gtsam.Values, int]:
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.config.max_iterations)
-        params.setRelativeErrorTol(1e-6)
-        params.setAbsoluteErrorTol(1e-10)
-        params.setlambdaUpperBound(1e12)  # as the per-frame solve: see fidex_graph.solve.estimator
-        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, lm_params(self.config))
         return optimizer.optimize(), optimizer.iterations()
 
     def reject_outliers(self, values: gtsam.Values) -> dict[int, list[int]]:
-        """Drop the markers far off the solution from their frames' marker factors, as the per-frame
-        solve does (unless many of a frame's, or most of a board's, are off at once); frame -> ids."""
-        config = self.config
+        """Drop the wrong detections (fidex_graph.solve.policy) from their frames' marker factors; frame -> ids."""
         rejected = {}
         for t, (index, marker) in list(self.markers.items()):
-            outliers = marker.outlier_markers(values, config.outlier_threshold, config.huber_k)
-            count = sum(len(o.marker_ids) for o in marker.observations)
-            if not outliers or len(outliers) > 0.2 * count or any(
-                    sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in marker.observations):
+            outliers = wrong_detections(marker, values, self.config)
+            if not outliers:
                 continue
-            kept = [o2 for o in marker.observations if (o2 := o.without(outliers)) is not None]
             replacement = gtsam.NonlinearFactorGraph()
-            new = add_marker_factor(replacement, self.model, self._image(kept), self.frame_keys(t), config)
+            new = add_marker_factor(replacement, self.model, self._image(without_markers(marker.observations, outliers)),
+                                    self.frame_keys(t), self.config)
             self.graph.replace(index, new.factor)
             self.markers[t] = (index, new)
             rejected[t] = sorted(outliers)
@@ -343,7 +326,7 @@ class _Graph:
                 estimate.offset_sigmas = dict(zip(names, calibration.offset_sigmas.tolist()))
                 estimate.play = dict(zip(names, calibration.play.tolist()))
                 estimate.play_sigmas = dict(zip(names, calibration.play_sigmas.tolist()))
-            judge_smoothed(self.model, self.config, estimate, angles, sigmas, calibration is not None,
+            judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration is not None,
                            self.estimate_focal)
             estimates.append(estimate)
         return BatchResult(estimates, calibration, cameras, iterations, solve_ms)
@@ -374,8 +357,3 @@ class _Graph:
             counts[0] += resting & (sides < 0)
             counts[1] += resting & (sides > 0)
         return counts
-
-
-def _regularised(covariance: np.ndarray) -> np.ndarray:
-    covariance = 0.5 * (covariance + covariance.T)
-    return covariance + 1e-12 * np.eye(len(covariance))

@@ -22,17 +22,17 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.vision.focal import focal_from_boards
 from fidex_graph.graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, MarkerFactor, add_encoder_factors,
-                                           add_joint_priors, add_marker_factor, add_shift_prior)
+                                           add_frame_factors, add_weak_joint_priors)
 from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
                                               link_hypotheses)
 from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve.policy import (DEGRADED, FAILED, FOCAL_REASON, OK, judge, lm_params, without_markers,
+                                      wrong_detections)
 
 log = logging.getLogger(__name__)
 
-OK, DEGRADED, FAILED = "ok", "degraded", "failed"
 # A solve whose corner residuals exceed this RMS in sigmas tries the other starting points.
 ACCEPTABLE_RMS_SIGMAS = 2.0
-MAX_REJECTED_SHARE = 0.2
 # A second solution whose error is within this (half a chi2 of 9) of the best makes the frame ambiguous.
 AMBIGUITY_ERROR = 4.5
 AMBIGUITY_SEPARATION_RAD = np.radians(1.0)
@@ -111,7 +111,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     if estimate_focal:
         focal = focal_from_boards(observations, width, height) or float(max(width, height))
         camera_matrix = CameraIntrinsics.pinhole(focal, width, height).camera_matrix
-        reasons.append("intrinsics unknown: focal length estimated from the boards")
+        reasons.append(FOCAL_REASON)
         if not FORMULATIONS[config.formulation].refines_focal:
             reasons.append(f"{config.formulation} cannot refine the focal length: corner factors used")
             config = replace(config, formulation="corners")
@@ -134,14 +134,12 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     rivals = [s for s in solutions if s is not best and s.error - best.error < AMBIGUITY_ERROR
               and np.max(np.abs(s.angles() - best.angles())) > AMBIGUITY_SEPARATION_RAD]
     # Markers far off the solution are wrong detections: drop them and solve again from there.
-    outliers = best.marker.outlier_markers(best.values, config.outlier_threshold, config.huber_k) \
-        if problem.formulation.finds_outlier_markers else set()
-    rejected = []
-    # Many markers off at once means a wrong solution, not wrong detections.
-    if outliers and len(outliers) <= MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in observations):
-        rejected = sorted(outliers)
-        kept = [o2 for o in observations if (o2 := o.without(outliers)) is not None]
-        problem = _problem(model, config, kept, camera_matrix, estimate_focal, readings)
+    outliers = wrong_detections(best.marker, best.values, config) if problem.formulation.finds_outlier_markers \
+        else set()
+    rejected = sorted(outliers)
+    if outliers:
+        problem = _problem(model, config, without_markers(observations, outliers), camera_matrix, estimate_focal,
+                           readings)
         solutions.append(best := _solve(problem, best.as_guess()))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)
@@ -235,31 +233,17 @@ def _solve(problem: _Problem, guess: InitialGuess) -> _Solution:
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     values.insert(frame_keys.camera, gtsam.Pose3(guess.base_T_camera))
-    for key, angle, lower, upper in zip(frame_keys.joints, guess.angles, model.lower, model.upper):
-        values.insert(key, float(np.clip(angle, lower, upper)))
     if frame_keys.focal is not None:
         values.insert(frame_keys.focal, float(problem.image.camera_matrix[0, 0]))
-    if frame_keys.shift is not None:
-        values.insert(frame_keys.shift, 0.0)
-    add_joint_priors(graph, model, frame_keys.joints, config)
+    marker = add_frame_factors(graph, values, model, problem.image, frame_keys, config, guess.angles,
+                               guess_base_T_camera=guess.base_T_camera, formulation=config.formulation)
+    add_weak_joint_priors(graph, frame_keys.joints, config)
     if problem.encoders is not None:
         offset_keys = tuple(keys.offset_key(j) for j in range(len(model.joints)))
         for key, angle, reading in zip(offset_keys, guess.angles, problem.encoders):
             values.insert(key, float(angle - reading))
         add_encoder_factors(graph, frame_keys.joints, offset_keys, problem.encoders, config)
-    marker = add_marker_factor(graph, model, problem.image, frame_keys, config, guess.base_T_camera, guess.angles,
-                               config.formulation)
-    if frame_keys.shift is not None:
-        add_shift_prior(graph, frame_keys.shift, config)
-
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(1e-5)
-    params.setAbsoluteErrorTol(1e-10)
-    # Corner Jacobians are ~1e3 per radian in sigmas: the default lambda ceiling (1e5) stays in the
-    # Gauss-Newton regime and gives up far from the solution instead of shortening the step.
-    params.setlambdaUpperBound(1e12)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(config))
     start = time.perf_counter()
     result = optimizer.optimize()
     lm_ms = _ms(start)
@@ -347,7 +331,7 @@ class _Covariance:
 
 def _judge(problem: _Problem, solution: _Solution, estimate: FrameEstimate, angles, sigmas) -> None:
     """Turn what the solve saw into a status and reasons; the numbers stay in the estimate."""
-    model, config = problem.model, problem.config
+    model = problem.model
     seen_links = {o.board.link for o in problem.observations}
     if model.root not in seen_links:
         first = model.joint_names[0]  # the joint turning about the base, whose angle trades off against the camera
@@ -355,18 +339,10 @@ def _judge(problem: _Problem, solution: _Solution, estimate: FrameEstimate, angl
             estimate.reasons.append(f"no base board and no encoder prior: camera-{first} gauge unobservable")
         else:
             estimate.reasons.append(f"no base board: camera pose rests on the {first} encoder")
-    unobserved = [name for name, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
-    if unobserved:
-        source = "encoder + offset prior" if problem.encoders is not None else "nothing"
-        estimate.reasons.append(f"unobserved joints {', '.join(unobserved)} (constrained by {source})")
-    estimate.unobserved_joints = unobserved
-    at_limit = [name for name, a, lo, hi in zip(model.joint_names, angles, model.lower, model.upper)
-                if a < lo + config.at_limit_margin_rad or a > hi - config.at_limit_margin_rad]
-    if at_limit:
-        estimate.reasons.append(f"joints at a limit: {', '.join(at_limit)}")
+    then = []
     if not solution.converged:
-        estimate.reasons.append(f"LM not converged after {solution.iterations} iterations")
+        then.append(f"LM not converged after {solution.iterations} iterations")
     if solution.rms_sigmas > 3 * ACCEPTABLE_RMS_SIGMAS:
-        estimate.reasons.append(f"corner residuals {solution.rms_sigmas:.1f} sigma RMS: model or detections off")
-    if estimate.reasons:
-        estimate.status = DEGRADED
+        then.append(f"corner residuals {solution.rms_sigmas:.1f} sigma RMS: model or detections off")
+    judge(estimate, model, problem.config, angles, sigmas,
+          "encoder + offset prior" if problem.encoders is not None else "nothing", then)

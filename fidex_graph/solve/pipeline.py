@@ -46,11 +46,11 @@ class FrameResult:
 class FramePipeline:
     """Holds what is reused across frames: robot, intrinsics, detector and settings."""
 
-    def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig = EstimatorConfig(),
+    def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig | None = None,
                  refinement: str = "contour"):
         self.robot = robot
         self.camera = camera
-        self.config = config
+        self.config = config or EstimatorConfig.for_robot(robot)  # the robot's offset priors (robot.toml)
         self.detector = make_detector(robot.spec, refinement)
 
     def observe(self, image: np.ndarray) -> ImageObservations:
@@ -82,10 +82,10 @@ class TrackingPipeline(FramePipeline):
     """Stamped frames in time order through the fixed-lag tracker, with guided detection."""
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, image_size: tuple[int, int],
-                 config: EstimatorConfig = EstimatorConfig(), tracking: TrackerConfig = TrackerConfig(),
+                 config: EstimatorConfig | None = None, tracking: TrackerConfig = TrackerConfig(),
                  refinement: str = "contour", guided: bool = True):
         super().__init__(robot, camera, config, refinement)
-        self.tracker = FixedLagTracker(robot.model, camera, image_size, config, tracking)
+        self.tracker = FixedLagTracker(robot.model, camera, image_size, self.config, tracking)
         self.guided = guided
 
     def process_at(self, image: np.ndarray, stamp: float, encoders: dict[str, float] | None = None) -> FrameResult:

@@ -26,7 +26,8 @@ from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FAILED, FrameEstimate
 from fidex_graph.solve.pipeline import FrameResult, ImageObservations, TrackingPipeline
 from fidex_graph.model.robots import Robot
-from fidex_graph.solve.tracker import BUMP_REASON, CAMERA_SETTLED_M, MISFIT_REASON, unseen_joints
+from fidex_graph.solve.policy import CAMERA_SETTLED_M, unseen_joints
+from fidex_graph.solve.tracker import BUMP_REASON, MISFIT_REASON
 
 READING_UNITS = ("rad", "dataset")
 KNOWN_SCALE_SHARE = 1e-6  # a scale taken as exactly a degree keeps this share of itself as its sigma
@@ -66,11 +67,11 @@ class SmoothedEpisode:
 
 class EpisodeSmoother:
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, image_size: tuple[int, int],
-                 options: SmoothingOptions = SmoothingOptions(), config: EstimatorConfig = EstimatorConfig(),
+                 options: SmoothingOptions = SmoothingOptions(), config: EstimatorConfig | None = None,
                  tracking: TrackerConfig = TrackerConfig()):
         self.robot, self.camera, self.image_size = robot, camera, image_size
-        self.options, self.config, self.tracking = options, config, tracking
         self._pipeline = TrackingPipeline(robot, camera, image_size, config, tracking, guided=options.guided)
+        self.options, self.config, self.tracking = options, self._pipeline.config, tracking
         self._results: list[FrameResult] = []
         self._observations, self._stamps, self._readings, self._segments = [], [], [], []
         self._segment = 0

@@ -32,9 +32,12 @@ from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
-from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, FrameEstimate, encoder_vector, estimate_frame
+from fidex_graph.solve.estimator import FrameEstimate, encoder_vector, estimate_frame
 from fidex_graph.graph.factors import make_joint_limit_factor
-from fidex_graph.graph.frame_graph import FrameKeys, ImageData, MarkerFactor, add_marker_factor, add_shift_prior
+from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
+                                           add_weak_joint_priors)
+from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
+                                      judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections)
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
                                                 make_encoder_play_factor, make_state_prior_factor, split_sigmas,
@@ -47,20 +50,10 @@ from fidex_graph.graph.window_smoother import WindowSmoother
 RELINEARIZE_THRESHOLD = 1e-3
 # The lone solve is trusted over the track when its corners fit within this (RMS, sigmas).
 LONE_FIT_RMS_SIGMAS = 2.0
-# Many markers off at once means a wrong state, not wrong detections (as in the per-frame solve).
-MAX_REJECTED_SHARE = 0.2
-# At a (re)start the lone solve's camera covariance is widened by this: its corners enter the smoother too...
-START_CAMERA_VARIANCE_SCALE = 100.0
-# ...and kept within 1 rad and 1 m (1-sigma): wider says nothing more and leaves the system ill-conditioned
-# (a frame without the base board or readings places the camera only up to a turn about the pan axis).
-START_CAMERA_MAX_VARIANCE = 1.0
 # A lone solve places the camera well enough to tell a bump when its 1-sigma is within these (rad, m).
 BUMP_CAMERA_SIGMA = (0.02, 0.02)
 # So many frames after a (re)start the track is settled enough to tell wrong detections by their misfit.
 SETTLING_FRAMES = 5
-# A camera pose less certain than this (1-sigma translation, m) is said to be settling.
-CAMERA_SETTLED_M = 2e-3
-PREDICTED_REASON = "no boards seen: predicted from the motion model"
 BUMP_REASON = "camera moved: its pose re-estimated from this frame"
 LOST_REASON = "track lost: re-initialised from this frame"
 NUMERIC_RESTART_REASON = "the window's linear system was indeterminate: re-initialised from this frame"
@@ -156,7 +149,7 @@ class FixedLagTracker:
             base_T_camera, camera_covariance = carried.base_T_camera, carried.camera_covariance
         else:
             base_T_camera = lone.base_T_camera
-            camera_covariance = _bounded(lone.camera_covariance * START_CAMERA_VARIANCE_SCALE, START_CAMERA_MAX_VARIANCE)
+            camera_covariance = borrowed_camera_covariance(lone.camera_covariance)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
         params.relinearizeSkip = 1
@@ -176,10 +169,8 @@ class FixedLagTracker:
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
         factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
-                                           gtsam.noiseModel.Gaussian.Covariance(_regularised(camera_covariance))))
-        weak = gtsam.noiseModel.Isotropic.Sigma(1, self.config.weak_joint_prior_sigma_rad)
-        for key in self._joint_keys(t):
-            factors.add(gtsam.PriorFactorDouble(key, 0.0, weak))
+                                           gtsam.noiseModel.Gaussian.Covariance(regularised(camera_covariance))))
+        add_weak_joint_priors(factors, self._joint_keys(t), self.config)
         if self.tracking.motion_model == "constant_velocity":
             still = gtsam.noiseModel.Isotropic.Sigma(1, self.tracking.joint_speed_rad_s)
             for j in range(self._n):
@@ -189,7 +180,7 @@ class FixedLagTracker:
             focal = carried.focal or float(lone.camera_matrix[0, 0])
             values.insert(keys.focal_key(), focal)
             factors.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(
-                1, 10 * (lone.focal_sigma_px or focal))))
+                1, borrowed_focal_sigma(focal, lone.focal_sigma_px))))
         if readings is not None or carried.calibration_mean is not None:
             self._add_calibration(factors, values, t)
         angles = np.array([lone.joints[n] for n in self.model.joint_names])
@@ -213,7 +204,7 @@ class FixedLagTracker:
         for key, value in zip((*offset_keys, *play_keys), mean):
             values.insert(key, float(value))
             prior_means.insert(key, float(value))
-        factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, _regularised(covariance)))
+        factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, regularised(covariance)))
         self._add_play_floor(factors, play_keys)
         self._calibration_segment = t
         self._has_calibration = True
@@ -339,19 +330,12 @@ class FixedLagTracker:
     def _add_frame(self, factors, values, t: int, frame: TrackedFrame, readings, angles: np.ndarray,
                    shift: float) -> int | None:
         """Frame t's variables (at `angles`) and factors; the marker factor's position among `factors`."""
-        model, config = self.model, self.config
-        joint_keys = self._joint_keys(t)
-        for key, angle, lower, upper in zip(joint_keys, angles, model.lower, model.upper):
-            values.insert(key, float(np.clip(angle, lower, upper)))
-        factors.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, joint_keys))
+        model, joint_keys = self.model, self._joint_keys(t)
+        marker = add_frame_factors(factors, values, model, self._image(frame.observations), self._frame_keys(t),
+                                   self.config, angles, shift)
         marker_index = None
-        if frame.observations:
-            frame_keys = self._frame_keys(t)
-            if frame_keys.shift is not None:
-                values.insert(frame_keys.shift, float(shift))
-                add_shift_prior(factors, frame_keys.shift, config)
-            marker_index = factors.size()
-            self._marker = add_marker_factor(factors, model, self._image(frame.observations), frame_keys, config)
+        if marker is not None:
+            marker_index, self._marker = factors.size() - 1, marker
         if readings is not None:
             factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(self._calibration_segment),
                                                  self._play_keys(self._calibration_segment), readings,
@@ -372,7 +356,7 @@ class FixedLagTracker:
         # Spread by at least the prior play: were it a small estimate's, frames whose side nothing tells
         # would fit either side and pull the play smaller still.
         spread = np.maximum(self._play_estimate, tracking.play_prior_rad)
-        return stop_sigmas(tracking.encoder_sigma_rad, unknown, spread, moving, unseen)
+        return stop_sigmas(tracking.reading_at_stop_sigma_rad, unknown, spread, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
@@ -388,20 +372,13 @@ class FixedLagTracker:
         return kept + self._shared_keys()
 
     def _reject_outliers(self, frame: TrackedFrame, t: int, marker: MarkerFactor, index: int) -> MarkerFactor:
-        """Markers far off the updated fit are wrong detections: the frame's marker factor without them.
-
-        Not when many are off at once, nor when most of one board's are: a board off as a whole
-        means its link's angles are wrong (the fit then shows it), not its detections.
-        """
-        config = self.config
-        outliers = marker.outlier_markers(self._values_of(marker), config.outlier_threshold, config.huber_k)
-        if not outliers or len(outliers) > MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in marker.observations):
+        """The frame's marker factor without its wrong detections (fidex_graph.solve.policy), if any."""
+        outliers = wrong_detections(marker, self._values_of(marker), self.config)
+        if not outliers:
             return marker
-        if any(sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in marker.observations):
-            return marker
-        kept = [o2 for o in marker.observations if (o2 := o.without(outliers)) is not None]
         replacement = gtsam.NonlinearFactorGraph()
-        marker = add_marker_factor(replacement, self.model, self._image(kept), self._frame_keys(t), config)
+        marker = add_marker_factor(replacement, self.model, self._image(without_markers(marker.observations, outliers)),
+                                   self._frame_keys(t), self.config)
         self._update(replacement, gtsam.Values(), frame.stamp, [index])
         self._rejected = sorted(outliers)
         return marker
@@ -411,7 +388,7 @@ class FixedLagTracker:
         tracked = gtsam.Pose3(self._camera_estimate())
         difference = gtsam.Pose3.Logmap(tracked.inverse() * gtsam.Pose3(lone.base_T_camera))
         covariance = lone.camera_covariance + self._window.isam.marginalCovariance(keys.camera_key(self._camera_segment))
-        distance = float(np.sqrt(difference @ np.linalg.solve(_regularised(covariance), difference)))
+        distance = float(np.sqrt(difference @ np.linalg.solve(regularised(covariance), difference)))
         return distance > self.tracking.bump_mahalanobis
 
     # -------------------------------------------------------------- reading the state
@@ -473,7 +450,7 @@ class FixedLagTracker:
                                                       self.tracking.play_prior_rad, self.tracking.split_frames)
             estimate.offset_sigmas = dict(zip(names, offset_sigmas.tolist()))
             estimate.play_sigmas = dict(zip(names, play_sigmas.tolist()))
-        judge_smoothed(self.model, self.config, estimate, angles, sigmas, self._has_calibration, self._estimate_focal)
+        judge_smoothed(estimate, self.model, self.config, angles, sigmas, self._has_calibration, self._estimate_focal)
         return estimate
 
     def _count_sides(self, frame: TrackedFrame, angles: np.ndarray, offsets: np.ndarray) -> None:
@@ -549,51 +526,7 @@ class FixedLagTracker:
         return out
 
 
-def unseen_joints(model: RobotModel, observations: list[BoardObservation]) -> np.ndarray:
-    """(n,) bool: the joints that move none of the observed boards."""
-    seen = np.zeros(len(model.joints), bool)
-    for observation in observations:
-        seen |= model.depends_on(observation.board.link)
-    return ~seen
-
-
-def judge_smoothed(model: RobotModel, config: EstimatorConfig, estimate: FrameEstimate, angles: np.ndarray,
-                   sigmas: np.ndarray, has_readings: bool, estimate_focal: bool) -> None:
-    """A smoothed frame's status and reasons, from what the smoother made of it."""
-    if estimate.predicted:
-        estimate.reasons.insert(0, PREDICTED_REASON)
-    if estimate_focal:
-        estimate.reasons.append("intrinsics unknown: focal length estimated from the boards")
-    unobserved = [n for n, s in zip(model.joint_names, sigmas) if s > config.unobserved_sigma_rad]
-    if unobserved:
-        source = "encoder + offset prior" if has_readings else "the motion model"
-        estimate.reasons.append(f"unobserved joints {', '.join(unobserved)} (constrained by {source})")
-    estimate.unobserved_joints = unobserved
-    at_limit = [n for n, a, lo, hi in zip(model.joint_names, angles, model.lower, model.upper)
-                if a < lo + config.at_limit_margin_rad or a > hi - config.at_limit_margin_rad]
-    if at_limit:
-        estimate.reasons.append(f"joints at a limit: {', '.join(at_limit)}")
-    camera_sigma_m = float(np.sqrt(np.trace(estimate.camera_covariance[3:, 3:])))
-    if camera_sigma_m > CAMERA_SETTLED_M:
-        estimate.reasons.append(f"camera pose uncertain ({camera_sigma_m * 1e3:.1f} mm): not settled since it moved, "
-                                "or no board fixes it")
-    if estimate.reasons:
-        estimate.status = DEGRADED
-
-
 def _places_camera(lone: FrameEstimate) -> bool:
     """Whether a lone solve fixes the camera well enough to say it moved."""
     sigmas = np.sqrt(np.maximum(np.diag(lone.camera_covariance), 0.0))
     return bool(np.all(sigmas[:3] <= BUMP_CAMERA_SIGMA[0]) and np.all(sigmas[3:] <= BUMP_CAMERA_SIGMA[1]))
-
-
-def _bounded(covariance: np.ndarray, max_variance: float) -> np.ndarray:
-    """The covariance with its eigenvalues clipped to `max_variance`."""
-    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
-    return (vectors * np.minimum(values, max_variance)) @ vectors.T
-
-
-def _regularised(covariance: np.ndarray) -> np.ndarray:
-    """A covariance made safely positive definite for a noise model (symmetrised, tiny ridge)."""
-    covariance = 0.5 * (covariance + covariance.T)
-    return covariance + 1e-12 * np.eye(len(covariance))

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from fidex_graph.vision.camera import load_camera_yaml
-from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.config import TrackerConfig
 from fidex_graph.solve.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
 from fidex_graph.model.robots import load_robot
@@ -61,7 +61,7 @@ def smooth_episode(job: EpisodeJob, progress: Callable[[int], None] = lambda don
     episode = job.episode
     options = SmoothingOptions(causal=job.causal, reading_units=episode.reading_units)
     tracking = TrackerConfig(camera_motion=job.camera_motion, lag_s=job.lag_s)
-    smoother = EpisodeSmoother(robot, camera, episode.size, options, EstimatorConfig(), tracking)
+    smoother = EpisodeSmoother(robot, camera, episode.size, options, tracking=tracking)
     columns = reading_columns(episode, robot.model.joint_names)
     for frame, seen in _observed(episode, smoother):
         smoother.add(frame.image, frame.stamp, _in_joint_order(frame.readings, columns), seen)

@@ -11,7 +11,8 @@ from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.solve.estimator import DEGRADED, FAILED, OK
 from fidex_graph.synthetic.scenes import TICKS_PER_TURN, Scene, project_corners, sample_scene
 from fidex_graph.synthetic.recording import CornerRecording, RecordedFrame, corner_recording, play_sides
-from fidex_graph.solve.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, PREDICTED_REASON, FixedLagTracker, TrackedFrame
+from fidex_graph.solve.policy import PREDICTED_REASON
+from fidex_graph.solve.tracker import BUMP_REASON, NUMERIC_RESTART_REASON, FixedLagTracker, TrackedFrame
 from fidex_graph.synthetic.trajectories import Trajectory, waypoint_trajectory
 from fidex_graph.model.transforms import invert, make_transform, rotation_angle, axis_angle_to_matrix
 

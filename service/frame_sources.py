@@ -62,11 +62,16 @@ class FrameSource(ABC):
 
 
 class VideoSource(FrameSource):
-    """An OpenCV VideoCapture: a device index ("0"), a video file, or a stream URL."""
+    """An OpenCV VideoCapture: a device index ("0"), a video file, or a stream URL.
+
+    A device's or a stream's frames are stamped when they are read; a file's by the video's own
+    clock from the first read, so the tracker's motion model sees the recording's frame interval,
+    not the decoding speed."""
 
     def __init__(self, spec: str, camera: CameraIntrinsics | None):
         self.camera = camera
         target = int(spec) if spec.isdigit() else spec
+        self._is_file = isinstance(target, str) and "://" not in target and os.path.isfile(target)
         # OpenCV reports a failed open through its own stderr warnings; the SourceError says it once.
         try:
             with opencv_log_silenced():
@@ -74,6 +79,7 @@ class VideoSource(FrameSource):
                 opened = self._capture.isOpened()
                 ok, self._first = self._capture.read() if opened else (False, None)
             self._first_stamp = time.time()
+            self._first_position_ms = self._capture.get(cv2.CAP_PROP_POS_MSEC) if ok else 0.0
         except cv2.error as err:
             raise SourceError(f"camera source {spec!r}: {err.err}") from None
         if not opened or not ok:
@@ -93,7 +99,12 @@ class VideoSource(FrameSource):
             frame, self._first = self._first, None
             return Frame(frame, self._first_stamp)
         ok, frame = self._capture.read()
-        return Frame(frame, time.time()) if ok else None
+        if not ok:
+            return None
+        if self._is_file:  # the frame's own position in the video (ms), which OpenCV gives after the read
+            position_ms = self._capture.get(cv2.CAP_PROP_POS_MSEC) - self._first_position_ms
+            return Frame(frame, self._first_stamp + position_ms / 1e3)
+        return Frame(frame, time.time())
 
     def close(self) -> None:
         self._capture.release()

@@ -199,6 +199,21 @@ def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):
         VideoSource(str(path), CameraIntrinsics.pinhole(900.0, 1280, 720))
 
 
+def test_a_video_files_frames_are_stamped_by_its_own_clock(tmp_path):
+    """Read as fast as it decodes, a 10 fps file's frames are still 0.1 s apart (the tracker's motion
+    model takes its dt from the stamps), the first at the time it was opened."""
+    path = tmp_path / "ten_fps.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for k in range(5):
+        writer.write(np.full((48, 64, 3), 40 * k, np.uint8))
+    writer.release()
+    opened = time.time()
+    with VideoSource(str(path), None) as source:
+        stamps = [frame.stamp for frame in iter(source.read, None)]
+    assert len(stamps) == 5 and opened <= stamps[0] <= time.time()
+    np.testing.assert_allclose(np.diff(stamps), 0.1, atol=1e-6)
+
+
 def run_fidex(*argv, timeout=60):
     return subprocess.run([sys.executable, "-m", "fidex.tools.cli", *argv], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, "MUJOCO_GL": "egl"})

@@ -76,9 +76,6 @@ class CameraIntrinsics:
         out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.camera_matrix, self.distortion)
         return out.reshape(-1, 2)
 
-    def with_size(self, width: int, height: int) -> "CameraIntrinsics":
-        return CameraIntrinsics(self.camera_matrix, self.distortion, width, height)
-
 
 def load_camera_yaml(path: Path) -> CameraIntrinsics:
     """Intrinsics from an OpenCV calibration YAML; CameraError naming the file for anything else."""

@@ -4,7 +4,9 @@ At `rate_hz` it reads the servos and publishes an EncoderMessage on `fidex/<robo
 Each CommandMessage on `fidex/<robot>/command` passes through safety.safe_command before it
 reaches the device; a refused one is logged and nothing is sent. A safety.Watchdog fed by the
 command stream and by the estimator's liveliness token (`fidex/<robot>/alive/estimator`) makes
-the arm hold its position (the current reading sent once as its target) when either goes quiet.
+the arm hold its position when either goes quiet: each joint's last target is sent once more, not
+its reading, since a servo under load rests short of its target by a steady error (~0.03 rad on
+the SO-100's elbow), and the reading as the new target would let the arm sag by that error again.
 The service holds the liveliness token `fidex/<robot>/alive/actuator` while it runs.
 
 Frames: readings are published as the device gives them, in its calibrated frame, and command
@@ -80,6 +82,7 @@ class ActuatorService:
         self.offsets: dict[str, float] = {}  # rad, the latest accepted estimator offsets, per joint
         with self._lock:
             self._reading = device.read()
+        self._targets = dict(self._reading)  # rad, every joint's latest target: connect() holds the present position
         name = robot.name
         with contextlib.ExitStack() as declared:
             self._publisher = session.declare_publisher(
@@ -118,6 +121,8 @@ class ActuatorService:
                 return None
             if self._device_error is not None:
                 self._device_error = None
+                # The arm may have been moved or powered down meanwhile: hold where it is now.
+                self._targets = dict(self._reading)
                 self._hold("the device answers again: holding position", logging.WARNING)
             message = EncoderMessage(self.robot.name, stamp, self._seq, self._reading)
             self._seq += 1
@@ -140,9 +145,9 @@ class ActuatorService:
         return done
 
     def _hold(self, why: str, level: int = logging.WARNING) -> None:
-        """Send the latest reading as every joint's target (lock held)."""
+        """Send every joint's latest target again (lock held)."""
         try:
-            self._device.send(self._reading)
+            self._device.send(self._targets)
         except DeviceError as err:  # the next step reads again, and holds once the device answers
             log.error("could not hold position: %s", err)
             self._device_error = str(err)
@@ -186,6 +191,7 @@ class ActuatorService:
             except (DeviceError, ValueError) as err:
                 log.error("command %d not sent: %s", command.seq, err)
                 return
+            self._targets.update(safe.sent)
             self._last_sent_s = now
             self._holding = False
 

@@ -189,6 +189,36 @@ def test_stale_commands_hold_the_position(so100, peers, caplog):
     assert any("holding position" in r.message and "command" in r.message for r in caplog.records)
 
 
+class LoadedArm(RecordingArm):
+    """A servo under load: its reading rests SAG_RAD short of (below) each target."""
+
+    SAG_RAD = 0.03
+
+    def send(self, targets: Mapping[str, float]):
+        targets = checked_targets(targets, self.joint_names)
+        self.sent.append(targets)
+        self.positions.update({name: value - self.SAG_RAD for name, value in targets.items()})
+        return targets
+
+
+def test_a_hold_keeps_the_targets_so_a_loaded_arm_does_not_sag(so100, peers):
+    """Sending the reading as the hold's target would move a loaded joint down by its sag once more."""
+    service_side, client_side = peers
+    limits = SafetyLimits.from_robot(so100, command_stale_after_s=0.2, estimate_stale_after_s=float("inf"))
+    start = middle(so100)
+    arm = LoadedArm(so100.model.joint_names, start)
+    send = commander(client_side)
+    with ActuatorService(service_side, so100, arm, limits) as service, Running(service):
+        assert wait_until(lambda: send({"elbow_flex": start["elbow_flex"] + 0.05}) or arm.sent)
+        assert wait_until(lambda: len(arm.sent[-1]) == len(so100.model.joint_names))  # commands stopped: the hold
+        time.sleep(0.3)
+    commanded = [sent for sent in arm.sent if len(sent) == 1][-1]  # the last step toward the goal that passed
+    held = [sent for sent in arm.sent if len(sent) > 1]
+    assert commanded["elbow_flex"] > start["elbow_flex"] + LoadedArm.SAG_RAD / 2  # the arm did move up
+    assert held[0] == {**start, **commanded}
+    assert arm.read()["elbow_flex"] == pytest.approx(commanded["elbow_flex"] - LoadedArm.SAG_RAD)  # where it was left
+
+
 def test_commands_wait_for_the_estimators_liveliness_token(so100, peers):
     service_side, client_side = peers
     limits = SafetyLimits.from_robot(so100)

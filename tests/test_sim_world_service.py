@@ -83,8 +83,10 @@ def test_frames_arrive_with_the_cameras_intrinsics_and_the_source_waits_out_a_ca
         deadline = time.monotonic() + 10
         while "has gone" not in caplog.text:  # the frames already on their way, then the camera is said gone
             assert time.monotonic() < deadline, "the source did not notice the camera had gone"
-            threading.Timer(0.5, stop.set).start()
+            timer = threading.Timer(0.5, stop.set)  # a read waits for a frame until stopped
+            timer.start()
             source.read()
+            timer.cancel()  # a read that returned a frame in flight leaves no stop pending for the next
             stop.clear()
         again = WorldThread(so100, service_side)  # a camera back on the same key: the same source reads on
         try:

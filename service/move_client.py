@@ -74,6 +74,7 @@ class ZenohArm:
         self._goal: dict[str, float] = {}  # rad, command frame: where each commanded joint is going
         self._setpoint: dict[str, float] = {}  # rad, command frame: what the stream sends now
         self._seq = 0
+        self._sent: list[float] = []  # monotonic times of the latest commands put, recent first
         self._stop = threading.Event()
         self._publisher = session.declare_publisher(protocol.command_key(robot), encoding=protocol.encoding(
             CommandMessage))
@@ -109,6 +110,9 @@ class ZenohArm:
                     self._seq += 1
                     self._state.notify_all()
                 self._publisher.put(message.to_json())
+                with self._state:
+                    self._sent.insert(0, time.monotonic())
+                    del self._sent[200:]
             except Exception:  # the stream is the arm's keep-alive: log and go on, once per outage
                 if not failing:
                     log.exception("could not send a command on %s; retrying every tick",
@@ -158,7 +162,9 @@ class ZenohArm:
 
     def settle(self) -> bool:
         """Wait until the ramp has reached the goal, then until no reading moved more than the
-        tolerance over the window; False when that takes more than timeout_s after the ramp."""
+        tolerance over a window in which the goal went out at least twice; False when that takes
+        more than timeout_s after the ramp. (Readings alone stand still whenever no command reaches
+        the actuator, as on a loaded machine: still readings without commands are no rest.)"""
         with self._state:
             # The ramp takes (farthest joint) / speed; twice that plus the timeout covers a slow thread.
             farthest_rad = max((abs(goal - self._setpoint[name]) for name, goal in self._goal.items()), default=0.0)
@@ -170,10 +176,11 @@ class ZenohArm:
         time.sleep(self._rest_window)  # let the last step reach the servos first
         while time.monotonic() - start < self._timeout:
             with self._state:
-                recent = [positions for arrival, positions in self._readings
-                          if arrival > time.monotonic() - self._rest_window]
-            if len(recent) >= 2 and all(abs(a[name] - recent[0][name]) <= self._rest_tolerance
-                                        for a in recent for name in recent[0]):
+                since = time.monotonic() - self._rest_window
+                recent = [positions for arrival, positions in self._readings if arrival > since]
+                commanded = sum(sent > since for sent in self._sent)
+            if commanded >= 2 and len(recent) >= 2 and all(abs(a[name] - recent[0][name]) <= self._rest_tolerance
+                                                           for a in recent for name in recent[0]):
                 return True
             time.sleep(0.02)
         if not self._readings:

@@ -20,7 +20,8 @@ from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation, PoseHypothesis, refined_pose
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
-                                       make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
+                                       insert_double, make_corner_factor, make_joint_limit_factor,
+                                       make_pose_prior_factor)
 from fidex_graph.graph.initialisation import pose_mismatch
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
@@ -51,6 +52,24 @@ class ImageData:
     hypotheses: tuple[list[PoseHypothesis], ...] = ()  # per observation, IPPE poses (pose-prior formulation)
 
 
+@dataclass(frozen=True)
+class MarkerFit:
+    """A marker factor evaluated once at some values: what the solves judge its fit by."""
+
+    residual: np.ndarray  # whitened blocks under the robust loss, stacked: squared norm = 2 x the error
+    marker_ids: np.ndarray  # the marker of each block (corner factors) or of each observation's markers
+
+    @property
+    def chi2(self) -> float:
+        """Sum of squared whitened residuals under the robust loss."""
+        return float(self.residual @ self.residual)
+
+    def outlier_markers(self, threshold: float, huber_k: float) -> set[int]:
+        """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
+        norms = np.linalg.norm(self.residual.reshape(len(self.marker_ids), -1), axis=1)
+        return set(self.marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
+
+
 @dataclass
 class MarkerFactor:
     """An image's marker factor and the observations its residual blocks come from, in order."""
@@ -59,9 +78,14 @@ class MarkerFactor:
     observations: list[BoardObservation]
     block_rows: int  # residual rows per block: 8 per marker (corners) or 6 per board (pose priors)
 
+    def fit(self, values: gtsam.Values) -> MarkerFit:
+        """The factor evaluated at `values` (which may hold more variables than its own)."""
+        return MarkerFit(np.asarray(self.factor.unwhitenedError(values), float),
+                         np.array([i for o in self.observations for i in o.marker_ids]))
+
     def chi2(self, values: gtsam.Values) -> float:
         """Sum of squared whitened residuals under the robust loss (2 x the factor's error)."""
-        return 2.0 * self.factor.error(values)
+        return self.fit(values).chi2
 
     @property
     def rows(self) -> int:
@@ -69,9 +93,7 @@ class MarkerFactor:
 
     def outlier_markers(self, values: gtsam.Values, threshold: float, huber_k: float) -> set[int]:
         """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
-        marker_ids = np.array([i for o in self.observations for i in o.marker_ids])
-        norms = np.linalg.norm(self.factor.unwhitenedError(values).reshape(len(marker_ids), -1), axis=1)
-        return set(marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
+        return self.fit(values).outlier_markers(threshold, huber_k)
 
 
 class CornerFormulation:
@@ -140,12 +162,12 @@ def add_frame_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, m
     the tracker and the batch use corners only (they reject wrong detections marker by marker).
     """
     for key, angle, lower, upper in zip(frame_keys.joints, angles, model.lower, model.upper):
-        values.insert(key, float(np.clip(angle, lower, upper)))
+        insert_double(values, key, np.clip(angle, lower, upper))
     graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, frame_keys.joints))
     if not image.observations:
         return None
     if frame_keys.shift is not None:
-        values.insert(frame_keys.shift, float(shift_px))
+        insert_double(values, frame_keys.shift, shift_px)
         graph.add(gtsam.PriorFactorDouble(frame_keys.shift, 0.0,
                                           gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
     return add_marker_factor(graph, model, image, frame_keys, config, guess_base_T_camera, angles, formulation)

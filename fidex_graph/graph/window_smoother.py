@@ -22,6 +22,7 @@ import gtsam
 import numpy as np
 
 from fidex_graph.graph import keys
+from fidex_graph.graph.factors import insert_double
 from fidex_graph.graph.temporal_factors import make_state_prior_factor
 
 
@@ -69,7 +70,10 @@ class WindowSmoother:
         frame and the shared ones), with their joint marginal here as its prior."""
         values = gtsam.Values()
         for key in kept:
-            values.insert(key, self.estimate(key))
+            if keys.is_pose(key):
+                values.insert(key, self.estimate(key))
+            else:
+                insert_double(values, key, self.estimate(key))
         prior = gtsam.NonlinearFactorGraph()
         prior.add(make_state_prior_factor(kept, values, self.joint_covariance(kept)))
         fresh = WindowSmoother(self.params)

@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.graph.frame_graph import MarkerFactor
+from fidex_graph.graph.frame_graph import MarkerFactor, MarkerFit
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.vision.board_observation import BoardObservation
 
@@ -39,16 +39,21 @@ FOCAL_REASON = "intrinsics unknown: focal length estimated from the boards"
 
 
 def wrong_detections(marker: MarkerFactor, values: gtsam.Values, config: EstimatorConfig) -> set[int]:
-    """The markers of `marker` that the solution at `values` says were detected wrongly.
+    """The markers of `marker` that the solution at `values` says were detected wrongly."""
+    return wrong_detections_in(marker.fit(values), marker.observations, config)
+
+
+def wrong_detections_in(fit: MarkerFit, observations: list[BoardObservation], config: EstimatorConfig) -> set[int]:
+    """The markers that a marker factor's `fit` says were detected wrongly (`observations`: the factor's).
 
     A marker whose whitened residual exceeds config.outlier_threshold is off the fit; but not when
     many are off at once, nor when most of one board's are: a board off as a whole means its link's
     angle is wrong (the fit shows it), not its detections.
     """
-    outliers = marker.outlier_markers(values, config.outlier_threshold, config.huber_k)
-    if not outliers or len(outliers) > MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in marker.observations):
+    outliers = fit.outlier_markers(config.outlier_threshold, config.huber_k)
+    if not outliers or len(outliers) > MAX_REJECTED_SHARE * sum(len(o.marker_ids) for o in observations):
         return set()
-    if any(sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in marker.observations):
+    if any(sum(i in outliers for i in o.marker_ids) > len(o.marker_ids) / 2 for o in observations):
         return set()
     return outliers
 

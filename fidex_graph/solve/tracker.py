@@ -33,11 +33,11 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FrameEstimate, encoder_vector, estimate_frame
-from fidex_graph.graph.factors import make_joint_limit_factor
-from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
-                                           add_weak_joint_priors)
+from fidex_graph.graph.factors import insert_double, make_joint_limit_factor
+from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, MarkerFit, add_frame_factors,
+                                           add_marker_factor, add_weak_joint_priors)
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
-                                      judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections)
+                                      judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections_in)
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
                                                 make_encoder_play_factor, make_state_prior_factor, split_sigmas,
@@ -174,7 +174,7 @@ class FixedLagTracker:
         if self.tracking.motion_model == "constant_velocity":
             still = gtsam.noiseModel.Isotropic.Sigma(1, self.tracking.joint_speed_rad_s)
             for j in range(self._n):
-                values.insert(keys.velocity_key(j, t), 0.0)
+                insert_double(values, keys.velocity_key(j, t), 0.0)
                 factors.add(gtsam.PriorFactorDouble(keys.velocity_key(j, t), 0.0, still))
         if self._estimate_focal:
             focal = carried.focal or float(lone.camera_matrix[0, 0])
@@ -257,9 +257,10 @@ class FixedLagTracker:
         self._rejected: list[int] = []
         if marker_index is not None:
             marker = self._marker
+            fit = marker.fit(self._window.isam.calculateEstimate())
             if self._track_length >= SETTLING_FRAMES:  # a young track's misfit is its own, not the detections'
-                marker = self._reject_outliers(frame, t, marker, self._window.new_factor_index(marker_index))
-            rms = np.sqrt(marker.chi2(self._values_of(marker)) / marker.rows)
+                marker, fit = self._reject_outliers(frame, t, marker, fit, self._window.new_factor_index(marker_index))
+            rms = np.sqrt(fit.chi2 / marker.rows)
             if rms > self.tracking.refit_rms_sigmas:
                 lone = self._lone_estimate(frame, readings)
                 if lone.status != FAILED and lone.residual_rms_px is not None and \
@@ -290,7 +291,7 @@ class FixedLagTracker:
                 factors.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
             return
         for j in range(self._n):
-            values.insert(keys.velocity_key(j, t), float(self._velocity[j]))
+            insert_double(values, keys.velocity_key(j, t), self._velocity[j])
             factors.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
                                                       (keys.joint_key(j, t), keys.velocity_key(j, t)), dt,
                                                       tracking.acceleration_psd))
@@ -315,7 +316,7 @@ class FixedLagTracker:
             walk = gtsam.noiseModel.Isotropic.Sigma(1, tracking.calibration_walk_rad * np.sqrt(elapsed))
             old, new = self._calibration_keys(self._calibration_segment), self._calibration_keys(t)
             for before, after in zip(old, new):
-                values.insert(after, self._window.estimate(before))
+                insert_double(values, after, self._window.estimate(before))
                 factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
             self._add_play_floor(factors, self._play_keys(t))
             self._calibration_segment = t
@@ -371,17 +372,18 @@ class FixedLagTracker:
             kept += [keys.velocity_key(j, t) for j in range(self._n)]
         return kept + self._shared_keys()
 
-    def _reject_outliers(self, frame: TrackedFrame, t: int, marker: MarkerFactor, index: int) -> MarkerFactor:
-        """The frame's marker factor without its wrong detections (fidex_graph.solve.policy), if any."""
-        outliers = wrong_detections(marker, self._values_of(marker), self.config)
+    def _reject_outliers(self, frame: TrackedFrame, t: int, marker: MarkerFactor, fit: MarkerFit,
+                         index: int) -> tuple[MarkerFactor, MarkerFit]:
+        """The frame's marker factor without its wrong detections (fidex_graph.solve.policy), if any, and its fit."""
+        outliers = wrong_detections_in(fit, marker.observations, self.config)
         if not outliers:
-            return marker
+            return marker, fit
         replacement = gtsam.NonlinearFactorGraph()
         marker = add_marker_factor(replacement, self.model, self._image(without_markers(marker.observations, outliers)),
                                    self._frame_keys(t), self.config)
         self._update(replacement, gtsam.Values(), frame.stamp, [index])
         self._rejected = sorted(outliers)
-        return marker
+        return marker, marker.fit(self._window.isam.calculateEstimate())
 
     def _camera_moved(self, lone: FrameEstimate) -> bool:
         """Whether the lone solve's camera is further from the track's than their covariances allow."""
@@ -480,13 +482,6 @@ class FixedLagTracker:
 
     def _camera_estimate(self) -> np.ndarray:
         return self._window.estimate(keys.camera_key(self._camera_segment)).matrix()
-
-    def _values_of(self, marker: MarkerFactor) -> gtsam.Values:
-        """The smoother's estimate of the marker factor's variables."""
-        values = gtsam.Values()
-        for key in marker.factor.keys():
-            values.insert(key, self._window.estimate(key))
-        return values
 
     # -------------------------------------------------------------- keys
 

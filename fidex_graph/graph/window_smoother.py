@@ -9,6 +9,12 @@ the frame that made it and the shared variables come last, so the tree is a chai
 oldest frame to a root holding the newest frame and the shared variables: a new frame touches
 only the root, and the marginals the tracker reports every frame are read off the root.
 
+Only the newest frame's variables and the shared ones are relinearised: a past frame's variables
+keep the linearisation point they had when they were the newest (their linear delta still
+follows the evidence). Relinearising them bought no accuracy on the tracker's recordings but
+marked variables all down the chain, and iSAM2 then re-eliminated the whole window
+(docs/tracking.md, "Where the time went").
+
 History leaves the window by condensation rather than by iSAM2's marginalizeLeaves, which
 breaks when the junction tree has merged two frames into one clique (it climbs to the parent
 and leaves the child's keys behind, then segfaults). `condensed` starts a new iSAM2 from the
@@ -35,6 +41,7 @@ class WindowSmoother:
         self._made_at: dict[int, float] = {}  # key -> stamp of the update that added it
         self.started_at: float | None = None  # stamp of the first update
         self.result: gtsam.ISAM2Result | None = None
+        self._held = gtsam.KeyList()  # the past frames' variables, kept at their linearisation point
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float,
                shared: tuple[int, ...] = (), remove: list[int] = ()) -> None:
@@ -45,13 +52,19 @@ class WindowSmoother:
         new = set(values.keys())
         for key in new:
             self._made_at[key] = stamp
-        groups, top = self._groups(set(shared))
-        self.result = self.isam.update(factors, values, list(remove), groups, None, self._reeliminated(new, top))
+        shared = set(shared)
+        groups, top = self._groups(shared)
+        self._held = gtsam.KeyList()
+        for key, made in self._made_at.items():
+            if made < stamp and key not in shared:
+                self._held.push_back(key)
+        self.result = self.isam.update(factors, values, list(remove), groups, self._held,
+                                       self._reeliminated(new, top))
 
     def iterate(self) -> None:
         """One more Gauss-Newton step: a new frame starts from its prediction, and one step from
         there leaves it short of the minimum (the next step relinearises what moved)."""
-        self.isam.update()
+        self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, self._held)
 
     def new_factor_index(self, position: int) -> int:
         """The smoother's index of the factor at `position` in the last update's new factors."""

@@ -45,9 +45,17 @@ from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, ma
 from fidex_graph.model.transforms import rotation_angle
 from fidex_graph.graph.window_smoother import WindowSmoother
 
-# A variable is relinearised when its estimate moves this far from where its factors were linearised
-# (rad, m or px); below it the linearisation error is far under the corner noise.
-RELINEARIZE_THRESHOLD = 1e-3
+# A variable is relinearised when its estimate moves this far from where its factors were linearised,
+# per kind (keys' letters, fidex_graph.graph.keys; rad, m, px or rad/s): below it the linearisation
+# error is far under the corner noise. The camera, offsets and play are 3x looser: every frame of the
+# window has a factor on them, so each relinearisation of theirs relinearises the whole window, and
+# at 3e-3 the second-order error is still ~0.01 px (measured: docs/tracking.md).
+RELINEARIZE_THRESHOLDS = {"c": (3e-3,) * 6, "o": 3e-3, "p": 3e-3, "q": 1e-3, "v": 1e-3, "k": 1e-3, "f": 1e-3,
+                          "s": 1e-3}
+# iSAM2 looks for variables to relinearise at every update (the tracker makes two a frame: the
+# second relinearises the new frame where the first moved it).
+RELINEARIZE_SKIP = 1
+
 # The lone solve is trusted over the track when its corners fit within this (RMS, sigmas).
 LONE_FIT_RMS_SIGMAS = 2.0
 # A lone solve places the camera well enough to tell a bump when its 1-sigma is within these (rad, m).
@@ -150,10 +158,7 @@ class FixedLagTracker:
         else:
             base_T_camera = lone.base_T_camera
             camera_covariance = borrowed_camera_covariance(lone.camera_covariance)
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
-        params.relinearizeSkip = 1
-        self._window = WindowSmoother(params)
+        self._window = WindowSmoother(_isam_params())
         self._frame += 1
         t = self._frame
         self._camera_segment = self._calibration_segment = t
@@ -525,3 +530,13 @@ def _places_camera(lone: FrameEstimate) -> bool:
     """Whether a lone solve fixes the camera well enough to say it moved."""
     sigmas = np.sqrt(np.maximum(np.diag(lone.camera_covariance), 0.0))
     return bool(np.all(sigmas[:3] <= BUMP_CAMERA_SIGMA[0]) and np.all(sigmas[3:] <= BUMP_CAMERA_SIGMA[1]))
+
+
+def _isam_params() -> gtsam.ISAM2Params:
+    thresholds = gtsam.ISAM2ThresholdMap()
+    for letter, threshold in RELINEARIZE_THRESHOLDS.items():
+        thresholds.insert((letter, np.atleast_1d(np.asarray(threshold, float))))
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(thresholds)
+    params.relinearizeSkip = RELINEARIZE_SKIP
+    return params

@@ -139,6 +139,27 @@ def test_joint_limit_hinge():
     np.testing.assert_allclose(slope, [0.0, 100.0, 100.0])
 
 
+def test_joint_limit_factor_jacobian_matches_central_differences():
+    joint_keys = tuple(keys.joint_key(j) for j in range(4))
+    factor = make_joint_limit_factor(np.full(4, -1.0), np.ones(4), 0.01, joint_keys)
+    point = np.array([0.5, 1.2, -1.1, -0.3])  # inside, above, below, inside: away from the hinges' kinks
+
+    def at(angles):
+        values = gtsam.Values()
+        for key, angle in zip(joint_keys, angles):
+            values.insert(key, float(angle))
+        return values
+
+    numeric = np.zeros((4, 4))
+    for i in range(4):
+        step = np.zeros(4)
+        step[i] = 1e-7
+        numeric[:, i] = (factor.unwhitenedError(at(point + step)) - factor.unwhitenedError(at(point - step))) / 2e-7
+    jacobian, _ = factor.linearize(at(point)).jacobian()
+    np.testing.assert_allclose(jacobian, numeric, atol=1e-5)
+    np.testing.assert_allclose(np.diag(jacobian), [0, 100, 100, 0])
+
+
 def test_gtsam_factors_match_residual_functions(so100):
     """The CustomFactor wrappers feed GTSAM the same error and Jacobian shapes (a wrong shape segfaults)."""
     rng = np.random.default_rng(5)

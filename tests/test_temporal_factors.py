@@ -56,27 +56,56 @@ def test_encoder_play_factor_is_huber_robust_per_joint():
     assert jacobian.shape == (2, 6) and np.all(np.isfinite(jacobian))
 
 
-def test_constant_velocity_factor_jacobians_and_covariance():
-    dt, psd = 1 / 30, 20.0
-    keys = [gtsam.symbol("q", 0), gtsam.symbol("v", 0), gtsam.symbol("q", 1), gtsam.symbol("v", 1)]
-    factor = make_constant_velocity_factor((keys[0], keys[1]), (keys[2], keys[3]), dt, psd)
-    values = gtsam.Values()
-    point = np.array([0.2, 1.0, 0.24, 1.1])
-    for key, value in zip(keys, point):
-        values.insert(key, float(value))
-    sqrt_information = np.linalg.cholesky(np.linalg.inv(white_acceleration_covariance(dt, psd))).T
-    numeric = np.zeros((2, 4))
-    for i in range(4):
+def test_encoder_play_factor_jacobians_match_central_differences():
+    # Every joint within the Huber threshold (where the IRLS weight is 1), readings in their own units.
+    rng = np.random.default_rng(4)
+    n = 3
+    groups = [tuple(gtsam.symbol(letter, j) for j in range(n)) for letter in "qopk"]
+    angles, offsets, plays = rng.normal(size=n), rng.normal(scale=0.05, size=n), np.full(n, 0.008)
+    scales = np.array([np.pi / 180, -np.pi / 180, 0.02])
+    readings = (angles - offsets + plays * np.array([1, -1, 1]) + rng.normal(scale=0.002, size=n)) / scales
+    factor = make_encoder_play_factor(*groups[:3], readings, np.full(n, 0.003), 2.0, groups[3])
+    point = np.concatenate([angles, offsets, plays, scales])
+    numeric = np.zeros((n, 4 * n))
+    for i in range(4 * n):
         up, down = point.copy(), point.copy()
         up[i] += STEP
         down[i] -= STEP
-        numeric[:, i] = (constant_velocity_residual(up[:2], up[2:], dt, sqrt_information)
-                         - constant_velocity_residual(down[:2], down[2:], dt, sqrt_information)) / (2 * STEP)
-    jacobian, _ = factor.linearize(values).jacobian()
+        numeric[:, i] = (factor.unwhitenedError(_scalars(groups, up)) -
+                         factor.unwhitenedError(_scalars(groups, down))) / (2 * STEP)
+    jacobian, _ = factor.linearize(_scalars(groups, point)).jacobian()
+    np.testing.assert_allclose(jacobian, numeric, atol=1e-4 * np.abs(numeric).max())
+
+
+def test_constant_velocity_factor_jacobians_and_covariance():
+    dt, psd, n = 1 / 30, 20.0, 3
+    groups = [tuple(gtsam.symbol(letter, frame * 10 + j) for j in range(n)) for frame in (0, 1) for letter in "qv"]
+    factor = make_constant_velocity_factor(groups[:2], groups[2:], dt, psd)
+    point = np.array([0.2, -0.4, 0.1, 1.0, -0.5, 0.3, 0.24, -0.41, 0.11, 1.1, -0.45, 0.2])
+    numeric = np.zeros((2 * n, 4 * n))
+    for i in range(4 * n):
+        up, down = point.copy(), point.copy()
+        up[i] += STEP
+        down[i] -= STEP
+        numeric[:, i] = (factor.unwhitenedError(_scalars(groups, up)) -
+                         factor.unwhitenedError(_scalars(groups, down))) / (2 * STEP)
+    jacobian, _ = factor.linearize(_scalars(groups, point)).jacobian()
     np.testing.assert_allclose(jacobian, numeric, atol=1e-4)
+    # Per joint, the residual is the one-joint model's: rows 2j, 2j + 1 of joint j's (angle, velocity).
+    sqrt_information = np.linalg.cholesky(np.linalg.inv(white_acceleration_covariance(dt, psd))).T
+    pairs = point.reshape(4, n)
+    expected = constant_velocity_residual(pairs[:2].T, pairs[2:].T, dt, sqrt_information)
+    np.testing.assert_allclose(factor.unwhitenedError(_scalars(groups, point)), expected.ravel(), rtol=1e-12)
     # Whitening makes the residual's covariance the identity: its information is the inverse covariance.
-    np.testing.assert_allclose(jacobian[:, 2:].T @ jacobian[:, 2:],
-                               np.linalg.inv(white_acceleration_covariance(dt, psd)), rtol=1e-9)
+    joint_0 = jacobian[:2][:, [2 * n, 3 * n]]
+    np.testing.assert_allclose(joint_0.T @ joint_0, np.linalg.inv(white_acceleration_covariance(dt, psd)), rtol=1e-9)
+
+
+def _scalars(groups, point) -> gtsam.Values:
+    values = gtsam.Values()
+    for key, value in zip([k for group in groups for k in group], point):
+        values.insert(key, float(value))
+    return values
 
 
 def test_state_prior_is_the_mahalanobis_distance_in_local_coordinates():

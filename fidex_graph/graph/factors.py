@@ -305,10 +305,19 @@ def make_joint_limit_factor(lower: np.ndarray, upper: np.ndarray, sigma: float,
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         value, slope = joint_limit_residual(np.array([values.atDouble(k) for k in joint_keys]), lower, upper, sigma)
         if jacobians is not None:
-            for j in range(len(joint_keys)):
-                column = np.zeros((len(joint_keys), 1))
-                column[j, 0] = slope[j]
-                jacobians[j] = column
+            set_diagonal_jacobians(jacobians, slope[:, None])
         return value
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(joint_keys)), joint_keys, error)
+
+
+def set_diagonal_jacobians(jacobians, slopes: np.ndarray) -> None:
+    """A CustomFactor's Jacobians when residual j depends, of each of g groups of n scalar keys
+    (keys in group order), on the group's key j alone: `slopes` (n, g), d residual j / d key j of
+    each group. Key g * n + j gets the column (n, 1) that is zero but for row j."""
+    n, groups = slopes.shape
+    columns = np.zeros((groups, n, n))
+    rows = np.arange(n)
+    columns[:, rows, rows] = slopes.T
+    for i, column in enumerate(columns.reshape(groups * n, n, 1)):
+        jacobians[i] = column

@@ -27,7 +27,7 @@ import gtsam
 import numpy as np
 
 from fidex_graph.graph import keys
-from fidex_graph.graph.factors import huber_loss_blocks, huber_weighted_blocks
+from fidex_graph.graph.factors import huber_loss_blocks, huber_weighted_blocks, set_diagonal_jacobians
 
 
 # Frames closer in time than this (s), a repeated stamp among them, count as this far apart: a
@@ -110,11 +110,7 @@ def make_encoder_play_factor(joint_keys, offset_keys, play_keys, readings: np.nd
         if jacobians is None:
             return huber_loss_blocks(residual[:, None], huber_k).ravel()
         weighted, weighted_jacobian = huber_weighted_blocks(residual[:, None], jacobian[:, None, :], huber_k)
-        for variable in range(len(groups)):
-            for j in range(n):
-                column = np.zeros((n, 1))
-                column[j, 0] = weighted_jacobian[j, 0, variable]
-                jacobians[variable * n + j] = column
+        set_diagonal_jacobians(jacobians, weighted_jacobian[:, 0, :len(groups)])
         return weighted.ravel()
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), factor_keys, error)
@@ -128,28 +124,40 @@ def white_acceleration_covariance(dt: float, acceleration_psd: float) -> np.ndar
 
 def constant_velocity_residual(previous: np.ndarray, current: np.ndarray, dt: float,
                                sqrt_information: np.ndarray) -> np.ndarray:
-    """Whitened (2,) error of (angle, velocity) pairs of one joint from one frame to the next:
-    the current pair against the previous one carried `dt` s at constant velocity."""
-    predicted = np.array([previous[0] + dt * previous[1], previous[1]])
-    return sqrt_information @ (current - predicted)
+    """Whitened error (n, 2) of each joint's (angle, velocity) from one frame to the next (`previous`,
+    `current`: (n, 2)): the current pair against the previous one carried `dt` s at constant velocity."""
+    predicted = np.stack([previous[:, 0] + dt * previous[:, 1], previous[:, 1]], axis=1)
+    return (current - predicted) @ sqrt_information.T
 
 
-def make_constant_velocity_factor(previous_keys: tuple[int, int], current_keys: tuple[int, int], dt: float,
+def make_constant_velocity_factor(previous_keys: tuple[tuple[int, ...], tuple[int, ...]],
+                                  current_keys: tuple[tuple[int, ...], tuple[int, ...]], dt: float,
                                   acceleration_psd: float) -> gtsam.CustomFactor:
-    """(angle, velocity) of one joint at one frame against the next's, for a white-noise acceleration."""
+    """Every joint's (angle, velocity) at one frame against the next's, for a white-noise acceleration,
+    in one factor: `previous_keys` and `current_keys` are (angle keys, velocity keys) of the n joints.
+    Its residual is joint-major (angle row, velocity row per joint) and its Jacobians constant."""
     sqrt_information = np.linalg.cholesky(np.linalg.inv(white_acceleration_covariance(dt, acceleration_psd))).T
     d_previous = -sqrt_information @ np.array([[1.0, dt], [0.0, 1.0]])
-    factor_keys = [*previous_keys, *current_keys]
+    groups = [*previous_keys, *current_keys]
+    n = len(groups[0])
+    # Joint i's key of each group moves rows 2i, 2i + 1 alone, by its column of the 2x2 blocks.
+    blocks = np.concatenate([d_previous, sqrt_information], axis=1).T  # (4, 2): one row per group
+    columns = np.zeros((4, n, n, 2))
+    rows = np.arange(n)
+    columns[:, rows, rows, :] = blocks[:, None, :]
+    columns = list(columns.reshape(4 * n, 2 * n, 1))
+    factor_keys = [key for group in groups for key in group]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        previous = np.array([values.atDouble(k) for k in previous_keys])
-        current = np.array([values.atDouble(k) for k in current_keys])
+        previous, velocity_before, current, velocity = (np.array([values.atDouble(k) for k in group])
+                                                        for group in groups)
         if jacobians is not None:
-            jacobians[0], jacobians[1] = d_previous[:, 0:1], d_previous[:, 1:2]
-            jacobians[2], jacobians[3] = sqrt_information[:, 0:1], sqrt_information[:, 1:2]
-        return constant_velocity_residual(previous, current, dt, sqrt_information)
+            for i, column in enumerate(columns):
+                jacobians[i] = column
+        return constant_velocity_residual(np.stack([previous, velocity_before], axis=1),
+                                          np.stack([current, velocity], axis=1), dt, sqrt_information).ravel()
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), factor_keys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), factor_keys, error)
 
 
 def make_state_prior_factor(prior_keys, means: gtsam.Values, covariance: np.ndarray) -> gtsam.CustomFactor:

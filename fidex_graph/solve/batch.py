@@ -241,10 +241,10 @@ class _Graph:
                 self.graph.add(gtsam.PriorFactorDouble(key, 0.0, still))
             return
         dt = frame_interval(frame.stamp, self.frames[t - 1].stamp)
-        for j in range(self.n):
-            self.graph.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
-                                                         (keys.joint_key(j, t), velocity_keys[j]), dt,
-                                                         self.tracking.acceleration_psd))
+        joints = range(self.n)
+        previous = (tuple(keys.joint_key(j, t - 1) for j in joints), tuple(keys.velocity_key(j, t - 1) for j in joints))
+        current = (tuple(keys.joint_key(j, t) for j in joints), tuple(velocity_keys))
+        self.graph.add(make_constant_velocity_factor(previous, current, dt, self.tracking.acceleration_psd))
 
     # -------------------------------------------------------------- solving
 

@@ -297,9 +297,9 @@ class FixedLagTracker:
             return
         for j in range(self._n):
             insert_double(values, keys.velocity_key(j, t), self._velocity[j])
-            factors.add(make_constant_velocity_factor((keys.joint_key(j, t - 1), keys.velocity_key(j, t - 1)),
-                                                      (keys.joint_key(j, t), keys.velocity_key(j, t)), dt,
-                                                      tracking.acceleration_psd))
+        factors.add(make_constant_velocity_factor((self._joint_keys(t - 1), self._velocity_keys(t - 1)),
+                                                  (self._joint_keys(t), self._velocity_keys(t)), dt,
+                                                  tracking.acceleration_psd))
 
     def _renew_shared(self, factors, values, stamp: float, dt: float, t: int, has_readings: bool) -> None:
         """The moving camera's pose of frame t; the calibration at the first reading; and a new segment
@@ -507,6 +507,9 @@ class FixedLagTracker:
 
     def _joint_keys(self, t: int) -> tuple[int, ...]:
         return tuple(keys.joint_key(j, t) for j in range(self._n))
+
+    def _velocity_keys(self, t: int) -> tuple[int, ...]:
+        return tuple(keys.velocity_key(j, t) for j in range(self._n))
 
     def _offset_keys(self, segment: int) -> tuple[int, ...]:
         return tuple(keys.offset_key(j, segment) for j in range(self._n))

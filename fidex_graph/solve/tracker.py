@@ -34,7 +34,7 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FrameEstimate, encoder_vector, estimate_frame
 from fidex_graph.graph.factors import insert_double, make_joint_limit_factor
-from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, MarkerFit, add_frame_factors,
+from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors,
                                            add_marker_factor, add_weak_joint_priors)
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
                                       judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections_in)
@@ -88,6 +88,48 @@ class _Carried:
     focal: float | None = None  # px
 
 
+@dataclass
+class _Track:
+    """The joints since the track's (re)start: the last reported frame's, which predict the next."""
+
+    angles: np.ndarray  # (n,) rad
+    stamp: float  # s, of those angles
+    velocity: np.ndarray  # (n,) rad/s
+    shift_px: float  # the last seen frame's corner shift
+    updated: float  # s, the stamp of the window's last update
+    length: int = 0  # frames reported since the start
+
+    def predicted(self, stamp: float, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        return np.clip(self.angles + self.velocity * (stamp - self.stamp), lower, upper)
+
+
+@dataclass
+class _Segments:
+    """The segments of the slowly walking shared variables that the frames now see (key indices)."""
+
+    camera: int
+    calibration: int | None  # None until a reading brings the offsets and play in
+    started: float  # s, when the current segments began
+
+
+@dataclass
+class _StopWidths:
+    """What the track knows of the offsets and play when it makes a frame's reading factor."""
+
+    play: np.ndarray  # (n,) rad, >= 0: the last estimate, else the prior
+    variance: np.ndarray | None  # (n,) rad^2, an offset's plus its play's; None: the priors'
+    readings: np.ndarray | None = None  # the track's last readings, which tell the moving joints
+
+
+@dataclass
+class _Reporting:
+    """What the reports so far have seen, kept across restarts."""
+
+    side_counts: np.ndarray  # (2, n): seen frames at rest on each side of each joint's play
+    readings: np.ndarray | None = None  # the last reported frame's readings
+    settled_camera: np.ndarray | None = None  # 4x4: the static camera's last reported pose, once it settled
+
+
 class FixedLagTracker:
     """Feed it frames in time order with `update`; each returns that frame's causal estimate.
 
@@ -103,12 +145,14 @@ class FixedLagTracker:
         self.config = config
         self.tracking = tracking
         self._n = len(model.joints)
-        self._window: WindowSmoother | None = None  # None when not tracking
         self._frame = -1  # key index of the last frame added; never reused, so restarts need no cleanup
         self._carried = _Carried()
-        self._side_counts = np.zeros((2, self._n), int)  # seen frames at rest on each side of each joint's play
-        self._previous_readings: np.ndarray | None = None
-        self._settled: np.ndarray | None = None
+        self._reporting = _Reporting(np.zeros((2, self._n), int))
+        # The track's state, set by each (re)start; the window None when not tracking.
+        self._window: WindowSmoother | None = None
+        self._track: _Track | None = None
+        self._segments: _Segments | None = None
+        self._stops: _StopWidths | None = None
 
     # -------------------------------------------------------------- public
 
@@ -120,7 +164,7 @@ class FixedLagTracker:
         """(base_T_camera, angles) the track expects at `stamp` (s), or None when not tracking."""
         if self._window is None:
             return None
-        return self._camera_estimate(), self._predicted_angles(stamp)
+        return self._camera_estimate(), self._track.predicted(stamp, self.model.lower, self.model.upper)
 
     def focal_px(self) -> float:
         """The focal length in use (px): the calibration's, else the track's estimate or a first guess."""
@@ -133,10 +177,10 @@ class FixedLagTracker:
     def update(self, frame: TrackedFrame) -> FrameEstimate:
         start = time.perf_counter()
         readings = encoder_vector(self.model, frame.readings)
-        if self._window is not None and frame.stamp - self._last_stamp > self.tracking.max_gap_s:
+        if self._window is not None and frame.stamp - self._track.updated > self.tracking.max_gap_s:
             self._stop(keep_camera=True)
         try:
-            estimate = self._start(frame, readings, []) if self._window is None else self._track(frame, readings)
+            estimate = self._start(frame, readings, []) if self._window is None else self._track_frame(frame, readings)
         except RuntimeError as err:  # gtsam's IndeterminateSystemException: start again, never stop serving
             if "Indeterminate" not in str(err):
                 raise
@@ -158,19 +202,19 @@ class FixedLagTracker:
         else:
             base_T_camera = lone.base_T_camera
             camera_covariance = borrowed_camera_covariance(lone.camera_covariance)
-        self._window = WindowSmoother(_isam_params())
         self._frame += 1
         t = self._frame
-        self._camera_segment = self._calibration_segment = t
-        self._segment_start = frame.stamp
-        self._has_calibration = False
-        self._track_length = 0
-        self._velocity = np.zeros(self._n)
-        self._play_estimate = np.full(self._n, self.tracking.play_prior_rad) if carried.calibration_mean is None \
-            else np.maximum(carried.calibration_mean[self._n:], 0.0)
-        self._last_readings = None
-        self._calibration_variance = None if carried.calibration_mean is None else \
-            np.diag(carried.calibration_covariance)[:self._n] + np.diag(carried.calibration_covariance)[self._n:]
+        angles = np.array([lone.joints[n] for n in self.model.joint_names])
+        shift = lone.corner_shift_px or 0.0
+        self._window = WindowSmoother(_isam_params())
+        self._track = _Track(angles, frame.stamp, np.zeros(self._n), shift, frame.stamp)
+        self._segments = _Segments(t, None, frame.stamp)
+        if carried.calibration_mean is None:
+            self._stops = _StopWidths(np.full(self._n, self.tracking.play_prior_rad), None)
+        else:
+            variance = np.diag(carried.calibration_covariance)
+            self._stops = _StopWidths(np.maximum(carried.calibration_mean[self._n:], 0.0),
+                                      variance[:self._n] + variance[self._n:])
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
         factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
@@ -188,12 +232,10 @@ class FixedLagTracker:
                 1, borrowed_focal_sigma(focal, lone.focal_sigma_px))))
         if readings is not None or carried.calibration_mean is not None:
             self._add_calibration(factors, values, t)
-        angles = np.array([lone.joints[n] for n in self.model.joint_names])
-        marker_index = self._add_frame(factors, values, t, frame, readings, angles, lone.corner_shift_px or 0.0)
+        marker = self._add_frame(factors, values, t, frame, readings, angles, shift)
         self._update(factors, values, frame.stamp)
-        self._last_shift = lone.corner_shift_px or 0.0
         kept = [r for r in lone.reasons if r.startswith("ambiguous")]
-        return self._report(frame, t, reasons + kept, marker_index is not None)
+        return self._report(frame, t, reasons + kept, marker is not None, [])
 
     def _add_calibration(self, factors, values, t: int) -> None:
         """Offsets and play of segment t with their prior: what was carried over, else the configured one."""
@@ -211,8 +253,7 @@ class FixedLagTracker:
             prior_means.insert(key, float(value))
         factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, regularised(covariance)))
         self._add_play_floor(factors, play_keys)
-        self._calibration_segment = t
-        self._has_calibration = True
+        self._segments.calibration = t
 
     def _add_play_floor(self, factors, play_keys) -> None:
         factors.add(make_joint_limit_factor(np.zeros(self._n), np.full(self._n, np.inf),
@@ -234,37 +275,41 @@ class FixedLagTracker:
         window, carried = self._window, self._carried
         if keep_camera:
             carried.base_T_camera = self._camera_estimate()
-            carried.camera_covariance = window.isam.marginalCovariance(keys.camera_key(self._camera_segment))
+            carried.camera_covariance = window.isam.marginalCovariance(keys.camera_key(self._segments.camera))
         else:
             carried.base_T_camera = carried.camera_covariance = None
         if self._estimate_focal:
             carried.focal = window.estimate(keys.focal_key())
-        if self._has_calibration:
-            calibration = list(self._calibration_keys(self._calibration_segment))
+        if self._segments.calibration is not None:
+            calibration = list(self._calibration_keys(self._segments.calibration))
             carried.calibration_mean = np.array([window.estimate(k) for k in calibration])
             carried.calibration_covariance = window.joint_covariance(calibration)
         self._window = None
 
     # -------------------------------------------------------------- tracking
 
-    def _track(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
+    def _track_frame(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
         self._frame += 1
         t = self._frame
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        dt = frame_interval(frame.stamp, self._last_stamp)
-        predicted = self._predicted_angles(frame.stamp)
-        camera_before = self._settled  # the static camera's last reported pose, if it had settled
+        dt = frame_interval(frame.stamp, self._track.updated)
+        predicted = self._track.predicted(frame.stamp, self.model.lower, self.model.upper)
+        camera_before = self._reporting.settled_camera
         self._add_motion(factors, values, t, dt)
         self._renew_shared(factors, values, frame.stamp, dt, t, readings is not None)
-        marker_index = self._add_frame(factors, values, t, frame, readings, predicted, self._last_shift)
+        added = self._add_frame(factors, values, t, frame, readings, predicted, self._track.shift_px)
         self._update(factors, values, frame.stamp)
         reasons: list[str] = []
-        self._rejected: list[int] = []
-        if marker_index is not None:
-            marker = self._marker
+        rejected: list[int] = []
+        if added is not None:
+            marker_index, marker = added
             fit = marker.fit(self._window.isam.calculateEstimate())
-            if self._track_length >= SETTLING_FRAMES:  # a young track's misfit is its own, not the detections'
-                marker, fit = self._reject_outliers(frame, t, marker, fit, self._window.new_factor_index(marker_index))
+            if self._track.length >= SETTLING_FRAMES:  # a young track's misfit is its own, not the detections'
+                outliers = wrong_detections_in(fit, marker.observations, self.config)
+                if outliers:
+                    index = self._window.new_factor_index(marker_index)
+                    marker = self._replace_marker(frame, t, marker, outliers, index)
+                    fit, rejected = marker.fit(self._window.isam.calculateEstimate()), sorted(outliers)
             rms = np.sqrt(fit.chi2 / marker.rows)
             if rms > self.tracking.refit_rms_sigmas:
                 lone = self._lone_estimate(frame, readings)
@@ -280,10 +325,10 @@ class FixedLagTracker:
             # the track, which spread the bump over the joints as well, starts again from this frame.
             self._stop(keep_camera=False)
             return self._start(frame, readings, [BUMP_REASON])
-        estimate = self._report(frame, t, reasons, marker_index is not None)
+        estimate = self._report(frame, t, reasons, added is not None, rejected)
         # A new static-camera segment leaves the old pose in the window tied to it by its walk alone;
         # condensed at once, it goes (iSAM2 re-eliminating it later met an indeterminate system).
-        new_segment = self.tracking.camera_motion == "static" and self._camera_segment == t
+        new_segment = self.tracking.camera_motion == "static" and self._segments.camera == t
         if new_segment or frame.stamp - self._window.started_at >= self.tracking.lag_s:
             self._window = self._window.condensed(self._carried_forward(t))
         return estimate
@@ -296,7 +341,7 @@ class FixedLagTracker:
                 factors.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
             return
         for j in range(self._n):
-            insert_double(values, keys.velocity_key(j, t), self._velocity[j])
+            insert_double(values, keys.velocity_key(j, t), self._track.velocity[j])
         factors.add(make_constant_velocity_factor((self._joint_keys(t - 1), self._velocity_keys(t - 1)),
                                                   (self._joint_keys(t), self._velocity_keys(t)), dt,
                                                   tracking.acceleration_psd))
@@ -308,67 +353,68 @@ class FixedLagTracker:
         if tracking.camera_motion == "moving":
             sigmas = np.concatenate([np.full(3, tracking.camera_speed_rad_s * dt), np.full(3, tracking.camera_speed_m_s * dt)])
             self._new_camera_segment(factors, values, t, sigmas)
-        if has_readings and not self._has_calibration:
+        segments = self._segments
+        if has_readings and segments.calibration is None:
             self._add_calibration(factors, values, t)
-        elapsed = stamp - self._segment_start
+        elapsed = stamp - segments.started
         if elapsed < tracking.segment_s:
             return
-        self._segment_start = stamp
+        segments.started = stamp
         if tracking.camera_motion == "static":
             self._new_camera_segment(factors, values, t, np.sqrt(elapsed) * np.array(
                 [tracking.camera_walk_rad] * 3 + [tracking.camera_walk_m] * 3))
-        if self._has_calibration and self._calibration_segment != t:
+        if segments.calibration is not None and segments.calibration != t:
             walk = gtsam.noiseModel.Isotropic.Sigma(1, tracking.calibration_walk_rad * np.sqrt(elapsed))
-            old, new = self._calibration_keys(self._calibration_segment), self._calibration_keys(t)
+            old, new = self._calibration_keys(segments.calibration), self._calibration_keys(t)
             for before, after in zip(old, new):
                 insert_double(values, after, self._window.estimate(before))
                 factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
             self._add_play_floor(factors, self._play_keys(t))
-            self._calibration_segment = t
+            segments.calibration = t
 
     def _new_camera_segment(self, factors, values, t: int, sigmas: np.ndarray) -> None:
-        previous = keys.camera_key(self._camera_segment)
+        previous = keys.camera_key(self._segments.camera)
         values.insert(keys.camera_key(t), gtsam.Pose3(self._camera_estimate()))
         factors.add(gtsam.BetweenFactorPose3(previous, keys.camera_key(t), gtsam.Pose3(),
                                              gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
-        self._camera_segment = t
+        self._segments.camera = t
 
     def _add_frame(self, factors, values, t: int, frame: TrackedFrame, readings, angles: np.ndarray,
-                   shift: float) -> int | None:
-        """Frame t's variables (at `angles`) and factors; the marker factor's position among `factors`."""
+                   shift: float) -> tuple[int, MarkerFactor] | None:
+        """Frame t's variables (at `angles`) and factors; the marker factor with its position among
+        `factors`, if boards were seen."""
         model, joint_keys = self.model, self._joint_keys(t)
         marker = add_frame_factors(factors, values, model, self._image(frame.observations), self._frame_keys(t),
                                    self.config, angles, shift)
-        marker_index = None
-        if marker is not None:
-            marker_index, self._marker = factors.size() - 1, marker
+        added = None if marker is None else (factors.size() - 1, marker)
         if readings is not None:
-            factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(self._calibration_segment),
-                                                 self._play_keys(self._calibration_segment), readings,
+            segment = self._segments.calibration
+            factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(segment), self._play_keys(segment),
+                                                 readings,
                                                  self._stop_sigmas(readings, unseen_joints(model, frame.observations)),
                                                  self.tracking.encoder_huber_k))
-            self._last_readings = readings
-        return marker_index
+            self._stops.readings = readings
+        return added
 
     def _stop_sigmas(self, readings: np.ndarray, unseen: np.ndarray) -> np.ndarray:
         """Per joint, the width of a stop for these readings, from the last estimate of the calibration."""
-        tracking = self.tracking
-        if self._calibration_variance is None:
+        tracking, stops = self.tracking, self._stops
+        if stops.variance is None:
             unknown = np.square(self.config.offset_prior_sigma_rad) + tracking.play_prior_sigma_rad**2
         else:
-            unknown = self._calibration_variance
-        previous = getattr(self, "_last_readings", None)
-        moving = np.zeros(self._n, bool) if previous is None else np.abs(readings - previous) > tracking.moving_reading_rad
+            unknown = stops.variance
+        moving = np.zeros(self._n, bool) if stops.readings is None else \
+            np.abs(readings - stops.readings) > tracking.moving_reading_rad
         # Spread by at least the prior play: were it a small estimate's, frames whose side nothing tells
         # would fit either side and pull the play smaller still.
-        spread = np.maximum(self._play_estimate, tracking.play_prior_rad)
+        spread = np.maximum(stops.play, tracking.play_prior_rad)
         return stop_sigmas(tracking.reading_at_stop_sigma_rad, unknown, spread, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
         self._window.update(factors, values, stamp, tuple(self._shared_keys()), list(remove))
         self._window.iterate()
-        self._last_stamp = stamp
+        self._track.updated = stamp
 
     def _carried_forward(self, t: int) -> list[int]:
         """What the frames after t depend on: frame t's angles (and velocities) and the shared variables."""
@@ -377,39 +423,37 @@ class FixedLagTracker:
             kept += [keys.velocity_key(j, t) for j in range(self._n)]
         return kept + self._shared_keys()
 
-    def _reject_outliers(self, frame: TrackedFrame, t: int, marker: MarkerFactor, fit: MarkerFit,
-                         index: int) -> tuple[MarkerFactor, MarkerFit]:
-        """The frame's marker factor without its wrong detections (fidex_graph.solve.policy), if any, and its fit."""
-        outliers = wrong_detections_in(fit, marker.observations, self.config)
-        if not outliers:
-            return marker, fit
+    def _replace_marker(self, frame: TrackedFrame, t: int, marker: MarkerFactor, outliers: set[int],
+                        index: int) -> MarkerFactor:
+        """The frame's marker factor (the smoother's factor `index`) replaced by one without `outliers`."""
         replacement = gtsam.NonlinearFactorGraph()
         marker = add_marker_factor(replacement, self.model, self._image(without_markers(marker.observations, outliers)),
                                    self._frame_keys(t), self.config)
         self._update(replacement, gtsam.Values(), frame.stamp, [index])
-        self._rejected = sorted(outliers)
-        return marker, marker.fit(self._window.isam.calculateEstimate())
+        return marker
 
     def _camera_moved(self, lone: FrameEstimate) -> bool:
         """Whether the lone solve's camera is further from the track's than their covariances allow."""
         tracked = gtsam.Pose3(self._camera_estimate())
         difference = gtsam.Pose3.Logmap(tracked.inverse() * gtsam.Pose3(lone.base_T_camera))
-        covariance = lone.camera_covariance + self._window.isam.marginalCovariance(keys.camera_key(self._camera_segment))
+        tracked_covariance = self._window.isam.marginalCovariance(keys.camera_key(self._segments.camera))
+        covariance = lone.camera_covariance + tracked_covariance
         distance = float(np.sqrt(difference @ np.linalg.solve(regularised(covariance), difference)))
         return distance > self.tracking.bump_mahalanobis
 
     # -------------------------------------------------------------- reading the state
 
-    def _report(self, frame: TrackedFrame, t: int, reasons: list[str], seen: bool) -> FrameEstimate:
-        smoother, names = self._window.isam, self.model.joint_names
+    def _report(self, frame: TrackedFrame, t: int, reasons: list[str], seen: bool, rejected: list[int]
+                ) -> FrameEstimate:
+        smoother, names, track = self._window.isam, self.model.joint_names, self._track
         joint_keys = self._joint_keys(t)
-        camera_key = keys.camera_key(self._camera_segment)
+        camera_key = keys.camera_key(self._segments.camera)
+        calibration_segment = self._segments.calibration
         reported = [*joint_keys, camera_key]
         if self._estimate_focal:
             reported.append(keys.focal_key())
-        if self._has_calibration:
-            reported += list(self._offset_keys(self._calibration_segment)) + \
-                list(self._play_keys(self._calibration_segment))
+        if calibration_segment is not None:
+            reported += list(self._calibration_keys(calibration_segment))
         # One joint marginal of everything reported: they all sit in the root clique (window_smoother),
         # and one query costs what each single one would.
         marginal = smoother.jointMarginalCovariance(reported)
@@ -420,64 +464,61 @@ class FixedLagTracker:
         angles = np.array([smoother.calculateEstimateDouble(k) for k in joint_keys])
         sigmas = np.array([sigma(k) for k in joint_keys])
         if self.tracking.motion_model == "constant_velocity":
-            self._velocity = np.array([smoother.calculateEstimateDouble(keys.velocity_key(j, t))
-                                       for j in range(self._n)])
-        elif self._track_length:
-            self._velocity = (angles - self._last_angles) / frame_interval(frame.stamp, self._last_angle_stamp)
-        self._last_angles, self._last_angle_stamp = angles, frame.stamp
-        self._track_length += 1
+            track.velocity = np.array([smoother.calculateEstimateDouble(k) for k in self._velocity_keys(t)])
+        elif track.length:
+            track.velocity = (angles - track.angles) / frame_interval(frame.stamp, track.stamp)
+        track.angles, track.stamp = angles, frame.stamp
+        track.length += 1
         camera_matrix = self._image([]).camera_matrix.copy()
         estimate = FrameEstimate(OK, list(reasons), joints=dict(zip(names, angles.tolist())),
                                  joint_sigmas=dict(zip(names, sigmas.tolist())),
                                  base_T_camera=self._camera_estimate(),
                                  camera_covariance=marginal.at(camera_key, camera_key),
                                  camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
-                                 rejected_markers=list(getattr(self, "_rejected", [])), smoothed=True,
+                                 rejected_markers=rejected, smoothed=True,
                                  lag_s=self.tracking.lag_s, predicted=not seen)
         settled = np.sqrt(np.trace(estimate.camera_covariance[3:, 3:])) <= CAMERA_SETTLED_M
-        self._settled = estimate.base_T_camera if settled and self.tracking.camera_motion == "static" else None
+        self._reporting.settled_camera = estimate.base_T_camera if settled and self.tracking.camera_motion == "static" \
+            else None
         if self._estimate_focal:
             camera_matrix[0, 0] = camera_matrix[1, 1] = smoother.calculateEstimateDouble(keys.focal_key())
             estimate.focal_sigma_px = sigma(keys.focal_key())
         if seen and self.config.model_corner_shift:
-            self._last_shift = estimate.corner_shift_px = smoother.calculateEstimateDouble(keys.shift_key(t))
-        if self._has_calibration:
-            segment = self._calibration_segment
-            offset_keys, play_keys = self._offset_keys(segment), self._play_keys(segment)
+            track.shift_px = estimate.corner_shift_px = smoother.calculateEstimateDouble(keys.shift_key(t))
+        if calibration_segment is not None:
+            offset_keys, play_keys = self._offset_keys(calibration_segment), self._play_keys(calibration_segment)
             estimate.offsets = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in offset_keys]))
             estimate.offset_sigmas = dict(zip(names, [sigma(k) for k in offset_keys]))
             estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
             estimate.play_sigmas = dict(zip(names, [sigma(k) for k in play_keys]))
-            self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
+            self._stops.variance = np.square(list(estimate.offset_sigmas.values())) + \
                 np.square(list(estimate.play_sigmas.values()))
-            self._play_estimate = np.maximum(np.array(list(estimate.play.values())), 0.0)
+            self._stops.play = np.maximum(np.array(list(estimate.play.values())), 0.0)
             self._count_sides(frame, angles, np.array(list(estimate.offsets.values())))
             offset_sigmas, play_sigmas = split_sigmas(np.array(list(estimate.offset_sigmas.values())),
-                                                      np.array(list(estimate.play_sigmas.values())), self._side_counts,
+                                                      np.array(list(estimate.play_sigmas.values())),
+                                                      self._reporting.side_counts,
                                                       self.tracking.play_prior_rad, self.tracking.split_frames)
             estimate.offset_sigmas = dict(zip(names, offset_sigmas.tolist()))
             estimate.play_sigmas = dict(zip(names, play_sigmas.tolist()))
-        judge_smoothed(estimate, self.model, self.config, angles, sigmas, self._has_calibration, self._estimate_focal)
+        judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration_segment is not None,
+                       self._estimate_focal)
         return estimate
 
     def _count_sides(self, frame: TrackedFrame, angles: np.ndarray, offsets: np.ndarray) -> None:
         """Count the frame's seen, resting joints by the side of the play their reading is on."""
         if frame.readings is None:
             return
+        reporting = self._reporting
         readings = encoder_vector(self.model, frame.readings)
-        previous = self._previous_readings
-        self._previous_readings = readings
+        previous, reporting.readings = reporting.readings, readings
         if previous is None:
             return
         resting = (np.abs(readings - previous) <= self.tracking.moving_reading_rad) & \
             ~unseen_joints(self.model, frame.observations)
         sides = chosen_sides(angles, offsets, readings)
-        self._side_counts[0] += resting & (sides < 0)
-        self._side_counts[1] += resting & (sides > 0)
-
-    def _predicted_angles(self, stamp: float) -> np.ndarray:
-        return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),
-                       self.model.lower, self.model.upper)
+        reporting.side_counts[0] += resting & (sides < 0)
+        reporting.side_counts[1] += resting & (sides > 0)
 
     def _jumped(self, before: np.ndarray) -> bool:
         after = self._camera_estimate()
@@ -486,7 +527,7 @@ class FixedLagTracker:
                     turn > self.tracking.camera_jump_rad)
 
     def _camera_estimate(self) -> np.ndarray:
-        return self._window.estimate(keys.camera_key(self._camera_segment)).matrix()
+        return self._window.estimate(keys.camera_key(self._segments.camera)).matrix()
 
     # -------------------------------------------------------------- keys
 
@@ -501,7 +542,7 @@ class FixedLagTracker:
         return ImageData(observations, CameraIntrinsics.pinhole(focal, *self.image_size).camera_matrix, True)
 
     def _frame_keys(self, t: int) -> FrameKeys:
-        return FrameKeys(keys.camera_key(self._camera_segment), self._joint_keys(t),
+        return FrameKeys(keys.camera_key(self._segments.camera), self._joint_keys(t),
                          keys.shift_key(t) if self.config.model_corner_shift else None,
                          keys.focal_key() if self._estimate_focal else None)
 
@@ -521,11 +562,11 @@ class FixedLagTracker:
         return (*self._offset_keys(segment), *self._play_keys(segment))
 
     def _shared_keys(self) -> list[int]:
-        out = [keys.camera_key(self._camera_segment)]
+        out = [keys.camera_key(self._segments.camera)]
         if self._estimate_focal:
             out.append(keys.focal_key())
-        if self._has_calibration:
-            out += self._calibration_keys(self._calibration_segment)
+        if self._segments.calibration is not None:
+            out += self._calibration_keys(self._segments.calibration)
         return out
 
 

@@ -120,9 +120,8 @@ class WindowSmoother:
 
 def joint_covariance(source, kept: list[int]) -> np.ndarray:
     """The joint marginal covariance of `kept` from an iSAM2 or a gtsam.Marginals, blocks in that
-    order (tangent spaces)."""
+    order (tangent spaces): one matrix from gtsam, not a block per pair of keys through Python."""
     ordered = gtsam.KeyVector()
     for key in kept:
         ordered.append(key)
-    joint = source.jointMarginalCovariance(ordered)
-    return np.block([[joint.at(a, b) for b in kept] for a in kept])
+    return source.jointMarginalCovariance(ordered).fullMatrix()

@@ -456,10 +456,12 @@ class FixedLagTracker:
             reported += list(self._calibration_keys(calibration_segment))
         # One joint marginal of everything reported: they all sit in the root clique (window_smoother),
         # and one query costs what each single one would.
-        marginal = smoother.jointMarginalCovariance(reported)
+        marginal = self._window.joint_covariance(reported)
+        row = dict(zip(reported, np.cumsum([0] + [keys.dimension(k) for k in reported])))
+        camera = slice(row[camera_key], row[camera_key] + 6)
 
         def sigma(key: int) -> float:
-            return float(np.sqrt(max(marginal.at(key, key)[0, 0], 0.0)))
+            return float(np.sqrt(max(marginal[row[key], row[key]], 0.0)))
 
         angles = np.array([smoother.calculateEstimateDouble(k) for k in joint_keys])
         sigmas = np.array([sigma(k) for k in joint_keys])
@@ -473,7 +475,7 @@ class FixedLagTracker:
         estimate = FrameEstimate(OK, list(reasons), joints=dict(zip(names, angles.tolist())),
                                  joint_sigmas=dict(zip(names, sigmas.tolist())),
                                  base_T_camera=self._camera_estimate(),
-                                 camera_covariance=marginal.at(camera_key, camera_key),
+                                 camera_covariance=marginal[camera, camera],
                                  camera_matrix=camera_matrix, boards=[o.board.name for o in frame.observations],
                                  rejected_markers=rejected, smoothed=True,
                                  lag_s=self.tracking.lag_s, predicted=not seen)

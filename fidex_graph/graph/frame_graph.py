@@ -57,7 +57,7 @@ class MarkerFit:
     """A marker factor evaluated once at some values: what the solves judge its fit by."""
 
     residual: np.ndarray  # whitened blocks under the robust loss, stacked: squared norm = 2 x the error
-    marker_ids: np.ndarray  # the marker of each block (corner factors) or of each observation's markers
+    marker_ids: np.ndarray  # the observations' markers in order: a corner factor has one block per marker
 
     @property
     def chi2(self) -> float:

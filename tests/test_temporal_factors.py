@@ -3,57 +3,10 @@
 import gtsam
 import numpy as np
 
-from fidex_graph.graph.temporal_factors import (constant_velocity_residual, encoder_play_residual,
-                                                make_constant_velocity_factor, make_encoder_play_factor,
+from fidex_graph.graph.temporal_factors import (constant_velocity_residual, make_constant_velocity_factor,
                                                 make_state_prior_factor, white_acceleration_covariance)
 
 STEP = 1e-7
-
-
-def test_each_reading_takes_the_stop_nearest_it():
-    play = np.array([0.01, 0.01, 0.01])
-    angles = np.array([0.5, 0.5, 0.5])
-    # Readings at the +b stop side (link behind a motor driving it up), at the other, and in between.
-    readings = angles - 0.2 + np.array([0.01, -0.01, 0.002])
-    residual, _, side = encoder_play_residual(angles, np.full(3, 0.2), play, readings, np.full(3, 0.002))
-    np.testing.assert_array_equal(side, [1, -1, 1])
-    np.testing.assert_allclose(residual, [0.0, 0.0, (0.01 - 0.002) / 0.002], atol=1e-9)
-
-
-def test_encoder_play_jacobian_matches_central_differences():
-    rng = np.random.default_rng(3)
-    angles, offsets = rng.normal(size=4), rng.normal(scale=0.05, size=4)
-    plays, scales = np.full(4, 0.008), np.array([np.pi / 180, -np.pi / 180, 1.0, 0.02])
-    readings = (angles - offsets + plays * np.array([1, -1, 1, -1]) + rng.normal(scale=0.001, size=4)) / scales
-    sigma = np.full(4, 0.003)
-    _, jacobian, _ = encoder_play_residual(angles, offsets, plays, readings, sigma, scales)
-    for variable in range(4):
-        for j in range(4):
-            args = [angles.copy(), offsets.copy(), plays.copy(), scales.copy()]
-            args[variable][j] += STEP
-            up = encoder_play_residual(*args[:3], readings, sigma, args[3])[0]
-            args[variable][j] -= 2 * STEP
-            down = encoder_play_residual(*args[:3], readings, sigma, args[3])[0]
-            numeric = (up - down) / (2 * STEP)
-            expected = np.zeros(4)
-            expected[j] = jacobian[j, variable]
-            np.testing.assert_allclose(numeric, expected, atol=1e-5 * max(1, np.abs(readings).max()))
-
-
-def test_encoder_play_factor_is_huber_robust_per_joint():
-    keys = [gtsam.symbol(c, j) for c in "qop" for j in range(2)]
-    values = gtsam.Values()
-    for key, value in zip(keys, [0.3, -0.2, 0.01, 0.0, 0.005, 0.005]):
-        values.insert(key, value)
-    readings = np.array([0.3 - 0.01 + 0.005, -0.2 - 0.0 + 0.05])  # joint 0 at a stop, joint 1 far off
-    factor = make_encoder_play_factor(keys[:2], keys[2:4], keys[4:], readings, np.full(2, 0.002), 2.0)
-    residual, _, _ = encoder_play_residual(np.array([0.3, -0.2]), np.array([0.01, 0.0]), np.full(2, 0.005),
-                                           readings, np.full(2, 0.002))
-    norms = np.abs(residual)
-    huber = np.where(norms <= 2.0, norms**2 / 2, 2.0 * norms - 2.0)
-    assert np.isclose(factor.error(values), huber.sum())
-    jacobian, _ = factor.linearize(values).jacobian()
-    assert jacobian.shape == (2, 6) and np.all(np.isfinite(jacobian))
 
 
 def test_constant_velocity_factor_jacobians_and_covariance():

@@ -26,8 +26,9 @@ class EstimatorConfig:
     model_corner_shift: bool = True
     # Prior on that shift (px): it is ~0.6-0.9 px on real detections.
     corner_shift_prior_sigma_px: float = 2.0
-    # A lone image's reading model has no play variable: its reading sigma covers the backlash (~1 deg
-    # free play) plus quantisation (rad). The trackers model the play (TrackerConfig.reading_at_stop_sigma_rad).
+    # A lone image without a calibration has no play variable and does not know the side of the play: its
+    # reading sigma covers the backlash (~1 deg free play) plus quantisation (rad). Given the calibration
+    # and the sides (fidex_graph.graph.reading_model), it uses TrackerConfig.reading_at_stop_sigma_rad.
     reading_with_play_sigma_rad: float = 0.01
     # Prior on each encoder offset (rad), joint order; the gripper's half-turn homing can be 0.8 rad off.
     offset_prior_sigma_rad: tuple[float, ...] = (0.1, 0.1, 0.1, 0.1, 0.1, 0.8)
@@ -108,13 +109,13 @@ class TrackerConfig:
     play_floor_sigma_rad: float = 1e-4
     # A reading at a stop: half a tick of quantisation and the link's settling (rad).
     reading_at_stop_sigma_rad: float = 0.002
-    # Huber threshold on a reading's whitened residual: a link crossing its play is up to 2 b off a stop.
+    # Huber threshold on a reading's whitened residual: a link held on the other side (gravity) is 2 b off.
     encoder_huber_k: float = 2.0
-    # A reading that moved more than this since the frame before (rad; two STS3215 ticks) is of a
-    # joint in motion, whose link may be anywhere within its play.
+    # A reading that turned back more than this (rad; two STS3215 ticks, the readings' jitter) from the
+    # farthest one of its motion is of a motor crossing its play: its link's side is unknown...
     moving_reading_rad: float = 2 * 2 * np.pi / 4096
-    # Offsets and play count as told apart once this many frames at rest were seen on each side of the play.
-    split_frames: int = 10
+    # ...until it turned back this far (rad): the free travel (2 b, ~1 deg measured) and the jitter.
+    play_crossed_rad: float = float(np.radians(1.5))
     # A gap between frames longer than this (s) re-initialises the joints.
     max_gap_s: float = 1.0
     # A frame whose corners fit worse than this (RMS, sigmas) is solved alone to tell a bump or a
@@ -135,7 +136,7 @@ class TrackerConfig:
         positive = ("lag_s", "joint_speed_rad_s", "acceleration_psd", "camera_walk_rad", "camera_walk_m",
                     "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
                     "play_prior_sigma_rad", "play_floor_sigma_rad", "reading_at_stop_sigma_rad", "encoder_huber_k",
-                    "moving_reading_rad",
+                    "moving_reading_rad", "play_crossed_rad",
                     "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis", "camera_jump_m", "camera_jump_rad")
         for name in positive:
             if not getattr(self, name) > 0:

@@ -4,7 +4,8 @@ A caller decides which variables an image's factors act on (`FrameKeys`: the cam
 the session's one pose or this frame's own; the corner shift this frame's own) and adds everything
 the image contributes with `add_frame_factors`: its joint angles with their soft limits, its corner
 shift and its prior, its marker factor. The per-frame estimator (fidex_graph.solve.estimator) adds
-weak joint priors and, with readings, `add_encoder_factors`, and solves one image; the tracker and
+weak joint priors and, with readings, `add_encoder_factors` (the reading model of
+fidex_graph.graph.reading_model), and solves one image; the tracker and
 the batch smoother tie many images together with their own motion and calibration factors
 (fidex_graph.graph.temporal_factors).
 """
@@ -22,6 +23,7 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
                                        make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.graph.initialisation import pose_mismatch
+from fidex_graph.graph.reading_model import FrameReadings, add_calibration, make_reading_factor
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
 
@@ -172,14 +174,28 @@ def add_weak_joint_priors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[i
         graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
 
 
-def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int, ...],
-                        offset_keys: tuple[int, ...], readings: np.ndarray, config: EstimatorConfig) -> None:
-    """One image's readings with its own offsets: angle - offset = reading, within the encoder sigma
-    (which covers the gear play), and the offsets' prior."""
-    if len(config.offset_prior_sigma_rad) != len(joint_keys):
+def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, joint_keys: tuple[int, ...],
+                        readings: np.ndarray, angles: np.ndarray, config: EstimatorConfig,
+                        known: FrameReadings | None = None) -> None:
+    """One image's readings (fidex_graph.graph.reading_model). Alone: its own offsets (started at
+    `angles` - readings) within the configured prior, every side unknown, the reading's sigma
+    covering the play. With what a caller knows (`known`): its calibration's offsets and play as
+    the prior, and each joint's side."""
+    n = len(joint_keys)
+    if len(config.offset_prior_sigma_rad) != n:
         raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.reading_with_play_sigma_rad)
-    for j, (joint, offset, reading) in enumerate(zip(joint_keys, offset_keys, readings)):
-        graph.add(gtsam.BetweenFactorDouble(offset, joint, float(reading), noise))  # (angle - offset) - reading
-        graph.add(gtsam.PriorFactorDouble(offset, float(config.offset_prior_mean_rad[j]),
-                                          gtsam.noiseModel.Isotropic.Sigma(1, config.offset_prior_sigma_rad[j])))
+    offset_keys = tuple(keys.offset_key(j) for j in range(n))
+    if known is None:
+        for offset, mean, sigma, angle, reading in zip(offset_keys, config.offset_prior_mean_rad,
+                                                       config.offset_prior_sigma_rad, angles, readings):
+            values.insert(offset, float(angle - reading))
+            graph.add(gtsam.PriorFactorDouble(offset, float(mean), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+        graph.add(make_reading_factor(joint_keys, offset_keys, None, readings, np.zeros(n),
+                                      np.full(n, config.reading_with_play_sigma_rad)))
+        return
+    play_keys = tuple(keys.play_key(j) for j in range(n))
+    mean, covariance = known.calibration.mean_and_covariance()
+    add_calibration(graph, values, offset_keys + play_keys, mean[:2 * n], covariance[:2 * n, :2 * n], play_keys,
+                    known.play_floor_sigma_rad)
+    graph.add(make_reading_factor(joint_keys, offset_keys, play_keys, readings, known.sides, known.sigmas(),
+                                  interval=False))

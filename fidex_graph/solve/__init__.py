@@ -10,7 +10,8 @@ through detection and a solve, and `frame_json` reports an estimate. Imports eve
 (model, vision, graph); nothing imports it but the tools and the service.
 """
 
-from fidex_graph.solve.batch import BatchFrame, ReadingModel
+from fidex_graph.graph.reading_model import ReadingModel
+from fidex_graph.solve.batch import BatchFrame
 from fidex_graph.solve.batch import solve as solve_batch
 from fidex_graph.solve.estimator import FrameEstimate, estimate_frame
 from fidex_graph.solve.motor_map import JointMap

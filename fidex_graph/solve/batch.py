@@ -1,7 +1,8 @@
 """The batch smoother: one graph over a recording, each frame solved with every other.
 
-The same per-image factors (fidex_graph.graph.frame_graph) and the same motion and reading factors
-(fidex_graph.graph.temporal_factors) as the fixed-lag tracker, over all frames at once and solved by
+The same per-image factors (fidex_graph.graph.frame_graph), motion factors
+(fidex_graph.graph.temporal_factors) and reading model (fidex_graph.graph.reading_model) as the
+fixed-lag tracker, over all frames at once and solved by
 Levenberg-Marquardt, so each frame's state rests on the frames after it as well as before.
 Shared by the frames: the camera, one pose per static segment (the causal pass starts a new
 segment where it found a bump) or one per frame (moving); one set of encoder offsets and gear
@@ -18,7 +19,7 @@ it lies deepest in.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -29,15 +30,13 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FrameEstimate
-from fidex_graph.graph.factors import make_joint_limit_factor
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
                                            add_weak_joint_priors)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                                make_encoder_play_factor, make_state_prior_factor, split_sigmas,
-                                                stop_sigmas)
+from fidex_graph.graph.reading_model import ReadingModel, add_calibration, make_reading_factor, play_sides
+from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.solve.policy import (OK, borrowed_camera_covariance, borrowed_focal_sigma, judge_smoothed, lm_params,
-                                      regularised, unseen_joints, without_markers, wrong_detections)
+                                      regularised, without_markers, wrong_detections)
 
 # A scale's prior (a share of its starting value): wide, so the recording decides.
 SCALE_PRIOR_SHARE = 0.2
@@ -53,19 +52,6 @@ class BatchFrame:
     start_base_T_camera: np.ndarray  # 4x4, m
     start_camera_covariance: np.ndarray  # 6x6
     camera_segment: int = 0  # which static camera pose this frame sees from
-
-
-@dataclass(frozen=True)
-class ReadingModel:
-    """The shared reading model, each quantity with its 1-sigma (arrays in joint order, rad)."""
-
-    offsets: np.ndarray
-    offset_sigmas: np.ndarray
-    play: np.ndarray
-    play_sigmas: np.ndarray
-    scales: np.ndarray | None = None  # rad per reading unit, when the readings are in the recording's units
-    scale_sigmas: np.ndarray | None = None
-    covariance: np.ndarray | None = field(default=None, repr=False)  # joint, offsets then play (then scales)
 
 
 @dataclass
@@ -108,6 +94,7 @@ class _Graph:
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
         self.has_readings = any(f.readings is not None for f in frames)
+        self.sides = self._sides() if self.has_readings else None
         self._add_cameras(camera_priors or {})
         if self.has_readings:
             self._add_calibration()
@@ -157,18 +144,19 @@ class _Graph:
         return out + ([keys.scale_key(j) for j in range(self.n)] if self.calibration.scales is not None else [])
 
     def _add_calibration(self) -> None:
-        c = self.calibration
-        mean = np.concatenate([c.offsets, c.play] + ([c.scales] if c.scales is not None else []))
-        covariance = c.covariance if c.covariance is not None else np.diag(np.concatenate(
-            [c.offset_sigmas, c.play_sigmas] + ([c.scale_sigmas] if c.scales is not None else [])) ** 2)
-        means = gtsam.Values()
-        for key, value in zip(self.calibration_keys(), mean):
-            self.values.insert(key, float(value))
-            means.insert(key, float(value))
-        self.graph.add(make_state_prior_factor(self.calibration_keys(), means, regularised(covariance)))
-        self.graph.add(make_joint_limit_factor(np.zeros(self.n), np.full(self.n, np.inf),
-                                               self.tracking.play_floor_sigma_rad,
-                                               tuple(keys.play_key(j) for j in range(self.n))))
+        mean, covariance = self.calibration.mean_and_covariance()
+        add_calibration(self.graph, self.values, self.calibration_keys(), mean, regularised(covariance),
+                        tuple(keys.play_key(j) for j in range(self.n)), self.tracking.play_floor_sigma_rad)
+
+    def _sides(self) -> np.ndarray:
+        """(T, n) each frame's side of each joint's play, from the readings' history (in their units; a
+        negative scale counts against the joint's axis)."""
+        n, tracking = self.n, self.tracking
+        scales = np.ones(n) if self.calibration.scales is None else self.calibration.scales
+        readings = np.array([np.full(n, np.nan) if f.readings is None else f.readings for f in self.frames])
+        unit = np.abs(scales)
+        return np.sign(scales) * play_sides(readings, tracking.moving_reading_rad / unit,
+                                            tracking.play_crossed_rad / unit)
 
     def _add_focal(self) -> None:
         focal = float(max(self.image_size))
@@ -206,25 +194,10 @@ class _Graph:
                 self.graph.add(gtsam.BetweenFactorDouble(keys.joint_key(j, t - 1), keys.joint_key(j, t), 0.0, noise))
         if frame.readings is not None:
             scales = tuple(keys.scale_key(j) for j in range(self.n)) if self.calibration.scales is not None else None
-            self.graph.add(make_encoder_play_factor(frame_keys.joints, tuple(keys.offset_key(j) for j in range(self.n)),
-                                                    tuple(keys.play_key(j) for j in range(self.n)), frame.readings,
-                                                    self._stop_sigmas(t), tracking.encoder_huber_k, scales))
-
-    def _moving(self, t: int) -> np.ndarray:
-        """(n,) bool: the joints whose reading moves to the frame before or after t."""
-        near = [self.frames[u].readings for u in (t - 1, t + 1) if 0 <= u < len(self.frames)]
-        scales = np.ones(self.n) if self.calibration.scales is None else np.abs(self.calibration.scales)
-        reading = self.frames[t].readings
-        with np.errstate(invalid="ignore"):
-            return np.any([np.abs(r - reading) * scales > self.tracking.moving_reading_rad for r in near
-                           if r is not None] or [np.zeros(self.n, bool)], axis=0)
-
-    def _stop_sigmas(self, t: int) -> np.ndarray:
-        """Frame t's stop widths: a joint whose reading moves may be crossing its play, and one no seen
-        board moves fits either stop."""
-        spread = np.maximum(self.calibration.play, self.tracking.play_prior_rad)  # as the tracker's
-        return stop_sigmas(self.tracking.reading_at_stop_sigma_rad, np.zeros(self.n), spread, self._moving(t),
-                           unseen_joints(self.model, self.frames[t].observations))
+            self.graph.add(make_reading_factor(frame_keys.joints, tuple(keys.offset_key(j) for j in range(self.n)),
+                                               tuple(keys.play_key(j) for j in range(self.n)), frame.readings,
+                                               self.sides[t], np.full(self.n, tracking.reading_at_stop_sigma_rad),
+                                               tracking.encoder_huber_k, scales))
 
     def _add_velocity(self, t: int, frame: BatchFrame) -> None:
         velocity_keys = [keys.velocity_key(j, t) for j in range(self.n)]
@@ -338,22 +311,5 @@ class _Graph:
         sigmas = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         n = self.n
         scaled = self.calibration.scales is not None
-        offset_sigmas, play_sigmas = split_sigmas(sigmas[:n], sigmas[n:2 * n], self._side_counts(values, mean),
-                                                  self.tracking.play_prior_rad, self.tracking.split_frames)
-        return ReadingModel(mean[:n], offset_sigmas, mean[n:2 * n], play_sigmas, mean[2 * n:] if scaled else None,
+        return ReadingModel(mean[:n], sigmas[:n], mean[n:2 * n], sigmas[n:2 * n], mean[2 * n:] if scaled else None,
                             sigmas[2 * n:] if scaled else None, covariance)
-
-    def _side_counts(self, values: gtsam.Values, mean: np.ndarray) -> np.ndarray:
-        """(2, n): frames seen at rest at each stop of each joint, by the solution."""
-        n = self.n
-        scales = mean[2 * n:] if self.calibration.scales is not None else np.ones(n)
-        counts = np.zeros((2, n), int)
-        for t, frame in enumerate(self.frames):
-            if frame.readings is None:
-                continue
-            angles = np.array([values.atDouble(k) for k in self.frame_keys(t).joints])
-            resting = ~self._moving(t) & ~unseen_joints(self.model, frame.observations) & np.isfinite(frame.readings)
-            sides = chosen_sides(angles, mean[:n], scales * np.nan_to_num(frame.readings))
-            counts[0] += resting & (sides < 0)
-            counts[1] += resting & (sides > 0)
-        return counts

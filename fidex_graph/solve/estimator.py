@@ -1,10 +1,11 @@
 """The per-frame estimate: one GTSAM graph per image, solved by Levenberg-Marquardt.
 
 Variables (fidex_graph.graph.keys): the camera pose in the base frame, one angle per joint, one
-encoder offset per joint when readings are given, the focal length when the intrinsics are
-unknown, and the detector's inward corner shift. Factors: marker factors per board (corner
-reprojection or PnP pose priors) through the kinematic chain, encoder factors
-(angle - offset = reading), offset priors, soft joint limits and weak joint priors.
+encoder offset per joint when readings are given (and the gear play, when the caller knows the
+calibration and the sides of the play: fidex_graph.graph.reading_model), the focal length when
+the intrinsics are unknown, and the detector's inward corner shift. Factors: marker factors per
+board (corner reprojection or PnP pose priors) through the kinematic chain, reading factors,
+the calibration's prior, soft joint limits and weak joint priors.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from fidex_graph.graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, M
                                            add_frame_factors, add_weak_joint_priors)
 from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
                                               link_hypotheses)
+from fidex_graph.graph.reading_model import FrameReadings
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.solve.policy import (DEGRADED, FAILED, FOCAL_REASON, OK, judge, lm_params, without_markers,
                                       wrong_detections)
@@ -66,6 +68,9 @@ class FrameEstimate:
     predicted: bool = False  # no board was seen: the motion model (and the encoders) carried the frame
     play: dict[str, float] | None = None  # rad, half the gear's free travel: true = reading + offset - play * side
     play_sigmas: dict[str, float] | None = None
+    # (2n, 2n) offsets then play, joint order: a lone solve given the calibration so far (FrameReadings)
+    # sets it, for whoever fuses frames.
+    calibration_covariance: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,7 @@ class _Problem:
     config: EstimatorConfig
     image: ImageData
     encoders: np.ndarray | None
+    known: FrameReadings | None = None
 
     @property
     def observations(self) -> list[BoardObservation]:
@@ -90,11 +96,13 @@ class _Problem:
 
 def estimate_frame(model: RobotModel, observations: list[BoardObservation], camera: CameraIntrinsics | None,
                    image_size: tuple[int, int], encoders: dict[str, float] | None = None,
-                   config: EstimatorConfig = EstimatorConfig()) -> FrameEstimate:
+                   config: EstimatorConfig = EstimatorConfig(), known: FrameReadings | None = None) -> FrameEstimate:
     """Camera pose, joint angles and encoder offsets from one image's board observations.
 
     `camera` None means uncalibrated: the focal length joins the graph with the principal point
-    at the image centre and no distortion. `encoders` maps joint name -> reading (rad).
+    at the image centre and no distortion. `encoders` maps joint name -> reading (rad). `known`:
+    the calibration so far and each joint's side of the play, from a caller that follows the
+    readings (then the play is estimated too); without it every side is unknown.
     """
     start = time.perf_counter()
     width, height = image_size
@@ -117,7 +125,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
             config = replace(config, formulation="corners")
     else:
         camera_matrix = camera.camera_matrix
-    problem = _problem(model, config, observations, camera_matrix, estimate_focal, readings)
+    problem = _problem(model, config, observations, camera_matrix, estimate_focal, readings, known)
     guesses = _initial_guesses(problem)
     if not guesses:
         return FrameEstimate(FAILED, reasons + [f"no board shows {MIN_PNP_MARKERS} or more markers: nothing to place "
@@ -139,7 +147,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
     rejected = sorted(outliers)
     if outliers:
         problem = _problem(model, config, without_markers(observations, outliers), camera_matrix, estimate_focal,
-                           readings)
+                           readings, known)
         solutions.append(best := _solve(problem, best.as_guess()))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)
@@ -171,9 +179,10 @@ def _neutral_angles(model: RobotModel) -> np.ndarray:
     return np.clip(np.zeros(len(model.joints)), model.lower, model.upper)
 
 
-def _problem(model, config, observations, camera_matrix, estimate_focal, encoders) -> _Problem:
+def _problem(model, config, observations, camera_matrix, estimate_focal, encoders, known) -> _Problem:
     hypotheses = tuple(board_pose_hypotheses(o, camera_matrix) for o in observations)
-    return _Problem(model, config, ImageData(list(observations), camera_matrix, estimate_focal, hypotheses), encoders)
+    return _Problem(model, config, ImageData(list(observations), camera_matrix, estimate_focal, hypotheses), encoders,
+                    known)
 
 
 def _initial_guesses(problem: _Problem) -> list[InitialGuess]:
@@ -185,7 +194,8 @@ def _initial_guesses(problem: _Problem) -> list[InitialGuess]:
     if problem.encoders is not None and guesses:
         # A joint whose range reaches the +-pi seam looks the same on both sides of it: start on
         # the side the reading is on, or the offset takes up the turn.
-        expected = problem.encoders + np.asarray(problem.config.offset_prior_mean_rad)
+        offsets = problem.config.offset_prior_mean_rad if problem.known is None else problem.known.calibration.offsets
+        expected = problem.encoders + np.asarray(offsets)
         guesses = [replace(g, angles=nearest_turn(model, g.angles, expected)) for g in guesses]
         # The readings themselves: from there a least-squares fit found no wrong minimum (FACTS.md).
         anchor = guesses[0]
@@ -239,10 +249,7 @@ def _solve(problem: _Problem, guess: InitialGuess) -> _Solution:
                                guess_base_T_camera=guess.base_T_camera, formulation=config.formulation)
     add_weak_joint_priors(graph, frame_keys.joints, config)
     if problem.encoders is not None:
-        offset_keys = tuple(keys.offset_key(j) for j in range(len(model.joints)))
-        for key, angle, reading in zip(offset_keys, guess.angles, problem.encoders):
-            values.insert(key, float(angle - reading))
-        add_encoder_factors(graph, frame_keys.joints, offset_keys, problem.encoders, config)
+        add_encoder_factors(graph, values, frame_keys.joints, problem.encoders, guess.angles, config, problem.known)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(config))
     start = time.perf_counter()
     result = optimizer.optimize()
@@ -299,6 +306,11 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
         offset_keys = [keys.offset_key(j) for j in range(len(names))]
         estimate.offsets = dict(zip(names, [values.atDouble(k) for k in offset_keys]))
         estimate.offset_sigmas = {name: covariance.sigma(k) for name, k in zip(names, offset_keys)}
+        if problem.known is not None:
+            play_keys = [keys.play_key(j) for j in range(len(names))]
+            estimate.play = dict(zip(names, [values.atDouble(k) for k in play_keys]))
+            estimate.play_sigmas = {name: covariance.sigma(k) for name, k in zip(names, play_keys)}
+            estimate.calibration_covariance = covariance.joint(offset_keys + play_keys)
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate
 
@@ -324,6 +336,10 @@ class _Covariance:
 
     def block(self, key: int) -> np.ndarray:
         return self._covariance[self._slices[key], self._slices[key]]
+
+    def joint(self, scalar_keys: list[int]) -> np.ndarray:
+        rows = [self._slices[k].start for k in scalar_keys]
+        return self._covariance[np.ix_(rows, rows)]
 
     def sigma(self, key: int) -> float:
         return float(np.sqrt(max(self.block(key)[0, 0], 0.0)))

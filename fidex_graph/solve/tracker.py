@@ -2,8 +2,9 @@
 
 Per frame t the graph gains the frame's joint angles (and velocities with the constant-velocity
 model), its corner shift, its marker factor (fidex_graph.graph.frame_graph: the same factors as one
-image's), soft joint limits, a motion factor from frame t-1 and, with readings, an encoder factor
-with the gear play (fidex_graph.graph.temporal_factors). Shared by the frames: the camera pose
+image's), soft joint limits, a motion factor from frame t-1 and, with readings, a reading factor
+with the gear play (fidex_graph.graph.reading_model: the side of the play from the readings'
+history). Shared by the frames: the camera pose
 (`static`: one pose per segment of TrackerConfig.segment_s tied by a slow random walk; `moving`:
 one per frame), the encoder offsets and the play (one value per segment, random walk), and the
 focal length when the intrinsics are unknown. A WindowSmoother (iSAM2 eliminating in time
@@ -23,7 +24,7 @@ first frame, and the first after a gap longer than TrackerConfig.max_gap_s, star
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -33,15 +34,14 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FrameEstimate, encoder_vector, estimate_frame
-from fidex_graph.graph.factors import make_joint_limit_factor
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
                                            add_weak_joint_priors)
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
-                                      judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections)
+                                      judge_smoothed, regularised, without_markers, wrong_detections)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                                make_encoder_play_factor, make_state_prior_factor, split_sigmas,
-                                                stop_sigmas)
+from fidex_graph.graph.reading_model import (FrameReadings, PlaySide, ReadingModel, add_calibration, add_play_floor,
+                                             make_reading_factor)
+from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.model.transforms import rotation_angle
 from fidex_graph.graph.window_smoother import WindowSmoother
 
@@ -98,8 +98,8 @@ class FixedLagTracker:
         self._window: WindowSmoother | None = None  # None when not tracking
         self._frame = -1  # key index of the last frame added; never reused, so restarts need no cleanup
         self._carried = _Carried()
-        self._side_counts = np.zeros((2, self._n), int)  # seen frames at rest on each side of each joint's play
-        self._previous_readings: np.ndarray | None = None
+        self._play_side = PlaySide(tracking.moving_reading_rad, tracking.play_crossed_rad)
+        self._sides: np.ndarray | None = None  # the current frame's side of each joint's play
         self._settled: np.ndarray | None = None
 
     # -------------------------------------------------------------- public
@@ -125,6 +125,7 @@ class FixedLagTracker:
     def update(self, frame: TrackedFrame) -> FrameEstimate:
         start = time.perf_counter()
         readings = encoder_vector(self.model, frame.readings)
+        self._sides = None if readings is None else self._play_side.update(readings)
         if self._window is not None and frame.stamp - self._last_stamp > self.tracking.max_gap_s:
             self._stop(keep_camera=True)
         try:
@@ -161,11 +162,6 @@ class FixedLagTracker:
         self._has_calibration = False
         self._track_length = 0
         self._velocity = np.zeros(self._n)
-        self._play_estimate = np.full(self._n, self.tracking.play_prior_rad) if carried.calibration_mean is None \
-            else np.maximum(carried.calibration_mean[self._n:], 0.0)
-        self._last_readings = None
-        self._calibration_variance = None if carried.calibration_mean is None else \
-            np.diag(carried.calibration_covariance)[:self._n] + np.diag(carried.calibration_covariance)[self._n:]
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
         factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
@@ -200,29 +196,22 @@ class FixedLagTracker:
             mean = np.concatenate([self.config.offset_prior_mean_rad, np.full(self._n, self.tracking.play_prior_rad)])
             covariance = np.diag(np.concatenate([self.config.offset_prior_sigma_rad,
                                                  np.full(self._n, self.tracking.play_prior_sigma_rad)]) ** 2)
-        prior_means = gtsam.Values()
-        for key, value in zip((*offset_keys, *play_keys), mean):
-            values.insert(key, float(value))
-            prior_means.insert(key, float(value))
-        factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, regularised(covariance)))
-        self._add_play_floor(factors, play_keys)
+        add_calibration(factors, values, (*offset_keys, *play_keys), mean, regularised(covariance), play_keys,
+                        self.tracking.play_floor_sigma_rad)
         self._calibration_segment = t
         self._has_calibration = True
 
-    def _add_play_floor(self, factors, play_keys) -> None:
-        factors.add(make_joint_limit_factor(np.zeros(self._n), np.full(self._n, np.inf),
-                                            self.tracking.play_floor_sigma_rad, play_keys))
-
     def _lone_estimate(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
-        """The frame solved on its own, its offsets' prior the calibration carried over, if any."""
-        config, carried = self.config, self._carried
+        """The frame solved on its own, with the calibration carried over and the sides, if any."""
+        carried, known, n = self._carried, None, self._n
         if readings is not None and carried.calibration_mean is not None:
-            mean, variance = carried.calibration_mean, np.diag(carried.calibration_covariance)
-            # One frame sees offset - play * side: the play widens what it knows of the offset.
-            sigmas = np.sqrt(variance[:self._n] + variance[self._n:] + mean[self._n:] ** 2)
-            config = replace(config, offset_prior_mean_rad=tuple(mean[:self._n].tolist()),
-                             offset_prior_sigma_rad=tuple(sigmas.tolist()))
-        return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings, config)
+            mean, sigmas = carried.calibration_mean, np.sqrt(np.diag(carried.calibration_covariance))
+            known = FrameReadings(ReadingModel(mean[:n], sigmas[:n], mean[n:], sigmas[n:],
+                                               covariance=regularised(carried.calibration_covariance)),
+                                  self._sides, self.tracking.reading_at_stop_sigma_rad,
+                                  self.tracking.play_floor_sigma_rad)
+        return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings,
+                              self.config, known)
 
     def _stop(self, keep_camera: bool) -> None:
         """Stop the smoother, carrying over the calibration (and the camera when `keep_camera`)."""
@@ -317,7 +306,7 @@ class FixedLagTracker:
             for before, after in zip(old, new):
                 values.insert(after, self._window.estimate(before))
                 factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
-            self._add_play_floor(factors, self._play_keys(t))
+            add_play_floor(factors, self._play_keys(t), tracking.play_floor_sigma_rad)
             self._calibration_segment = t
 
     def _new_camera_segment(self, factors, values, t: int, sigmas: np.ndarray) -> None:
@@ -337,26 +326,11 @@ class FixedLagTracker:
         if marker is not None:
             marker_index, self._marker = factors.size() - 1, marker
         if readings is not None:
-            factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(self._calibration_segment),
-                                                 self._play_keys(self._calibration_segment), readings,
-                                                 self._stop_sigmas(readings, unseen_joints(model, frame.observations)),
-                                                 self.tracking.encoder_huber_k))
-            self._last_readings = readings
+            factors.add(make_reading_factor(joint_keys, self._offset_keys(self._calibration_segment),
+                                            self._play_keys(self._calibration_segment), readings, self._sides,
+                                            np.full(self._n, self.tracking.reading_at_stop_sigma_rad),
+                                            self.tracking.encoder_huber_k))
         return marker_index
-
-    def _stop_sigmas(self, readings: np.ndarray, unseen: np.ndarray) -> np.ndarray:
-        """Per joint, the width of a stop for these readings, from the last estimate of the calibration."""
-        tracking = self.tracking
-        if self._calibration_variance is None:
-            unknown = np.square(self.config.offset_prior_sigma_rad) + tracking.play_prior_sigma_rad**2
-        else:
-            unknown = self._calibration_variance
-        previous = getattr(self, "_last_readings", None)
-        moving = np.zeros(self._n, bool) if previous is None else np.abs(readings - previous) > tracking.moving_reading_rad
-        # Spread by at least the prior play: were it a small estimate's, frames whose side nothing tells
-        # would fit either side and pull the play smaller still.
-        spread = np.maximum(self._play_estimate, tracking.play_prior_rad)
-        return stop_sigmas(tracking.reading_at_stop_sigma_rad, unknown, spread, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
@@ -441,32 +415,8 @@ class FixedLagTracker:
             estimate.offset_sigmas = dict(zip(names, [sigma(k) for k in offset_keys]))
             estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
             estimate.play_sigmas = dict(zip(names, [sigma(k) for k in play_keys]))
-            self._calibration_variance = np.square(list(estimate.offset_sigmas.values())) + \
-                np.square(list(estimate.play_sigmas.values()))
-            self._play_estimate = np.maximum(np.array(list(estimate.play.values())), 0.0)
-            self._count_sides(frame, angles, np.array(list(estimate.offsets.values())))
-            offset_sigmas, play_sigmas = split_sigmas(np.array(list(estimate.offset_sigmas.values())),
-                                                      np.array(list(estimate.play_sigmas.values())), self._side_counts,
-                                                      self.tracking.play_prior_rad, self.tracking.split_frames)
-            estimate.offset_sigmas = dict(zip(names, offset_sigmas.tolist()))
-            estimate.play_sigmas = dict(zip(names, play_sigmas.tolist()))
         judge_smoothed(estimate, self.model, self.config, angles, sigmas, self._has_calibration, self._estimate_focal)
         return estimate
-
-    def _count_sides(self, frame: TrackedFrame, angles: np.ndarray, offsets: np.ndarray) -> None:
-        """Count the frame's seen, resting joints by the side of the play their reading is on."""
-        if frame.readings is None:
-            return
-        readings = encoder_vector(self.model, frame.readings)
-        previous = self._previous_readings
-        self._previous_readings = readings
-        if previous is None:
-            return
-        resting = (np.abs(readings - previous) <= self.tracking.moving_reading_rad) & \
-            ~unseen_joints(self.model, frame.observations)
-        sides = chosen_sides(angles, offsets, readings)
-        self._side_counts[0] += resting & (sides < 0)
-        self._side_counts[1] += resting & (sides > 0)
 
     def _predicted_angles(self, stamp: float) -> np.ndarray:
         return np.clip(self._last_angles + self._velocity * (stamp - self._last_angle_stamp),

@@ -1,0 +1,186 @@
+"""The reading model every estimator uses: how a servo's reading relates to its joint's angle.
+
+Each joint's encoder reads the motor; the link it carries sits within +-b of it (b, the play:
+half the free travel) and, once the motor has driven it one way, rests against the stop on that
+side. With `side` +1 after a motion towards positive angles, -1 after one towards negative
+angles (the stop the link was pushed against) and `scale` the reading's unit in rad (1 for
+readings in rad),
+
+    angle = scale * reading + offset - play * side.
+
+The side comes from the readings' own history (`PlaySide`), not from the estimate: a solve that
+chose each frame's side by its fit (the max-mixture this replaces) could trade the offset against
+the play and keep the play at its prior. While the side is unknown (before the first motion, or
+while the motor crosses the play after a reversal) the reading lies anywhere within the play: over
+a recording, an interval (no cost inside +-play, a stop's sigma outside), which biases nothing;
+for a lone frame, whose posterior must be Gaussian to be fused with others, a sigma that covers
+the play (uniform within +-play: variance play^2 / 3, or `reading_with_play_sigma_rad` without a
+calibration). A link that gravity holds on one side whatever the motion is not modelled: the
+trackers' Huber loss bounds what its readings do. Frames on both sides of the play pin offset and play apart; frames on one side
+only pin offset - play * side, and the play's prior splits it, with covariances that say so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fidex_graph.graph.factors import huber_loss_blocks, huber_weighted_blocks, make_joint_limit_factor
+from fidex_graph.graph.temporal_factors import make_state_prior_factor
+
+UNKNOWN = 0.0  # the side of a joint whose motion history does not tell it
+
+
+class PlaySide:
+    """The side of the play each joint's link rests on, from its readings fed in time order.
+
+    A reading that moved `crossing` (reading units, per joint) beyond the farthest one of the
+    other direction has crossed the play: the side is that direction's. One that turned back
+    more than `rest` (the readings' own jitter) from the farthest of its direction, but not yet
+    `crossing`, is crossing the play: unknown. Before a joint first moved `crossing`, unknown.
+    """
+
+    def __init__(self, rest: np.ndarray | float, crossing: np.ndarray | float):
+        self._rest, self._crossing = np.asarray(rest, float), np.asarray(crossing, float)
+        self._side: np.ndarray | None = None  # per joint, the side last reached: +1, -1 or 0 (none yet)
+        self._low = self._high = None  # per joint, the lowest and highest reading since that side was reached
+
+    def update(self, readings: np.ndarray) -> np.ndarray:
+        """The sides (n,) at these readings: +1, -1 or UNKNOWN. A NaN reading keeps its joint's state."""
+        readings = np.asarray(readings, float)
+        if self._side is None:
+            self._side = np.zeros(len(readings))
+            self._low, self._high = readings.copy(), readings.copy()
+        known = np.isfinite(readings)
+        r = np.where(known, readings, self._low)
+        rises = known & (r - self._low > self._crossing) & (self._side <= 0)
+        falls = known & (self._high - r > self._crossing) & (self._side >= 0)
+        self._side = np.where(rises, 1.0, np.where(falls, -1.0, self._side))
+        self._low = np.where(rises | falls, r, np.fmin(self._low, r))
+        self._high = np.where(rises | falls, r, np.fmax(self._high, r))
+        back = np.where(self._side > 0, self._high - r, np.where(self._side < 0, r - self._low, 0.0))
+        return np.where(back > self._rest, UNKNOWN, self._side)
+
+
+def play_sides(readings: np.ndarray, rest: np.ndarray | float, crossing: np.ndarray | float) -> np.ndarray:
+    """The sides of readings (T, n) or (T,) in time order (PlaySide), in their shape."""
+    readings = np.asarray(readings, float)
+    side = PlaySide(rest, crossing)
+    return np.array([side.update(r) for r in readings.reshape(len(readings), -1)]).reshape(readings.shape)
+
+
+def reading_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray, readings: np.ndarray,
+                     sides: np.ndarray, sigma_rad: np.ndarray, scales: np.ndarray | None = None,
+                     interval: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's whitened residual (n,) of angle against its reading, and its derivatives with
+    respect to (angle, offset, play, scale) (n, 4); all (n,) arrays, rad (readings in reading
+    units, `scales` rad per unit, None: 1).
+
+    A known side: angle - offset - scale * reading + play * side. An unknown one: with `interval`,
+    zero within +-play and the distance to the nearer stop outside it; without, the reading as
+    though at the motor (its sigma must cover the play). A NaN reading adds nothing.
+    """
+    scales = np.ones_like(angles) if scales is None else scales
+    known = np.isfinite(readings)
+    readings = np.where(known, readings, 0.0)
+    base = angles - offsets - scales * readings
+    nearer = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lying nearer the reading
+    outside = np.abs(base) > plays
+    side = np.where(sides != UNKNOWN, sides, np.where(interval & outside, nearer, 0.0))
+    used = known & ((sides != UNKNOWN) | outside | ~interval)
+    residual = np.where(used, (base + plays * side) / sigma_rad, 0.0)
+    jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side, -readings], axis=1) / sigma_rad[:, None]
+    return residual, jacobian * used[:, None]
+
+
+def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sides: np.ndarray,
+                        sigma_rad: np.ndarray, huber_k: float | None = None, scale_keys=None,
+                        interval: bool = True) -> gtsam.CustomFactor:
+    """One frame's readings against its angles and the calibration: one factor, robust per joint
+    with `huber_k`. `play_keys` None: no play variable (a lone image: play 0, every side unknown,
+    `sigma_rad` covering the play)."""
+    n = len(joint_keys)
+    readings, sides, sigma_rad = (np.asarray(a, float) for a in (readings, sides, sigma_rad))
+    groups = [joint_keys, offset_keys] + ([play_keys] if play_keys is not None else []) + \
+        ([scale_keys] if scale_keys is not None else [])
+    columns = [0, 1] + ([2] if play_keys is not None else []) + ([3] if scale_keys is not None else [])
+    factor_keys = [key for group in groups for key in group]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        angles, offsets = (np.array([values.atDouble(k) for k in group]) for group in groups[:2])
+        plays = np.array([values.atDouble(k) for k in play_keys]) if play_keys is not None else np.zeros(n)
+        scales = np.array([values.atDouble(k) for k in scale_keys]) if scale_keys is not None else None
+        residual, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma_rad, scales, interval)
+        if huber_k is None:
+            weighted, weighted_jacobian = residual, jacobian
+        elif jacobians is None:
+            return huber_loss_blocks(residual[:, None], huber_k).ravel()
+        else:
+            weighted, blocks = huber_weighted_blocks(residual[:, None], jacobian[:, None, :], huber_k)
+            weighted, weighted_jacobian = weighted.ravel(), blocks[:, 0, :]
+        if jacobians is not None:
+            for group, column in enumerate(columns):
+                diagonal = np.diag(weighted_jacobian[:, column])  # joint j's reading moves only with joint j's variables
+                for j in range(n):
+                    jacobians[group * n + j] = diagonal[:, j:j + 1]
+        return np.asarray(weighted).ravel()
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), factor_keys, error)
+
+
+@dataclass(frozen=True)
+class ReadingModel:
+    """The calibration of the reading model, each quantity with its 1-sigma (arrays in joint order, rad)."""
+
+    offsets: np.ndarray
+    offset_sigmas: np.ndarray
+    play: np.ndarray
+    play_sigmas: np.ndarray
+    scales: np.ndarray | None = None  # rad per reading unit, when the readings are in the recording's units
+    scale_sigmas: np.ndarray | None = None
+    covariance: np.ndarray | None = field(default=None, repr=False)  # joint, offsets then play (then scales)
+
+    def mean_and_covariance(self) -> tuple[np.ndarray, np.ndarray]:
+        scaled = self.scales is not None
+        mean = np.concatenate([self.offsets, self.play] + ([self.scales] if scaled else []))
+        if self.covariance is not None:
+            return mean, self.covariance
+        return mean, np.diag(np.concatenate([self.offset_sigmas, self.play_sigmas] +
+                                            ([self.scale_sigmas] if scaled else [])) ** 2)
+
+
+def add_calibration(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, calibration_keys,
+                    mean: np.ndarray, covariance: np.ndarray, play_keys, play_floor_sigma_rad: float) -> None:
+    """The calibration's variables (offsets, play, any scales: `calibration_keys`, started at `mean`)
+    with their joint prior, and the play kept >= 0 (a negative play would swap the stops' names)."""
+    means = gtsam.Values()
+    for key, value in zip(calibration_keys, mean):
+        values.insert(key, float(value))
+        means.insert(key, float(value))
+    graph.add(make_state_prior_factor(tuple(calibration_keys), means, covariance))
+    add_play_floor(graph, play_keys, play_floor_sigma_rad)
+
+
+def add_play_floor(graph: gtsam.NonlinearFactorGraph, play_keys, sigma_rad: float) -> None:
+    graph.add(make_joint_limit_factor(np.zeros(len(play_keys)), np.full(len(play_keys), np.inf), sigma_rad,
+                                      tuple(play_keys)))
+
+
+@dataclass(frozen=True)
+class FrameReadings:
+    """What a caller knows of one frame's readings beyond the readings (a tracker, a fuser): the
+    calibration so far, each joint's side (PlaySide) and the sigmas of the reading model."""
+
+    calibration: ReadingModel
+    sides: np.ndarray  # (n,) +1, -1 or UNKNOWN
+    stop_sigma_rad: float  # a reading at a stop (TrackerConfig.reading_at_stop_sigma_rad)
+    play_floor_sigma_rad: float
+
+    def sigmas(self) -> np.ndarray:
+        """(n,) each reading's sigma in a lone frame's Gaussian form: a stop's, and for an unknown side
+        one covering the play (uniform within +-play, the play itself uncertain)."""
+        c = self.calibration
+        within = (np.square(c.play) + np.square(c.play_sigmas)) / 3.0
+        return np.sqrt(self.stop_sigma_rad**2 + np.where(self.sides == UNKNOWN, within, 0.0))

@@ -1,0 +1,91 @@
+"""The reading model (fidex_graph.graph.reading_model): sides from the motion history, the reading
+factor against central differences and hand-computed cases."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from fidex_graph.graph.reading_model import UNKNOWN, PlaySide, make_reading_factor, play_sides, reading_residual
+
+STEP = 1e-7
+
+
+def test_the_side_is_the_last_motions_once_the_play_is_crossed():
+    rest, crossing = 0.001, 0.02
+    # up past the crossing, a pause with jitter, back down through the play, on down, then up again
+    readings = np.array([0.0, 0.01, 0.03, 0.0305, 0.0298, 0.02, 0.015, -0.01, -0.012, 0.0, 0.005, 0.01])
+    sides = play_sides(readings[:, None], rest, crossing)[:, 0]
+    np.testing.assert_array_equal(sides, [UNKNOWN, UNKNOWN, 1, 1, 1, UNKNOWN, UNKNOWN, -1, -1, UNKNOWN, UNKNOWN, 1])
+
+
+def test_sides_are_per_joint_and_a_missing_reading_keeps_its_joints():
+    side = PlaySide(np.array([0.001, 0.1]), np.array([0.02, 2.0]))  # the second joint in other units
+    assert np.array_equal(side.update(np.array([0.0, 0.0])), [UNKNOWN, UNKNOWN])
+    assert np.array_equal(side.update(np.array([-0.03, 3.0])), [-1, 1])
+    assert np.array_equal(side.update(np.array([np.nan, 3.05])), [-1, 1])
+    assert np.array_equal(side.update(np.array([-0.031, 0.5])), [-1, -1])
+
+
+def test_a_known_side_puts_the_reading_at_its_stop_and_an_unknown_one_anywhere_within_the_play():
+    play, offsets, angles = np.full(4, 0.01), np.full(4, 0.2), np.full(4, 0.5)
+    # reading = angle - offset + play * side: sides +1 and -1 exactly at their stops; unknown within and beyond
+    readings = angles - offsets + np.array([0.01, -0.01, 0.004, 0.015])
+    sides = np.array([1.0, -1.0, UNKNOWN, UNKNOWN])
+    residual, _ = reading_residual(angles, offsets, play, readings, sides, np.full(4, 0.002))
+    np.testing.assert_allclose(residual, [0.0, 0.0, 0.0, -(0.015 - 0.01) / 0.002], atol=1e-9)
+    gaussian, _ = reading_residual(angles, offsets, play, readings, sides, np.full(4, 0.002), interval=False)
+    np.testing.assert_allclose(gaussian[2:], [-0.004 / 0.002, -0.015 / 0.002], atol=1e-9)
+
+
+@pytest.mark.parametrize("interval", [True, False])
+def test_the_reading_jacobian_matches_central_differences(interval):
+    rng = np.random.default_rng(3)
+    angles, offsets = rng.normal(size=6), rng.normal(scale=0.05, size=6)
+    plays, scales = np.full(6, 0.008), np.array([np.pi / 180, -np.pi / 180, 1.0, 0.02, 1.0, 0.5])
+    sides = np.array([1.0, -1.0, 1.0, -1.0, UNKNOWN, UNKNOWN])
+    # the unknown sides' readings one inside the play, one beyond it, away from the kinks
+    excess = np.array([0.001, -0.002, 0.0005, 0.001, 0.004, 0.02])
+    readings = (angles - offsets + plays * sides - excess) / scales
+    sigma = np.full(6, 0.003)
+    _, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma, scales, interval)
+    for variable in range(4):
+        for j in range(6):
+            args = [angles.copy(), offsets.copy(), plays.copy(), scales.copy()]
+            args[variable][j] += STEP
+            up = reading_residual(*args[:3], readings, sides, sigma, args[3], interval)[0]
+            args[variable][j] -= 2 * STEP
+            down = reading_residual(*args[:3], readings, sides, sigma, args[3], interval)[0]
+            expected = np.zeros(6)
+            expected[j] = jacobian[j, variable]
+            np.testing.assert_allclose((up - down) / (2 * STEP), expected, atol=1e-5 * max(1, np.abs(readings).max()))
+
+
+def test_the_reading_factor_is_huber_robust_per_joint_and_its_jacobian_is_the_residuals():
+    keys = [gtsam.symbol(c, j) for c in "qop" for j in range(2)]
+    values = gtsam.Values()
+    for key, value in zip(keys, [0.3, -0.2, 0.01, 0.0, 0.005, 0.005]):
+        values.insert(key, value)
+    readings = np.array([0.3 - 0.01 + 0.005, -0.2 - 0.0 + 0.05])  # joint 0 at its +1 stop, joint 1 far off
+    sides = np.array([1.0, 1.0])
+    factor = make_reading_factor(keys[:2], keys[2:4], keys[4:], readings, sides, np.full(2, 0.002), 2.0)
+    residual, derivatives = reading_residual(np.array([0.3, -0.2]), np.array([0.01, 0.0]), np.full(2, 0.005),
+                                             readings, sides, np.full(2, 0.002))
+    norms = np.abs(residual)
+    huber = np.where(norms <= 2.0, norms**2 / 2, 2.0 * norms - 2.0)
+    assert np.isclose(factor.error(values), huber.sum())
+    plain = make_reading_factor(keys[:2], keys[2:4], keys[4:], readings, sides, np.full(2, 0.002))
+    jacobian, _ = plain.linearize(values).jacobian()
+    expected = np.hstack([np.diag(derivatives[:, column]) for column in range(3)])
+    np.testing.assert_allclose(jacobian, expected)
+
+
+def test_a_lone_images_reading_factor_has_no_play():
+    keys = [gtsam.symbol(c, j) for c in "qo" for j in range(2)]
+    values = gtsam.Values()
+    for key, value in zip(keys, [0.3, -0.2, 0.01, 0.0]):
+        values.insert(key, value)
+    readings = np.array([0.3, -0.1])
+    factor = make_reading_factor(keys[:2], keys[2:], None, readings, np.zeros(2), np.full(2, 0.01))
+    expected = (np.array([0.3 - 0.01, -0.2]) - readings) / 0.01
+    assert np.isclose(factor.error(values), 0.5 * np.sum(expected**2))
+    assert factor.linearize(values).jacobian()[0].shape == (2, 4)

@@ -124,8 +124,8 @@ class ServiceSettings:
     rate_hz: float | None = None
     # Log throughput and latencies every this many frames.
     log_every: int = 100
-    # No offset sigma goes below this (rad) without smoothing: about the gear play, which frames of one
-    # pose share.
+    # No offset or play sigma goes below this (rad) without smoothing: frames of one pose share the boards'
+    # mounting errors.
     offset_sigma_floor_rad: float = 0.01
     # `fixed-lag`: frames through the fixed-lag smoother (fidex_graph.solve.tracker); `off`: each frame alone.
     smoothing: str = "fixed-lag"
@@ -168,8 +168,8 @@ class EstimatorService:
             self._estimator = FixedLagEstimator(robot, source.camera, config, settings.tracking, refinement,
                                                 settings.guided_detection)
         else:
-            self._estimator = PerFrameEstimator(robot, source.camera, config, settings.offset_sigma_floor_rad,
-                                                refinement)
+            self._estimator = PerFrameEstimator(robot, source.camera, config, settings.tracking,
+                                                settings.offset_sigma_floor_rad, refinement)
         self._encoders = LatestEncoders(robot.model.joint_names)
         self._seq = 0
         self._offsets_seq = 0

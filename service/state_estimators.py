@@ -3,8 +3,9 @@
 Both take a stamped frame and the encoder readings at its capture time, and keep the encoder
 calibration the daemon publishes:
 
-- `PerFrameEstimator` (`fidex serve --smooth off`): every frame solved alone, its offsets
-  fused across frames by an OffsetTracker (fidex.service.offset_tracker);
+- `PerFrameEstimator` (`fidex serve --smooth off`): every frame solved alone with the calibration
+  so far and the sides of the play, its offsets and play fused across frames by a
+  RunningCalibration (fidex_graph.solve.running_calibration);
 - `FixedLagEstimator` (`--smooth fixed-lag`, the default): fidex_graph's TrackingPipeline, whose
   smoother carries the camera, the offsets and the gear play from frame to frame, and looks
   again for markers where the track expects them.
@@ -20,9 +21,9 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FAILED
 from fidex_graph.solve.pipeline import FramePipeline, FrameResult, TrackingPipeline
+from fidex_graph.solve.running_calibration import Republication, RunningCalibration
 from fidex_graph.model.robots import Robot
 from fidex.service.frame_sources import Frame
-from fidex.service.offset_tracker import OffsetTracker, Republication
 
 SMOOTHING = ("fixed-lag", "off")
 # A joint's offset counts as informed by images once its sigma is under this share of the prior's.
@@ -46,22 +47,25 @@ class PerFrameEstimator:
     lag_s = None
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig,
-                 offset_sigma_floor_rad: float, refinement: str):
-        self._config = config
+                 tracking: TrackerConfig, offset_sigma_floor_rad: float, refinement: str):
         self._pipeline = FramePipeline(robot, camera, config, refinement)
-        self._offsets = OffsetTracker(robot.model.joint_names, config, offset_sigma_floor_rad)
+        self._calibration = RunningCalibration(robot.model.joint_names, config, tracking, offset_sigma_floor_rad)
 
     def process(self, frame: Frame, readings: dict[str, float] | None) -> tuple[FrameResult, bool]:
         """The frame's result, and whether the calibration changed enough to be republished."""
-        self._pipeline.config = self._offsets.frame_config(self._config) if readings else self._config
-        result = self._pipeline.process(frame.image, readings)
-        return result, readings is not None and self._offsets.update(result.estimate)
+        if readings is None:
+            return self._pipeline.process(frame.image), False
+        result = self._pipeline.process(frame.image, readings, self._calibration.frame_readings(readings))
+        return result, self._calibration.update(result.estimate)
 
     def calibration(self) -> Calibration | None:
-        current = self._offsets.current()
-        if current is None:
+        fused = self._calibration
+        if fused.frames == 0:
             return None
-        return Calibration(current[0], current[1], self._offsets.frames, self._offsets.observed_joints)
+        current, names = fused.model(), fused.joint_names
+        return Calibration(dict(zip(names, current.offsets.tolist())), dict(zip(names, current.offset_sigmas.tolist())),
+                           fused.frames, fused.observed_joints, dict(zip(names, current.play.tolist())),
+                           dict(zip(names, current.play_sigmas.tolist())))
 
 
 class FixedLagEstimator:

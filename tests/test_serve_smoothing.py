@@ -50,7 +50,7 @@ def test_the_daemon_smooths_against_the_simulated_world(tmp_path, smooth):
             codes = children.stop()
     assert codes == {"estimator": 0, "actuator": 0, "world": 0}
     assert last.smoothed == (smooth == "fixed-lag") and (last.lag_s is not None) == (smooth == "fixed-lag")
-    assert (published.play is not None) == (smooth == "fixed-lag")
+    assert published.play is not None and set(published.play) == set(published.offsets)  # both model the play
     seqs = [StateMessage.from_json(s.payload.to_bytes()).seq for s in states.samples]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     observed = [n for n in truth.joints if n not in last.unobserved_joints]

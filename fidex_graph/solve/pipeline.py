@@ -17,6 +17,7 @@ from fidex_graph.vision.board_observation import BoardObservation, group_by_boar
 from fidex_graph.vision.camera import CameraError, CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
+from fidex_graph.graph.reading_model import FrameReadings
 from fidex_graph.solve.estimator import FrameEstimate, estimate_frame
 from fidex_graph.vision.guided_detection import expected_markers, guided_detect
 from fidex_graph.model.robots import Robot
@@ -64,14 +65,17 @@ class FramePipeline:
         return ImageObservations(detections, self._grouped(detections, (width, height)), (width, height),
                                  (time.perf_counter() - start) * 1e3)
 
-    def estimate(self, seen: ImageObservations, encoders: dict[str, float] | None = None) -> FrameResult:
+    def estimate(self, seen: ImageObservations, encoders: dict[str, float] | None = None,
+                 known: FrameReadings | None = None) -> FrameResult:
+        """The image's estimate; `known` what a caller following the readings knows (estimate_frame)."""
         estimate = estimate_frame(self.robot.model, seen.observations, self.camera, seen.image_size, encoders,
-                                  self.config)
+                                  self.config, known)
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
                            observations=tuple(seen.observations))
 
-    def process(self, image: np.ndarray, encoders: dict[str, float] | None = None) -> FrameResult:
-        return self.estimate(self.observe(image), encoders)
+    def process(self, image: np.ndarray, encoders: dict[str, float] | None = None,
+                known: FrameReadings | None = None) -> FrameResult:
+        return self.estimate(self.observe(image), encoders, known)
 
     def _grouped(self, detections: list[MarkerDetection], image_size: tuple[int, int]) -> list[BoardObservation]:
         undistorting = self.camera if self.camera is not None else CameraIntrinsics.pinhole(1.0, *image_size)

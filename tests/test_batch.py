@@ -15,7 +15,7 @@ from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import estimate_frame
 from fidex_graph.solve.pipeline import ImageObservations
 from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
-from fidex_graph.synthetic.recording import corner_recording
+from fidex_graph.synthetic.recording import corner_recording, play_sides
 from test_tracker import (SIZE, assert_camera_within_its_sigmas, errors, orbiting_camera, recording, sigmas, sway,
                           track)
 
@@ -85,6 +85,34 @@ def test_the_motor_map_fit_finds_sign_and_offset_through_outliers(rng):
         assert abs(maps[j].scale - scale[j]) < 0.005 * abs(scale[j])
         assert abs(maps[j].offset_rad - offset[j]) < np.radians(0.1)
     assert maps[2] is None, "a joint that never moved fixes no line"
+
+
+@pytest.mark.parametrize("frames", [300, 100_000])
+def test_the_motor_map_fits_offset_and_play_of_joints_seen_both_ways(rng, frames):
+    """Readings in degrees lagging links that sway both ways by their play: scale, offset and play come
+    back, also from a recording long enough that a frames-by-frames matrix would not fit in memory."""
+    t = np.arange(frames) / 30
+    angles = np.stack([0.5 * np.sin(2 * np.pi * 0.3 * t), 0.3 * np.sin(2 * np.pi * 0.2 * t + 1.0) - 0.5,
+                       0.4 * np.cos(2 * np.pi * 0.25 * t)], axis=1)
+    sides = play_sides(np.gradient(angles, axis=0))
+    scale = np.array([np.pi / 180, -np.pi / 180, np.pi / 180])
+    offset, play = np.array([0.05, -0.3, 0.02]), np.radians([0.3, 0.5, 0.2])
+    readings = (angles - offset + play * sides) / scale + rng.normal(size=angles.shape) * 0.02
+    maps = motor_map.fit(angles + rng.normal(size=angles.shape) * np.radians(0.05),
+                         np.full(angles.shape, np.radians(0.05)), readings)
+    for j in range(3):
+        assert maps[j].units == motor_map.DEGREES and maps[j].scale == scale[j]
+        assert abs(maps[j].offset_rad - offset[j]) < np.radians(0.02), np.degrees(maps[j].offset_rad - offset[j])
+        assert abs(maps[j].play_rad - play[j]) < np.radians(0.02), np.degrees(maps[j].play_rad - play[j])
+
+
+def test_a_motor_map_of_a_joint_seen_one_way_only_leaves_the_play_unknown(rng):
+    angles = np.linspace(-0.5, 0.5, 200)[:, None] * np.ones(3)
+    readings = np.degrees(angles - 0.1 + np.radians(0.4)) + rng.normal(size=angles.shape) * 0.02
+    maps = motor_map.fit(angles, np.full(angles.shape, np.radians(0.05)), readings)
+    assert all(m.play_rad is None for m in maps)
+    # only offset - play * side is known: the line's intercept
+    assert all(abs(m.offset_rad - (0.1 - np.radians(0.4))) < np.radians(0.02) for m in maps)
 
 
 @pytest.fixture(scope="module")

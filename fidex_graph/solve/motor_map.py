@@ -4,12 +4,14 @@ LeRobot records `observation.state` in its own units (degrees around its mid-ran
 0.4.4, +-100 before, the gripper in percent of its range) and some servos count against the
 URDF's axis, so a recording's readings are angles only through a map per joint,
 
-    URDF angle = scale * reading + offset      (up to the gear play, as everywhere else).
+    URDF angle = scale * reading + offset - play * side
 
-A first fit comes from the causal pass's vision angles against the readings: the line most
-frames agree with (RANSAC over pairs of frames, then a robust fit through those frames), so that
-stretches the causal pass got wrong (a lost track, a wrong kinematic branch) do not bend it; the
-batch solve then refines scale and offset with everything else. A joint is claimed only when
+(the reading model of fidex_graph.graph.reading_model, the side of the play from the readings'
+history). A first fit comes from the causal pass's vision angles against the readings: the line
+most frames agree with (RANSAC over pairs of frames), so that stretches the causal pass got
+wrong (a lost track, a wrong kinematic branch) do not bend it; then a robust fit of scale, offset
+and play through those frames, the play where the joint was seen on both sides of it; the batch
+solve then refines them with everything else. A joint is claimed only when
 the recording observed it moving over enough of its range to fix a line; the others get no map.
 """
 
@@ -21,13 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
+from fidex_graph.graph.config import TrackerConfig
+from fidex_graph.graph.reading_model import UNKNOWN, play_sides
+
 SCHEMA = "fidex.motor_map/1"
 # A joint's map is fitted only from frames where the image fixes its angle better than this (rad)...
 OBSERVED_SIGMA_RAD = np.radians(1.0)
 # ...in at least this many frames, over a span of at least this much of its angle (rad).
 MIN_FRAMES = 20
 MIN_SPAN_RAD = np.radians(10.0)
-# Residuals beyond this (rad) weigh less in the robust fit: about the gear play either way...
+# The play is fitted where at least this many of those frames lie on each side of it.
+MIN_SIDE_FRAMES = 5
+# Residuals beyond this (rad) weigh less in the robust fit: a frame whose link crosses its play, or vision's miss...
 HUBER_RAD = np.radians(1.0)
 # ...and a frame this far off a line (rad) does not agree with it: the play both ways and vision's error.
 INLIER_RAD = np.radians(2.5)
@@ -54,10 +61,13 @@ class JointMap:
 
 
 def fit(angles: np.ndarray, sigmas: np.ndarray, readings: np.ndarray, trusted: np.ndarray | None = None,
-        free_scale: np.ndarray | None = None, rng: np.random.Generator | None = None) -> list[JointMap | None]:
-    """Per joint, the line angle = scale * reading + offset through the frames that observe it
-    (angles, sigmas (T, n) rad; readings (T, n) in the recording's units; `trusted` (T, n) the
-    angles to use at all, default every one); None where the recording does not fix one.
+        free_scale: np.ndarray | None = None, rng: np.random.Generator | None = None,
+        tracking: TrackerConfig = TrackerConfig()) -> list[JointMap | None]:
+    """Per joint, the map angle = scale * reading + offset - play * side through the frames that
+    observe it (angles, sigmas (T, n) rad; readings (T, n) in the recording's units, in time order;
+    `trusted` (T, n) the angles to use at all, default every one); None where the recording does
+    not fix one. The sides come from the readings with `tracking`'s thresholds (rad, turned into
+    reading units by each line's scale); the play is None where the joint was not seen on both.
 
     Joints not in `free_scale` (n,) bool (default: none is free) are arm joints sharing one unit:
     when most of them fit a degree, each is fitted again with its scale exactly +-1 degree, and
@@ -74,13 +84,25 @@ def fit(angles: np.ndarray, sigmas: np.ndarray, readings: np.ndarray, trusted: n
         for j in range(count):
             if not free_scale[j]:
                 lines[j] = _degree_line(readings[seen[:, j], j], angles[seen[:, j], j])
-    return [None if line is None else JointMap(line[0], line[1], frames=line[2],
-                                                 units=DEGREES if line[3] else None) for line in lines]
+    maps = []
+    for j, line in enumerate(lines):
+        if line is None:
+            maps.append(None)
+            continue
+        slope, inliers, in_degrees = line
+        unit = abs(slope)  # a servo counting against the joint's axis (slope < 0) moves it the other way
+        sides = np.sign(slope) * play_sides(readings[:, j], tracking.moving_reading_rad / unit,
+                                            tracking.play_crossed_rad / unit)
+        x, y, s = (a[seen[:, j]][inliers] for a in (readings[:, j], angles[:, j], sides))
+        scale, offset, play = _line_with_play(x, y, s, slope if in_degrees else None)
+        maps.append(JointMap(scale, offset, play_rad=play, frames=int(inliers.sum()),
+                             units=DEGREES if in_degrees else None))
+    return maps
 
 
 def _consensus_line(x: np.ndarray, y: np.ndarray, rng: np.random.Generator):
-    """(a, b, inliers, False): the line y = a x + b most points lie within INLIER_RAD of, refined
-    through them; None when fewer than MIN_FRAMES agree on one or they span less than MIN_SPAN_RAD."""
+    """(a, inliers, False): the slope of the line y = a x + b most points lie within INLIER_RAD of,
+    and those points; None when fewer than MIN_FRAMES agree on one or they span less than MIN_SPAN_RAD."""
     if len(x) < MIN_FRAMES:
         return None
     best = np.zeros(len(x), bool)
@@ -94,47 +116,55 @@ def _consensus_line(x: np.ndarray, y: np.ndarray, rng: np.random.Generator):
             best = inliers
     if best.sum() < MIN_FRAMES or np.ptp(y[best]) < MIN_SPAN_RAD or np.ptp(x[best]) == 0:
         return None
-    a, b = _robust_line(x[best], y[best])
-    return a, b, int(best.sum()), False
+    a, _ = _robust_fit(np.stack([x[best], np.ones(int(best.sum()))], axis=1), y[best])
+    return float(a), best, False
 
 
 def _degree_line(x: np.ndarray, y: np.ndarray):
-    """(+-DEGREE, b, inliers, True): of the two lines of slope +-1 degree, the one more points agree
-    with, its intercept their robust mean; None as _consensus_line."""
+    """(+-DEGREE, inliers, True): of the two lines of slope +-1 degree, the one more points agree
+    with, and those points; None as _consensus_line."""
+    if not len(x):
+        return None
     best = None
     for a in (DEGREE, -DEGREE):
         residual = y - a * x
-        if not len(x):
-            return None
-        # Every point proposes an intercept; the one most others lie near wins.
-        support = np.abs(residual[:, None] - residual[None, :]) < INLIER_RAD
-        inliers = support[np.argmax(support.sum(axis=1))]
-        if best is None or inliers.sum() > best[2].sum():
-            best = (a, residual, inliers)
-    a, residual, inliers = best
+        # Every point proposes an intercept; the one most others lie near wins (counted on the sorted residuals).
+        ordered = np.sort(residual)
+        support = np.searchsorted(ordered, residual + INLIER_RAD, "left") - \
+            np.searchsorted(ordered, residual - INLIER_RAD, "right")
+        inliers = np.abs(residual - residual[np.argmax(support)]) < INLIER_RAD
+        if best is None or inliers.sum() > best[1].sum():
+            best = (a, inliers)
+    a, inliers = best
     if inliers.sum() < MIN_FRAMES or np.ptp(y[inliers]) < MIN_SPAN_RAD:
         return None
-    return a, _huber_mean(residual[inliers]), int(inliers.sum()), True
+    return a, inliers, True
 
 
-def _huber_mean(values: np.ndarray, iterations: int = 20) -> float:
-    mean = float(np.median(values))
-    for _ in range(iterations):
-        weights = np.minimum(1.0, HUBER_RAD / np.maximum(np.abs(values - mean), 1e-12))
-        mean = float(np.sum(weights * values) / np.sum(weights))
-    return mean
+def _line_with_play(x: np.ndarray, y: np.ndarray, sides: np.ndarray, slope: float | None):
+    """(scale, offset, play or None) of y = scale * x + offset - play * side by a robust fit; `slope`
+    given: the scale is that. The play is fitted from the frames on a known side where both sides
+    have MIN_SIDE_FRAMES; otherwise every frame fits the line alone and the play stays unknown."""
+    with_play = min(np.sum(sides > 0), np.sum(sides < 0)) >= MIN_SIDE_FRAMES
+    rows = sides != UNKNOWN if with_play else np.ones(len(x), bool)
+    columns = ([] if slope is not None else [x[rows]]) + [np.ones(int(rows.sum()))] + \
+        ([-sides[rows]] if with_play else [])
+    target = y[rows] - (slope * x[rows] if slope is not None else 0.0)
+    coefficients = list(_robust_fit(np.stack(columns, axis=1), target))
+    scale = slope if slope is not None else coefficients.pop(0)
+    offset = coefficients.pop(0)
+    return float(scale), float(offset), float(coefficients[0]) if with_play else None
 
 
-def _robust_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> tuple[float, float]:
-    """y = a x + b by iteratively reweighted least squares with a Huber weight."""
-    weights = np.ones_like(x)
-    design = np.stack([x, np.ones_like(x)], axis=1)
+def _robust_fit(design: np.ndarray, y: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """The coefficients c of y = design @ c by iteratively reweighted least squares with a Huber weight."""
+    weights = np.ones(len(y))
     for _ in range(iterations):
         root = np.sqrt(weights)
-        (a, b), *_ = np.linalg.lstsq(design * root[:, None], y * root, rcond=None)
-        residual = np.abs(y - (a * x + b))
+        coefficients, *_ = np.linalg.lstsq(design * root[:, None], y * root, rcond=None)
+        residual = np.abs(y - design @ coefficients)
         weights = np.minimum(1.0, HUBER_RAD / np.maximum(residual, 1e-12))
-    return float(a), float(b)
+    return coefficients
 
 
 def to_json(joint_names: tuple[str, ...], maps: list[JointMap | None], source: str) -> dict:
@@ -147,8 +177,9 @@ def to_json(joint_names: tuple[str, ...], maps: list[JointMap | None], source: s
                         "scale_sigma": joint_map.scale_sigma, "offset_sigma_rad": joint_map.offset_sigma_rad,
                         "play_rad": joint_map.play_rad, "frames": joint_map.frames,
                         "units": joint_map.units or "estimated"}
-    return {"schema": SCHEMA, "meaning": "URDF angle (rad) = scale * reading + offset_rad, readings in the "
-                                         "recording's own units", "source": source, "joints": joints}
+    return {"schema": SCHEMA, "meaning": "URDF angle (rad) = scale * reading + offset_rad - play_rad * side, readings "
+                                         "in the recording's own units, side +1 after a motion towards positive "
+                                         "angles, -1 after one towards negative", "source": source, "joints": joints}
 
 
 def write(path: Path, joint_names: tuple[str, ...], maps: list[JointMap | None], source: str) -> None:

@@ -179,6 +179,7 @@ class EpisodeSmoother:
                                       np.asarray(config.offset_prior_sigma_rad, float), play, play_sigma)
         scales = np.array([m.scale if m else 1.0 for m in maps])
         offsets = np.array([m.offset_rad if m else 0.0 for m in maps])
+        play = np.array([play[j] if m is None or m.play_rad is None else m.play_rad for j, m in enumerate(maps)])
         # Offsets known to the fit's play; unmapped joints take no readings, their priors only keep them defined.
         # A scale in degrees is exact (LeRobot turns 4096 ticks a turn into 360 degrees): held there.
         share = np.array([KNOWN_SCALE_SHARE if m is not None and m.units == motor_map.DEGREES else

@@ -89,3 +89,5 @@ def test_a_lone_images_reading_factor_has_no_play():
     expected = (np.array([0.3 - 0.01, -0.2]) - readings) / 0.01
     assert np.isclose(factor.error(values), 0.5 * np.sum(expected**2))
     assert factor.linearize(values).jacobian()[0].shape == (2, 4)
+    values.update(keys[2], 0.0)  # where the reading fits exactly, it still pins angle - offset
+    np.testing.assert_allclose(factor.linearize(values).jacobian()[0][0], [100.0, 0.0, -100.0, 0.0])

@@ -100,8 +100,9 @@ def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray
                         interval: bool = True) -> gtsam.CustomFactor:
     """One frame's readings against its angles and the calibration: one factor, robust per joint
     with `huber_k`. `play_keys` None: no play variable (a lone image: play 0, every side unknown,
-    `sigma_rad` covering the play)."""
+    `sigma_rad` covering the play), so no interval either."""
     n = len(joint_keys)
+    interval = interval and play_keys is not None
     readings, sides, sigma_rad = (np.asarray(a, float) for a in (readings, sides, sigma_rad))
     groups = [joint_keys, offset_keys] + ([play_keys] if play_keys is not None else []) + \
         ([scale_keys] if scale_keys is not None else [])

@@ -3,7 +3,8 @@
 The second arrow of the data flow (board observations → frame factors): `keys` names every
 variable, `factors` holds the per-image factors (corner reprojection, board pose priors, joint
 limits) each beside its Jacobians, `frame_graph` adds what one image contributes to any graph,
-`temporal_factors` ties a recording's frames together (servo readings with gear play, motion), and
+`reading_model` is how every solve reads the servos (offset, gear play, the side of the play from
+the readings), `temporal_factors` ties a recording's frames together (motion), and
 `initialisation` gives the per-frame solve its starting points. The estimator's and tracker's
 settings (`EstimatorConfig`, `TrackerConfig`: every sigma with its unit), the windowed iSAM2
 smoother, marginals of long recordings and the Cramér-Rao bound live here too. Imports numpy,

@@ -129,7 +129,7 @@ def _run_recording(robot: Robot, rng: np.random.Generator, seconds: float, score
     names = robot.model.joint_names
     with world:
         camera = world.camera
-        estimators = {"per_frame": PerFrameEstimator(robot, camera, config, 0.01, "contour"),
+        estimators = {"per_frame": PerFrameEstimator(robot, camera, config, TrackerConfig(), 0.01, "contour"),
                       "fixed_lag": FixedLagEstimator(robot, camera, config, TrackerConfig(), "contour")}
         smoother = EpisodeSmoother(robot, camera, (camera.width, camera.height), config=config)
         observer = FramePipeline(robot, camera, config)  # the same detector as the smoother's first pass

@@ -5,7 +5,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from fidex_graph.graph.reading_model import UNKNOWN, PlaySide, make_reading_factor, play_sides, reading_residual
+from fidex_graph.graph.reading_model import (UNKNOWN, PlaySide, lone_reading_factor, make_reading_factor, play_sides,
+                                             reading_residual)
 
 STEP = 1e-7
 
@@ -79,15 +80,14 @@ def test_the_reading_factor_is_huber_robust_per_joint_and_its_jacobian_is_the_re
     np.testing.assert_allclose(jacobian, expected)
 
 
-def test_a_lone_images_reading_factor_has_no_play():
-    keys = [gtsam.symbol(c, j) for c in "qo" for j in range(2)]
+def test_a_lone_images_reading_factor_is_the_model_without_play():
     values = gtsam.Values()
-    for key, value in zip(keys, [0.3, -0.2, 0.01, 0.0]):
-        values.insert(key, value)
-    readings = np.array([0.3, -0.1])
-    factor = make_reading_factor(keys[:2], keys[2:], None, readings, np.zeros(2), np.full(2, 0.01))
-    expected = (np.array([0.3 - 0.01, -0.2]) - readings) / 0.01
-    assert np.isclose(factor.error(values), 0.5 * np.sum(expected**2))
-    assert factor.linearize(values).jacobian()[0].shape == (2, 4)
-    values.update(keys[2], 0.0)  # where the reading fits exactly, it still pins angle - offset
-    np.testing.assert_allclose(factor.linearize(values).jacobian()[0][0], [100.0, 0.0, -100.0, 0.0])
+    q, o = gtsam.symbol("q", 0), gtsam.symbol("o", 0)
+    values.insert(q, 0.3)
+    values.insert(o, 0.01)
+    factor = lone_reading_factor(q, o, 0.25, 0.01)
+    residual, derivatives = reading_residual(np.array([0.3]), np.array([0.01]), np.zeros(1), np.array([0.25]),
+                                             np.array([UNKNOWN]), np.full(1, 0.01), interval=False)
+    assert np.isclose(factor.error(values), 0.5 * residual[0] ** 2)
+    jacobian, _ = factor.linearize(values).jacobian()  # columns in key order: o, q
+    np.testing.assert_allclose(jacobian[0], [derivatives[0, 1], derivatives[0, 0]])

@@ -23,7 +23,7 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
                                        make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
 from fidex_graph.graph.initialisation import pose_mismatch
-from fidex_graph.graph.reading_model import FrameReadings, add_calibration, make_reading_factor
+from fidex_graph.graph.reading_model import FrameReadings, add_calibration, lone_reading_factor, make_reading_factor
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
 
@@ -186,19 +186,15 @@ def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
     offset_keys = tuple(keys.offset_key(j) for j in range(n))
     if known is None:
-        sigma = np.array([config.reading_with_play_sigma_rad])
-        for j, (offset, mean, prior_sigma) in enumerate(zip(offset_keys, config.offset_prior_mean_rad,
-                                                           config.offset_prior_sigma_rad)):
-            values.insert(offset, float(angles[j] - readings[j]))
-            # A factor per joint: the image's graph keeps its sparsity (joint j - offset j).
-            graph.add(make_reading_factor(joint_keys[j:j + 1], (offset,), None, readings[j:j + 1], np.zeros(1), sigma))
-            graph.add(gtsam.PriorFactorDouble(offset, float(mean), gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
+        for joint, offset, mean, sigma, angle, reading in zip(joint_keys, offset_keys, config.offset_prior_mean_rad,
+                                                              config.offset_prior_sigma_rad, angles, readings):
+            values.insert(offset, float(angle - reading))
+            graph.add(lone_reading_factor(joint, offset, reading, config.reading_with_play_sigma_rad))
+            graph.add(gtsam.PriorFactorDouble(offset, float(mean), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
         return
     play_keys = tuple(keys.play_key(j) for j in range(n))
     mean, covariance = known.calibration.mean_and_covariance()
     add_calibration(graph, values, offset_keys + play_keys, mean[:2 * n], covariance[:2 * n, :2 * n], play_keys,
                     known.play_floor_sigma_rad)
-    sigmas = known.sigmas()
-    for j in range(n):
-        graph.add(make_reading_factor(joint_keys[j:j + 1], offset_keys[j:j + 1], play_keys[j:j + 1], readings[j:j + 1],
-                                      known.sides[j:j + 1], sigmas[j:j + 1], interval=False))
+    graph.add(make_reading_factor(joint_keys, offset_keys, play_keys, readings, known.sides, known.sigmas(),
+                                  interval=False))

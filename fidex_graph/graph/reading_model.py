@@ -98,22 +98,17 @@ def reading_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray,
 def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sides: np.ndarray,
                         sigma_rad: np.ndarray, huber_k: float | None = None, scale_keys=None,
                         interval: bool = True) -> gtsam.CustomFactor:
-    """One frame's readings against its angles and the calibration: one factor, robust per joint
-    with `huber_k`. `play_keys` None: no play variable (a lone image: play 0, every side unknown,
-    `sigma_rad` covering the play), so no interval either."""
+    """One frame's readings against its angles and the calibration (offsets, play, and for readings
+    in a recording's units the scales): one factor, robust per joint with `huber_k`."""
     n = len(joint_keys)
-    interval = interval and play_keys is not None
     readings, sides, sigma_rad = (np.asarray(a, float) for a in (readings, sides, sigma_rad))
-    groups = [joint_keys, offset_keys] + ([play_keys] if play_keys is not None else []) + \
-        ([scale_keys] if scale_keys is not None else [])
-    columns = [0, 1] + ([2] if play_keys is not None else []) + ([3] if scale_keys is not None else [])
+    groups = [joint_keys, offset_keys, play_keys] + ([scale_keys] if scale_keys is not None else [])
     factor_keys = [key for group in groups for key in group]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        angles, offsets = (np.array([values.atDouble(k) for k in group]) for group in groups[:2])
-        plays = np.array([values.atDouble(k) for k in play_keys]) if play_keys is not None else np.zeros(n)
-        scales = np.array([values.atDouble(k) for k in scale_keys]) if scale_keys is not None else None
-        residual, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma_rad, scales, interval)
+        angles, offsets, plays, *scales = (np.array([values.atDouble(k) for k in group]) for group in groups)
+        residual, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma_rad,
+                                              scales[0] if scales else None, interval)
         if huber_k is None:
             weighted, weighted_jacobian = residual, jacobian
         elif jacobians is None:
@@ -122,13 +117,21 @@ def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray
             weighted, blocks = huber_weighted_blocks(residual[:, None], jacobian[:, None, :], huber_k)
             weighted, weighted_jacobian = weighted.ravel(), blocks[:, 0, :]
         if jacobians is not None:
-            for group, column in enumerate(columns):
-                diagonal = np.diag(weighted_jacobian[:, column])  # joint j's reading moves only with joint j's variables
+            for group in range(len(groups)):
+                diagonal = np.diag(weighted_jacobian[:, group])  # joint j's reading moves only with joint j's variables
                 for j in range(n):
                     jacobians[group * n + j] = diagonal[:, j:j + 1]
         return np.asarray(weighted).ravel()
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), factor_keys, error)
+
+
+def lone_reading_factor(joint_key: int, offset_key: int, reading: float, sigma_rad: float) -> gtsam.BetweenFactorDouble:
+    """A lone image's reading of one joint, without a calibration: no play variable, the side
+    unknown, `sigma_rad` covering the play, so angle - offset - reading (reading_residual with
+    play 0 and no interval). gtsam's own factor: the per-frame solve evaluates it some hundred
+    times an image, where a Python factor doubled the solve's time."""
+    return gtsam.BetweenFactorDouble(offset_key, joint_key, float(reading), gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad))
 
 
 @dataclass(frozen=True)

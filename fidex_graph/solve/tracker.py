@@ -2,8 +2,9 @@
 
 Per frame t the graph gains the frame's joint angles (and velocities with the constant-velocity
 model), its corner shift, its marker factor (fidex_graph.graph.frame_graph: the same factors as one
-image's), soft joint limits, a motion factor from frame t-1 and, with readings, an encoder factor
-with the gear play (fidex_graph.graph.temporal_factors). Shared by the frames: the camera pose
+image's), soft joint limits, a motion factor from frame t-1 and, with readings, a reading factor
+with the gear play (fidex_graph.graph.reading_model: the side of the play from the readings'
+history). Shared by the frames: the camera pose
 (`static`: one pose per segment of TrackerConfig.segment_s tied by a slow random walk; `moving`:
 one per frame), the encoder offsets and the play (one value per segment, random walk), and the
 focal length when the intrinsics are unknown. A WindowSmoother (iSAM2 eliminating in time
@@ -23,7 +24,7 @@ first frame, and the first after a gap longer than TrackerConfig.max_gap_s, star
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -33,15 +34,15 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FrameEstimate, encoder_vector, estimate_frame
-from fidex_graph.graph.factors import insert_double, make_joint_limit_factor
+from fidex_graph.graph.factors import insert_double
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors,
                                            add_marker_factor, add_weak_joint_priors)
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
-                                      judge_smoothed, regularised, unseen_joints, without_markers, wrong_detections_in)
+                                      judge_smoothed, regularised, without_markers, wrong_detections_in)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.temporal_factors import (chosen_sides, frame_interval, make_constant_velocity_factor,
-                                                make_encoder_play_factor, make_state_prior_factor, split_sigmas,
-                                                stop_sigmas)
+from fidex_graph.graph.reading_model import (FrameReadings, PlaySide, ReadingModel, add_calibration, add_play_floor,
+                                             make_reading_factor)
+from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.model.transforms import rotation_angle
 from fidex_graph.graph.window_smoother import WindowSmoother
 
@@ -113,20 +114,9 @@ class _Segments:
 
 
 @dataclass
-class _StopWidths:
-    """What the track knows of the offsets and play when it makes a frame's reading factor."""
-
-    play: np.ndarray  # (n,) rad, >= 0: the last estimate, else the prior
-    variance: np.ndarray | None  # (n,) rad^2, an offset's plus its play's; None: the priors'
-    readings: np.ndarray | None = None  # the track's last readings, which tell the moving joints
-
-
-@dataclass
 class _Reporting:
     """What the reports so far have seen, kept across restarts."""
 
-    side_counts: np.ndarray  # (2, n): seen frames at rest on each side of each joint's play
-    readings: np.ndarray | None = None  # the last reported frame's readings
     settled_camera: np.ndarray | None = None  # 4x4: the static camera's last reported pose, once it settled
 
 
@@ -147,12 +137,13 @@ class FixedLagTracker:
         self._n = len(model.joints)
         self._frame = -1  # key index of the last frame added; never reused, so restarts need no cleanup
         self._carried = _Carried()
-        self._reporting = _Reporting(np.zeros((2, self._n), int))
+        self._reporting = _Reporting()
+        self._play_side = PlaySide(tracking.moving_reading_rad, tracking.play_crossed_rad)
+        self._sides: np.ndarray | None = None  # the current frame's side of each joint's play
         # The track's state, set by each (re)start; the window None when not tracking.
         self._window: WindowSmoother | None = None
         self._track: _Track | None = None
         self._segments: _Segments | None = None
-        self._stops: _StopWidths | None = None
 
     # -------------------------------------------------------------- public
 
@@ -177,6 +168,7 @@ class FixedLagTracker:
     def update(self, frame: TrackedFrame) -> FrameEstimate:
         start = time.perf_counter()
         readings = encoder_vector(self.model, frame.readings)
+        self._sides = None if readings is None else self._play_side.update(readings)
         if self._window is not None and frame.stamp - self._track.updated > self.tracking.max_gap_s:
             self._stop(keep_camera=True)
         try:
@@ -209,12 +201,6 @@ class FixedLagTracker:
         self._window = WindowSmoother(_isam_params())
         self._track = _Track(angles, frame.stamp, np.zeros(self._n), shift, frame.stamp)
         self._segments = _Segments(t, None, frame.stamp)
-        if carried.calibration_mean is None:
-            self._stops = _StopWidths(np.full(self._n, self.tracking.play_prior_rad), None)
-        else:
-            variance = np.diag(carried.calibration_covariance)
-            self._stops = _StopWidths(np.maximum(carried.calibration_mean[self._n:], 0.0),
-                                      variance[:self._n] + variance[self._n:])
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
         factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
@@ -247,28 +233,21 @@ class FixedLagTracker:
             mean = np.concatenate([self.config.offset_prior_mean_rad, np.full(self._n, self.tracking.play_prior_rad)])
             covariance = np.diag(np.concatenate([self.config.offset_prior_sigma_rad,
                                                  np.full(self._n, self.tracking.play_prior_sigma_rad)]) ** 2)
-        prior_means = gtsam.Values()
-        for key, value in zip((*offset_keys, *play_keys), mean):
-            values.insert(key, float(value))
-            prior_means.insert(key, float(value))
-        factors.add(make_state_prior_factor((*offset_keys, *play_keys), prior_means, regularised(covariance)))
-        self._add_play_floor(factors, play_keys)
+        add_calibration(factors, values, (*offset_keys, *play_keys), mean, regularised(covariance), play_keys,
+                        self.tracking.play_floor_sigma_rad)
         self._segments.calibration = t
 
-    def _add_play_floor(self, factors, play_keys) -> None:
-        factors.add(make_joint_limit_factor(np.zeros(self._n), np.full(self._n, np.inf),
-                                            self.tracking.play_floor_sigma_rad, play_keys))
-
     def _lone_estimate(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
-        """The frame solved on its own, its offsets' prior the calibration carried over, if any."""
-        config, carried = self.config, self._carried
+        """The frame solved on its own, with the calibration carried over and the sides, if any."""
+        carried, known, n = self._carried, None, self._n
         if readings is not None and carried.calibration_mean is not None:
-            mean, variance = carried.calibration_mean, np.diag(carried.calibration_covariance)
-            # One frame sees offset - play * side: the play widens what it knows of the offset.
-            sigmas = np.sqrt(variance[:self._n] + variance[self._n:] + mean[self._n:] ** 2)
-            config = replace(config, offset_prior_mean_rad=tuple(mean[:self._n].tolist()),
-                             offset_prior_sigma_rad=tuple(sigmas.tolist()))
-        return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings, config)
+            mean, sigmas = carried.calibration_mean, np.sqrt(np.diag(carried.calibration_covariance))
+            known = FrameReadings(ReadingModel(mean[:n], sigmas[:n], mean[n:], sigmas[n:],
+                                               covariance=regularised(carried.calibration_covariance)),
+                                  self._sides, self.tracking.reading_at_stop_sigma_rad,
+                                  self.tracking.play_floor_sigma_rad)
+        return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings,
+                              self.config, known)
 
     def _stop(self, keep_camera: bool) -> None:
         """Stop the smoother, carrying over the calibration (and the camera when `keep_camera`)."""
@@ -369,7 +348,7 @@ class FixedLagTracker:
             for before, after in zip(old, new):
                 insert_double(values, after, self._window.estimate(before))
                 factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
-            self._add_play_floor(factors, self._play_keys(t))
+            add_play_floor(factors, self._play_keys(t), tracking.play_floor_sigma_rad)
             segments.calibration = t
 
     def _new_camera_segment(self, factors, values, t: int, sigmas: np.ndarray) -> None:
@@ -389,26 +368,10 @@ class FixedLagTracker:
         added = None if marker is None else (factors.size() - 1, marker)
         if readings is not None:
             segment = self._segments.calibration
-            factors.add(make_encoder_play_factor(joint_keys, self._offset_keys(segment), self._play_keys(segment),
-                                                 readings,
-                                                 self._stop_sigmas(readings, unseen_joints(model, frame.observations)),
-                                                 self.tracking.encoder_huber_k))
-            self._stops.readings = readings
+            factors.add(make_reading_factor(joint_keys, self._offset_keys(segment), self._play_keys(segment), readings,
+                                            self._sides, np.full(self._n, self.tracking.reading_at_stop_sigma_rad),
+                                            self.tracking.encoder_huber_k))
         return added
-
-    def _stop_sigmas(self, readings: np.ndarray, unseen: np.ndarray) -> np.ndarray:
-        """Per joint, the width of a stop for these readings, from the last estimate of the calibration."""
-        tracking, stops = self.tracking, self._stops
-        if stops.variance is None:
-            unknown = np.square(self.config.offset_prior_sigma_rad) + tracking.play_prior_sigma_rad**2
-        else:
-            unknown = stops.variance
-        moving = np.zeros(self._n, bool) if stops.readings is None else \
-            np.abs(readings - stops.readings) > tracking.moving_reading_rad
-        # Spread by at least the prior play: were it a small estimate's, frames whose side nothing tells
-        # would fit either side and pull the play smaller still.
-        spread = np.maximum(stops.play, tracking.play_prior_rad)
-        return stop_sigmas(tracking.reading_at_stop_sigma_rad, unknown, spread, moving, unseen)
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
         """One smoother update and one more iteration; the shared variables stay at the tree's root."""
@@ -493,34 +456,9 @@ class FixedLagTracker:
             estimate.offset_sigmas = dict(zip(names, [sigma(k) for k in offset_keys]))
             estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
             estimate.play_sigmas = dict(zip(names, [sigma(k) for k in play_keys]))
-            self._stops.variance = np.square(list(estimate.offset_sigmas.values())) + \
-                np.square(list(estimate.play_sigmas.values()))
-            self._stops.play = np.maximum(np.array(list(estimate.play.values())), 0.0)
-            self._count_sides(frame, angles, np.array(list(estimate.offsets.values())))
-            offset_sigmas, play_sigmas = split_sigmas(np.array(list(estimate.offset_sigmas.values())),
-                                                      np.array(list(estimate.play_sigmas.values())),
-                                                      self._reporting.side_counts,
-                                                      self.tracking.play_prior_rad, self.tracking.split_frames)
-            estimate.offset_sigmas = dict(zip(names, offset_sigmas.tolist()))
-            estimate.play_sigmas = dict(zip(names, play_sigmas.tolist()))
         judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration_segment is not None,
                        self._estimate_focal)
         return estimate
-
-    def _count_sides(self, frame: TrackedFrame, angles: np.ndarray, offsets: np.ndarray) -> None:
-        """Count the frame's seen, resting joints by the side of the play their reading is on."""
-        if frame.readings is None:
-            return
-        reporting = self._reporting
-        readings = encoder_vector(self.model, frame.readings)
-        previous, reporting.readings = reporting.readings, readings
-        if previous is None:
-            return
-        resting = (np.abs(readings - previous) <= self.tracking.moving_reading_rad) & \
-            ~unseen_joints(self.model, frame.observations)
-        sides = chosen_sides(angles, offsets, readings)
-        reporting.side_counts[0] += resting & (sides < 0)
-        reporting.side_counts[1] += resting & (sides > 0)
 
     def _jumped(self, before: np.ndarray) -> bool:
         after = self._camera_estimate()

@@ -420,7 +420,7 @@ class FixedLagTracker:
         """What the frames after t depend on: frame t's angles (and velocities) and the shared variables."""
         kept = list(self._joint_keys(t))
         if self.tracking.motion_model == "constant_velocity":
-            kept += [keys.velocity_key(j, t) for j in range(self._n)]
+            kept += self._velocity_keys(t)
         return kept + self._shared_keys()
 
     def _replace_marker(self, frame: TrackedFrame, t: int, marker: MarkerFactor, outliers: set[int],

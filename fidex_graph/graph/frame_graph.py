@@ -4,7 +4,8 @@ A caller decides which variables an image's factors act on (`FrameKeys`: the cam
 the session's one pose or this frame's own; the corner shift this frame's own) and adds everything
 the image contributes with `add_frame_factors`: its joint angles with their soft limits, its corner
 shift and its prior, its marker factor. The per-frame estimator (fidex_graph.solve.estimator) adds
-weak joint priors and, with readings, `add_encoder_factors`, and solves one image; the tracker and
+weak joint priors and, with readings, `add_encoder_factors` (the reading model of
+fidex_graph.graph.reading_model), and solves one image; the tracker and
 the batch smoother tie many images together with their own motion and calibration factors
 (fidex_graph.graph.temporal_factors).
 """
@@ -20,8 +21,10 @@ from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation, PoseHypothesis, refined_pose
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_setup, huber_whitened_norm,
-                                       make_corner_factor, make_joint_limit_factor, make_pose_prior_factor)
+                                       insert_double, make_corner_factor, make_joint_limit_factor,
+                                       make_pose_prior_factor)
 from fidex_graph.graph.initialisation import pose_mismatch
+from fidex_graph.graph.reading_model import FrameReadings, add_calibration, lone_reading_factor, make_reading_factor
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.model.transforms import invert
 
@@ -51,6 +54,24 @@ class ImageData:
     hypotheses: tuple[list[PoseHypothesis], ...] = ()  # per observation, IPPE poses (pose-prior formulation)
 
 
+@dataclass(frozen=True)
+class MarkerFit:
+    """A marker factor evaluated once at some values: what the solves judge its fit by."""
+
+    residual: np.ndarray  # whitened blocks under the robust loss, stacked: squared norm = 2 x the error
+    marker_ids: np.ndarray  # the observations' markers in order: a corner factor has one block per marker
+
+    @property
+    def chi2(self) -> float:
+        """Sum of squared whitened residuals under the robust loss."""
+        return float(self.residual @ self.residual)
+
+    def outlier_markers(self, threshold: float, huber_k: float) -> set[int]:
+        """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
+        norms = np.linalg.norm(self.residual.reshape(len(self.marker_ids), -1), axis=1)
+        return set(self.marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
+
+
 @dataclass
 class MarkerFactor:
     """An image's marker factor and the observations its residual blocks come from, in order."""
@@ -59,9 +80,14 @@ class MarkerFactor:
     observations: list[BoardObservation]
     block_rows: int  # residual rows per block: 8 per marker (corners) or 6 per board (pose priors)
 
+    def fit(self, values: gtsam.Values) -> MarkerFit:
+        """The factor evaluated at `values` (which may hold more variables than its own)."""
+        return MarkerFit(np.asarray(self.factor.unwhitenedError(values), float),
+                         np.array([i for o in self.observations for i in o.marker_ids]))
+
     def chi2(self, values: gtsam.Values) -> float:
         """Sum of squared whitened residuals under the robust loss (2 x the factor's error)."""
-        return 2.0 * self.factor.error(values)
+        return self.fit(values).chi2
 
     @property
     def rows(self) -> int:
@@ -69,9 +95,7 @@ class MarkerFactor:
 
     def outlier_markers(self, values: gtsam.Values, threshold: float, huber_k: float) -> set[int]:
         """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
-        marker_ids = np.array([i for o in self.observations for i in o.marker_ids])
-        norms = np.linalg.norm(self.factor.unwhitenedError(values).reshape(len(marker_ids), -1), axis=1)
-        return set(marker_ids[huber_whitened_norm(norms, huber_k) > threshold].tolist())
+        return self.fit(values).outlier_markers(threshold, huber_k)
 
 
 class CornerFormulation:
@@ -140,12 +164,12 @@ def add_frame_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, m
     the tracker and the batch use corners only (they reject wrong detections marker by marker).
     """
     for key, angle, lower, upper in zip(frame_keys.joints, angles, model.lower, model.upper):
-        values.insert(key, float(np.clip(angle, lower, upper)))
+        insert_double(values, key, np.clip(angle, lower, upper))
     graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, frame_keys.joints))
     if not image.observations:
         return None
     if frame_keys.shift is not None:
-        values.insert(frame_keys.shift, float(shift_px))
+        insert_double(values, frame_keys.shift, shift_px)
         graph.add(gtsam.PriorFactorDouble(frame_keys.shift, 0.0,
                                           gtsam.noiseModel.Isotropic.Sigma(1, config.corner_shift_prior_sigma_px)))
     return add_marker_factor(graph, model, image, frame_keys, config, guess_base_T_camera, angles, formulation)
@@ -172,14 +196,27 @@ def add_weak_joint_priors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[i
         graph.add(gtsam.PriorFactorDouble(key, 0.0, weak))
 
 
-def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, joint_keys: tuple[int, ...],
-                        offset_keys: tuple[int, ...], readings: np.ndarray, config: EstimatorConfig) -> None:
-    """One image's readings with its own offsets: angle - offset = reading, within the encoder sigma
-    (which covers the gear play), and the offsets' prior."""
-    if len(config.offset_prior_sigma_rad) != len(joint_keys):
+def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, joint_keys: tuple[int, ...],
+                        readings: np.ndarray, angles: np.ndarray, config: EstimatorConfig,
+                        known: FrameReadings | None = None) -> None:
+    """One image's readings (fidex_graph.graph.reading_model). Alone: its own offsets (started at
+    `angles` - readings) within the configured prior, every side unknown, the reading's sigma
+    covering the play. With what a caller knows (`known`): its calibration's offsets and play as
+    the prior, and each joint's side."""
+    n = len(joint_keys)
+    if len(config.offset_prior_sigma_rad) != n:
         raise ValueError("offset_prior_sigma_rad needs one sigma per joint")
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, config.reading_with_play_sigma_rad)
-    for j, (joint, offset, reading) in enumerate(zip(joint_keys, offset_keys, readings)):
-        graph.add(gtsam.BetweenFactorDouble(offset, joint, float(reading), noise))  # (angle - offset) - reading
-        graph.add(gtsam.PriorFactorDouble(offset, float(config.offset_prior_mean_rad[j]),
-                                          gtsam.noiseModel.Isotropic.Sigma(1, config.offset_prior_sigma_rad[j])))
+    offset_keys = tuple(keys.offset_key(j) for j in range(n))
+    if known is None:
+        for joint, offset, mean, sigma, angle, reading in zip(joint_keys, offset_keys, config.offset_prior_mean_rad,
+                                                              config.offset_prior_sigma_rad, angles, readings):
+            values.insert(offset, float(angle - reading))
+            graph.add(lone_reading_factor(joint, offset, reading, config.reading_with_play_sigma_rad))
+            graph.add(gtsam.PriorFactorDouble(offset, float(mean), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+        return
+    play_keys = tuple(keys.play_key(j) for j in range(n))
+    mean, covariance = known.calibration.mean_and_covariance()
+    add_calibration(graph, values, offset_keys + play_keys, mean[:2 * n], covariance[:2 * n, :2 * n], play_keys,
+                    known.play_floor_sigma_rad)
+    graph.add(make_reading_factor(joint_keys, offset_keys, play_keys, readings, known.sides, known.sigmas(),
+                                  interval=False))

@@ -90,7 +90,7 @@ def reading_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray,
     nearer = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lying nearer the reading
     outside = np.abs(base) > plays
     side = np.where(sides != UNKNOWN, sides, np.where(interval & outside, nearer, 0.0))
-    used = known & ((sides != UNKNOWN) | outside | ~interval)
+    used = known & ((sides != UNKNOWN) | outside | (not interval))
     residual = np.where(used, (base + plays * side) / sigma_rad, 0.0)
     jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side, -readings], axis=1) / sigma_rad[:, None]
     return residual, jacobian * used[:, None]

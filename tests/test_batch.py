@@ -117,18 +117,9 @@ def test_a_motor_map_of_a_joint_seen_one_way_only_leaves_the_play_unknown(rng):
 
 @pytest.fixture(scope="module")
 def synthetic(so100):
-    config = EstimatorConfig(marker_corner_sigma_px=0.3)
     _, rec = recording(so100, 3, 6.0, noise_px=0.3)
     tracked = track(so100, rec, noise_px=0.3)
-    names = so100.model.joint_names
-    frames = [batch.BatchFrame(f.stamp, f.observations, np.array([f.readings[n] for n in names]),
-                               np.array([e.joints[n] for n in names]), e.base_T_camera, e.camera_covariance)
-              for f, e in zip(rec.frames, tracked)]
-    n = len(names)
-    prior = batch.ReadingModel(np.zeros(n), np.array(config.offset_prior_sigma_rad),
-                               np.full(n, TrackerConfig.play_prior_rad), np.full(n, TrackerConfig.play_prior_sigma_rad))
-    solved = batch.solve(so100.model, frames, rec.camera, SIZE, prior, config)
-    return rec, tracked, solved
+    return rec, tracked, batch_over(so100, rec, tracked)
 
 
 def test_the_batch_halves_the_per_frame_error_beats_the_tracker_and_its_sigmas_hold(so100, synthetic):

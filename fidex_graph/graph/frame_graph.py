@@ -93,10 +93,6 @@ class MarkerFactor:
     def rows(self) -> int:
         return self.factor.dim()
 
-    def outlier_markers(self, values: gtsam.Values, threshold: float, huber_k: float) -> set[int]:
-        """Markers whose whitened residual norm exceeds `threshold` sigmas (corner factors only)."""
-        return self.fit(values).outlier_markers(threshold, huber_k)
-
 
 class CornerFormulation:
     """Every detected corner reprojected through the chain: the per-marker robust factor."""

@@ -1,10 +1,11 @@
 """Measure how well each estimator recovers the encoder offsets and the gear play.
 
-    python -m scripts.measure_reading_model [--seeds 101,102,...] [--seconds S] [--noise PX]
+    python -m scripts.measure_reading_model [--seeds 101,102,...] [--seconds S] [--noise PX] [--play leads|lags|mixed]
 
 Per seed, two corner-level recordings (fidex_graph.synthetic.recording, readings quantised, play
 on the side of each link's motion) at 30 Hz with random offsets (2 deg sigma) and play
-(0.2-0.6 deg): a waypoint trajectory the camera sees, and the arm swaying about a pose, every
+(0.2-0.6 deg; `--play`: the readings lead the link through its motion, lag behind it, or either,
+joint by joint): a waypoint trajectory the camera sees, and the arm swaying about a pose, every
 joint reversing. Each recording goes through every estimator of the calibration: the per-frame
 solve fused across frames (`fidex serve --smooth off`: fidex_graph.solve.running_calibration),
 the fixed-lag tracker (its last frame), the batch started from the tracker's pass, and the motor
@@ -37,6 +38,7 @@ SIZE = (1280, 720)
 RATE_HZ = 30.0
 SIGMA_FLOOR_RAD = np.radians(0.05)  # the fused per-frame calibration's floor
 ESTIMATORS = ("per_frame", "tracker", "batch", "motor_map")
+PLAY_SIGNS = ("leads", "lags", "mixed")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,20 +46,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="101,102,103,104", help="comma-separated (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each recording (default: %(default)s)")
     parser.add_argument("--noise", type=float, default=0.3, help="corner noise, px (default: %(default)s)")
+    parser.add_argument("--play", choices=PLAY_SIGNS, default="mixed",
+                        help="whether the readings lead the link, lag it, or either per joint (default: %(default)s)")
     args = parser.parse_args(argv)
     robot = load_robot("so100")
     config = EstimatorConfig.for_robot(robot, marker_corner_sigma_px=args.noise)
     errors = {name: ([], []) for name in ESTIMATORS}
     for seed in (int(s) for s in args.seeds.split(",")):
         for kind in ("waypoints", "sway"):
-            rec = _recording(robot, np.random.default_rng([seed, kind == "sway"]), kind, args.seconds, args.noise)
+            rec = _recording(robot, np.random.default_rng([seed, kind == "sway"]), kind, args.seconds, args.noise,
+                             args.play)
             started = time.perf_counter()
             for name, (offsets, play, joints) in _calibrations(robot, rec, config).items():
                 for kept, value, truth in zip(errors[name], (offsets, play), (rec.offsets, rec.play)):
                     error = np.abs(np.degrees(value[joints] - truth[joints]))
                     kept.extend(error[np.isfinite(error)])  # NaN: not estimated
             print(f"seed {seed} {kind}: {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
-    print(f"{args.seeds}: waypoints and sway, {args.seconds:g} s at {RATE_HZ:g} Hz, {args.noise:g} px; "
+    print(f"{args.seeds}: waypoints and sway, {args.seconds:g} s at {RATE_HZ:g} Hz, {args.noise:g} px, "
+          f"readings {args.play} (play); "
           f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load {os.getloadavg()[0]:.1f}\n")
     print("| estimator | median abs offset error (deg) | median abs play error (deg) | joints |")
@@ -68,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _recording(robot, rng, kind, seconds, noise_px):
+def _recording(robot, rng, kind, seconds, noise_px, play_sign):
     n = len(robot.model.joints)
     scene = sample_scene(robot, rng)
     if kind == "waypoints":
@@ -78,6 +84,7 @@ def _recording(robot, rng, kind, seconds, noise_px):
         argument = 2 * np.pi * 0.5 * stamps[:, None] + rng.uniform(0, 2 * np.pi, n)
         trajectory = Trajectory(stamps, scene.angles + 0.1 * np.sin(argument), 0.1 * np.pi * np.cos(argument))
     offsets, play = np.radians(rng.normal(0, 2, n)), np.radians(rng.uniform(0.2, 0.6, n))
+    play *= {"leads": 1.0, "lags": -1.0, "mixed": rng.choice([-1.0, 1.0], n)}[play_sign]
     return corner_recording(robot, trajectory, scene, rng, noise_px=noise_px, offsets=offsets, play=play)
 
 

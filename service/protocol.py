@@ -294,7 +294,7 @@ class OffsetsMessage:
     offset_sigmas: dict[str, float]  # rad, 1 sigma
     frames: int  # images with encoder readings fused into this estimate
     observed_joints: list[str] | None = None  # joints some image informed; None: the sender does not say
-    # rad, half the gears' free travel: true angle = reading + offset - play * side, `side` +1 while the
+    # rad, the gears' play, signed (positive: the reading leads the link): true angle = reading + offset - play * side, `side` +1 while the
     # motor drives the link towards positive angles; None from an estimator that does not model it
     play: dict[str, float] | None = None
     play_sigmas: dict[str, float] | None = None

@@ -3,10 +3,9 @@ factor against central differences and hand-computed cases."""
 
 import gtsam
 import numpy as np
-import pytest
 
 from fidex_graph.graph.reading_model import (UNKNOWN, PlaySide, lone_reading_factor, make_reading_factor, play_sides,
-                                             reading_residual)
+                                             reading_residual, unknown_side_sigmas)
 
 STEP = 1e-7
 
@@ -15,8 +14,9 @@ def test_the_side_is_the_last_motions_once_the_play_is_crossed():
     rest, crossing = 0.001, 0.02
     # up past the crossing, a pause with jitter, back down through the play, on down, then up again
     readings = np.array([0.0, 0.01, 0.03, 0.0305, 0.0298, 0.02, 0.015, -0.01, -0.012, 0.0, 0.005, 0.01])
-    sides = play_sides(readings[:, None], rest, crossing)[:, 0]
-    np.testing.assert_array_equal(sides, [UNKNOWN, UNKNOWN, 1, 1, 1, UNKNOWN, UNKNOWN, -1, -1, UNKNOWN, UNKNOWN, 1])
+    sides, unknown = play_sides(readings[:, None], rest, crossing)
+    np.testing.assert_array_equal(sides[:, 0], [UNKNOWN, UNKNOWN, 1, 1, 1, UNKNOWN, UNKNOWN, -1, -1, UNKNOWN, UNKNOWN, 1])
+    np.testing.assert_array_equal(unknown[:, 0], [1, 2, 0, 0, 0, 1, 2, 0, 0, 1, 2, 0])
 
 
 def test_sides_are_per_joint_and_a_missing_reading_keeps_its_joints():
@@ -27,35 +27,45 @@ def test_sides_are_per_joint_and_a_missing_reading_keeps_its_joints():
     assert np.array_equal(side.update(np.array([-0.031, 0.5])), [-1, -1])
 
 
-def test_a_known_side_puts_the_reading_at_its_stop_and_an_unknown_one_anywhere_within_the_play():
+def test_a_known_side_puts_the_reading_at_its_stop_and_an_unknown_one_at_the_link():
     play, offsets, angles = np.full(4, 0.01), np.full(4, 0.2), np.full(4, 0.5)
-    # reading = angle - offset + play * side: sides +1 and -1 exactly at their stops; unknown within and beyond
+    # reading = angle - offset + play * side: sides +1 and -1 exactly at their stops; unknown ones off the link
     readings = angles - offsets + np.array([0.01, -0.01, 0.004, 0.015])
     sides = np.array([1.0, -1.0, UNKNOWN, UNKNOWN])
     residual, _ = reading_residual(angles, offsets, play, readings, sides, np.full(4, 0.002))
-    np.testing.assert_allclose(residual, [0.0, 0.0, 0.0, -(0.015 - 0.01) / 0.002], atol=1e-9)
-    gaussian, _ = reading_residual(angles, offsets, play, readings, sides, np.full(4, 0.002), interval=False)
-    np.testing.assert_allclose(gaussian[2:], [-0.004 / 0.002, -0.015 / 0.002], atol=1e-9)
+    np.testing.assert_allclose(residual, [0.0, 0.0, -0.004 / 0.002, -0.015 / 0.002], atol=1e-9)
+    # readings lagging the link (a negative play) sit at the other stops
+    both = np.array([1.0, -1.0, 1.0, -1.0])
+    lagging, _ = reading_residual(angles, offsets, -play, angles - offsets - play * both, both, np.full(4, 0.002))
+    np.testing.assert_allclose(lagging, 0.0, atol=1e-9)
 
 
-@pytest.mark.parametrize("interval", [True, False])
-def test_the_reading_jacobian_matches_central_differences(interval):
+def test_readings_of_unknown_side_in_a_row_count_for_under_two_frames():
+    sides = np.array([1.0, UNKNOWN, UNKNOWN])
+    sigmas = unknown_side_sigmas(sides, np.array([0, 1, 4]), 0.002, 0.01)
+    np.testing.assert_allclose(sigmas, [0.002, np.hypot(0.002, 0.01), 4 * np.hypot(0.002, 0.01)])
+    # 1000 frames at one rest: their information sums to under pi^2 / 6 frames' worth, not 1000
+    run = np.arange(1, 1001)
+    information = np.sum(1 / unknown_side_sigmas(np.full(1000, UNKNOWN), run, 0.0, 1.0) ** 2)
+    assert 1.6 < information < np.pi**2 / 6
+
+
+def test_the_reading_jacobian_matches_central_differences():
     rng = np.random.default_rng(3)
     angles, offsets = rng.normal(size=6), rng.normal(scale=0.05, size=6)
-    plays, scales = np.full(6, 0.008), np.array([np.pi / 180, -np.pi / 180, 1.0, 0.02, 1.0, 0.5])
+    plays, scales = np.array([0.008, -0.008, 0.008, -0.006, 0.008, -0.008]), np.array([np.pi / 180, -np.pi / 180, 1.0, 0.02, 1.0, 0.5])
     sides = np.array([1.0, -1.0, 1.0, -1.0, UNKNOWN, UNKNOWN])
-    # the unknown sides' readings one inside the play, one beyond it, away from the kinks
     excess = np.array([0.001, -0.002, 0.0005, 0.001, 0.004, 0.02])
     readings = (angles - offsets + plays * sides - excess) / scales
     sigma = np.full(6, 0.003)
-    _, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma, scales, interval)
+    _, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma, scales)
     for variable in range(4):
         for j in range(6):
             args = [angles.copy(), offsets.copy(), plays.copy(), scales.copy()]
             args[variable][j] += STEP
-            up = reading_residual(*args[:3], readings, sides, sigma, args[3], interval)[0]
+            up = reading_residual(*args[:3], readings, sides, sigma, args[3])[0]
             args[variable][j] -= 2 * STEP
-            down = reading_residual(*args[:3], readings, sides, sigma, args[3], interval)[0]
+            down = reading_residual(*args[:3], readings, sides, sigma, args[3])[0]
             expected = np.zeros(6)
             expected[j] = jacobian[j, variable]
             np.testing.assert_allclose((up - down) / (2 * STEP), expected, atol=1e-5 * max(1, np.abs(readings).max()))
@@ -87,7 +97,7 @@ def test_a_lone_images_reading_factor_is_the_model_without_play():
     values.insert(o, 0.01)
     factor = lone_reading_factor(q, o, 0.25, 0.01)
     residual, derivatives = reading_residual(np.array([0.3]), np.array([0.01]), np.zeros(1), np.array([0.25]),
-                                             np.array([UNKNOWN]), np.full(1, 0.01), interval=False)
+                                             np.array([UNKNOWN]), np.full(1, 0.01))
     assert np.isclose(factor.error(values), 0.5 * residual[0] ** 2)
     jacobian, _ = factor.linearize(values).jacobian()  # columns in key order: o, q
     np.testing.assert_allclose(jacobian[0], [derivatives[0, 1], derivatives[0, 0]])

@@ -102,11 +102,11 @@ class TrackerConfig:
     calibration_walk_rad: float = 1e-4
     # Shared variables (static camera, offsets, play) start a new segment this often (s): the random walk's step.
     segment_s: float = 1.0
-    # Gear play, half the free travel (rad): the STS3215's spec says <= 0.5 deg, measured ~1 deg free play.
-    play_prior_rad: float = float(np.radians(0.5))
-    play_prior_sigma_rad: float = float(np.radians(0.5))
-    # Keeps the play >= 0 (rad): a negative play would swap the stops' names.
-    play_floor_sigma_rad: float = 1e-4
+    # Gear play (rad), signed (fidex_graph.graph.reading_model): |play| is half the free travel, and the
+    # STS3215's spec says <= 0.5 deg, ~1 deg free play measured; the sign (the reading leading or lagging
+    # the link) is the arm's, so the prior is centred on none.
+    play_prior_rad: float = 0.0
+    play_prior_sigma_rad: float = float(np.radians(0.75))
     # A reading at a stop: half a tick of quantisation and the link's settling (rad).
     reading_at_stop_sigma_rad: float = 0.002
     # Huber threshold on a reading's whitened residual: a link held on the other side (gravity) is 2 b off.
@@ -128,6 +128,12 @@ class TrackerConfig:
     camera_jump_m: float = 2e-3
     camera_jump_rad: float = float(np.radians(0.3))
 
+    @property
+    def play_spread_rad(self) -> float:
+        """The spread (rad) of a link anywhere within the play of its reading, when the side is unknown:
+        uniform within the most play the sides' crossing allows (half of it)."""
+        return self.play_crossed_rad / 2 / np.sqrt(3)
+
     def __post_init__(self):
         if self.camera_motion not in CAMERA_MOTIONS:
             raise ValueError(f"camera_motion must be one of {CAMERA_MOTIONS}, not {self.camera_motion!r}")
@@ -135,7 +141,7 @@ class TrackerConfig:
             raise ValueError(f"motion_model must be one of {MOTION_MODELS}, not {self.motion_model!r}")
         positive = ("lag_s", "joint_speed_rad_s", "acceleration_psd", "camera_walk_rad", "camera_walk_m",
                     "camera_speed_rad_s", "camera_speed_m_s", "calibration_walk_rad", "segment_s",
-                    "play_prior_sigma_rad", "play_floor_sigma_rad", "reading_at_stop_sigma_rad", "encoder_huber_k",
+                    "play_prior_sigma_rad", "reading_at_stop_sigma_rad", "encoder_huber_k",
                     "moving_reading_rad", "play_crossed_rad",
                     "max_gap_s", "refit_rms_sigmas", "bump_mahalanobis", "camera_jump_m", "camera_jump_rad")
         for name in positive:

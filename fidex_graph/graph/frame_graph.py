@@ -212,7 +212,5 @@ def add_encoder_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         return
     play_keys = tuple(keys.play_key(j) for j in range(n))
     mean, covariance = known.calibration.mean_and_covariance()
-    add_calibration(graph, values, offset_keys + play_keys, mean[:2 * n], covariance[:2 * n, :2 * n], play_keys,
-                    known.play_floor_sigma_rad)
-    graph.add(make_reading_factor(joint_keys, offset_keys, play_keys, readings, known.sides, known.sigmas(),
-                                  interval=False))
+    add_calibration(graph, values, offset_keys + play_keys, mean[:2 * n], covariance[:2 * n, :2 * n])
+    graph.add(make_reading_factor(joint_keys, offset_keys, play_keys, readings, known.sides, known.sigmas()))

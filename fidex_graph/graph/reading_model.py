@@ -1,23 +1,32 @@
 """The reading model every estimator uses: how a servo's reading relates to its joint's angle.
 
-Each joint's encoder reads the motor; the link it carries sits within +-b of it (b, the play:
-half the free travel) and, once the motor has driven it one way, rests against the stop on that
-side. With `side` +1 after a motion towards positive angles, -1 after one towards negative
-angles (the stop the link was pushed against) and `scale` the reading's unit in rad (1 for
-readings in rad),
+Each joint's link sits within the gears' play of what its encoder reads and, once the motor has
+driven it one way, rests against the stop on that side. With `side` +1 after a motion towards
+positive angles, -1 after one towards negative angles and `scale` the reading's unit in rad (1
+for readings in rad),
 
     angle = scale * reading + offset - play * side.
+
+The play is signed, |play| half the free travel: positive where the reading leads the link
+through the motion (an encoder on the motor side of the gears, as on the simulated arm),
+negative where it lags behind it (as on recordings whose encoder sits past the play). Which one
+an arm does is estimated, not assumed: a joint seen moving both ways pins offset and play,
+sign included.
 
 The side comes from the readings' own history (`PlaySide`), not from the estimate: a solve that
 chose each frame's side by its fit (the max-mixture this replaces) could trade the offset against
 the play and keep the play at its prior. While the side is unknown (before the first motion, or
-while the motor crosses the play after a reversal) the reading lies anywhere within the play: over
-a recording, an interval (no cost inside +-play, a stop's sigma outside), which biases nothing;
-for a lone frame, whose posterior must be Gaussian to be fused with others, a sigma that covers
-the play (uniform within +-play: variance play^2 / 3, or `reading_with_play_sigma_rad` without a
-calibration). A link that gravity holds on one side whatever the motion is not modelled: the
-trackers' Huber loss bounds what its readings do. Frames on both sides of the play pin offset and play apart; frames on one side
-only pin offset - play * side, and the play's prior splits it, with covariances that say so.
+while the motor crosses the play after a reversal) the link lies anywhere within the play of the
+reading: a Gaussian covering that spread (uniform: variance play^2 / 3), whose frames in a row
+share one error and so count for under two (unknown_side_sigmas). A hard interval
+(no cost within the play) was tried and dropped: a reading of unknown side then bounds the play
+only from below, which a linearised covariance takes for a measurement, and inside the interval
+a Gauss-Newton step gets no curvature from the reading at all (an ambiguous first frame ran
+15 deg off). Without a calibration a lone image has no play variable and uses
+`reading_with_play_sigma_rad`. A link that gravity holds on one side whatever the motion is not
+modelled: the trackers' Huber loss bounds what its readings do. Frames on both sides of the play
+pin offset and play apart; frames on one side only pin offset - play * side, and the play's
+prior splits it, with covariances that say so.
 """
 
 from __future__ import annotations
@@ -27,8 +36,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fidex_graph.graph.factors import (huber_loss_blocks, huber_weighted_blocks, make_joint_limit_factor,
-                                       set_diagonal_jacobians)
+from fidex_graph.graph.factors import huber_loss_blocks, huber_weighted_blocks, set_diagonal_jacobians
 from fidex_graph.graph.temporal_factors import make_state_prior_factor
 
 UNKNOWN = 0.0  # the side of a joint whose motion history does not tell it
@@ -46,6 +54,7 @@ class PlaySide:
     def __init__(self, rest: np.ndarray | float, crossing: np.ndarray | float):
         self._rest, self._crossing = np.asarray(rest, float), np.asarray(crossing, float)
         self._side: np.ndarray | None = None  # per joint, the side last reached: +1, -1 or 0 (none yet)
+        self.unknown_frames: np.ndarray | None = None  # per joint, the frames in a row its side was unknown
         self._low = self._high = None  # per joint, the lowest and highest reading since that side was reached
 
     def update(self, readings: np.ndarray) -> np.ndarray:
@@ -54,6 +63,7 @@ class PlaySide:
         if self._side is None:
             self._side = np.zeros(len(readings))
             self._low, self._high = readings.copy(), readings.copy()
+            self.unknown_frames = np.zeros(len(readings))
         known = np.isfinite(readings)
         r = np.where(known, readings, self._low)
         rises = known & (r - self._low > self._crossing) & (self._side <= 0)
@@ -62,43 +72,56 @@ class PlaySide:
         self._low = np.where(rises | falls, r, np.fmin(self._low, r))
         self._high = np.where(rises | falls, r, np.fmax(self._high, r))
         back = np.where(self._side > 0, self._high - r, np.where(self._side < 0, r - self._low, 0.0))
-        return np.where(back > self._rest, UNKNOWN, self._side)
+        sides = np.where(back > self._rest, UNKNOWN, self._side)
+        self.unknown_frames = np.where(sides == UNKNOWN, self.unknown_frames + known, 0.0)
+        return sides
 
 
-def play_sides(readings: np.ndarray, rest: np.ndarray | float, crossing: np.ndarray | float) -> np.ndarray:
-    """The sides of readings (T, n) or (T,) in time order (PlaySide), in their shape."""
+def play_sides(readings: np.ndarray, rest: np.ndarray | float,
+               crossing: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """The sides of readings (T, n) or (T,) in time order (PlaySide) and the frames in a row each
+    had its side unknown, both in the readings' shape."""
     readings = np.asarray(readings, float)
     side = PlaySide(rest, crossing)
-    return np.array([side.update(r) for r in readings.reshape(len(readings), -1)]).reshape(readings.shape)
+    sides, unknown = [], []
+    for r in readings.reshape(len(readings), -1):
+        sides.append(side.update(r))
+        unknown.append(side.unknown_frames)
+    return np.array(sides).reshape(readings.shape), np.array(unknown).reshape(readings.shape)
 
 
 def reading_residual(angles: np.ndarray, offsets: np.ndarray, plays: np.ndarray, readings: np.ndarray,
-                     sides: np.ndarray, sigma_rad: np.ndarray, scales: np.ndarray | None = None,
-                     interval: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     sides: np.ndarray, sigma_rad: np.ndarray,
+                     scales: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each joint's whitened residual (n,) of angle against its reading, and its derivatives with
     respect to (angle, offset, play, scale) (n, 4); all (n,) arrays, rad (readings in reading
-    units, `scales` rad per unit, None: 1).
+    units, `scales` rad per unit, None: 1; plays signed, as in the module's docstring).
 
-    A known side: angle - offset - scale * reading + play * side. An unknown one: with `interval`,
-    zero within +-play and the distance to the nearer stop outside it; without, the reading as
-    though at the motor (its sigma must cover the play). A NaN reading adds nothing.
+    A known side: angle - offset - scale * reading + play * side; an unknown one, the reading as
+    though at the link, its sigma covering the play (unknown_side_sigmas). A NaN reading adds nothing.
     """
     scales = np.ones_like(angles) if scales is None else scales
     known = np.isfinite(readings)
     readings = np.where(known, readings, 0.0)
-    base = angles - offsets - scales * readings
-    nearer = np.where(base >= 0, -1.0, 1.0)  # the stop at -side * play lying nearer the reading
-    outside = np.abs(base) > plays
-    side = np.where(sides != UNKNOWN, sides, np.where(interval & outside, nearer, 0.0))
-    used = known & ((sides != UNKNOWN) | outside | (not interval))
-    residual = np.where(used, (base + plays * side) / sigma_rad, 0.0)
-    jacobian = np.stack([np.ones_like(base), -np.ones_like(base), side, -readings], axis=1) / sigma_rad[:, None]
-    return residual, jacobian * used[:, None]
+    side = np.where(sides != UNKNOWN, sides, 0.0)
+    residual = np.where(known, (angles - offsets - scales * readings + plays * side) / sigma_rad, 0.0)
+    jacobian = np.stack([np.ones_like(side), -np.ones_like(side), side, -readings], axis=1) / sigma_rad[:, None]
+    return residual, jacobian * known[:, None]
+
+
+def unknown_side_sigmas(sides: np.ndarray, unknown_frames: np.ndarray, stop_sigma_rad: float,
+                        play_spread_rad: np.ndarray | float) -> np.ndarray:
+    """(n,) each reading's sigma: a stop's on a known side; on an unknown one, that and the spread of
+    a link anywhere within the play (uniform: |play| / sqrt(3)), times the frames the side has been
+    unknown in a row (`unknown_frames`, this one counted). The frames of one rest share where in
+    the play the link sits, so together they count for under pi^2 / 6 frames (the sum of 1 / k^2),
+    not k: a still arm does not learn its offset better than the play."""
+    spread = np.sqrt(stop_sigma_rad**2 + np.square(play_spread_rad)) * np.maximum(unknown_frames, 1)
+    return np.where(sides == UNKNOWN, spread, stop_sigma_rad)
 
 
 def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray, sides: np.ndarray,
-                        sigma_rad: np.ndarray, huber_k: float | None = None, scale_keys=None,
-                        interval: bool = True) -> gtsam.CustomFactor:
+                        sigma_rad: np.ndarray, huber_k: float | None = None, scale_keys=None) -> gtsam.CustomFactor:
     """One frame's readings against its angles and the calibration (offsets, play, and for readings
     in a recording's units the scales): one factor, robust per joint with `huber_k`."""
     n = len(joint_keys)
@@ -109,7 +132,7 @@ def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         angles, offsets, plays, *scales = (np.array([values.atDouble(k) for k in group]) for group in groups)
         residual, jacobian = reading_residual(angles, offsets, plays, readings, sides, sigma_rad,
-                                              scales[0] if scales else None, interval)
+                                              scales[0] if scales else None)
         if huber_k is None:
             weighted, weighted_jacobian = residual, jacobian
         elif jacobians is None:
@@ -127,7 +150,7 @@ def make_reading_factor(joint_keys, offset_keys, play_keys, readings: np.ndarray
 def lone_reading_factor(joint_key: int, offset_key: int, reading: float, sigma_rad: float) -> gtsam.BetweenFactorDouble:
     """A lone image's reading of one joint, without a calibration: no play variable, the side
     unknown, `sigma_rad` covering the play, so angle - offset - reading (reading_residual with
-    play 0 and no interval). gtsam's own factor: the per-frame solve evaluates it some hundred
+    play 0). gtsam's own factor: the per-frame solve evaluates it some hundred
     times an image, where a Python factor doubled the solve's time."""
     return gtsam.BetweenFactorDouble(offset_key, joint_key, float(reading), gtsam.noiseModel.Isotropic.Sigma(1, sigma_rad))
 
@@ -154,20 +177,14 @@ class ReadingModel:
 
 
 def add_calibration(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, calibration_keys,
-                    mean: np.ndarray, covariance: np.ndarray, play_keys, play_floor_sigma_rad: float) -> None:
+                    mean: np.ndarray, covariance: np.ndarray) -> None:
     """The calibration's variables (offsets, play, any scales: `calibration_keys`, started at `mean`)
-    with their joint prior, and the play kept >= 0 (a negative play would swap the stops' names)."""
+    with their joint prior."""
     means = gtsam.Values()
     for key, value in zip(calibration_keys, mean):
         values.insert(key, float(value))
         means.insert(key, float(value))
     graph.add(make_state_prior_factor(tuple(calibration_keys), means, covariance))
-    add_play_floor(graph, play_keys, play_floor_sigma_rad)
-
-
-def add_play_floor(graph: gtsam.NonlinearFactorGraph, play_keys, sigma_rad: float) -> None:
-    graph.add(make_joint_limit_factor(np.zeros(len(play_keys)), np.full(len(play_keys), np.inf), sigma_rad,
-                                      tuple(play_keys)))
 
 
 @dataclass(frozen=True)
@@ -178,11 +195,10 @@ class FrameReadings:
     calibration: ReadingModel
     sides: np.ndarray  # (n,) +1, -1 or UNKNOWN
     stop_sigma_rad: float  # a reading at a stop (TrackerConfig.reading_at_stop_sigma_rad)
-    play_floor_sigma_rad: float
 
     def sigmas(self) -> np.ndarray:
         """(n,) each reading's sigma in a lone frame's Gaussian form: a stop's, and for an unknown side
         one covering the play (uniform within +-play, the play itself uncertain)."""
         c = self.calibration
-        within = (np.square(c.play) + np.square(c.play_sigmas)) / 3.0
-        return np.sqrt(self.stop_sigma_rad**2 + np.where(self.sides == UNKNOWN, within, 0.0))
+        return unknown_side_sigmas(self.sides, np.ones(len(self.sides)), self.stop_sigma_rad,
+                                   np.sqrt((np.square(c.play) + np.square(c.play_sigmas)) / 3.0))

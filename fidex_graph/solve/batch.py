@@ -33,7 +33,8 @@ from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
                                            add_weak_joint_priors)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.reading_model import ReadingModel, add_calibration, make_reading_factor, play_sides
+from fidex_graph.graph.reading_model import (ReadingModel, add_calibration, make_reading_factor, play_sides,
+                                             unknown_side_sigmas)
 from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.solve.policy import (OK, borrowed_camera_covariance, borrowed_focal_sigma, judge_smoothed, lm_params,
                                       regularised, without_markers, wrong_detections)
@@ -94,7 +95,7 @@ class _Graph:
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
         self.has_readings = any(f.readings is not None for f in frames)
-        self.sides = self._sides() if self.has_readings else None
+        self.sides, self.unknown_frames = self._sides() if self.has_readings else (None, None)
         self._add_cameras(camera_priors or {})
         if self.has_readings:
             self._add_calibration()
@@ -145,18 +146,17 @@ class _Graph:
 
     def _add_calibration(self) -> None:
         mean, covariance = self.calibration.mean_and_covariance()
-        add_calibration(self.graph, self.values, self.calibration_keys(), mean, regularised(covariance),
-                        tuple(keys.play_key(j) for j in range(self.n)), self.tracking.play_floor_sigma_rad)
+        add_calibration(self.graph, self.values, self.calibration_keys(), mean, regularised(covariance))
 
-    def _sides(self) -> np.ndarray:
+    def _sides(self) -> tuple[np.ndarray, np.ndarray]:
         """(T, n) each frame's side of each joint's play, from the readings' history (in their units; a
-        negative scale counts against the joint's axis)."""
+        negative scale counts against the joint's axis), and (T, n) the frames in a row it was unknown."""
         n, tracking = self.n, self.tracking
         scales = np.ones(n) if self.calibration.scales is None else self.calibration.scales
         readings = np.array([np.full(n, np.nan) if f.readings is None else f.readings for f in self.frames])
         unit = np.abs(scales)
-        return np.sign(scales) * play_sides(readings, tracking.moving_reading_rad / unit,
-                                            tracking.play_crossed_rad / unit)
+        sides, unknown_frames = play_sides(readings, tracking.moving_reading_rad / unit, tracking.play_crossed_rad / unit)
+        return np.sign(scales) * sides, unknown_frames
 
     def _add_focal(self) -> None:
         focal = float(max(self.image_size))
@@ -196,7 +196,9 @@ class _Graph:
             scales = tuple(keys.scale_key(j) for j in range(self.n)) if self.calibration.scales is not None else None
             self.graph.add(make_reading_factor(frame_keys.joints, tuple(keys.offset_key(j) for j in range(self.n)),
                                                tuple(keys.play_key(j) for j in range(self.n)), frame.readings,
-                                               self.sides[t], np.full(self.n, tracking.reading_at_stop_sigma_rad),
+                                               self.sides[t], unknown_side_sigmas(
+                                                   self.sides[t], self.unknown_frames[t],
+                                                   tracking.reading_at_stop_sigma_rad, tracking.play_spread_rad),
                                                tracking.encoder_huber_k, scales))
 
     def _add_velocity(self, t: int, frame: BatchFrame) -> None:

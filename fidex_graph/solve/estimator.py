@@ -66,7 +66,7 @@ class FrameEstimate:
     smoothed: bool = False  # the estimate rests on other frames too
     lag_s: float | None = None  # the fixed-lag smoother's history (s); None for one image or a whole recording
     predicted: bool = False  # no board was seen: the motion model (and the encoders) carried the frame
-    play: dict[str, float] | None = None  # rad, half the gear's free travel: true = reading + offset - play * side
+    play: dict[str, float] | None = None  # rad, signed (reading_model): true = reading + offset - play * side
     play_sigmas: dict[str, float] | None = None
     # (2n, 2n) offsets then play, joint order: a lone solve given the calibration so far (FrameReadings)
     # sets it, for whoever fuses frames.

@@ -92,7 +92,7 @@ def fit(angles: np.ndarray, sigmas: np.ndarray, readings: np.ndarray, trusted: n
         slope, inliers, in_degrees = line
         unit = abs(slope)  # a servo counting against the joint's axis (slope < 0) moves it the other way
         sides = np.sign(slope) * play_sides(readings[:, j], tracking.moving_reading_rad / unit,
-                                            tracking.play_crossed_rad / unit)
+                                            tracking.play_crossed_rad / unit)[0]
         x, y, s = (a[seen[:, j]][inliers] for a in (readings[:, j], angles[:, j], sides))
         scale, offset, play = _line_with_play(x, y, s, slope if in_degrees else None)
         maps.append(JointMap(scale, offset, play_rad=play, frames=int(inliers.sum()),

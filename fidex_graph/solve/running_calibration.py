@@ -78,15 +78,14 @@ class RunningCalibration:
         for a in range(2):
             for b in range(2):
                 covariance[a * n + rows, b * n + rows] = blocks[:, a, b]
-        return ReadingModel(mean[:, 0], np.sqrt(blocks[:, 0, 0]), np.maximum(mean[:, 1], 0.0),
+        return ReadingModel(mean[:, 0], np.sqrt(blocks[:, 0, 0]), mean[:, 1],
                             np.sqrt(blocks[:, 1, 1]), covariance=covariance)
 
     def frame_readings(self, readings: dict[str, float]) -> FrameReadings:
         """What the next frame's solve should know: the calibration so far and the sides at `readings`
         (rad by joint name), which must come in time order."""
         sides = self._play_side.update(np.array([readings[name] for name in self.joint_names], float))
-        self._given = FrameReadings(self.model(), sides, self._tracking.reading_at_stop_sigma_rad,
-                                    self._tracking.play_floor_sigma_rad)
+        self._given = FrameReadings(self.model(), sides, self._tracking.reading_at_stop_sigma_rad)
         return self._given
 
     def update(self, estimate: FrameEstimate) -> bool:
@@ -106,18 +105,21 @@ class RunningCalibration:
         post_variance = np.maximum(np.einsum("ni,nij,nj->n", row, post_covariance, row), 1e-300)
         information = 1.0 / post_variance - 1.0 / prior_variance
         informed = information > self.MIN_INFORMATION_GAIN / prior_variance
-        if not np.any(informed):
-            return False
-        information = np.where(informed, information, 1.0)
         predicted = np.sum(row * prior_mean, axis=1)
+        # A frame moves the calibration by at most its innovation in prior sigmas; one whose images and
+        # readings disagree may also come back looser than its prior (its covariance scaled by the misfit).
+        moved = np.abs(np.sum(row * post_mean, axis=1) - predicted) / np.sqrt(prior_variance)
+        information = np.where(informed, information, 1.0)
         measured = (np.sum(row * post_mean, axis=1) / post_variance - predicted / prior_variance) / information
         innovation = (measured - predicted) / np.sqrt(prior_variance + 1.0 / information)
-        if np.any(np.abs(innovation[informed]) > self.GATE_SIGMAS):
+        if np.any(np.abs(innovation[informed]) > self.GATE_SIGMAS) or np.any(moved > self.GATE_SIGMAS):
             self._rejections += 1
             if self._rejections >= self.RESET_AFTER:
                 log.warning("%d frames in a row disagree with the encoder calibration: restarting its estimate",
                             self._rejections)
                 self._restart()
+            return False
+        if not np.any(informed):
             return False
         self._rejections = 0
         known = informed & (given.sides != UNKNOWN)

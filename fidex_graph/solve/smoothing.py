@@ -31,6 +31,7 @@ from fidex_graph.solve.tracker import BUMP_REASON, MISFIT_REASON
 
 READING_UNITS = ("rad", "dataset")
 KNOWN_SCALE_SHARE = 1e-6  # a scale taken as exactly a degree keeps this share of itself as its sigma
+MAPPED_OFFSET_SIGMA_RAD = float(np.radians(2.0))  # a motor map's offset, started from for the batch
 REFIT_SCALE_SHARE = 0.05
 
 
@@ -184,7 +185,7 @@ class EpisodeSmoother:
         # A scale in degrees is exact (LeRobot turns 4096 ticks a turn into 360 degrees): held there.
         share = np.array([KNOWN_SCALE_SHARE if m is not None and m.units == motor_map.DEGREES else
                           batch.SCALE_PRIOR_SHARE for m in maps])
-        return batch.ReadingModel(offsets, np.where([m is not None for m in maps], 4 * tracking.play_prior_rad, 1.0),
+        return batch.ReadingModel(offsets, np.where([m is not None for m in maps], MAPPED_OFFSET_SIGMA_RAD, 1.0),
                                   play, play_sigma, scales, np.maximum(np.abs(scales) * share, 1e-12))
 
     def _solve(self, frames: list[batch.BatchFrame], calibration: batch.ReadingModel) -> batch.BatchResult:

@@ -40,8 +40,8 @@ from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, a
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
                                       judge_smoothed, regularised, without_markers, wrong_detections_in)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.reading_model import (FrameReadings, PlaySide, ReadingModel, add_calibration, add_play_floor,
-                                             make_reading_factor)
+from fidex_graph.graph.reading_model import (FrameReadings, PlaySide, ReadingModel, add_calibration,
+                                             make_reading_factor, unknown_side_sigmas)
 from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.model.transforms import rotation_angle
 from fidex_graph.graph.window_smoother import WindowSmoother
@@ -233,8 +233,7 @@ class FixedLagTracker:
             mean = np.concatenate([self.config.offset_prior_mean_rad, np.full(self._n, self.tracking.play_prior_rad)])
             covariance = np.diag(np.concatenate([self.config.offset_prior_sigma_rad,
                                                  np.full(self._n, self.tracking.play_prior_sigma_rad)]) ** 2)
-        add_calibration(factors, values, (*offset_keys, *play_keys), mean, regularised(covariance), play_keys,
-                        self.tracking.play_floor_sigma_rad)
+        add_calibration(factors, values, (*offset_keys, *play_keys), mean, regularised(covariance))
         self._segments.calibration = t
 
     def _lone_estimate(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
@@ -244,8 +243,7 @@ class FixedLagTracker:
             mean, sigmas = carried.calibration_mean, np.sqrt(np.diag(carried.calibration_covariance))
             known = FrameReadings(ReadingModel(mean[:n], sigmas[:n], mean[n:], sigmas[n:],
                                                covariance=regularised(carried.calibration_covariance)),
-                                  self._sides, self.tracking.reading_at_stop_sigma_rad,
-                                  self.tracking.play_floor_sigma_rad)
+                                  self._sides, self.tracking.reading_at_stop_sigma_rad)
         return estimate_frame(self.model, frame.observations, self.camera, self.image_size, frame.readings,
                               self.config, known)
 
@@ -348,7 +346,6 @@ class FixedLagTracker:
             for before, after in zip(old, new):
                 insert_double(values, after, self._window.estimate(before))
                 factors.add(gtsam.BetweenFactorDouble(before, after, 0.0, walk))
-            add_play_floor(factors, self._play_keys(t), tracking.play_floor_sigma_rad)
             segments.calibration = t
 
     def _new_camera_segment(self, factors, values, t: int, sigmas: np.ndarray) -> None:
@@ -369,8 +366,7 @@ class FixedLagTracker:
         if readings is not None:
             segment = self._segments.calibration
             factors.add(make_reading_factor(joint_keys, self._offset_keys(segment), self._play_keys(segment), readings,
-                                            self._sides, np.full(self._n, self.tracking.reading_at_stop_sigma_rad),
-                                            self.tracking.encoder_huber_k))
+                                            self._sides, self._reading_sigmas(), self.tracking.encoder_huber_k))
         return added
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
@@ -494,6 +490,11 @@ class FixedLagTracker:
 
     def _offset_keys(self, segment: int) -> tuple[int, ...]:
         return tuple(keys.offset_key(j, segment) for j in range(self._n))
+
+    def _reading_sigmas(self) -> np.ndarray:
+        tracking = self.tracking
+        return unknown_side_sigmas(self._sides, self._play_side.unknown_frames, tracking.reading_at_stop_sigma_rad,
+                                   tracking.play_spread_rad)
 
     def _play_keys(self, segment: int) -> tuple[int, ...]:
         return tuple(keys.play_key(j, segment) for j in range(self._n))

@@ -2,8 +2,9 @@
 
 Fast (no rendering) and exactly the trackers' measurement model, so a recording of any length
 can check what they recover against the truth. The servos are modelled as in
-fidex_graph.graph.temporal_factors: reading = quantise(angle + play * side) - offset, where the side
-the link rests on follows the sign of its velocity and stays put while the joint is still.
+fidex_graph.graph.reading_model: reading = quantise(angle + play * side) - offset, where the side
+the link rests on follows the sign of its velocity and stays put while the joint is still; a
+negative play makes readings that lag the link instead of leading it.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ class CornerRecording:
     camera: CameraIntrinsics
     frames: list[RecordedFrame]
     offsets: np.ndarray  # (n,) rad
-    play: np.ndarray  # (n,) rad, half the free travel
+    play: np.ndarray  # (n,) rad, signed as in fidex_graph.graph.reading_model: |play| half the free travel
     hidden: dict[str, tuple[float, float]] = field(default_factory=dict)  # board -> covered from, to (s)
 
 

@@ -45,12 +45,26 @@ def test_the_working_range_is_clipped_to_the_urdf(so100):
     (lambda d: d["working_range_rad"].update(elbow_flex=[1.0, 0.5]), "working_range_rad.elbow_flex"),
     (lambda d: d["working_range_rad"].update(elbow_flex=[5.0, 6.0]), "outside the URDF's limits"),
     (lambda d: d.update(colour="red"), "unknown keys colour"),
+    (lambda d: d["lerobot"].pop("gripper"), r"\[lerobot\] needs one entry per joint; missing gripper"),
+    (lambda d: d["lerobot"].update(gripper={"sign": 0, "zero_rad": 0.0}), "lerobot.gripper must be"),
+    (lambda d: d["lerobot"].update(gripper={"sign": 1, "zero_rad": 4.0}), "within \\+-pi"),
+    (lambda d: d["lerobot"].update(gripper={"sign": True, "zero_rad": 0.0}), "lerobot.gripper must be"),
 ])
 def test_mistakes_are_named(so100, edit, message):
     data = so100_facts_data()
     edit(data)
     with pytest.raises(RobotFactsError, match=message):
         parse_robot_facts(data, so100.model, "robot.toml")
+
+
+def test_lerobot_map_is_optional_and_inverts(so100):
+    data = so100_facts_data()
+    data.pop("lerobot")
+    assert parse_robot_facts(data, so100.model).lerobot_map is None
+    lift = so100.facts.lerobot_map["shoulder_lift"]
+    pan = so100.facts.lerobot_map["shoulder_pan"]
+    assert lift.urdf_rad(0.3) == pytest.approx(0.3 - np.pi / 2) and pan.urdf_rad(0.3) == -0.3
+    assert lift.lerobot_rad(lift.urdf_rad(0.3)) == pytest.approx(0.3) and pan.lerobot_rad(-0.3) == 0.3
 
 
 def test_a_folder_without_robot_toml_is_not_a_robot(so100, tmp_path):

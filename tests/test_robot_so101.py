@@ -84,6 +84,10 @@ def test_same_arm_as_the_so100_through_the_published_map(so101, so100):
     rng = np.random.default_rng(5)
     angles = rng.uniform(so101.model.lower, so101.model.upper, (40, 6))
     mapped = angles * (-1, 1, 1, 1, 1, 1) + (0, -np.pi / 2, np.pi / 2, 0, -WRIST_ROLL_ZERO_RAD, 0)
+    # robot.toml's [lerobot] maps say the same: an SO-101's angles as LeRobot's, then as the SO-100's
+    through_lerobot = [[so100.facts.lerobot_map[name].urdf_rad(so101.facts.lerobot_map[name].lerobot_rad(x))
+                        for name, x in zip(JOINTS, q)] for q in angles]
+    np.testing.assert_allclose(through_lerobot, mapped, atol=1e-6)
     so100_R_so101 = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # +x forward -> -y forward
     for link, twin in SO100_LINK.items():
         a = np.array([so101.model.link_poses(q)[link] for q in angles])
@@ -102,6 +106,7 @@ def test_same_arm_as_the_so100_through_the_published_map(so101, so100):
 
 def test_robot_toml(so101):
     facts = so101.facts
+    assert all((m.sign, m.zero_rad) == (1, 0.0) for m in facts.lerobot_map.values())  # LeRobot's angles are its own
     assert facts.gripper_joint == "gripper" and facts.end_effector_link == "gripper_frame_link"
     assert facts.motor_ids == dict(zip(JOINTS, range(1, 7)))
     np.testing.assert_array_equal(facts.base_front, [1.0, 0.0, 0.0])

@@ -2,8 +2,9 @@
 
 The URDF gives kinematics and meshes, exoskeleton.toml the boards; robot.toml holds the rest
 that code would otherwise hard-code per arm: which joint is the gripper, the end-effector point,
-the servos' bus ids, the encoder-offset priors, the joint ranges the arm works in, and where it
-works (for simulated cameras). Values are SI: metres and radians, in the URDF's frames.
+the servos' bus ids, the encoder-offset priors, the joint ranges the arm works in, where it
+works (for simulated cameras), and how LeRobot's angles map to the URDF's. Values are SI: metres
+and radians, in the URDF's frames.
 """
 
 from __future__ import annotations
@@ -23,6 +24,24 @@ class RobotFactsError(ValueError):
 
 
 @dataclass(frozen=True)
+class LeRobotJoint:
+    """One joint's fixed map between LeRobot's angle and the URDF's: urdf = sign * lerobot + zero_rad.
+
+    LeRobot's angle is its degrees-mode reading in radians, (present - mid) * 2 pi / 4095; for a
+    joint LeRobot keeps in percent (the gripper) it is the present position LeRobot's percent stands
+    for, put through the same formula."""
+
+    sign: int  # +1: the servo counts along the URDF axis; -1: against it
+    zero_rad: float  # the URDF angle (rad) where LeRobot reads 0
+
+    def urdf_rad(self, lerobot_rad: float) -> float:
+        return self.sign * lerobot_rad + self.zero_rad
+
+    def lerobot_rad(self, urdf_rad: float) -> float:
+        return self.sign * (urdf_rad - self.zero_rad)
+
+
+@dataclass(frozen=True)
 class RobotFacts:
     gripper_joint: str | None  # the jaw's joint: half-turn homing can leave it far off; None without one
     end_effector_link: str  # the link the end-effector point rides on
@@ -34,6 +53,7 @@ class RobotFacts:
     base_front: np.ndarray = field(repr=False)  # (3,) unit, horizontal in the base: the side the arm works on
     base_p_workspace: np.ndarray = field(repr=False)  # (3,) m: the middle of its reach, where cameras look
     mounting_plane_z: float = 0.0  # base z (m) of the plane the base stands on (table or ceiling)
+    lerobot_map: dict[str, LeRobotJoint] | None = None  # joint -> LeRobot's angle map; None: no LeRobot driver
 
 
 def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
@@ -47,7 +67,8 @@ def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
 
 def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml") -> RobotFacts:
     names = model.joint_names
-    known = {"gripper_joint", "end_effector", "motors", "offset_prior_sigma_rad", "working_range_rad", "workspace"}
+    known = {"gripper_joint", "end_effector", "lerobot", "motors", "offset_prior_sigma_rad", "working_range_rad",
+             "workspace"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise RobotFactsError(f"{source}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
@@ -86,8 +107,24 @@ def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml")
     plane = workspace.get("mounting_plane_z", 0.0)
     if not (_number(plane) and abs(plane) < 1):
         raise RobotFactsError(f"{source}: workspace.mounting_plane_z must be a height in metres, under 1 m")
+    lerobot_map = _lerobot_map(data, names, source) if "lerobot" in data else None
     return RobotFacts(gripper, link, point, {name: motors[name] for name in names},
-                      tuple(float(sigmas[name]) for name in names), lower, upper, front, centre, float(plane))
+                      tuple(float(sigmas[name]) for name in names), lower, upper, front, centre, float(plane),
+                      lerobot_map)
+
+
+def _lerobot_map(data: dict, names: tuple[str, ...], source: str) -> dict[str, LeRobotJoint]:
+    table = _per_joint(data, "lerobot", names, source)
+    out = {}
+    for name in names:
+        entry = table[name]
+        if not (isinstance(entry, dict) and set(entry) == {"sign", "zero_rad"} and entry["sign"] in (1, -1)
+                and not isinstance(entry["sign"], bool) and _number(entry["zero_rad"])
+                and abs(entry["zero_rad"]) <= math.pi):
+            raise RobotFactsError(f"{source}: lerobot.{name} must be {{sign = 1 or -1, zero_rad = a number "
+                                  "within +-pi}")
+        out[name] = LeRobotJoint(int(entry["sign"]), float(entry["zero_rad"]))
+    return out
 
 
 def _number(value) -> bool:

@@ -6,6 +6,7 @@ degrees = (present - (range_min + range_max) / 2) * 360 / 4095.
 
 import json
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -130,22 +131,42 @@ def test_rad_to_ticks_is_the_nearest_tick():
         assert abs(ticks_to_rad(ticks, motor) - angle) <= HALF_TICK_RAD + 1e-12
 
 
-def test_an_offset_shifts_readings_by_itself_through_the_servo():
-    """On the servo present = actual - H; with the new H the same pose reads `offset` higher."""
+def raw_window(motor):
+    """The raw encoder ticks the servo may move in: its position limits are the range, in present ticks."""
+    return motor.range_min + motor.homing_offset, motor.range_max + motor.homing_offset
+
+
+@pytest.mark.parametrize("signs", [{}, {"shoulder_pan": -1, "gripper": -1, "wrist_roll": -1}])
+def test_an_offset_shifts_readings_by_itself_and_the_range_still_holds_the_motion(signs):
+    """On the servo present = actual - H; with the new entry the same pose reads sign * offset more
+    LeRobot degrees (a quarter tick; half a tick on the full-turn wrist_roll), and the servo's
+    window, in raw ticks, still holds the whole recorded motion."""
     calibration = {name: MotorCalibration(**entry) for name, entry in LEROBOT_FILE.items()}
     rng = np.random.default_rng(7)
     offsets = {"shoulder_pan": 0.1, "shoulder_lift": -0.2, "elbow_flex": 0.004, "wrist_flex": -0.0001,
                "wrist_roll": 0.7, "gripper": -0.8}
-    moved = apply_offsets(calibration, offsets)
+    moved = apply_offsets(calibration, offsets, signs)
     for name, offset in offsets.items():
-        old, new = calibration[name], moved[name]
-        assert (new.range_min, new.range_max, new.id, new.drive_mode) == (old.range_min, old.range_max, old.id, 0)
-        for actual in rng.integers(old.range_min + old.homing_offset, old.range_max + old.homing_offset, 20):
-            before = ticks_to_rad(actual - old.homing_offset, old)
-            after = ticks_to_rad(actual - new.homing_offset, new)
-            assert after - before == pytest.approx(offset, abs=HALF_TICK_RAD + 1e-12)
-    # worked by hand: +0.1 rad is round(0.1 * 4095 / 2 pi) = 65 ticks more present, so H goes down by 65
-    assert moved["shoulder_pan"].homing_offset == -1000 - 65
+        old, new, sign = calibration[name], moved[name], signs.get(name, 1)
+        assert new.id == old.id and new.drive_mode == (0 if sign == 1 else 1)
+        tolerance = (2 if old.full_turn else 1) * HALF_TICK_RAD / 2 * 360 / (2 * math.pi)
+        low, high = raw_window(old)
+        for actual in rng.integers(low, high, 20):
+            before = lerobot_degrees(actual - old.homing_offset, asdict(old))
+            after = lerobot_degrees(actual - new.homing_offset, asdict(new))
+            assert after - before == pytest.approx(sign * math.degrees(offset), abs=tolerance + 1e-9)
+        if old.full_turn:  # LeRobot's whole turn: the range stays 0..4095, every position allowed
+            assert (new.range_min, new.range_max) == (0, 4095)
+            continue
+        new_low, new_high = raw_window(new)
+        assert new_low <= low and high <= new_high  # the recorded motion is still allowed...
+        # ...and the window grows only by what moving its middle to the new zero takes
+        assert (new_high - new_low) - (high - low) <= abs(offset) * 4095 / math.pi + 1
+    # worked by hand: +0.1 rad is 65.17 ticks more degrees (-65.17 with sign -1); the raw window
+    # -242..2292 must centre on that much lower (higher): -372..2292 (-242..2422), that is
+    # 693..3357 present ticks under H -1000 - 65 (and under H -1000 + 65)
+    expected = (0, -1065, 693, 3357) if not signs else (1, -935, 693, 3357)
+    assert moved["shoulder_pan"] == MotorCalibration(1, *expected)
     assert calibration["shoulder_pan"].homing_offset == -1000  # the input is left alone
 
 
@@ -165,4 +186,6 @@ def test_offsets_beyond_the_register_or_the_encoder_are_refused():
         apply_offsets(calibration, {"jaw": 0.1})
     with pytest.raises(CalibrationError, match="not finite"):
         apply_offsets(calibration, {"gripper": math.nan})
+    with pytest.raises(CalibrationError, match="must be \\+1 or -1"):
+        apply_offsets(calibration, {"gripper": 0.1}, {"gripper": 2})
     assert apply_offsets(calibration, {}) == calibration

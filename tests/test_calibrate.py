@@ -75,7 +75,7 @@ def test_the_table_has_one_row_per_joint(so100, scene, capsys):
     (["missing.png", "--camera", "{camera}", "--encoders", "{encoders}"], "cannot read image"),
     (["{image}", "--camera", "{camera}", "--encoders", "{bad}"], "names"),
     (["--live", "{image}"], "--live asks the estimator"),
-    (["{image}", "--camera", "{camera}", "--encoders", "{encoders}", "--write", "c.json"], "--motor-map"),
+    (["{image}", "--camera", "{camera}", "--encoders", "{encoders}", "--motor-map", "m.json"], "give --write"),
 ])
 def test_bad_inputs_fail_in_one_line(scene, tmp_path, capsys, argv, message):
     image, camera, encoders, _ = scene
@@ -133,8 +133,10 @@ def lerobot_file(so100, tmp_path):
 
 @pytest.fixture(params=["signs", "smooth"])
 def signs(so100, tmp_path, request):
-    """wrist_roll counting against the URDF: as +1/-1 per joint, or as `fidex smooth`'s motor map."""
-    signs = {**dict.fromkeys(so100.model.joint_names, 1), "wrist_roll": -1}
+    """This arm's wrist_roll servo turning against the robot's LeRobot map: as +1/-1 per joint, or as
+    `fidex smooth`'s motor map."""
+    signs = {name: joint.sign for name, joint in so100.facts.lerobot_map.items()}
+    signs["wrist_roll"] *= -1
     path = tmp_path / "motor_map.json"
     if request.param == "signs":
         path.write_text(json.dumps(signs))
@@ -166,18 +168,76 @@ def test_write_without_yes_on_a_pipe_refuses_and_changes_nothing(so100, lerobot_
     assert lerobot_file.read_text() == before and not lerobot_file.with_name("my_arm.json.bak").exists()
 
 
+def lerobot_degrees(actual, motor):
+    """LeRobot's degrees of a raw encoder position under one file entry: present = actual - H."""
+    return (actual - motor.homing_offset - (motor.range_min + motor.range_max) / 2) * 360 / 4095
+
+
+def assert_moved_by(before, after, name, offset_rad, sign):
+    """Every raw position of the old window reads sign * offset more LeRobot degrees (a quarter tick)."""
+    old, new = before[name], after[name]
+    for actual in range(old.range_min + old.homing_offset, old.range_max + old.homing_offset, 97):
+        change = lerobot_degrees(actual, new) - lerobot_degrees(actual, old)
+        assert change == pytest.approx(sign * math.degrees(offset_rad), abs=360 / 4095 / 4 + 1e-9), name
+    assert new.range_min + new.homing_offset <= old.range_min + old.homing_offset  # the motion still fits
+    assert new.range_max + new.homing_offset >= old.range_max + old.homing_offset
+    assert new.drive_mode == (1 if sign < 0 else 0)
+
+
 def test_write_with_yes_moves_the_chosen_joints_and_keeps_a_backup(so100, lerobot_file, signs, no_tty, capsys):
     before = load_calibration(lerobot_file)
     assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--motor-map", str(signs), "--yes") == 0
     err = capsys.readouterr().err
     after = load_calibration(lerobot_file)
-    shift = round(0.02 * 4095 / (2 * math.pi))
-    written = {"shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex"}
-    for name in so100.model.joint_names:
-        expected = before[name].homing_offset - (shift if name in written else 0)
-        assert after[name].homing_offset == expected, name
-    assert "wrist_roll: reversed" in err and "gripper: sigma" in err
+    for name in ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex"):
+        assert_moved_by(before, after, name, 0.02, so100.facts.lerobot_map[name].sign)
+    assert after["wrist_roll"] == before["wrist_roll"] and after["gripper"] == before["gripper"]
+    assert "wrist_roll: its servo turns against the robot's LeRobot map" in err and "gripper: sigma" in err
     assert load_calibration(lerobot_file.with_name("my_arm.json.bak")) == before
+
+
+def test_write_without_a_motor_map_goes_by_the_robots_map(so100, lerobot_file, no_tty, capsys):
+    before = load_calibration(lerobot_file)
+    assert live_write(so100, free_endpoint(), "--write", str(lerobot_file), "--yes") == 0
+    after = load_calibration(lerobot_file)
+    for name in so100.model.joint_names[:-1]:  # the gripper's sigma is too wide
+        assert_moved_by(before, after, name, 0.02, so100.facts.lerobot_map[name].sign)
+    assert after["shoulder_pan"].drive_mode == 1  # the SO-100's pan counts against Menagerie's axis
+
+
+@pytest.mark.parametrize("write, message", [
+    ("missing", "no such calibration file"),
+    ("broken", "cannot read calibration"),
+    ("edge", "where readings wrap"),
+])
+def test_a_file_that_cannot_take_the_offsets_is_one_line_and_unchanged(so100, tmp_path, no_tty, capsys, write,
+                                                                       message):
+    path = tmp_path / "my_arm.json"
+    if write == "broken":
+        path.write_text("{")
+    elif write == "edge":  # a recorded range already at the encoder's end: no room to grow
+        save_calibration({name: MotorCalibration(i + 1, 0, 0, 0, 4000)
+                          for i, name in enumerate(so100.model.joint_names)}, path)
+    before = path.read_text() if path.exists() else None
+    assert live_write(so100, free_endpoint(), "--write", str(path), "--yes") == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("fidex calibrate: ") and message in lines[-1]
+    assert all(line.startswith(("fidex calibrate: ", "not writing ")) for line in lines)  # no traceback
+    assert (path.read_text() if path.exists() else None) == before
+    assert not path.with_name("my_arm.json.bak").exists()
+
+
+def test_a_robot_without_a_lerobot_map_cannot_write(so100, lerobot_file, tmp_path, no_tty, capsys):
+    folder = tmp_path / "so100"  # the robot's name is its folder's, as the stand-in estimator answers
+    folder.mkdir()
+    for name in ("so100.urdf", "exoskeleton.toml"):
+        (folder / name).write_text((so100.folder / name).read_text())
+    toml = (so100.folder / "robot.toml").read_text()
+    (folder / "robot.toml").write_text(toml[:toml.index("\n# LeRobot's angles against")] + "\n")
+    before = lerobot_file.read_text()
+    assert live_write(so100, free_endpoint(), "--robot", str(folder), "--write", str(lerobot_file), "--yes") == 1
+    assert "no [lerobot] map" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert lerobot_file.read_text() == before
 
 
 def test_write_asks_on_a_terminal(so100, lerobot_file, signs, monkeypatch, capsys):

@@ -35,14 +35,16 @@ examples:
   fidex calibrate photo.png --camera cam.yaml --encoders readings.json \\
       --write ~/.cache/huggingface/lerobot/calibration/robots/so_follower/my_arm.json --motor-map signs.json
 
---encoders is a JSON object {"shoulder_pan": 0.1, ...}: the readings (rad) when the photo was taken.
---write needs --motor-map: the motor_map.json `fidex smooth` writes from a LeRobot recording of the
-arm (docs/smooth.md), or a JSON object giving, per joint, +1 or -1: whether the servo's reading
-turns with (+1) or against (-1) the URDF's joint axis. LeRobot's zero and sign differ from the
-URDF's (docs/actuator.md), so without one an offset cannot be trusted to mean the same thing in
-the file. Only joints the image observed, with
-a sigma under --max-sigma, a +1 in the map and an offset the actuator accepts are written; the old
-file is kept as <file>.bak.
+--encoders is a JSON object {"shoulder_pan": 0.1, ...}: the readings (rad) when the photo was taken,
+LeRobot's angles through the robot's fixed map (robot.toml [lerobot]: URDF angle = sign * LeRobot
+angle + zero). --write makes the LeRobot file read true angles through that same map: it moves each
+chosen joint's homing_offset and range and sets drive_mode by the map's sign (docs/actuator.md).
+--motor-map, optional: the motor_map.json `fidex smooth` writes from a LeRobot recording of the arm
+(docs/smooth.md), or a JSON object of +1 or -1 per joint, measured on this arm (its servo turning
+with or against the URDF axis); a joint that turns against the robot's map is not written, as no
+calibration value turns LeRobot's degrees around. Only joints the image observed, with a sigma
+under --max-sigma and an offset the actuator accepts are written; the old file is kept as
+<file>.bak.
 """
 
 
@@ -76,10 +78,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--write", type=Path, metavar="CALIBRATION.json",
-                        help="apply the offsets to this LeRobot calibration file (needs --motor-map)")
+                        help="apply the offsets to this LeRobot calibration file, through robot.toml's "
+                             "[lerobot] map")
     parser.add_argument("--motor-map", type=Path, metavar="MAP.json",
-                        help="fidex smooth's motor_map.json, or per joint +1 or -1: the servo reading's "
-                             "direction against the URDF axis")
+                        help="fidex smooth's motor_map.json, or per joint +1 or -1 measured on this arm: "
+                             "joints turning against the robot's [lerobot] map are not written")
     parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
                         help="write only offsets known better than this (default: %(default)s deg)")
     parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
@@ -113,9 +116,8 @@ def _check_options(args) -> None:
         raise CalibrateError("give an image with --camera CAMERA.yaml and --encoders READINGS.json, or --live")
     if not args.max_sigma > 0:
         raise CalibrateError("--max-sigma must be > 0 degrees")
-    if args.write is not None and args.motor_map is None:
-        raise CalibrateError("--write needs --motor-map: LeRobot's zero and sign differ from the URDF's and no "
-                             "motor map ships yet, so an offset could be written into the wrong frame")
+    if args.motor_map is not None and args.write is None:
+        raise CalibrateError("--motor-map only checks what --write writes: give --write CALIBRATION.json too")
 
 
 # ------------------------------------------------------------------ sources of offsets
@@ -212,9 +214,10 @@ def _number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLimits,
-             max_sigma_rad: float) -> tuple[dict[str, float], list[str]]:
-    """The offsets (rad) fit to write, and why each other joint is left alone."""
+def writable(offsets: list[JointOffset], signs: dict[str, int], measured: dict[str, int] | None,
+             limits: SafetyLimits, max_sigma_rad: float) -> tuple[dict[str, float], list[str]]:
+    """The offsets (rad) fit to write, and why each other joint is left alone. `signs` are the
+    robot's fixed map's, `measured` a motor map's of this arm (None: not measured)."""
     accepted = check_offsets({r.joint: r.offset_rad for r in offsets}, limits).accepted
     chosen, skipped = {}, []
     for row in offsets:
@@ -223,9 +226,10 @@ def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLi
         elif row.sigma_rad > max_sigma_rad:
             skipped.append(f"{row.joint}: sigma {math.degrees(row.sigma_rad):.2f} deg above "
                            f"{math.degrees(max_sigma_rad):.2f}")
-        elif signs.get(row.joint) != 1:
-            skipped.append(f"{row.joint}: " + ("reversed against the URDF: an offset cannot correct it"
-                                               if row.joint in signs else "not in the motor map"))
+        elif measured is not None and measured.get(row.joint) != signs[row.joint]:
+            skipped.append(f"{row.joint}: " + ("its servo turns against the robot's LeRobot map: no calibration "
+                                               "value turns LeRobot's degrees around"
+                                               if row.joint in measured else "not in the motor map"))
         elif row.joint not in accepted:
             skipped.append(f"{row.joint}: offset {math.degrees(row.offset_rad):+.2f} deg beyond the actuator's bound")
         else:
@@ -234,13 +238,17 @@ def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLi
 
 
 def write_offsets(args, robot: Robot, offsets: list[JointOffset]) -> None:
-    signs = read_motor_map(args.motor_map, robot)
-    chosen, skipped = writable(offsets, signs, SafetyLimits.from_robot(robot), math.radians(args.max_sigma))
+    if robot.facts.lerobot_map is None:
+        raise CalibrateError(f"{robot.name}'s robot.toml has no [lerobot] map from LeRobot's angles to the URDF's: "
+                             "--write cannot know what the file's degrees mean")
+    signs = {name: joint.sign for name, joint in robot.facts.lerobot_map.items()}
+    measured = None if args.motor_map is None else read_motor_map(args.motor_map, robot)
+    chosen, skipped = writable(offsets, signs, measured, SafetyLimits.from_robot(robot), math.radians(args.max_sigma))
     for reason in skipped:
         print(f"not writing {reason}", file=sys.stderr)
     if not chosen:
         raise CalibrateError(f"no offset fit to write into {args.write}")
-    updated = apply_offsets(load_calibration(args.write), chosen)
+    updated = apply_offsets(load_calibration(args.write), chosen, signs)
     if not args.yes:
         if not sys.stdin.isatty():
             raise CalibrateError("--write changes the calibration file: pass --yes when stdin is not a terminal")

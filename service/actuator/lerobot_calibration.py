@@ -13,9 +13,30 @@ Sign conventions, in servo ticks (4096 a turn):
   recorded; their midpoint `mid` is the zero of LeRobot's degrees mode:
   angle_deg = (present - mid) * 360 / 4095 (sic, 4095), not clamped, drive_mode ignored.
 - fidex's reading is the same angle in radians: reading = (present - mid) * 2*pi / 4095.
-- fidex's offset: true angle = reading + offset. To make the new reading equal reading + offset,
-  present must grow by d = offset * 4095 / (2*pi) ticks, so H must shrink by d:
-  H_new = H - d. H is sign-magnitude with the sign in bit 11, so |H| <= 2047.
+- fidex's offset: true angle = reading + offset, the reading being LeRobot's angle through the
+  robot's fixed map (robot.toml [lerobot]): reading = sign * (present - mid) * 2*pi / 4095 + zero.
+
+Applying offsets (`apply_offsets`). LeRobot's angle must grow by e = sign * offset * 4095 / (2*pi)
+ticks. Read from LeRobot's code (lerobot 0.4.4, FeetechMotorsBus and MotorsBus._normalize):
+- its degrees are (present - mid) * 360 / 4095 with mid = (range_min + range_max) / 2, not
+  clamped, drive_mode ignored; and it writes range_min/range_max into the servo's
+  Min/Max_Position_Limit, which clamp goals in present ticks. In raw encoder ticks the zero is
+  therefore H + mid, the middle of the window [range_min + H, range_max + H] the servo may move
+  in, whatever H is: no homing offset alone moves LeRobot's zero against the window. Changing H
+  with the range kept (an earlier version of this module) moves the window with the zero and
+  cuts e ticks off one end of the joint's recorded motion.
+- So the window grows: by 2|e| ticks at one end, so that its middle is the new zero (to a quarter
+  tick: range_min + range_max may be odd) while it still holds the whole recorded motion. The
+  price: the servo may go up to 2|e| ticks past the motion that was recorded at that end. H
+  changes by the whole ticks of e (H_new = H - round(e)), which keeps mid at the same present
+  ticks (where LeRobot's half-turn homing put it, away from the wrap), so the range reaches about
+  |e| further at each end in present ticks. wrist_roll's 0..4095 (LeRobot's fixed full turn)
+  cannot grow: there the zero moves by whole ticks of H alone (to half a tick).
+- drive_mode only turns LeRobot's percent (the gripper, always) and +-100 modes around; it is set
+  to 1 where the map's sign is -1, so those read, as the degrees do through the map, the way the
+  URDF joint turns (percent 0 at the window's low URDF end).
+- H is sign-magnitude with the sign in bit 11, so |H| <= 2047; and the grown range must stay
+  within 0..4095 present ticks, where readings would wrap.
 """
 
 from __future__ import annotations
@@ -99,16 +120,19 @@ def offset_ticks(offset_rad: float) -> int:
     return round(offset_rad * LEROBOT_TICKS_PER_TURN / (2 * math.pi))
 
 
-def apply_offsets(calibration: Mapping[str, MotorCalibration], offsets_rad: Mapping[str, float]) -> Calibration:
-    """The calibration whose readings equal the old readings + offset (to half a tick), per joint.
+def apply_offsets(calibration: Mapping[str, MotorCalibration], offsets_rad: Mapping[str, float],
+                  signs: Mapping[str, int] | None = None) -> Calibration:
+    """The calibration whose readings equal the old readings + offset (to a quarter tick; half a
+    tick for a full-turn joint), per joint, its range still holding the recorded motion.
 
-    offsets_rad: joint name -> offset (rad), true angle = reading + offset; joints not named keep
-    their entry. Only homing_offset changes (H_new = H - d, d = offset in ticks); range_min/max stay,
-    so LeRobot's zero stays at their midpoint and the servo's position window, which is in present
-    ticks, moves with the readings: physically it shifts by -d. Refuses (CalibrationError, nothing
-    changed) an unknown joint, a non-finite offset, an H_new beyond +-2047, or a shift that would
-    carry the recorded motion range past 0 or 4095 present ticks, where readings would wrap.
+    offsets_rad: joint name -> offset (rad), true angle = reading + offset, the reading turning
+    with `signs`' sign against LeRobot's angle (joint -> +1 or -1, robot.toml [lerobot]; default
+    +1: readings are LeRobot's own). Joints not named keep their entry. How homing_offset, the
+    range and drive_mode change is in the module docstring. Refuses (CalibrationError, nothing
+    changed) an unknown joint, a non-finite offset, a sign other than +-1, an H_new beyond +-2047,
+    or a range that would have to pass 0 or 4095 present ticks.
     """
+    signs = {} if signs is None else signs
     unknown = [name for name in offsets_rad if name not in calibration]
     if unknown:
         raise CalibrationError(f"no motors named {unknown} in the calibration ({', '.join(calibration)})")
@@ -116,18 +140,31 @@ def apply_offsets(calibration: Mapping[str, MotorCalibration], offsets_rad: Mapp
     for name, offset in offsets_rad.items():
         if not math.isfinite(offset):
             raise CalibrationError(f"{name}: offset {offset} rad is not finite")
-        motor, shift = calibration[name], offset_ticks(offset)
-        homing = motor.homing_offset - shift
-        if abs(homing) > HOMING_OFFSET_LIMIT:
-            raise CalibrationError(f"{name}: offset {offset:+.4f} rad ({shift:+d} ticks) would make homing_offset "
-                                   f"{homing} ticks, beyond the servo's sign-magnitude +-{HOMING_OFFSET_LIMIT}; "
-                                   "re-home the joint with LeRobot instead")
-        if not motor.full_turn and not (0 <= motor.range_min + shift and motor.range_max + shift < ENCODER_TICKS):
-            raise CalibrationError(f"{name}: offset {offset:+.4f} rad ({shift:+d} ticks) would move the recorded "
-                                   f"range {motor.range_min}..{motor.range_max} past 0..{ENCODER_TICKS - 1} present "
-                                   "ticks, where readings wrap; re-home the joint with LeRobot instead")
-        out[name] = replace(motor, homing_offset=homing)
+        sign = signs.get(name, 1)
+        if sign not in (1, -1):
+            raise CalibrationError(f"{name}: sign {sign!r} must be +1 or -1")
+        out[name] = _moved(name, calibration[name], sign * offset * LEROBOT_TICKS_PER_TURN / (2 * math.pi), sign)
     return out
+
+
+def _moved(name: str, motor: MotorCalibration, move_ticks: float, sign: int) -> MotorCalibration:
+    """`motor` with LeRobot's zero `move_ticks` lower in raw ticks, so its angle reads that much more."""
+    whole = round(move_ticks)
+    homing = motor.homing_offset - whole
+    where = f"{name}: a move of {move_ticks:+.1f} ticks"
+    if abs(homing) > HOMING_OFFSET_LIMIT:
+        raise CalibrationError(f"{where} would make homing_offset {homing} ticks, beyond the servo's "
+                               f"sign-magnitude +-{HOMING_OFFSET_LIMIT}; re-home the joint with LeRobot instead")
+    drive_mode = 0 if sign > 0 else 1
+    if motor.full_turn:
+        return replace(motor, homing_offset=homing, drive_mode=drive_mode)
+    low, high = motor.range_min + whole, motor.range_max + whole  # the recorded motion, in the new present ticks
+    ends = round(motor.range_min + motor.range_max + 2 * (whole - move_ticks))  # twice the new zero
+    low, high = (ends - high, high) if ends < low + high else (low, ends - low)
+    if not 0 <= low < high < ENCODER_TICKS:
+        raise CalibrationError(f"{where} would need the range {low}..{high} present ticks, past "
+                               f"0..{ENCODER_TICKS - 1} where readings wrap; re-home the joint with LeRobot instead")
+    return replace(motor, homing_offset=homing, drive_mode=drive_mode, range_min=low, range_max=high)
 
 
 def check_motor_map(calibration: Mapping[str, MotorCalibration], motor_ids: Mapping[str, int],

@@ -4,8 +4,8 @@ factor against central differences and hand-computed cases."""
 import gtsam
 import numpy as np
 
-from fidex_graph.graph.reading_model import (UNKNOWN, PlaySide, lone_reading_factor, make_reading_factor, play_sides,
-                                             reading_residual, unknown_side_sigmas)
+from fidex_graph.graph.reading_model import (UNKNOWN, PlaySide, gravity_sides, held_by_gravity, lone_reading_factor,
+                                             make_reading_factor, play_sides, reading_residual, unknown_side_sigmas)
 
 STEP = 1e-7
 
@@ -101,3 +101,31 @@ def test_a_lone_images_reading_factor_is_the_model_without_play():
     assert np.isclose(factor.error(values), 0.5 * residual[0] ** 2)
     jacobian, _ = factor.linearize(values).jacobian()  # columns in key order: o, q
     np.testing.assert_allclose(jacobian[0], [derivatives[0, 1], derivatives[0, 0]])
+
+
+def test_gravity_pulls_a_raised_arm_towards_the_side_it_leans_and_leaves_the_vertical_unknown(so100):
+    model = so100.model
+    lift = model.joint_index("shoulder_lift")
+    # shoulder_lift swept through its range, the other joints at zero: the load passes over the joint once
+    angles = np.zeros((200, len(model.joints)))
+    angles[:, lift] = np.linspace(model.lower[lift] + 0.05, model.upper[lift] - 0.05, 200)
+    sides = gravity_sides(model, angles)[:, lift]
+    changes = np.flatnonzero(np.diff(sides) != 0)
+    # one crossing of the balance, passing through UNKNOWN, and +1 and -1 on either side of it
+    assert set(sides[[0, -1]]) == {1.0, -1.0}
+    assert UNKNOWN in sides[changes[0]:changes[-1] + 2]
+    # shoulder_pan turns about the vertical: gravity never holds it
+    assert np.all(gravity_sides(model, angles)[:, model.joint_index("shoulder_pan")] == UNKNOWN)
+
+
+def test_readings_that_follow_gravity_are_told_from_ones_that_follow_the_motion():
+    rng = np.random.default_rng(5)
+    frames = 400
+    gravity = np.where(np.arange(frames) < 150, 1.0, -1.0)[:, None]  # the load crosses over once
+    motion = np.where(np.sin(np.arange(frames) / 9.0) > 0, 1.0, -1.0)[:, None]  # reversals every ~28 frames
+    noise = rng.normal(scale=np.radians(0.15), size=(frames, 1))  # vision's angles, not the truth
+    offset, play = 0.02, np.radians(0.6)
+    assert held_by_gravity(motion, gravity, offset - play * gravity + noise)[0]
+    assert not held_by_gravity(motion, gravity, offset - play * motion + noise)[0]
+    # gravity on one side throughout: nothing tells the models apart, the motion's is kept
+    assert not held_by_gravity(motion, np.ones((frames, 1)), offset - play + noise)[0]

@@ -23,8 +23,11 @@ share one error and so count for under two (unknown_side_sigmas). A hard interva
 only from below, which a linearised covariance takes for a measurement, and inside the interval
 a Gauss-Newton step gets no curvature from the reading at all (an ambiguous first frame ran
 15 deg off). Without a calibration a lone image has no play variable and uses
-`reading_with_play_sigma_rad`. A link that gravity holds on one side whatever the motion is not
-modelled: the trackers' Huber loss bounds what its readings do. Frames on both sides of the play
+`reading_with_play_sigma_rad`. A link that gravity holds on one side whatever the motion rests
+on gravity's side (`gravity_sides`, from the pose): the batch takes its sides from there for the
+joints whose readings, against vision's angles, follow gravity's sides and not the motion's
+(`held_by_gravity`); the causal trackers keep the motion's, their Huber loss bounding what such
+readings do. Frames on both sides of the play
 pin offset and play apart; frames on one side only pin offset - play * side, and the play's
 prior splits it, with covariances that say so.
 """
@@ -202,3 +205,64 @@ class FrameReadings:
         c = self.calibration
         return unknown_side_sigmas(self.sides, np.ones(len(self.sides)), self.stop_sigma_rad,
                                    np.sqrt((np.square(c.play) + np.square(c.play_sigmas)) / 3.0))
+
+
+# ------------------------------------------------------------------ gravity's side
+
+GRAVITY_LEVER_M = 0.01  # a joint whose load hangs closer than this to its vertical plane: no side by gravity
+GRAVITY_SIDE_FRAMES = 10  # frames a joint's gravity side must show on each side, and part from the motion's
+GRAVITY_SIGNIFICANCE = 5.0  # sigmas from 0 the play's coefficient on gravity's sides must be...
+GRAVITY_DOMINANCE = 3.0  # ...and this many times its coefficient on the motion's
+
+
+def gravity_sides(model, angles: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]),
+                  margin_m: float = GRAVITY_LEVER_M) -> np.ndarray:
+    """(T, n) the stop gravity holds each joint's link against at angles (T, n) rad, as a side
+    (+1: pulled towards negative angles, so resting where a positive motion leaves it), UNKNOWN
+    where the load's lever is under `margin_m`. The load is taken as the mean position of the
+    links and frames (boards, tool) the joint moves, equal weights: the URDFs carry no masses, and
+    only the sign of the torque matters away from the balance, which the margin leaves out. `up`
+    is the base frame's up (an upright base: +z)."""
+    angles = np.atleast_2d(np.asarray(angles, float))
+    poses = model.batch_link_poses(angles)
+    loads = [link for link in model.links if link != model.root]
+    points = np.stack([poses[link][:, :3, 3] for link in loads], axis=1)  # (T, L, 3)
+    depends = np.array([model.depends_on(link) for link in loads], float)  # (L, n)
+    centres = np.einsum("tlk,lj->tjk", points, depends) / np.maximum(depends.sum(axis=0), 1)[None, :, None]
+    axes = np.stack([poses[j.child][:, :3, :3] @ j.axis for j in model.joints], axis=1)  # (T, n, 3)
+    origins = np.stack([poses[j.child][:, :3, 3] for j in model.joints], axis=1)
+    torque = np.einsum("tjk,tjk->tj", axes, np.cross(centres - origins, -np.asarray(up, float)))  # per unit weight, m
+    return np.where(torque < -margin_m, 1.0, np.where(torque > margin_m, -1.0, UNKNOWN))
+
+
+def unknown_runs(sides: np.ndarray) -> np.ndarray:
+    """(T, n) the frames in a row each joint's side has been UNKNOWN (this one counted), 0 where known."""
+    runs = np.zeros(sides.shape)
+    for t in range(len(sides)):
+        runs[t] = np.where(sides[t] == UNKNOWN, (runs[t - 1] if t else 0) + 1, 0)
+    return runs
+
+
+def held_by_gravity(motion: np.ndarray, gravity: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """(n,) bool: the joints whose readings follow gravity's sides rather than the motion's.
+
+    `residuals` (T, n): angle - scale * reading, rad (NaN where not to be used, e.g. angles vision
+    does not vouch for), for the frames the sides (T, n) describe. Per joint one least-squares fit
+    residual = offset - a * gravity_side - c * motion_side over the frames where the two sides
+    are known and not always equal: the play follows the side whose coefficient carries it.
+    Gravity wins where its coefficient is GRAVITY_SIGNIFICANCE sigmas from 0 and GRAVITY_DOMINANCE
+    times the motion's. A link gravity holds on one side throughout (or where the two sides never
+    part) tells nothing: the motion's sides are kept, and offset - play * side is all there is."""
+    held = np.zeros(motion.shape[1], bool)
+    for j in range(motion.shape[1]):
+        rows = np.isfinite(residuals[:, j]) & (motion[:, j] != UNKNOWN) & (gravity[:, j] != UNKNOWN)
+        g, m, y = gravity[rows, j], motion[rows, j], residuals[rows, j]
+        if min(np.sum(g > 0), np.sum(g < 0), np.sum(g != m)) < GRAVITY_SIDE_FRAMES:
+            continue
+        design = np.stack([np.ones(len(y)), -g, -m], axis=1)
+        coefficients, *_ = np.linalg.lstsq(design, y, rcond=None)
+        spread = np.sum(np.square(y - design @ coefficients)) / max(len(y) - 3, 1)
+        sigma = np.sqrt(spread * np.diag(np.linalg.pinv(design.T @ design)))
+        a, c = np.abs(coefficients[1:])
+        held[j] = a > GRAVITY_SIGNIFICANCE * sigma[1] and a > GRAVITY_DOMINANCE * c
+    return held

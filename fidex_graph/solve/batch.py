@@ -33,8 +33,8 @@ from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
                                            add_weak_joint_priors)
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.graph.reading_model import (ReadingModel, add_calibration, make_reading_factor, play_sides,
-                                             unknown_side_sigmas)
+from fidex_graph.graph.reading_model import (ReadingModel, add_calibration, gravity_sides, make_reading_factor,
+                                             play_sides, unknown_runs, unknown_side_sigmas)
 from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
 from fidex_graph.solve.policy import (OK, borrowed_camera_covariance, borrowed_focal_sigma, judge_smoothed, lm_params,
                                       regularised, without_markers, wrong_detections)
@@ -67,15 +67,18 @@ class BatchResult:
 def solve(model: RobotModel, frames: list[BatchFrame], camera: CameraIntrinsics | None, image_size: tuple[int, int],
           calibration: ReadingModel, config: EstimatorConfig = EstimatorConfig(),
           tracking: TrackerConfig = TrackerConfig(),
-          camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> BatchResult:
+          camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+          held_by_gravity: np.ndarray | None = None) -> BatchResult:
     """Every frame's state, the calibration and the cameras from one graph over `frames`.
 
     `calibration` is the prior of the shared reading model (its covariance, or its sigmas);
     `camera_priors` segment -> (pose, covariance) replace the causal pass's widened ones
-    (a window inside a long recording gets them from the keyframe solve).
+    (a window inside a long recording gets them from the keyframe solve); `held_by_gravity` (n,)
+    bool: the joints whose sides come from gravity (reading_model.held_by_gravity), not the motion.
     """
     start = time.perf_counter()
-    problem = _Graph(model, frames, camera, image_size, calibration, config, tracking, camera_priors)
+    problem = _Graph(model, frames, camera, image_size, calibration, config, tracking, camera_priors,
+                     np.zeros(len(model.joints), bool) if held_by_gravity is None else held_by_gravity)
     result, iterations = problem.optimise(problem.values)
     rejected = problem.reject_outliers(result)
     if rejected:
@@ -88,13 +91,15 @@ def solve(model: RobotModel, frames: list[BatchFrame], camera: CameraIntrinsics 
 class _Graph:
     """The batch graph of one window and what reporting needs of it."""
 
-    def __init__(self, model, frames, camera, image_size, calibration, config, tracking, camera_priors):
+    def __init__(self, model, frames, camera, image_size, calibration, config, tracking, camera_priors,
+                 held_by_gravity):
         self.model, self.frames, self.camera, self.image_size = model, frames, camera, image_size
         self.config, self.tracking, self.calibration = config, tracking, calibration
         self.n = len(model.joints)
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
         self.has_readings = any(f.readings is not None for f in frames)
+        self.held_by_gravity = held_by_gravity
         self.sides, self.unknown_frames = self._sides() if self.has_readings else (None, None)
         self._add_cameras(camera_priors or {})
         if self.has_readings:
@@ -150,13 +155,21 @@ class _Graph:
 
     def _sides(self) -> tuple[np.ndarray, np.ndarray]:
         """(T, n) each frame's side of each joint's play, from the readings' history (in their units; a
-        negative scale counts against the joint's axis), and (T, n) the frames in a row it was unknown."""
+        negative scale counts against the joint's axis) or, for the joints held by gravity, from gravity at
+        the causal pass's angles; and (T, n) the frames in a row it was unknown."""
         n, tracking = self.n, self.tracking
         scales = np.ones(n) if self.calibration.scales is None else self.calibration.scales
         readings = np.array([np.full(n, np.nan) if f.readings is None else f.readings for f in self.frames])
         unit = np.abs(scales)
         sides, unknown_frames = play_sides(readings, tracking.moving_reading_rad / unit, tracking.play_crossed_rad / unit)
-        return np.sign(scales) * sides, unknown_frames
+        sides = np.sign(scales) * sides
+        held = self.held_by_gravity
+        if not held.any():
+            return sides, unknown_frames
+        gravity = gravity_sides(self.model, np.array([f.start_angles for f in self.frames]))
+        sides[:, held] = gravity[:, held]
+        unknown_frames[:, held] = unknown_runs(gravity)[:, held]
+        return sides, unknown_frames
 
     def _add_focal(self) -> None:
         focal = float(max(self.image_size))

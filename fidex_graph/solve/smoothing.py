@@ -27,7 +27,8 @@ from fidex_graph.solve.estimator import FAILED, FrameEstimate
 from fidex_graph.solve.pipeline import FrameResult, ImageObservations, TrackingPipeline
 from fidex_graph.model.robots import Robot
 from fidex_graph.solve.policy import CAMERA_SETTLED_M, unseen_joints
-from fidex_graph.solve.tracker import BUMP_REASON, MISFIT_REASON
+from fidex_graph.solve.tracker import BUMP_REASON, MISFIT_REASON, FixedLagTracker, TrackedFrame
+from fidex_graph.graph.reading_model import gravity_sides, held_by_gravity, play_sides
 
 READING_UNITS = ("rad", "dataset")
 KNOWN_SCALE_SHARE = 1e-6  # a scale taken as exactly a degree keeps this share of itself as its sigma
@@ -64,6 +65,7 @@ class SmoothedEpisode:
     observations: list[list[BoardObservation]] = field(default_factory=list)  # each frame's, guided markers included
     camera: CameraIntrinsics | None = None  # the intrinsics used; None: the focal length was estimated
     image_size: tuple[int, int] = (0, 0)
+    held_by_gravity: np.ndarray | None = None  # (n,) bool: joints whose play's side gravity gives, not the motion
 
 
 class EpisodeSmoother:
@@ -112,7 +114,9 @@ class EpisodeSmoother:
             maps = self._motor_map(causal, readings)
         frames = self._batch_frames(causal, readings, maps)
         calibration = self._calibration_prior(maps) if readings is not None else _no_readings(len(self.robot.model.joints))
-        solved = self._solve(frames, calibration)
+        held = self._held_by_gravity(causal, readings, calibration) if readings is not None else None
+        solved = self._solve(frames, calibration, held)
+        episode.held_by_gravity = held
         episode.estimates = solved.estimates
         episode.calibration, episode.cameras = solved.calibration, solved.cameras
         if maps is not None and solved.calibration is not None:
@@ -188,22 +192,44 @@ class EpisodeSmoother:
         return batch.ReadingModel(offsets, np.where([m is not None for m in maps], MAPPED_OFFSET_SIGMA_RAD, 1.0),
                                   play, play_sigma, scales, np.maximum(np.abs(scales) * share, 1e-12))
 
-    def _solve(self, frames: list[batch.BatchFrame], calibration: batch.ReadingModel) -> batch.BatchResult:
+    def _held_by_gravity(self, causal: list[FrameEstimate], readings: np.ndarray,
+                         calibration: batch.ReadingModel) -> np.ndarray:
+        """(n,) bool: the joints whose readings follow gravity's sides, judged on angles from vision
+        alone (a pass with the readings bends its angles to the readings' own model of the sides)."""
+        model, names = self.robot.model, self.robot.model.joint_names
+        if self.options.reading_units != "rad":
+            vision = causal  # the causal pass did not use the readings
+        else:
+            tracker = FixedLagTracker(model, self.camera, self.image_size, self.config, self.tracking)
+            vision = [tracker.update(TrackedFrame(stamp, observations, None))
+                      for stamp, observations in zip(self._stamps, self._observations)]
+        angles = np.array([[e.joints.get(n, np.nan) for n in names] for e in vision])
+        angles = np.where(self._trusted(vision), angles, np.nan)
+        scales = np.ones(len(names)) if calibration.scales is None else calibration.scales
+        unit, tracking = np.abs(scales), self.tracking
+        motion = np.sign(scales) * play_sides(readings, tracking.moving_reading_rad / unit,
+                                              tracking.play_crossed_rad / unit)[0]
+        gravity = gravity_sides(model, np.where(np.isfinite(angles), angles, 0.0))
+        return held_by_gravity(motion, gravity, angles - scales * readings)
+
+    def _solve(self, frames: list[batch.BatchFrame], calibration: batch.ReadingModel,
+               held: np.ndarray | None) -> batch.BatchResult:
         options = self.options
         model = self.robot.model
         if len(frames) <= options.window_frames:
-            return batch.solve(model, frames, self.camera, self.image_size, calibration, self.config, self.tracking)
+            return batch.solve(model, frames, self.camera, self.image_size, calibration, self.config, self.tracking,
+                               held_by_gravity=held)
         # The shared variables from keyframes spread over the whole recording, then each window with them as priors.
         stride = math.ceil(len(frames) / options.window_frames)
         keyframes = batch.solve(model, frames[::stride], self.camera, self.image_size, calibration, self.config,
-                                self.tracking)
+                                self.tracking, held_by_gravity=held)
         shared = keyframes.calibration if keyframes.calibration is not None else calibration
         estimates: list[FrameEstimate | None] = [None] * len(frames)
         step = options.window_frames - options.overlap_frames
         for begin in range(0, len(frames), step):
             end = min(begin + options.window_frames, len(frames))
             solved = batch.solve(model, frames[begin:end], self.camera, self.image_size, shared, self.config,
-                                 self.tracking, keyframes.cameras)
+                                 self.tracking, keyframes.cameras, held)
             keep_from = begin + (options.overlap_frames // 2 if begin else 0)
             keep_to = end - (options.overlap_frames // 2 if end < len(frames) else 0)
             for k in range(keep_from, keep_to):

@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Mapping
 
+import numpy as np
 import zenoh
 
 from fidex_graph.solve.estimator import FrameEstimate
@@ -232,6 +233,42 @@ class StateWatch:
             state = self._latest
         return FrameEstimate(state.status, list(state.reasons), joints=dict(state.joints),
                              joint_sigmas=dict(state.joint_sigmas), unobserved_joints=list(state.unobserved_joints))
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class FrameWatch:
+    """The camera's frames on `fidex/<robot>/camera/image`, for `after` (frames captured after a moment)."""
+
+    def __init__(self, session: zenoh.Session, robot: str, timeout_s: float = 5.0):
+        self._robot, self._timeout = robot, timeout_s
+        self._latest: tuple[float, np.ndarray] | None = None  # (capture stamp, BGR)
+        self._arrived = threading.Condition()
+        self._subscriber = session.declare_subscriber(protocol.camera_image_key(robot), self._on_frame)
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        try:
+            header, image = protocol.received_frame(sample)
+        except ProtocolError as err:
+            drop_once(protocol.camera_image_key(self._robot), err)
+            return
+        with self._arrived:
+            self._latest = (header.stamp, image)
+            self._arrived.notify_all()
+
+    def after(self, stamp: float, count: int = 1) -> list[tuple[np.ndarray, float]]:
+        """`count` successive frames (BGR, capture stamp) captured after `stamp` (UNIX s)."""
+        frames: list[tuple[np.ndarray, float]] = []
+        with self._arrived:
+            while len(frames) < count:
+                newer = frames[-1][1] if frames else stamp
+                if not self._arrived.wait_for(lambda: self._latest is not None and self._latest[0] > newer,
+                                              self._timeout):
+                    raise MoveError(f"no camera frame on {protocol.camera_image_key(self._robot)} within "
+                                    f"{self._timeout:g} s (is `fidex sim` or a Zenoh camera running?)")
+                frames.append((self._latest[1], self._latest[0]))
+        return frames
 
     def close(self) -> None:
         self._subscriber.undeclare()

@@ -25,6 +25,8 @@ from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
 from fidex.service.move_client import MoveError, estimator_calibration
+from fidex.tools.calibrate_sweep import (SweepFailed, check_sweep_options, progress_printer, sweep_calibration,
+                                         sweep_json, sweep_table)
 from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 
 EXAMPLES = """
@@ -32,6 +34,8 @@ examples:
   fidex calibrate photo.png --camera cam.yaml --encoders readings.json
   fidex calibrate --live                         ask the running `fidex serve` (tcp/127.0.0.1:7447)
   fidex calibrate --live --json
+  fidex calibrate --sweep --yes                  move the arm through the sweep: offsets and gear play
+  fidex calibrate --sweep --cycles 1 --joints shoulder_pan,wrist_roll --json
   fidex calibrate photo.png --camera cam.yaml --encoders readings.json \\
       --write ~/.cache/huggingface/lerobot/calibration/robots/so_follower/my_arm.json --motor-map signs.json
 
@@ -40,10 +44,21 @@ examples:
 arm (docs/smooth.md), or a JSON object giving, per joint, +1 or -1: whether the servo's reading
 turns with (+1) or against (-1) the URDF's joint axis. LeRobot's zero and sign differ from the
 URDF's (docs/actuator.md), so without one an offset cannot be trusted to mean the same thing in
-the file. Only joints the image observed, with
+the file. Only joints the image observed (or, after --sweep, any), with
 a sigma under --max-sigma, a +1 in the map and an offset the actuator accepts are written; the old
 file is kept as <file>.bak.
+
+--sweep moves the arm, one joint at a time, up and down across --share of its working range
+(robot.toml), resting at --levels angles each way, and solves the offsets and the gear play
+(true = reading + offset - play * side) from every rest at once (the batch of `fidex smooth`).
+It needs `fidex actuate` (the commands go through its safety envelope; without a running
+`fidex serve` start it with --no-estimator) and a camera on Zenoh (`fidex sim`, or any camera
+publishing fidex/<robot>/camera/image). The arm must start where the camera sees its boards;
+it ends where it started. docs/calibration.md has how long a sweep must be, measured.
 """
+
+
+DEFAULT_CYCLES = 1  # the sweep's length: docs/calibration.md measures what each cycle count reaches
 
 
 class CalibrateError(ValueError):
@@ -63,7 +78,8 @@ class JointOffset:
 
 
 DESCRIPTION = ("Estimate each encoder's offset (true angle = reading + offset) with its sigma, from one image "
-               "with the encoder readings taken with it, or by asking a running `fidex serve` (--live).")
+               "with the encoder readings taken with it, by asking a running `fidex serve` (--live), or by "
+               "moving the arm through a calibration sweep (--sweep), which estimates the gears' play too.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,8 +87,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", type=Path, help="OpenCV calibration YAML of the image's camera")
     parser.add_argument("--encoders", type=Path, help="JSON object of the encoder readings (rad) at the image")
     parser.add_argument("--live", action="store_true", help="query fidex/<robot>/calibrate on Zenoh instead")
+    parser.add_argument("--sweep", action="store_true",
+                        help="move the arm through the calibration sweep (needs `fidex actuate` and a Zenoh camera)")
+    sweep = parser.add_argument_group("the sweep (--sweep)")
+    sweep.add_argument("--cycles", type=int, default=DEFAULT_CYCLES,
+                       help="times over every joint (default: %(default)s, docs/calibration.md)")
+    sweep.add_argument("--levels", type=int, default=3, help="rest angles each way per joint (default: %(default)s)")
+    sweep.add_argument("--share", type=float, default=0.6,
+                       help="of each joint's working range to sweep, less where the boards would turn away "
+                            "(default: %(default)s)")
+    sweep.add_argument("--frames-per-stop", type=int, default=2, help="frames looked at per rest (default: %(default)s)")
+    sweep.add_argument("--joints", metavar="A,B", help="the joints to sweep (default: all)")
+    sweep.add_argument("--speed", type=float, default=0.5, metavar="RAD_S",
+                       help="how fast the arm moves between rests (default: %(default)s rad/s)")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                        help="how long --live waits for the estimator (default: %(default)s s)")
+                        help="how long --live or --sweep waits for an answer (default: %(default)s s)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--write", type=Path, metavar="CALIBRATION.json",
@@ -82,7 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "direction against the URDF axis")
     parser.add_argument("--max-sigma", type=float, default=1.0, metavar="DEG",
                         help="write only offsets known better than this (default: %(default)s deg)")
-    parser.add_argument("--yes", action="store_true", help="write without asking (required when stdin is no TTY)")
+    parser.add_argument("--yes", action="store_true",
+                        help="move (--sweep) or write without asking (required when stdin is no TTY)")
     add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="observer")
 
 
@@ -90,12 +120,37 @@ def run(args) -> int:
     try:
         robot = load_robot(args.robot)
         _check_options(args)
+        if args.sweep:
+            return _run_sweep(args, robot)
         offsets = live_offsets(args, robot) if args.live else image_offsets(args, robot)
     except (CalibrateError, RecordingError, UnknownRobotError, SpecError, RobotModelError, CameraError,
             ZenohConfigError) as err:
         print(f"fidex calibrate: {err}", file=sys.stderr)
         return 1 if isinstance(err, LiveError) else 2
     print(_json(offsets) if args.json else _table(offsets))
+    return _write_if_asked(args, robot, offsets)
+
+
+def _run_sweep(args, robot: Robot) -> int:
+    try:
+        joints = check_sweep_options(args, robot)
+        zenoh_config(args)
+    except ValueError as err:  # ZenohConfigError included
+        raise CalibrateError(str(err)) from None
+    _confirm(args, f"--sweep moves {', '.join(joints)} across {args.share:.0%} of their range")
+    try:
+        result = sweep_calibration(args, robot, joints, progress_printer())
+    except SweepFailed as err:
+        print(f"fidex calibrate: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps(sweep_json(result)) if args.json else sweep_table(result))
+    c = result.calibration
+    offsets = [JointOffset(name, float(c.offsets[j]), float(c.offset_sigmas[j]), None)
+               for j, name in enumerate(result.joints)]
+    return _write_if_asked(args, robot, offsets)
+
+
+def _write_if_asked(args, robot: Robot, offsets: list[JointOffset]) -> int:
     if args.write is None:
         return 0
     try:
@@ -107,10 +162,15 @@ def run(args) -> int:
 
 
 def _check_options(args) -> None:
-    if args.live and (args.image or args.camera or args.encoders):
-        raise CalibrateError("--live asks the estimator: drop the image, --camera and --encoders")
-    if not args.live and not (args.image and args.camera and args.encoders):
-        raise CalibrateError("give an image with --camera CAMERA.yaml and --encoders READINGS.json, or --live")
+    if args.live and args.sweep:
+        raise CalibrateError("choose one of --live and --sweep")
+    if (args.live or args.sweep) and (args.image or args.camera or args.encoders):
+        raise CalibrateError(f"{'--live asks the estimator' if args.live else '--sweep looks with the Zenoh camera'}"
+                             ": drop the image, --camera and --encoders")
+    if not (args.live or args.sweep) and not (args.image and args.camera and args.encoders):
+        raise CalibrateError("give an image with --camera CAMERA.yaml and --encoders READINGS.json, --live or --sweep")
+    if not args.timeout > 0:
+        raise CalibrateError("--timeout must be > 0 s")
     if not args.max_sigma > 0:
         raise CalibrateError("--max-sigma must be > 0 degrees")
     if args.write is not None and args.motor_map is None:
@@ -233,6 +293,17 @@ def writable(offsets: list[JointOffset], signs: dict[str, int], limits: SafetyLi
     return chosen, skipped
 
 
+def _confirm(args, what: str, refused: str = "not confirmed") -> None:
+    """Ask on a terminal; without one, --yes must have been given (CalibrateError otherwise)."""
+    if args.yes:
+        return
+    if not sys.stdin.isatty():
+        raise CalibrateError(f"{what}: pass --yes when stdin is not a terminal")
+    print(f"{what}. Go on? [y/N] ", end="", file=sys.stderr, flush=True)
+    if sys.stdin.readline().strip().lower() not in ("y", "yes"):
+        raise CalibrateError(refused)
+
+
 def write_offsets(args, robot: Robot, offsets: list[JointOffset]) -> None:
     signs = read_motor_map(args.motor_map, robot)
     chosen, skipped = writable(offsets, signs, SafetyLimits.from_robot(robot), math.radians(args.max_sigma))
@@ -241,12 +312,8 @@ def write_offsets(args, robot: Robot, offsets: list[JointOffset]) -> None:
     if not chosen:
         raise CalibrateError(f"no offset fit to write into {args.write}")
     updated = apply_offsets(load_calibration(args.write), chosen)
-    if not args.yes:
-        if not sys.stdin.isatty():
-            raise CalibrateError("--write changes the calibration file: pass --yes when stdin is not a terminal")
-        print(f"write offsets for {', '.join(chosen)} into {args.write}? [y/N] ", end="", file=sys.stderr, flush=True)
-        if sys.stdin.readline().strip().lower() not in ("y", "yes"):
-            raise CalibrateError("not written")
+    _confirm(args, f"--write changes the calibration file: write offsets for {', '.join(chosen)} into {args.write}",
+             refused="not written")
     backup = save_calibration(updated, args.write)
     print(f"wrote {', '.join(chosen)} into {args.write}" + (f" (old file kept as {backup})" if backup else ""),
           file=sys.stderr)

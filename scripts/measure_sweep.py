@@ -1,0 +1,164 @@
+"""Measure how long the calibration sweep (`fidex calibrate --sweep`) must be.
+
+    python -m scripts.measure_sweep [--seeds 0,1,2] [--cycles 3] [--levels 3] [--share 0.6]
+
+Per seed, one simulated SO-100 (fidex.service.sim.sample_world: servo compliance, gravity, gear
+play 0.5-1 deg, offsets 2 deg sigma, the jaw's up to 0.8 rad) is swept in process exactly as
+the command sweeps it (fidex.service.excitation stops, the view kept from the world's camera,
+each stop ramped at 0.5 rad/s in 20 Hz steps as fidex.service.move_client.ZenohArm streams it,
+then settled), two frames rendered at each rest. The sweep of c cycles is the first stops of
+the sweep of c + 1, so one sweep of --cycles is solved at the end of every cycle
+(fidex.service.sweep.solve_sweep: the causal pass, then the batch). Prints a markdown table of
+|estimate - truth| per joint and cycle count: offsets and play in degrees, with the estimate's
+sigma, and the medians; the simulated world's play is its backlash half-width. Then, per joint,
+where its link truly rested against what the reading model assumes (the side of the play told by
+the readings' history, on a stop): what limits the errors when they stay above the sigmas.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from fidex_graph.graph.config import TrackerConfig
+from fidex_graph.graph.reading_model import play_sides
+from fidex_graph.model.robots import load_robot
+from fidex.service.excitation import excitation_stops
+from fidex.service.move_client import ramp_toward
+from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
+
+RATE_HZ, SPEED_RAD_S = 20.0, 0.5  # as ZenohArm streams its setpoint
+
+
+class SteppedArm:
+    """The actuator and ZenohArm's stream in simulated time: the setpoint ramped toward the goal
+    one tick at a time, the physics stepped a tick between, then settled."""
+
+    def __init__(self, world):
+        self.world = world
+        self._setpoint = world.encoder_readings()
+        self._goal = dict(self._setpoint)
+        self.rests: list[tuple[np.ndarray, np.ndarray]] = []  # (true link angles, readings) at each look
+
+    def command(self, targets: dict[str, float]) -> dict[str, float]:
+        self._goal.update(targets)
+        return dict(targets)
+
+    def settle(self) -> bool:
+        while self._setpoint != self._goal:
+            self._setpoint = ramp_toward(self._setpoint, self._goal, SPEED_RAD_S / RATE_HZ)
+            self.world.command(self._setpoint)
+            self.world.step(1.0 / RATE_HZ)
+        return self.world.settle(3.0)
+
+    def reading(self) -> dict[str, float]:
+        return self.world.encoder_readings()
+
+    def look(self, count: int) -> list[tuple[np.ndarray, float]]:
+        readings = self.world.encoder_readings()
+        self.rests.append((self.world.link_angles(), np.array([readings[n] for n in self.world.robot.model.joint_names])))
+        frames = []
+        for _ in range(count):
+            self.world.step(0.1)  # the camera's 10 fps
+            frames.append((self.world.render(), self.world.time))
+        return frames
+
+
+def rest_sides(arm: SteppedArm, offsets: np.ndarray, play: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, over the rests where the readings' history tells a side (as the batch tells it):
+    the share where the link truly rests on that side of the play (true - reading - offset has the
+    sign of -side, the reading model's), and the median |true - reading - offset| / play (1: on a stop)."""
+    tracking = TrackerConfig()
+    links, readings = (np.array(a) for a in zip(*arm.rests))
+    sides = play_sides(readings, tracking.moving_reading_rad, tracking.play_crossed_rad)
+    rest = links - readings - offsets
+    known = sides != 0
+    agree = np.array([np.mean(np.sign(rest[known[:, j], j]) == -sides[known[:, j], j]) if known[:, j].any()
+                      else np.nan for j in range(len(play))])
+    return agree, np.median(np.abs(rest), axis=0) / play
+
+
+def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int):
+    """Per cycle count c (1..cycles): (offset error, offset sigma, play error, play sigma) (n,) deg, and
+    the sweep's simulated seconds and frames; and rest_sides over the whole sweep."""
+    from fidex.service.sim import sample_world
+
+    with sample_world(robot, np.random.default_rng(seed)) as world:
+        names = robot.model.joint_names
+        arm = SteppedArm(world)
+        start = arm.reading()
+        lower, upper = sweep_bounds(robot)
+        keeps_view = view_keeper(robot, world.camera, world.base_T_camera, start)
+        stops = excitation_stops(start, lower, upper, names, share=share, levels=levels, cycles=cycles,
+                                 keeps_view=keeps_view)
+        began = world.time
+        captured = []  # the simulated time and the frame count at the end of each cycle
+        per_cycle = len(stops) // cycles
+
+        def progress(done, total, stop):
+            if done % per_cycle == 0:
+                captured.append(world.time - began)
+
+        frames = run_sweep(arm, arm.look, stops, names, frames_per_stop, progress)
+        counts = [len(frames) * (c + 1) // cycles for c in range(cycles)]
+        solved = solve_sweep(robot, world.camera, frames, counts)
+        truth_offsets, truth_play = world.faults.offsets_rad, world.faults.backlash_rad
+        sides = rest_sides(arm, truth_offsets, truth_play)
+    rows = []
+    for c, calibration in enumerate(solved):
+        rows.append((np.degrees(np.abs(calibration.offsets - truth_offsets)), np.degrees(calibration.offset_sigmas),
+                     np.degrees(np.abs(calibration.play - truth_play)), np.degrees(calibration.play_sigmas),
+                     captured[c], counts[c]))
+    return rows, sides
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated world seeds (default: %(default)s)")
+    parser.add_argument("--cycles", type=int, default=3, help="longest sweep, in cycles (default: %(default)s)")
+    parser.add_argument("--levels", type=int, default=3, help="rest angles per joint (default: %(default)s)")
+    parser.add_argument("--share", type=float, default=0.6, help="of each joint's range (default: %(default)s)")
+    parser.add_argument("--frames-per-stop", type=int, default=2, help="(default: %(default)s)")
+    args = parser.parse_args(argv)
+    robot = load_robot("so100")
+    names = robot.model.joint_names
+    results, sides = {}, {}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        started = time.perf_counter()
+        results[seed], sides[seed] = measure(robot, seed, args.cycles, args.levels, args.share, args.frames_per_stop)
+        print(f"seed {seed}: {time.perf_counter() - started:.0f} s wall", file=sys.stderr, flush=True)
+    print(f"seeds {args.seeds}; levels {args.levels}, share {args.share:g}, {args.frames_per_stop} frames a stop; "
+          f"{platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}, "
+          f"Python {platform.python_version()}\n")
+    print("| cycles | seed | sweep s (sim) | frames | " + " | ".join(f"{n} offset / play err °" for n in names)
+          + " | median offset err ° | median play err ° |")
+    print("|---" * (6 + len(names)) + "|")
+    for c in range(args.cycles):
+        for seed, rows in results.items():
+            offset, offset_sigma, play, play_sigma, seconds, frames = rows[c]
+            cells = [f"{o:.3f}±{os_:.3f} / {p:.3f}±{ps:.3f}" for o, os_, p, ps in
+                     zip(offset, offset_sigma, play, play_sigma)]
+            print(f"| {c + 1} | {seed} | {seconds:.0f} | {frames} | " + " | ".join(cells)
+                  + f" | {np.median(offset):.3f} | {np.median(play):.3f} |")
+    for c in range(args.cycles):
+        offsets = np.concatenate([rows[c][0] for rows in results.values()])
+        plays = np.concatenate([rows[c][2] for rows in results.values()])
+        print(f"\n{c + 1} cycle(s), all seeds and joints: offset error median {np.median(offsets):.3f}° "
+              f"max {offsets.max():.3f}°, within 0.05° {np.mean(offsets <= 0.05):.0%}; play error median "
+              f"{np.median(plays):.3f}° max {plays.max():.3f}°, within 0.05° {np.mean(plays <= 0.05):.0%}")
+    print("\nWhere the links rested, over each sweep's rests whose side the readings tell: the share on the "
+          "reading model's side of the play / the median |true - reading - offset| over the play (1: on a stop)\n")
+    print("| seed | " + " | ".join(names) + " |")
+    print("|---" * (1 + len(names)) + "|")
+    for seed, (agree, depth) in sides.items():
+        print(f"| {seed} | " + " | ".join(f"{a:.0%} / {d:.2f}" for a, d in zip(agree, depth)) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -81,6 +81,22 @@ def _recording(robot, rng, kind, seconds, noise_px):
     return corner_recording(robot, trajectory, scene, rng, noise_px=noise_px, offsets=offsets, play=play)
 
 
+def tracked_then_batch(robot, rec, config) -> tuple:
+    """The fixed-lag tracker over the recording (with its readings), then the batch started from it:
+    the tracker's last estimate and the batch's calibration (batch.ReadingModel)."""
+    names, n = robot.model.joint_names, len(robot.model.joints)
+    tracking = TrackerConfig()
+    tracker = FixedLagTracker(robot.model, rec.camera, SIZE, config, tracking)
+    tracked = [tracker.update(TrackedFrame(f.stamp, f.observations, f.readings)) for f in rec.frames]
+    frames = [batch.BatchFrame(f.stamp, f.observations, np.array([f.readings[k] for k in names]),
+                               np.array([e.joints[k] for k in names]), e.base_T_camera, e.camera_covariance)
+              for f, e in zip(rec.frames, tracked)]
+    prior = batch.ReadingModel(np.asarray(config.offset_prior_mean_rad, float),
+                               np.asarray(config.offset_prior_sigma_rad, float),
+                               np.full(n, tracking.play_prior_rad), np.full(n, tracking.play_prior_sigma_rad))
+    return tracked[-1], batch.solve(robot.model, frames, rec.camera, SIZE, prior, config, tracking).calibration
+
+
 def _calibrations(robot, rec, config):
     """Per estimator: offsets (n,) and play (n,), NaN where not estimated, and the joints scored."""
     names, n = robot.model.joint_names, len(robot.model.joints)
@@ -93,17 +109,8 @@ def _calibrations(robot, rec, config):
         fused.update(estimate_frame(robot.model, f.observations, rec.camera, SIZE, f.readings, config, known))
     model = fused.model()
     out["per_frame"] = (model.offsets, model.play, arm)
-    tracker = FixedLagTracker(robot.model, rec.camera, SIZE, config, tracking)
-    tracked = [tracker.update(TrackedFrame(f.stamp, f.observations, f.readings)) for f in rec.frames]
-    last = tracked[-1]
+    last, solved = tracked_then_batch(robot, rec, config)
     out["tracker"] = (np.array([last.offsets[k] for k in names]), np.array([last.play[k] for k in names]), arm)
-    frames = [batch.BatchFrame(f.stamp, f.observations, np.array([f.readings[k] for k in names]),
-                               np.array([e.joints[k] for k in names]), e.base_T_camera, e.camera_covariance)
-              for f, e in zip(rec.frames, tracked)]
-    prior = batch.ReadingModel(np.asarray(config.offset_prior_mean_rad, float),
-                               np.asarray(config.offset_prior_sigma_rad, float),
-                               np.full(n, tracking.play_prior_rad), np.full(n, tracking.play_prior_sigma_rad))
-    solved = batch.solve(robot.model, frames, rec.camera, SIZE, prior, config, tracking).calibration
     out["batch"] = (solved.offsets, solved.play, arm)
     vision = FixedLagTracker(robot.model, rec.camera, SIZE, config, tracking)
     causal = [vision.update(TrackedFrame(f.stamp, f.observations, None)) for f in rec.frames]

@@ -13,6 +13,10 @@ the sweep of c + 1, so one sweep of --cycles is solved at the end of every cycle
 sigma, and the medians; the simulated world's play is its backlash half-width. Then, per joint,
 where its link truly rested against what the reading model assumes (the side of the play told by
 the readings' history, on a stop): what limits the errors when they stay above the sigmas.
+
+`--corners` runs the same sweeps where the reading model holds exactly (each rest a corner-level
+frame, fidex_graph.synthetic.recording, every link on the side it arrived from): how long the
+sweep must be once the model describes the arm.
 """
 
 from __future__ import annotations
@@ -25,14 +29,23 @@ import time
 
 import numpy as np
 
-from fidex_graph.graph.config import TrackerConfig
+from dataclasses import replace
+
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.graph.reading_model import play_sides
 from fidex_graph.model.robots import load_robot
+from fidex_graph.synthetic.recording import corner_recording
+from fidex_graph.synthetic.scenes import sample_scene
+from fidex_graph.synthetic.trajectories import Trajectory
 from fidex.service.excitation import excitation_stops
 from fidex.service.move_client import ramp_toward
 from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
+from scripts.measure_reading_model import tracked_then_batch
 
 RATE_HZ, SPEED_RAD_S = 20.0, 0.5  # as ZenohArm streams its setpoint
+CORNER_NOISE_PX = 0.3  # --corners: as scripts.measure_reading_model's recordings
+STOP_S = 3.0  # --corners: time from one rest to the next (the simulated sweep's 1-3 s)
+OBSERVED_SIGMA_DEG = 0.1  # a joint known better than this was seen; the offset prior is 5.7 deg (45.8 the jaw's)
 
 
 class SteppedArm:
@@ -117,6 +130,38 @@ def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per
     return rows, sides
 
 
+def measure_corners(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int):
+    """measure's rows for the same sweep where the reading model holds exactly: corner-level frames
+    (fidex_graph.synthetic.recording, 0.3 px noise) of each rest, each link resting on the side it
+    arrived from, offsets 2 deg sigma and play 0.5-1 deg as sample_world draws them; solved by
+    scripts.measure_reading_model's tracker pass, then the batch."""
+    names = robot.model.joint_names
+    rng = np.random.default_rng(seed)
+    scene = sample_scene(robot, rng)
+    offsets, play = np.radians(rng.normal(0, 2, len(names))), np.radians(rng.uniform(0.5, 1.0, len(names)))
+    start = dict(zip(names, scene.angles.tolist()))
+    lower, upper = sweep_bounds(robot)
+    stops = [s for s in excitation_stops(start, lower, upper, names, share=share, levels=levels, cycles=cycles,
+                                         keeps_view=view_keeper(robot, scene.camera, scene.base_T_camera, start))
+             if s.capture]
+    angles = np.repeat([[s.targets[n] for n in names] for s in stops], frames_per_stop, axis=0)
+    velocities = np.zeros_like(angles)  # the recording's sides follow the velocity's sign, kept while still
+    for k, s in enumerate(stops):
+        velocities[k * frames_per_stop, names.index(s.joint)] = s.direction
+    stamps = (np.repeat(np.arange(len(stops)) * STOP_S, frames_per_stop)
+              + np.tile(np.arange(frames_per_stop) * 0.1, len(stops)))
+    recording = corner_recording(robot, Trajectory(stamps, angles, velocities), scene, rng,
+                                 noise_px=CORNER_NOISE_PX, offsets=offsets, play=play)
+    config = EstimatorConfig.for_robot(robot, marker_corner_sigma_px=CORNER_NOISE_PX)
+    rows = []
+    for c in range(cycles):
+        count = len(recording.frames) * (c + 1) // cycles
+        _, solved = tracked_then_batch(robot, replace(recording, frames=recording.frames[:count]), config)
+        rows.append((np.degrees(np.abs(solved.offsets - offsets)), np.degrees(solved.offset_sigmas),
+                     np.degrees(np.abs(solved.play - play)), np.degrees(solved.play_sigmas), stamps[count - 1], count))
+    return rows, None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated world seeds (default: %(default)s)")
@@ -124,13 +169,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--levels", type=int, default=3, help="rest angles per joint (default: %(default)s)")
     parser.add_argument("--share", type=float, default=0.6, help="of each joint's range (default: %(default)s)")
     parser.add_argument("--frames-per-stop", type=int, default=2, help="(default: %(default)s)")
+    parser.add_argument("--corners", action="store_true",
+                        help="the same sweeps where the reading model holds exactly (corner-level, no MuJoCo)")
     args = parser.parse_args(argv)
     robot = load_robot("so100")
     names = robot.model.joint_names
     results, sides = {}, {}
     for seed in (int(s) for s in args.seeds.split(",")):
         started = time.perf_counter()
-        results[seed], sides[seed] = measure(robot, seed, args.cycles, args.levels, args.share, args.frames_per_stop)
+        run = measure_corners if args.corners else measure
+        results[seed], sides[seed] = run(robot, seed, args.cycles, args.levels, args.share, args.frames_per_stop)
         print(f"seed {seed}: {time.perf_counter() - started:.0f} s wall", file=sys.stderr, flush=True)
     print(f"seeds {args.seeds}; levels {args.levels}, share {args.share:g}, {args.frames_per_stop} frames a stop; "
           f"{platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}, "
@@ -141,16 +189,18 @@ def main(argv: list[str] | None = None) -> int:
     for c in range(args.cycles):
         for seed, rows in results.items():
             offset, offset_sigma, play, play_sigma, seconds, frames = rows[c]
-            cells = [f"{o:.3f}±{os_:.3f} / {p:.3f}±{ps:.3f}" for o, os_, p, ps in
-                     zip(offset, offset_sigma, play, play_sigma)]
+            cells = [f"{_pm(o, os_)} / {_pm(p, ps)}" for o, os_, p, ps in zip(offset, offset_sigma, play, play_sigma)]
             print(f"| {c + 1} | {seed} | {seconds:.0f} | {frames} | " + " | ".join(cells)
                   + f" | {np.median(offset):.3f} | {np.median(play):.3f} |")
     for c in range(args.cycles):
-        offsets = np.concatenate([rows[c][0] for rows in results.values()])
-        plays = np.concatenate([rows[c][2] for rows in results.values()])
-        print(f"\n{c + 1} cycle(s), all seeds and joints: offset error median {np.median(offsets):.3f}° "
-              f"max {offsets.max():.3f}°, within 0.05° {np.mean(offsets <= 0.05):.0%}; play error median "
-              f"{np.median(plays):.3f}° max {plays.max():.3f}°, within 0.05° {np.mean(plays <= 0.05):.0%}")
+        offsets, offset_sigmas, plays = (np.concatenate([rows[c][k] for rows in results.values()]) for k in (0, 1, 2))
+        seen = offset_sigmas < OBSERVED_SIGMA_DEG
+        print(f"\n{c + 1} cycle(s), {seen.sum()} of {len(seen)} joints observed (offset sigma under "
+              f"{OBSERVED_SIGMA_DEG:g} deg): offsets within 0.05 deg {np.sum(offsets[seen] <= 0.05)}, median "
+              f"{np.median(offsets[seen]):.3f}, max {offsets[seen].max():.3f} deg; play within 0.05 deg "
+              f"{np.sum(plays[seen] <= 0.05)}, median {np.median(plays[seen]):.3f}, max {plays[seen].max():.3f} deg")
+    if all(found is None for found in sides.values()):
+        return 0
     print("\nWhere the links rested, over each sweep's rests whose side the readings tell: the share on the "
           "reading model's side of the play / the median |true - reading - offset| over the play (1: on a stop)\n")
     print("| seed | " + " | ".join(names) + " |")
@@ -158,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     for seed, (agree, depth) in sides.items():
         print(f"| {seed} | " + " | ".join(f"{a:.0%} / {d:.2f}" for a, d in zip(agree, depth)) + " |")
     return 0
+
+
+def _pm(value: float, sigma: float) -> str:
+    return f"{value:.3f}" if np.isnan(sigma) else f"{value:.3f}±{sigma:.3f}"
 
 
 if __name__ == "__main__":

@@ -54,11 +54,15 @@ file is kept as <file>.bak.
 It needs `fidex actuate` (the commands go through its safety envelope; without a running
 `fidex serve` start it with --no-estimator) and a camera on Zenoh (`fidex sim`, or any camera
 publishing fidex/<robot>/camera/image). The arm must start where the camera sees its boards;
-it ends where it started. docs/calibration.md has how long a sweep must be, measured.
+it ends where it started. Tested with every program a client of one Zenoh router, as `fidex demo`
+runs them; with --secure, add --identity commander (an observer may not command). How long a
+sweep must be, measured: docs/calibration.md.
 """
 
 
-DEFAULT_CYCLES = 1  # the sweep's length: docs/calibration.md measures what each cycle count reaches
+# The sweep's length: where the reading model holds, three cycles bring offsets and play within 0.05 deg
+# (docs/calibration.md, measured; on the MuJoCo arm today no length does, and one is as good as three).
+DEFAULT_CYCLES = 3
 
 
 class CalibrateError(ValueError):

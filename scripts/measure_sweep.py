@@ -88,7 +88,7 @@ def rest_sides(arm: SteppedArm, offsets: np.ndarray, play: np.ndarray) -> tuple[
     sign of -side, the reading model's), and the median |true - reading - offset| / play (1: on a stop)."""
     tracking = TrackerConfig()
     links, readings = (np.array(a) for a in zip(*arm.rests))
-    sides = play_sides(readings, tracking.moving_reading_rad, tracking.play_crossed_rad)
+    sides, _ = play_sides(readings, tracking.moving_reading_rad, tracking.play_crossed_rad)
     rest = links - readings - offsets
     known = sides != 0
     agree = np.array([np.mean(np.sign(rest[known[:, j], j]) == -sides[known[:, j], j]) if known[:, j].any()

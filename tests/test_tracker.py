@@ -348,3 +348,29 @@ def test_an_unknown_focal_length_is_estimated_within_its_sigma(so100):
     assert np.all(np.abs(focal - truth)[9:] < 3 * focal_sigma[9:]), (focal[9:] - truth) / focal_sigma[9:]
     assert focal_sigma[-1] < 0.5 * focal_sigma[0]
     assert_camera_within_its_sigmas(estimates, rec, independent_frames=None)
+
+
+def test_a_restart_that_is_indeterminate_too_starts_from_the_frame_alone(so100, monkeypatch):
+    """The update and the restart with the carried camera both fail (a carried camera the frame
+    cannot pin): the track starts from the frame alone and goes on, never raising."""
+    from fidex_graph.graph import window_smoother
+
+    _, rec = recording(so100, 91, 1.0, noise_px=0.3)
+    tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))
+    for f in rec.frames[:10]:
+        tracker.update(TrackedFrame(f.stamp, f.observations, None))
+    real, failures = window_smoother.WindowSmoother.iterate, []
+
+    def fails_twice(self):
+        failures.append(1)
+        if len(failures) == 2:
+            monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", real)
+        raise RuntimeError("Indeterminate linear system detected while working near variable c19")
+
+    monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", fails_twice)
+    f = rec.frames[10]
+    estimate = tracker.update(TrackedFrame(f.stamp, f.observations, None))
+    assert len(failures) == 2 and NUMERIC_RESTART_REASON in estimate.reasons and estimate.status != FAILED
+    for f in rec.frames[11:]:
+        estimate = tracker.update(TrackedFrame(f.stamp, f.observations, None))
+    assert camera_error_m(estimate, rec.frames[-1]) < 2e-3

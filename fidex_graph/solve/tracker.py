@@ -24,7 +24,7 @@ first frame, and the first after a gap longer than TrackerConfig.max_gap_s, star
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -176,10 +176,23 @@ class FixedLagTracker:
         except RuntimeError as err:  # gtsam's IndeterminateSystemException: start again, never stop serving
             if "Indeterminate" not in str(err):
                 raise
-            self._window = None  # a failed update leaves iSAM2 unreadable: start from the frame and what was carried
-            estimate = self._start(frame, readings, [NUMERIC_RESTART_REASON])
+            estimate = self._restart_numerically(frame, readings)
         estimate.estimate_ms = (time.perf_counter() - start) * 1e3
         return estimate
+
+    def _restart_numerically(self, frame: TrackedFrame, readings: np.ndarray | None) -> FrameEstimate:
+        """Start again after gtsam found the system indeterminate (a failed update leaves iSAM2
+        unreadable): from the frame and what was carried, and if that is indeterminate too (a
+        carried camera this frame's boards cannot pin), from the frame alone."""
+        for carried in (self._carried, replace(self._carried, base_T_camera=None, camera_covariance=None)):
+            self._window, self._carried = None, carried
+            try:
+                return self._start(frame, readings, [NUMERIC_RESTART_REASON])
+            except RuntimeError as err:
+                if "Indeterminate" not in str(err):
+                    raise
+        self._window = None
+        return self._lone_estimate(frame, readings)
 
     # -------------------------------------------------------------- starting
 

@@ -29,10 +29,11 @@ class RunningCalibration:
     returns, then `update` with the estimate. A joint is fused where the frame added at least
     MIN_INFORMATION_GAIN of the prior's information: what a frame adds to a joint it does not see
     comes from the weak joint prior and the limits, which every frame repeats. Frames of one pose
-    share their errors (the boards' mounting), so no sigma goes below `sigma_floor_rad`. A frame
-    whose measurement disagrees with the calibration beyond GATE_SIGMAS is not fused (a wrong
-    minimum); RESET_AFTER such frames in a row mean the calibration itself changed (re-homing),
-    and it restarts from the configured prior.
+    share their errors (the boards' mounting), so no sigma goes below `sigma_floor_rad`. A joint
+    whose measurement in a frame disagrees with the calibration beyond GATE_SIGMAS is not fused
+    from it (a wrong minimum, or a reading whose side the history has not caught up with);
+    RESET_AFTER such frames in a row for one joint mean the calibration itself changed
+    (re-homing), and it restarts from the configured prior.
     """
 
     MIN_INFORMATION_GAIN = 0.2
@@ -61,7 +62,7 @@ class RunningCalibration:
         self._within_vector = np.zeros(n)  # ...and information-weighted offsets
         self.observed = np.zeros(n, bool)  # some fused frame informed the joint
         self.frames = 0
-        self._rejections = 0
+        self._rejections = np.zeros(n, int)  # per joint, frames in a row that disagreed
         self._republication = Republication()
 
     def model(self) -> ReadingModel:
@@ -112,16 +113,18 @@ class RunningCalibration:
         information = np.where(informed, information, 1.0)
         measured = (np.sum(row * post_mean, axis=1) / post_variance - predicted / prior_variance) / information
         innovation = (measured - predicted) / np.sqrt(prior_variance + 1.0 / information)
-        if np.any(np.abs(innovation[informed]) > self.GATE_SIGMAS) or np.any(moved > self.GATE_SIGMAS):
-            self._rejections += 1
-            if self._rejections >= self.RESET_AFTER:
-                log.warning("%d frames in a row disagree with the encoder calibration: restarting its estimate",
-                            self._rejections)
-                self._restart()
+        # Per joint: one disagreeing frame is a reading on the wrong side (a reversal the readings have
+        # not shown yet) and is left out; RESET_AFTER in a row mean the calibration itself changed.
+        disagrees = (informed & (np.abs(innovation) > self.GATE_SIGMAS)) | (moved > self.GATE_SIGMAS)
+        self._rejections = np.where(disagrees, self._rejections + 1, np.where(informed, 0, self._rejections))
+        if np.any(self._rejections >= self.RESET_AFTER):
+            log.warning("%d frames in a row disagree with the encoder calibration of %s: restarting its estimate",
+                        self.RESET_AFTER, ", ".join(np.array(self.joint_names)[self._rejections >= self.RESET_AFTER]))
+            self._restart()
             return False
+        informed &= ~disagrees
         if not np.any(informed):
             return False
-        self._rejections = 0
         known = informed & (given.sides != UNKNOWN)
         weight = np.where(known, information, 0.0)
         self._information += weight[:, None, None] * row[:, :, None] * row[:, None, :]

@@ -10,7 +10,9 @@ then settled), two frames rendered at each rest. The sweep of c cycles is the fi
 the sweep of c + 1, so one sweep of --cycles is solved at the end of every cycle
 (fidex.service.sweep.solve_sweep: the causal pass, then the batch). Prints a markdown table of
 |estimate - truth| per joint and cycle count: offsets and play in degrees, with the estimate's
-sigma, and the medians; the simulated world's play is its backlash half-width. Then, per joint,
+sigma, and the medians; the simulated world's play is its backlash half-width, against which the
+estimate's magnitude is scored: its sign is how the link rests (one that coasts ahead when its
+motor stops reads as a lagging play), not a number the world sets. Then, per joint,
 where its link truly rested against what the reading model assumes (the side of the play told by
 the readings' history, on a stop): what limits the errors when they stay above the sigmas.
 
@@ -125,7 +127,7 @@ def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per
     rows = []
     for c, calibration in enumerate(solved):
         rows.append((np.degrees(np.abs(calibration.offsets - truth_offsets)), np.degrees(calibration.offset_sigmas),
-                     np.degrees(np.abs(calibration.play - truth_play)), np.degrees(calibration.play_sigmas),
+                     np.degrees(np.abs(np.abs(calibration.play) - truth_play)), np.degrees(calibration.play_sigmas),
                      captured[c], counts[c]))
     return rows, sides
 

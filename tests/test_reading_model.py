@@ -127,5 +127,9 @@ def test_readings_that_follow_gravity_are_told_from_ones_that_follow_the_motion(
     offset, play = 0.02, np.radians(0.6)
     assert held_by_gravity(motion, gravity, offset - play * gravity + noise)[0]
     assert not held_by_gravity(motion, gravity, offset - play * motion + noise)[0]
-    # gravity on one side throughout: nothing tells the models apart, the motion's is kept
-    assert not held_by_gravity(motion, np.ones((frames, 1)), offset - play + noise)[0]
+    # gravity on one side throughout: the readings do not jump at reversals, gravity's constant side is
+    # taken (offset - play known, the play its prior's) where the motion's would claim a play of 0 known
+    assert held_by_gravity(motion, np.ones((frames, 1)), offset - play + noise)[0]
+    assert not held_by_gravity(motion, np.ones((frames, 1)), offset - play * motion + noise)[0]
+    # where gravity's side is unknown (a vertical axis) the motion's stays whatever the readings do
+    assert not held_by_gravity(motion, np.zeros((frames, 1)), offset - play + noise)[0]

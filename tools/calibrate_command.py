@@ -63,7 +63,7 @@ sweep must be, measured: docs/calibration.md.
 
 
 # The sweep's length: where the reading model holds, three cycles bring offsets and play within 0.05 deg
-# (docs/calibration.md, measured; on the MuJoCo arm today no length does, and one is as good as three).
+# (docs/calibration.md, measured; on the MuJoCo arm no length does for the loaded joints, and three cycles err least).
 DEFAULT_CYCLES = 3
 
 

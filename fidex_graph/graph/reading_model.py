@@ -25,7 +25,7 @@ a Gauss-Newton step gets no curvature from the reading at all (an ambiguous firs
 15 deg off). Without a calibration a lone image has no play variable and uses
 `reading_with_play_sigma_rad`. A link that gravity holds on one side whatever the motion rests
 on gravity's side (`gravity_sides`, from the pose): the batch takes its sides from there for the
-joints whose readings, against vision's angles, follow gravity's sides and not the motion's
+joints whose readings, against vision's angles, do not jump at the motion's reversals
 (`held_by_gravity`); the causal trackers keep the motion's, their Huber loss bounding what such
 readings do. Frames on both sides of the play
 pin offset and play apart; frames on one side only pin offset - play * side, and the play's
@@ -211,6 +211,7 @@ class FrameReadings:
 
 GRAVITY_LEVER_M = 0.01  # a joint whose load hangs closer than this to its vertical plane: no side by gravity
 GRAVITY_SIDE_FRAMES = 10  # frames a joint's gravity side must show on each side, and part from the motion's
+GRAVITY_COVERED = 0.8  # the share of a joint's frames of known motion side gravity's side must know too
 GRAVITY_SIGNIFICANCE = 5.0  # sigmas from 0 the play's coefficient on gravity's sides must be...
 GRAVITY_DOMINANCE = 3.0  # ...and this many times its coefficient on the motion's
 
@@ -244,25 +245,30 @@ def unknown_runs(sides: np.ndarray) -> np.ndarray:
 
 
 def held_by_gravity(motion: np.ndarray, gravity: np.ndarray, residuals: np.ndarray) -> np.ndarray:
-    """(n,) bool: the joints whose readings follow gravity's sides rather than the motion's.
+    """(n,) bool: the joints whose play's side to take from gravity rather than from the motion.
 
     `residuals` (T, n): angle - scale * reading, rad (NaN where not to be used, e.g. angles vision
     does not vouch for), for the frames the sides (T, n) describe. Per joint one least-squares fit
-    residual = offset - a * gravity_side - c * motion_side over the frames where the two sides
-    are known and not always equal: the play follows the side whose coefficient carries it.
-    Gravity wins where its coefficient is GRAVITY_SIGNIFICANCE sigmas from 0 and GRAVITY_DOMINANCE
-    times the motion's. A link gravity holds on one side throughout (or where the two sides never
-    part) tells nothing: the motion's sides are kept, and offset - play * side is all there is."""
+    residual = offset - c * motion_side (- a * gravity_side where gravity showed both sides) over
+    the frames where both sides are known. The motion's sides are kept where their coefficient
+    is GRAVITY_SIGNIFICANCE sigmas from 0 and GRAVITY_DOMINANCE times gravity's: the readings jump
+    at reversals. Otherwise gravity's are taken, for a joint gravity's sides cover in most frames:
+    where gravity flips, they pin offset and play; where it holds the link on one side throughout,
+    no reading can tell offset from play and gravity's constant side says so (offset - play * side
+    known, the play its prior), where the motion's sides would claim a play of 0 known. A joint
+    whose gravity side is unknown (a vertical axis, a load over its joint) keeps the motion's."""
     held = np.zeros(motion.shape[1], bool)
     for j in range(motion.shape[1]):
         rows = np.isfinite(residuals[:, j]) & (motion[:, j] != UNKNOWN) & (gravity[:, j] != UNKNOWN)
-        g, m, y = gravity[rows, j], motion[rows, j], residuals[rows, j]
-        if min(np.sum(g > 0), np.sum(g < 0), np.sum(g != m)) < GRAVITY_SIDE_FRAMES:
+        if rows.sum() < GRAVITY_COVERED * np.sum(np.isfinite(residuals[:, j]) & (motion[:, j] != UNKNOWN)) or \
+                rows.sum() < 2 * GRAVITY_SIDE_FRAMES:
             continue
-        design = np.stack([np.ones(len(y)), -g, -m], axis=1)
+        g, m, y = gravity[rows, j], motion[rows, j], residuals[rows, j]
+        flips = min(np.sum(g > 0), np.sum(g < 0), np.sum(g != m)) >= GRAVITY_SIDE_FRAMES
+        design = np.stack([np.ones(len(y)), -m] + ([-g] if flips else []), axis=1)
         coefficients, *_ = np.linalg.lstsq(design, y, rcond=None)
-        spread = np.sum(np.square(y - design @ coefficients)) / max(len(y) - 3, 1)
+        spread = np.sum(np.square(y - design @ coefficients)) / max(len(y) - design.shape[1], 1)
         sigma = np.sqrt(spread * np.diag(np.linalg.pinv(design.T @ design)))
-        a, c = np.abs(coefficients[1:])
-        held[j] = a > GRAVITY_SIGNIFICANCE * sigma[1] and a > GRAVITY_DOMINANCE * c
+        c, a = abs(coefficients[1]), abs(coefficients[2]) if flips else 0.0
+        held[j] = not (c > GRAVITY_SIGNIFICANCE * sigma[1] and c > GRAVITY_DOMINANCE * a)
     return held

@@ -40,48 +40,26 @@ from fidex_graph.synthetic.recording import corner_recording
 from fidex_graph.synthetic.scenes import sample_scene
 from fidex_graph.synthetic.trajectories import Trajectory
 from fidex.service.excitation import excitation_stops
-from fidex.service.move_client import ramp_toward
+from fidex.service.sim.ramped_arm import RampedArm
 from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
 from scripts.measure_reading_model import tracked_then_batch
 
-RATE_HZ, SPEED_RAD_S = 20.0, 0.5  # as ZenohArm streams its setpoint
 CORNER_NOISE_PX = 0.3  # --corners: as scripts.measure_reading_model's recordings
 STOP_S = 3.0  # --corners: time from one rest to the next (the simulated sweep's 1-3 s)
 OBSERVED_SIGMA_DEG = 0.1  # a joint known better than this was seen; the offset prior is 5.7 deg (45.8 the jaw's)
 
 
-class SteppedArm:
-    """The actuator and ZenohArm's stream in simulated time: the setpoint ramped toward the goal
-    one tick at a time, the physics stepped a tick between, then settled."""
+class SteppedArm(RampedArm):
+    """The swept arm (service/sim/ramped_arm.py), keeping the true link angles and the readings at each look."""
 
     def __init__(self, world):
-        self.world = world
-        self._setpoint = world.encoder_readings()
-        self._goal = dict(self._setpoint)
+        super().__init__(world)
         self.rests: list[tuple[np.ndarray, np.ndarray]] = []  # (true link angles, readings) at each look
-
-    def command(self, targets: dict[str, float]) -> dict[str, float]:
-        self._goal.update(targets)
-        return dict(targets)
-
-    def settle(self) -> bool:
-        while self._setpoint != self._goal:
-            self._setpoint = ramp_toward(self._setpoint, self._goal, SPEED_RAD_S / RATE_HZ)
-            self.world.command(self._setpoint)
-            self.world.step(1.0 / RATE_HZ)
-        return self.world.settle(3.0)
-
-    def reading(self) -> dict[str, float]:
-        return self.world.encoder_readings()
 
     def look(self, count: int) -> list[tuple[np.ndarray, float]]:
         readings = self.world.encoder_readings()
         self.rests.append((self.world.link_angles(), np.array([readings[n] for n in self.world.robot.model.joint_names])))
-        frames = []
-        for _ in range(count):
-            self.world.step(0.1)  # the camera's 10 fps
-            frames.append((self.world.render(), self.world.time))
-        return frames
+        return super().look(count)
 
 
 def rest_sides(arm: SteppedArm, offsets: np.ndarray, play: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,11 +26,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# More than the play both ways (<= 2 x 1 deg) plus the servo's deadband, as fidex.service.control's
-# approach; also the least step between two levels, so each level is reached from a known side.
+# More than the play both ways (<= 2 x 1 deg) plus the servo's deadband: how far below its target
+# every move of fidex.service.control starts; also the least step between two levels here, so each
+# level is reached from a known side.
 APPROACH_RAD = float(np.radians(3.0))
 SHRINK = 0.85  # a span end past which the camera would not see the boards comes this much closer to the start
 MIN_SPAN_SHARE = 0.05  # ...until it is under this share of the range: then the sweep fails for that joint
+
+
+@dataclass(frozen=True)
+class SweepShape:
+    """How much of the arm a sweep covers: `fidex calibrate --sweep`'s defaults. Three cycles: where the
+    reading model holds they bring offsets and play within 0.05 deg (docs/calibration.md, measured;
+    on the MuJoCo arm no length does for the loaded joints, and three cycles err least)."""
+
+    cycles: int = 3  # times over every joint
+    levels: int = 3  # rest angles each way per joint
+    share: float = 0.6  # of each joint's working range
+    frames_per_stop: int = 2  # frames looked at per rest
 
 
 class ExcitationError(ValueError):
@@ -73,6 +86,23 @@ def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upp
         for name in joints:
             stops += _phase(home, name, np.linspace(*spans[name], levels), lower[name], upper[name])
     return stops
+
+
+def sweepable_joints(start: Mapping[str, float], lower: Mapping[str, float], upper: Mapping[str, float],
+                     joints: Sequence[str], *, share: float = 0.6, levels: int = 3,
+                     keeps_view: Callable[[dict[str, float]], bool] | None = None) -> list[str]:
+    """The joints of `joints` that excitation_stops can sweep from `start` (the same arguments): those
+    with room in their bounds and a span the camera keeps the boards in view across."""
+    home = {name: float(np.clip(angle, lower[name], upper[name]) if name in joints else angle)
+            for name, angle in start.items()}
+    sweepable = []
+    for name in joints:
+        try:
+            _span(home, name, lower[name], upper[name], share, levels, keeps_view)
+        except ExcitationError:
+            continue
+        sweepable.append(name)
+    return sweepable
 
 
 def _span(home: dict[str, float], name: str, lower: float, upper: float, share: float, levels: int,

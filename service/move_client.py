@@ -45,6 +45,11 @@ def ramp_toward(setpoint: Mapping[str, float], goal: Mapping[str, float], max_st
 # At rest means no reading moved more than this: two STS3215 ticks (2 pi / 4096 = 1.53 mrad each),
 # so a reading flickering between two ticks still counts as still.
 REST_TOLERANCE_RAD = 3e-3
+# At 20 Hz the actuator lets each command move a target min(0.15 rad, 1.5 rad/s * 0.05 s) = 0.075 rad
+# from the reading, well above the ~0.04 rad a loaded servo rests short of its goal; at 50 Hz that
+# bound would be 0.03 rad, under a loaded joint's error, and that joint would stop short.
+STREAM_RATE_HZ = 20.0
+RAMP_SPEED_RAD_S = 0.5  # far under the actuator's 1.5 rad/s, so the servos keep up with the ramp
 
 
 class ZenohArm:
@@ -57,12 +62,8 @@ class ZenohArm:
     """
 
     def __init__(self, session: zenoh.Session, robot: str, *, rest_tolerance_rad: float = REST_TOLERANCE_RAD,
-                 rest_window_s: float = 0.3, timeout_s: float = 5.0, rate_hz: float = 20.0,
-                 speed_rad_s: float = 0.5):
-        # rate_hz: at 20 Hz the actuator lets each command move a target min(0.15 rad, 1.5 rad/s * 0.05 s)
-        # = 0.075 rad from the reading, well above the ~0.04 rad a loaded servo rests short of its goal;
-        # at 50 Hz that bound would be 0.03 rad, under a loaded joint's error, and that joint would stop short.
-        # speed_rad_s: far under the actuator's 1.5 rad/s, so the servos keep up with the ramp.
+                 rest_window_s: float = 0.3, timeout_s: float = 5.0, rate_hz: float = STREAM_RATE_HZ,
+                 speed_rad_s: float = RAMP_SPEED_RAD_S):
         for label, value in (("rate_hz", rate_hz), ("speed_rad_s", speed_rad_s)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{label} {value!r} must be finite and > 0")

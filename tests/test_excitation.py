@@ -5,7 +5,7 @@ the view kept, and a longer sweep extending a shorter one."""
 import numpy as np
 import pytest
 
-from fidex.service.excitation import APPROACH_RAD, ExcitationError, excitation_stops
+from fidex.service.excitation import APPROACH_RAD, ExcitationError, excitation_stops, sweepable_joints
 from fidex.service.sweep import sweep_bounds
 
 
@@ -74,8 +74,12 @@ def test_a_joint_whose_stops_would_leave_the_view_sweeps_less(setting):
     free = excitation_stops(start, lower, upper, names, share=0.6)
     for name in set(names) - {"wrist_roll"}:  # the other joints are not narrowed
         assert [s.targets[name] for s in stops if s.joint == name] == [s.targets[name] for s in free if s.joint == name]
+    frozen = lambda pose: pose["wrist_roll"] == start["wrist_roll"]  # noqa: E731  (any roll loses the view)
     with pytest.raises(ExcitationError, match="wrist_roll: no span"):
-        excitation_stops(start, lower, upper, names, keeps_view=lambda pose: pose["wrist_roll"] == start["wrist_roll"])
+        excitation_stops(start, lower, upper, names, keeps_view=frozen)
+    others = sweepable_joints(start, lower, upper, names, keeps_view=frozen)
+    assert others == [n for n in names if n != "wrist_roll"]
+    assert excitation_stops(start, lower, upper, others, keeps_view=frozen)  # the rest sweep as before
 
 
 @pytest.mark.parametrize("options, message", [

@@ -12,11 +12,12 @@ from pathlib import Path
 
 EXAMPLES = """
 tables: state estimation (single images), robustness (occluded boards, the arm upside
-down, the base board hidden), extrinsics (against hand-eye calibration), control (delta
-refinement), latency (the services on loopback Zenoh) and tracking: simulated recordings at
-30 Hz with the base board covered, a link board covered and the camera bumped, scored for each
-frame alone (per_frame), the daemon's fixed-lag smoother (fixed_lag) and the batch solve of
-`fidex smooth` (batch), plus the smoother's update time over a long run of frames.
+down, the base board hidden), extrinsics (against hand-eye calibration), control (naive,
+LeRobot's middle pose, one image, the calibration sweep, delta refinement), latency (the
+services on loopback Zenoh) and tracking: simulated recordings at 30 Hz with the base board
+covered, a link board covered and the camera bumped, scored for each frame alone (per_frame),
+the daemon's fixed-lag smoother (fixed_lag) and the batch solve of `fidex smooth` (batch), plus
+the smoother's update time over a long run of frames.
 
 examples:
   fidex bench --quick                 5-15 minutes on 2 cores; results in bench-out/
@@ -83,7 +84,8 @@ def run(args) -> int:
         "state_estimation": state_rows(state, methods.names),
         "robustness": robustness(robot, methods, args.seed, size, progress),
         "extrinsics": extrinsics(robot, methods, args.seed, size, progress),
-        "control": control(robot, args.seed, size.control_worlds, size.control_targets_per_world, progress),
+        "control": control(robot, args.seed, size.control_worlds, size.control_targets_per_world, progress,
+                           size.control_sweep),
         "latency": latency(robot, args.seed, size.latency_frames, progress),
         "tracking": tracking(robot, args.seed, tracking_size, progress),
         "corner_noise_px": state.corner_noise_px,

@@ -24,6 +24,7 @@ from fidex_graph.model.robots import Robot, UnknownRobotError, load_robot
 from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
+from fidex.service.excitation import SweepShape
 from fidex.service.move_client import MoveError, estimator_calibration
 from fidex.tools.calibrate_sweep import (SweepFailed, check_sweep_options, progress_printer, sweep_calibration,
                                          sweep_json, sweep_table)
@@ -62,9 +63,7 @@ sweep must be, measured: docs/calibration.md.
 """
 
 
-# The sweep's length: where the reading model holds, three cycles bring offsets and play within 0.05 deg
-# (docs/calibration.md, measured; on the MuJoCo arm no length does for the loaded joints, and three cycles err least).
-DEFAULT_CYCLES = 3
+SWEEP = SweepShape()  # the defaults
 
 
 class CalibrateError(ValueError):
@@ -96,13 +95,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep", action="store_true",
                         help="move the arm through the calibration sweep (needs `fidex actuate` and a Zenoh camera)")
     sweep = parser.add_argument_group("the sweep (--sweep)")
-    sweep.add_argument("--cycles", type=int, default=DEFAULT_CYCLES,
+    sweep.add_argument("--cycles", type=int, default=SWEEP.cycles,
                        help="times over every joint (default: %(default)s, docs/calibration.md)")
-    sweep.add_argument("--levels", type=int, default=3, help="rest angles each way per joint (default: %(default)s)")
-    sweep.add_argument("--share", type=float, default=0.6,
+    sweep.add_argument("--levels", type=int, default=SWEEP.levels, help="rest angles each way per joint (default: %(default)s)")
+    sweep.add_argument("--share", type=float, default=SWEEP.share,
                        help="of each joint's working range to sweep, less where the boards would turn away "
                             "(default: %(default)s)")
-    sweep.add_argument("--frames-per-stop", type=int, default=2, help="frames looked at per rest (default: %(default)s)")
+    sweep.add_argument("--frames-per-stop", type=int, default=SWEEP.frames_per_stop, help="frames looked at per rest (default: %(default)s)")
     sweep.add_argument("--joints", metavar="A,B", help="the joints to sweep (default: all)")
     sweep.add_argument("--speed", type=float, default=0.5, metavar="RAD_S",
                        help="how fast the arm moves between rests (default: %(default)s rad/s)")

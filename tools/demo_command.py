@@ -146,7 +146,7 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
                 _write_png(args.out / "live.png", outcome.image)
 
         for index, target in enumerate(targets, 1):
-            demo.reach(index, target, start_command, calibration.offsets, report, outcomes)
+            demo.reach(index, target, start_command, calibration.offsets, calibration.play, report, outcomes)
             _write_results(args, outcomes, None)
     except DemoStopped as why:
         stopped = str(why)

@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 from fidex_graph.model.robots import UnknownRobotError, load_robot
-from fidex.service.control import move
+from fidex.service.control import calibrated_goal, move
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
 from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
 
@@ -21,8 +21,10 @@ examples:
   fidex move --degrees '{"shoulder_pan": 20}' --max-corrections 5
 
 Needs `fidex serve` (estimates and offsets) and `fidex actuate` (the servos) running on the same
-Zenoh network. The first move sends target - offsets; each correction sends the previous
-command minus the error the estimator sees. Joints not named keep their targets.
+Zenoh network. The first move aims the readings at target - offset + play (the play on the
+side gravity rests each link at the target), approached from below and held there against the
+servos' sag; each correction moves that aim by the error the estimator sees. Joints not named
+keep their targets.
 """
 
 
@@ -57,8 +59,10 @@ def run(args) -> int:
             arm, watch = ZenohArm(session, robot.name, timeout_s=args.timeout), StateWatch(session, robot.name,
                                                                                             args.timeout)
             try:
-                result = move(arm, watch.capture, watch.estimate, target,
-                              estimator_calibration(session, robot.name, args.timeout).offsets,
+                calibration = estimator_calibration(session, robot.name, args.timeout)
+                here = {name: reading + calibration.offsets.get(name, 0.0) for name, reading in arm.reading().items()}
+                goal = calibrated_goal(robot.model, target, calibration.offsets, calibration.play, here)
+                result = move(arm, watch.capture, watch.estimate, target, goal,
                               tolerance_rad=np.radians(args.tolerance_deg), max_corrections=args.max_corrections)
             finally:
                 arm.close()

@@ -1,15 +1,23 @@
 """The control table of `fidex bench`: reaching target poses through miscalibrated servos.
 
-Each world (its own offsets and backlash) is calibrated from one image at its start pose; then
-for each target, drawn with its camera like fidex_graph.synthetic.scenes's scenes so the boards are
-seen, the arm starts from that same start pose for every method:
+Each world (its own offsets and gear play) is calibrated three ways at its start pose; then for
+each target, drawn with its camera like fidex_graph.synthetic.scenes's scenes so the boards are
+seen, the arm leaves from that same start pose for every method and moves as `fidex move` moves
+it (fidex.service.sim.ramped_arm):
 
-- naive_move: the target angles sent as they are;
-- ours_no_delta: target - the calibrated offsets (fidex.service.control.calibrated_command);
+- naive_move: the target sent as it is, through the encoders' miscalibration;
+- middle_pose: LeRobot's manual calibration, simulated (`middle_pose_offsets`), the target minus
+  its offsets sent as LeRobot sends it;
+- single_image: the offsets from one image at the start pose (the paper's calibration), through
+  fidex's command policy (fidex.service.control.hold: approached from below, the readings held
+  at their goal);
+- ours_no_delta: the calibration sweep's offsets and play (fidex.service.sweep, over the joints
+  whose boards stay in view as they sweep; the solve still estimates every joint), the same policy,
+  the play on the side gravity rests it at the target (fidex.service.control.calibrated_goal);
 - ours_delta: the same, then up to CORRECTIONS delta-refinement steps (fidex.service.control.move).
 
-Scores compare the true final pose with the target: end-effector error and the IoU of the
-robot's masks at the two poses, from the target's camera.
+Scores compare the true final pose with the target: end-effector error, the IoU of the
+robot's masks at the two poses, from the target's camera, and the largest joint error.
 """
 
 from __future__ import annotations
@@ -19,41 +27,86 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.graph.reading_model import ReadingModel
 from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic.scenes import sample_scene
-from fidex.service.control import move, observed_joints
+from fidex.service.control import calibrated_goal, hold, move, observed_joints, reading_goal
+from fidex.service.excitation import SweepShape, excitation_stops, sweepable_joints
+from fidex.service.sim.ramped_arm import RampedArm
 from fidex.service.sim.world import SimWorld
+from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
 from fidex.tools.bench.metrics import FrameScore, score
 
-CONTROL_METHODS = ("naive_move", "ours_no_delta", "ours_delta")
+CONTROL_METHODS = ("naive_move", "middle_pose", "single_image", "ours_no_delta", "ours_delta")
 CORRECTIONS = 3
 TOLERANCE_RAD = np.radians(0.1)
+# LeRobot's manual calibration: the person holds the arm at the middle of its range by eye. Assumed
+# (not measured): each link lands within a normal error of this sigma of the middle pose, a person
+# lining links up by eye to a few degrees (3 deg is 5 mm at the end of a 10 cm link).
+MIDDLE_POSE_SIGMA_DEG = 3.0
 
 
 @dataclass
 class _Recorder:
-    """A SimWorld as fidex.service.control's plant; `capture` (once per step, at rest) also keeps the true
+    """The arm as fidex.service.control's plant; `capture` (once per step, at rest) also keeps the true
     link angles (rad)."""
 
-    world: SimWorld
+    arm: RampedArm
     finals: list[np.ndarray] = field(default_factory=list)
 
     def command(self, targets: dict[str, float]) -> dict[str, float]:
-        return self.world.command(targets)
+        return self.arm.command(targets)
 
     def settle(self) -> None:
-        self.world.settle()
+        self.arm.settle()
+
+    def reading(self) -> dict[str, float]:
+        return self.arm.reading()
 
     def capture(self) -> np.ndarray:
-        self.finals.append(self.world.link_angles())
-        return self.world.render()
+        self.finals.append(self.arm.world.link_angles())
+        return self.arm.world.render()
 
 
-def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progress) -> list[dict]:
-    """One row per method of CONTROL_METHODS: medians of mask_iou, ee_trans_mm, ee_rot_deg over
-    every target, `frames` the number of targets, `corrections` the mean delta steps taken."""
+def middle_pose_offsets(world: SimWorld, rng: np.random.Generator) -> dict[str, float]:
+    """The offsets (rad) LeRobot's manual calibration leaves on `world`'s arm: a person holds it, torque
+    off, at the middle pose up to a normal MIDDLE_POSE_SIGMA_DEG error e per joint, its links
+    anywhere within the play u of their motors; the calibration takes the reading there for the
+    middle pose, so offset = true offset - e + u."""
+    faults = world.faults
+    eye = rng.normal(0.0, np.radians(MIDDLE_POSE_SIGMA_DEG), len(faults.offsets_rad))
+    play = rng.uniform(-faults.backlash_rad, faults.backlash_rad)
+    return dict(zip(world.robot.model.joint_names, (faults.offsets_rad - eye + play).tolist()))
+
+
+def _sweep(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: SweepShape) -> ReadingModel | None:
+    """The calibration sweep on the simulated arm, as `fidex calibrate --sweep` runs it, the view kept
+    from `base_T_camera` (the start image's estimate), over the joints it can sweep from there
+    (None: none); the arm is left where the sweep ends."""
+    names = robot.model.joint_names
+    start = arm.reading()
+    lower, upper = sweep_bounds(robot)
+    keeps_view = view_keeper(robot, arm.world.camera, base_T_camera, start)
+    joints = sweepable_joints(start, lower, upper, names, share=shape.share, levels=shape.levels, keeps_view=keeps_view)
+    if not joints:
+        return None
+    stops = excitation_stops(start, lower, upper, joints, share=shape.share, levels=shape.levels, cycles=shape.cycles,
+                             keeps_view=keeps_view)
+    frames = run_sweep(arm, arm.look, stops, names, shape.frames_per_stop)
+    return solve_sweep(robot, arm.world.camera, frames)[-1]
+
+
+def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progress,
+            sweep: SweepShape = SweepShape()) -> list[dict]:
+    """One row per method of CONTROL_METHODS: medians over every target of mask_iou, ee_trans_mm,
+    ee_rot_deg, arm_joint_max_deg (the largest |error| of the joints but the jaw, deg) and jaw_deg
+    (|the jaw's error|, deg; None without one), `frames` the number of targets, `corrections` the
+    mean delta steps taken."""
+    names = robot.model.joint_names
+    jaw = names.index(robot.facts.gripper_joint) if robot.facts.gripper_joint in names else None
+    arm_joints = [i for i in range(len(names)) if i != jaw]
     scores = {name: [] for name in CONTROL_METHODS}
     corrections = []
     for w in range(worlds):
@@ -61,48 +114,60 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
         first = sample_scene(robot, rng)
         with SimWorld(robot, rng, first.camera, first.base_T_camera, initial_angles=first.angles) as world:
             world.settle()
+            arm = RampedArm(world)
             pipeline = FramePipeline(robot, world.camera, EstimatorConfig.for_robot(robot))
-            calibration = _estimate(pipeline, world)(world.render())
-            seen = observed_joints(calibration)
-            offsets = {name: calibration.offsets[name] for name in seen} if calibration.offsets else {}
-            start = world.encoder_readings()  # commanding the readings holds the arm where it is
+            start = arm.reading()  # commanding the readings holds the arm where it is
+            single = _estimate(pipeline, arm)(world.render())
+            single_offsets = {name: single.offsets[name] for name in observed_joints(single)} if single.offsets else {}
+            middle = middle_pose_offsets(world, np.random.default_rng([seed, 4, w, 1]))
+            swept = _sweep(robot, arm, single.base_T_camera if single.base_T_camera is not None
+                                      else world.base_T_camera, sweep)
+            offsets, play = ({}, {}) if swept is None else (dict(zip(names, swept.offsets.tolist())),
+                                                             dict(zip(names, swept.play.tolist())))
             for t in range(targets_per_world):
                 scene = sample_scene(robot, rng)
                 world.set_camera(scene.base_T_camera)
-                target = dict(zip(robot.model.joint_names, scene.angles.tolist()))
-                _back_to(world, start)
-                world.command(target)
-                world.settle()
-                finals = {"naive_move": world.link_angles()}
-                _back_to(world, start)
-                recorder = _Recorder(world)
-                result = move(recorder, recorder.capture, _estimate(pipeline, world), target, offsets,
+                target = dict(zip(names, scene.angles.tolist()))
+                finals = {}
+                for method, goal in (("naive_move", target), ("middle_pose", reading_goal(target, middle))):
+                    _go(arm, start)
+                    _go(arm, goal)
+                    finals[method] = world.link_angles()
+                _go(arm, start)
+                hold(arm, reading_goal(target, single_offsets))
+                finals["single_image"] = world.link_angles()
+                _go(arm, start)
+                recorder = _Recorder(arm)
+                result = move(recorder, recorder.capture, _estimate(pipeline, arm), target,
+                              calibrated_goal(robot.model, target, offsets, play),
                               tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
                 finals["ours_no_delta"], finals["ours_delta"] = recorder.finals[0], recorder.finals[-1]
                 corrections.append(len(result.steps) - 1)
                 target_mask = world.render_robot_mask_at(scene.angles, scene.base_T_camera)
                 for name, final in finals.items():
                     scores[name].append(_score(robot, world, scene, target_mask, final))
-                progress("control", w * targets_per_world + t + 1, worlds * targets_per_world)
+                progress("control", w * (targets_per_world + 1) + t + 2, worlds * (targets_per_world + 1))
     return [{"method": name, **{key: float(np.median([getattr(s, key) for s in scores[name]]))
                                 for key in ("mask_iou", "ee_trans_mm", "ee_rot_deg")},
+             "arm_joint_max_deg": float(np.median([np.degrees(np.max(np.abs(s.joint_errors_rad[arm_joints])))
+                                                   for s in scores[name]])),
+             "jaw_deg": None if jaw is None else float(np.median([np.degrees(abs(s.joint_errors_rad[jaw]))
+                                                                  for s in scores[name]])),
              "frames": len(scores[name]), "corrections": float(np.mean(corrections)) if name == "ours_delta" else 0.0}
             for name in CONTROL_METHODS]
 
 
-def _estimate(pipeline: FramePipeline, world: SimWorld):
+def _estimate(pipeline: FramePipeline, arm: RampedArm):
     def estimate(image: np.ndarray) -> FrameEstimate:
-        return pipeline.process(image, world.encoder_readings()).estimate
+        return pipeline.process(image, arm.reading()).estimate
     return estimate
 
 
-def _back_to(world: SimWorld, start: dict[str, float]) -> None:
-    """Every method leaves from the same pose (`start`, command frame), so the play starts alike."""
-    world.command(start)
-    world.settle()
+def _go(arm: RampedArm, command: dict[str, float]) -> None:
+    arm.command(command)
+    arm.settle()
 
 
 def _score(robot: Robot, world: SimWorld, scene, target_mask: np.ndarray, final: np.ndarray) -> FrameScore:
     mask = world.render_robot_mask_at(final, scene.base_T_camera)
     return score(robot, scene.angles, scene.base_T_camera, target_mask, final, scene.base_T_camera, mask, 0.0)
-

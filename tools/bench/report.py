@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fidex.tools.bench.control import CORRECTIONS
+from fidex.tools.bench.control import CORRECTIONS, MIDDLE_POSE_SIGMA_DEG
 from fidex.tools.bench.run import StateResults
 
 # The paper's real-arm numbers, for orientation only (a real SO-100, not this simulation).
@@ -18,7 +18,7 @@ PAPER = {
     "control": "end-effector control error 0.21 with delta refinement vs 0.37 commanding through the raw "
                "calibration (about -45 %)",
 }
-CONTROL_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "corrections", "frames")
+CONTROL_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "arm_joint_max_deg", "jaw_deg", "corrections", "frames")
 TRACKING_COLUMNS = ("joint_median_deg", "joint_p90_deg", "ee_median_mm", "camera_base_covered_mm", "answered",
                     "within_3_sigma", "offset_error_after_deg", "offset_error_final_deg", "play_error_deg",
                     "update_ms_median", "update_ms_p99", "bump_reacquired_frames", "ok_with_camera_over_5mm")
@@ -82,8 +82,12 @@ def write_report(out: Path, results: dict, header: str) -> Path:
     if "control" in results:
         lines += ["## Control", ""] + _table(results["control"], CONTROL_COLUMNS)
         lines += ["", "True final pose against the target: end-effector error and the IoU of the robot's masks at "
-                  "the two poses. naive_move sends the target through the miscalibrated servos; ours_no_delta "
-                  "subtracts the offsets calibrated from one image; ours_delta then corrects by the estimated error "
+                  "the two poses, the largest arm joint's error and the jaw's. naive_move sends the target through "
+                  "the miscalibrated servos; middle_pose through LeRobot's manual calibration, simulated (each link "
+                  f"held by eye within a {MIDDLE_POSE_SIGMA_DEG:g} deg sigma of the middle pose: assumed); "
+                  "single_image through the offsets from one image; ours_no_delta through the calibration sweep's "
+                  "offsets and play; the last two approach from below and hold the readings at their goal; "
+                  "ours_delta then corrects by the estimated error "
                   f"(`corrections`: mean steps taken, at most {CORRECTIONS}).", "",
                   f"Paper, real arm (orientation only): {PAPER['control']}.", ""]
     if "latency" in results:

@@ -15,6 +15,7 @@ from fidex_graph.model.exoskeleton import BoardSpec
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic.scenes import sample_scene
 from fidex_graph.model.transforms import invert, make_transform, rotation_angle
+from fidex.service.excitation import SweepShape
 from fidex.service.sim.world import SimWorld
 from fidex.tools.bench.frames import SimFrame, simulated_frames
 from fidex.tools.bench.methods import Methods
@@ -37,12 +38,16 @@ class BenchSize:
     hand_eye_worlds: int
     control_worlds: int = 2  # the control table: worlds, each calibrated once ...
     control_targets_per_world: int = 4  # ... and sent to this many targets
+    # ... after its calibration sweep: `fidex calibrate --sweep`'s default in a full run, one narrow
+    # cycle (docs/calibration.md's quick look) in a quick one
+    control_sweep: SweepShape = SweepShape()
     latency_frames: int = 30  # estimator frames timed in the latency table
 
     @classmethod
     def quick(cls) -> "BenchSize":
         return cls(worlds=4, poses_per_world=10, robustness_frames=12, hand_eye_worlds=2, control_worlds=2,
-                   control_targets_per_world=4, latency_frames=30)
+                   control_targets_per_world=4, control_sweep=SweepShape(cycles=1, levels=2, share=0.3),
+                   latency_frames=30)
 
     @classmethod
     def full(cls) -> "BenchSize":

@@ -2,7 +2,8 @@
 against the simulated world's truth.
 
 - naive: the target sent as it is, trusting the encoders' calibration;
-- calibrated: target - the estimator's offsets (fidex.service.control.calibrated_command);
+- calibrated: the readings the estimator's offsets and play put at the target, approached from
+  below and held there (fidex.service.control.calibrated_goal, hold);
 - calibrated + delta: the same move, then delta refinement (fidex.service.control.move) until every
   observed joint is within TOLERANCE_RAD or CORRECTIONS corrections are spent.
 
@@ -23,7 +24,7 @@ import zenoh
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
-from fidex.service.control import move
+from fidex.service.control import calibrated_goal, move
 from fidex.service.move_client import StateWatch, ZenohArm, drop_once
 from fidex.service.protocol import ProtocolError, SimTruthMessage, StateMessage
 from fidex.tools.bench.metrics import end_effector_error
@@ -136,7 +137,7 @@ class DemoRun:
         self._camera, self._check = camera, check
 
     def reach(self, index: int, target: np.ndarray, start_command: dict[str, float], offsets: dict[str, float],
-              report: Callable[[Outcome], None], outcomes: list[Outcome]) -> None:
+              play: dict[str, float] | None, report: Callable[[Outcome], None], outcomes: list[Outcome]) -> None:
         """Reach `target` every way, appending each Outcome to `outcomes` as it comes: a run
         stopped halfway keeps the ways already done."""
         names = self.robot.model.joint_names
@@ -161,7 +162,8 @@ class DemoRun:
                 report(self._outcome(index, f"correction {step}", target, looks[-1], step))
             return self._watch.capture()
 
-        result = move(self._arm, capture, self._watch.estimate, goal, offsets,
+        result = move(self._arm, capture, self._watch.estimate, goal,
+                      calibrated_goal(self.robot.model, goal, offsets, play),
                       tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
         outcomes.append(self._outcome(index, "calibrated + delta", target, looks[-1], len(result.steps) - 1))
         report(outcomes[-1])

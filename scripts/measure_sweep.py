@@ -1,6 +1,6 @@
 """Measure how long the calibration sweep (`fidex calibrate --sweep`) must be.
 
-    python -m scripts.measure_sweep [--seeds 0,1,2] [--cycles 3] [--levels 3] [--share 0.6]
+    python -m scripts.measure_sweep [--seeds 0,1,2] [--cycles 3] [--levels 3] [--share 0.6] [--around-start]
 
 Per seed, one simulated SO-100 (fidex.service.sim.sample_world: servo compliance, gravity, gear
 play 0.5-1 deg, offsets 2 deg sigma, the jaw's up to 0.8 rad) is swept in process exactly as
@@ -39,9 +39,9 @@ from fidex_graph.model.robots import load_robot
 from fidex_graph.synthetic.recording import corner_recording
 from fidex_graph.synthetic.scenes import sample_scene
 from fidex_graph.synthetic.trajectories import Trajectory
-from fidex.service.excitation import excitation_stops
+from fidex.service.excitation import SweepShape
 from fidex.service.sim.ramped_arm import RampedArm
-from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
+from fidex.service.sweep import plan_sweep, run_sweep, solve_sweep
 from scripts.measure_reading_model import tracked_then_batch
 
 CORNER_NOISE_PX = 0.3  # --corners: as scripts.measure_reading_model's recordings
@@ -76,7 +76,7 @@ def rest_sides(arm: SteppedArm, offsets: np.ndarray, play: np.ndarray) -> tuple[
     return agree, np.median(np.abs(rest), axis=0) / play
 
 
-def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int):
+def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int, balance: bool):
     """Per cycle count c (1..cycles): (offset error, offset sigma, play error, play sigma) (n,) deg, and
     the sweep's simulated seconds and frames; and rest_sides over the whole sweep."""
     from fidex.service.sim import sample_world
@@ -85,10 +85,8 @@ def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per
         names = robot.model.joint_names
         arm = SteppedArm(world)
         start = arm.reading()
-        lower, upper = sweep_bounds(robot)
-        keeps_view = view_keeper(robot, world.camera, world.base_T_camera, start)
-        stops = excitation_stops(start, lower, upper, names, share=share, levels=levels, cycles=cycles,
-                                 keeps_view=keeps_view)
+        stops = plan_sweep(robot, world.camera, world.base_T_camera, start, SweepShape(cycles, levels, share),
+                           balance=balance)
         began = world.time
         captured = []  # the simulated time and the frame count at the end of each cycle
         per_cycle = len(stops) // cycles
@@ -110,7 +108,8 @@ def measure(robot, seed: int, cycles: int, levels: int, share: float, frames_per
     return rows, sides
 
 
-def measure_corners(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int):
+def measure_corners(robot, seed: int, cycles: int, levels: int, share: float, frames_per_stop: int,
+                    balance: bool):
     """measure's rows for the same sweep where the reading model holds exactly: corner-level frames
     (fidex_graph.synthetic.recording, 0.3 px noise) of each rest, each link resting on the side it
     arrived from, offsets 2 deg sigma and play 0.5-1 deg as sample_world draws them; solved by
@@ -120,10 +119,8 @@ def measure_corners(robot, seed: int, cycles: int, levels: int, share: float, fr
     scene = sample_scene(robot, rng)
     offsets, play = np.radians(rng.normal(0, 2, len(names))), np.radians(rng.uniform(0.5, 1.0, len(names)))
     start = dict(zip(names, scene.angles.tolist()))
-    lower, upper = sweep_bounds(robot)
-    stops = [s for s in excitation_stops(start, lower, upper, names, share=share, levels=levels, cycles=cycles,
-                                         keeps_view=view_keeper(robot, scene.camera, scene.base_T_camera, start))
-             if s.capture]
+    stops = [s for s in plan_sweep(robot, scene.camera, scene.base_T_camera, start, SweepShape(cycles, levels, share),
+                                   balance=balance) if s.capture]
     angles = np.repeat([[s.targets[n] for n in names] for s in stops], frames_per_stop, axis=0)
     velocities = np.zeros_like(angles)  # the recording's sides follow the velocity's sign, kept while still
     for k, s in enumerate(stops):
@@ -149,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--levels", type=int, default=3, help="rest angles per joint (default: %(default)s)")
     parser.add_argument("--share", type=float, default=0.6, help="of each joint's range (default: %(default)s)")
     parser.add_argument("--frames-per-stop", type=int, default=2, help="(default: %(default)s)")
+    parser.add_argument("--around-start", action="store_true",
+                        help="centre every joint's span on the start pose, not a loaded joint's on its balance")
     parser.add_argument("--corners", action="store_true",
                         help="the same sweeps where the reading model holds exactly (corner-level, no MuJoCo)")
     args = parser.parse_args(argv)
@@ -158,9 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     for seed in (int(s) for s in args.seeds.split(",")):
         started = time.perf_counter()
         run = measure_corners if args.corners else measure
-        results[seed], sides[seed] = run(robot, seed, args.cycles, args.levels, args.share, args.frames_per_stop)
+        results[seed], sides[seed] = run(robot, seed, args.cycles, args.levels, args.share, args.frames_per_stop,
+                                         not args.around_start)
         print(f"seed {seed}: {time.perf_counter() - started:.0f} s wall", file=sys.stderr, flush=True)
-    print(f"seeds {args.seeds}; levels {args.levels}, share {args.share:g}, {args.frames_per_stop} frames a stop; "
+    print(f"seeds {args.seeds}; levels {args.levels}, share {args.share:g}, {args.frames_per_stop} frames a stop, "
+          f"spans around {'the start' if args.around_start else 'the balance of loaded joints'}; "
           f"{platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}, "
           f"Python {platform.python_version()}\n")
     print("| cycles | seed | sweep s (sim) | frames | " + " | ".join(f"{n} offset / play err °" for n in names)

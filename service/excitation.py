@@ -14,6 +14,11 @@ time, the others held at the start pose where the camera sees the boards:
 and the arm looks at every stop at rest, the turning points as well: the batch tells the side
 of the play from the readings' history, so the history it sees must hold the turns.
 
+A joint that gravity loads rests on gravity's side of the play whichever way it arrived: only
+rests on both sides of its balance (where the load's torque turns over) tell its offset from its
+play, so the caller may centre such a joint's span on its balance (`centres`,
+fidex.service.sweep.balance_centres).
+
 Angles are in radians in the encoders' calibrated frame, the frame the actuator takes
 commands in. A cycle visits every joint once; the stops of `cycles=c` are the first stops of
 `cycles=c+1`, so a longer sweep only adds to a shorter one.
@@ -60,14 +65,16 @@ class Stop:
 
 def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upper: Mapping[str, float],
                      joints: Sequence[str], *, share: float = 0.6, levels: int = 3, cycles: int = 1,
-                     keeps_view: Callable[[dict[str, float]], bool] | None = None) -> list[Stop]:
+                     keeps_view: Callable[[dict[str, float]], bool] | None = None,
+                     centres: Mapping[str, float] | None = None) -> list[Stop]:
     """The sweep's stops, joint by joint in the order of `joints`, `cycles` times over.
 
     `start` (rad), clipped into the bounds, is every joint's pose between phases (the first stop
     brings the arm there); `lower`/`upper` (rad) bound every target of the swept joints, turning
-    points included. Each joint's levels span `share` of its range, centred on its start
-    as far as the bounds allow, and its end on the side of any stop `keeps_view` refuses (the
-    caller's test that the camera still sees the boards there) pulled toward the start until none is.
+    points included. Each joint's levels span `share` of its range, centred on its start, or on
+    its angle in `centres` where one is given and a span around it keeps the view, as far as the
+    bounds allow, and its end on the side of any stop `keeps_view` refuses (the caller's test
+    that the camera still sees the boards there) pulled toward the centre until none is.
     """
     if not 0 < share <= 1:
         raise ExcitationError(f"share {share!r} must be in (0, 1]")
@@ -80,7 +87,8 @@ def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upp
         raise ExcitationError("every lower bound must lie below its upper bound")
     home = {name: float(np.clip(angle, lower[name], upper[name]) if name in joints else angle)
             for name, angle in start.items()}
-    spans = {name: _span(home, name, lower[name], upper[name], share, levels, keeps_view) for name in joints}
+    spans = {name: _span(home, name, lower[name], upper[name], share, levels, keeps_view, (centres or {}).get(name))
+             for name in joints}
     stops: list[Stop] = []
     for _ in range(cycles):
         for name in joints:
@@ -90,7 +98,8 @@ def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upp
 
 def sweepable_joints(start: Mapping[str, float], lower: Mapping[str, float], upper: Mapping[str, float],
                      joints: Sequence[str], *, share: float = 0.6, levels: int = 3,
-                     keeps_view: Callable[[dict[str, float]], bool] | None = None) -> list[str]:
+                     keeps_view: Callable[[dict[str, float]], bool] | None = None,
+                     centres: Mapping[str, float] | None = None) -> list[str]:
     """The joints of `joints` that excitation_stops can sweep from `start` (the same arguments): those
     with room in their bounds and a span the camera keeps the boards in view across."""
     home = {name: float(np.clip(angle, lower[name], upper[name]) if name in joints else angle)
@@ -98,7 +107,7 @@ def sweepable_joints(start: Mapping[str, float], lower: Mapping[str, float], upp
     sweepable = []
     for name in joints:
         try:
-            _span(home, name, lower[name], upper[name], share, levels, keeps_view)
+            _span(home, name, lower[name], upper[name], share, levels, keeps_view, (centres or {}).get(name))
         except ExcitationError:
             continue
         sweepable.append(name)
@@ -106,11 +115,22 @@ def sweepable_joints(start: Mapping[str, float], lower: Mapping[str, float], upp
 
 
 def _span(home: dict[str, float], name: str, lower: float, upper: float, share: float, levels: int,
-          keeps_view: Callable[[dict[str, float]], bool] | None) -> tuple[float, float]:
+          keeps_view: Callable[[dict[str, float]], bool] | None, centre: float | None) -> tuple[float, float]:
     """The lowest and highest level of `name` (rad): `share` of the range inside the turning points'
-    room, around the start, narrowed until every stop of the phase passes `keeps_view`."""
+    room, around `centre` if a span there keeps the view, else around the start, narrowed until
+    every stop of the phase passes `keeps_view`."""
+    if centre is not None:
+        try:
+            return _span_around(home, name, lower, upper, share, levels, keeps_view, centre)
+        except ExcitationError:
+            pass
+    return _span_around(home, name, lower, upper, share, levels, keeps_view, home[name])
+
+
+def _span_around(home: dict[str, float], name: str, lower: float, upper: float, share: float, levels: int,
+                 keeps_view: Callable[[dict[str, float]], bool] | None, centre: float) -> tuple[float, float]:
     low_bound, high_bound = lower + APPROACH_RAD, upper - APPROACH_RAD
-    centre = float(np.clip(home[name], low_bound, high_bound))
+    centre = float(np.clip(centre, low_bound, high_bound))
     width = share * (upper - lower)
     least = max(MIN_SPAN_SHARE * (upper - lower), (levels - 1) * APPROACH_RAD)
     if high_bound - low_bound < least:
@@ -123,12 +143,16 @@ def _span(home: dict[str, float], name: str, lower: float, upper: float, share: 
             if not keeps_view(stop.targets)]
         if not refused:
             return low, high
-        # Pull in the end on whose side the camera lost the boards, toward the start.
+        # Pull in the end on whose side the camera lost the boards, toward the centre; both ends when
+        # that moves neither (the refused stops at or past an end already on the centre).
+        was = low, high
         if max(refused) > centre:
             high = centre + SHRINK * (high - centre)
         if min(refused) < centre or max(refused) <= centre:
             low = centre - SHRINK * (centre - low)
-    raise ExcitationError(f"{name}: no span of {least:.3f} rad or more around {home[name]:.3f} rad keeps the "
+        if (low, high) == was:
+            low, high = centre - SHRINK * (centre - low), centre + SHRINK * (high - centre)
+    raise ExcitationError(f"{name}: no span of {least:.3f} rad or more around {centre:.3f} rad keeps the "
                           "boards in view")
 
 

@@ -21,12 +21,12 @@ from typing import Protocol
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.graph.reading_model import ReadingModel
+from fidex_graph.graph.reading_model import UNKNOWN, ReadingModel, gravity_sides
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic.scenes import Scene, facing_boards, is_above_mount
 from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex.service.excitation import Stop
+from fidex.service.excitation import Stop, SweepShape, excitation_stops, sweepable_joints
 
 
 # The targets are readings (true - offset) and the offsets are what the sweep is after: the bounds keep
@@ -60,6 +60,27 @@ def sweep_bounds(robot: Robot) -> tuple[dict[str, float], dict[str, float]]:
     lower = np.maximum(robot.facts.working_lower_rad, robot.model.lower) + OFFSET_ROOM_RAD
     upper = np.minimum(robot.facts.working_upper_rad, robot.model.upper) - OFFSET_ROOM_RAD
     return dict(zip(names, lower.tolist())), dict(zip(names, upper.tolist()))
+
+
+def plan_sweep(robot: Robot, camera: CameraIntrinsics, base_T_camera: np.ndarray, start: dict[str, float],
+               shape: SweepShape, joints: Sequence[str] | None = None, *, balance: bool = True,
+               sweepable_only: bool = False) -> list[Stop]:
+    """The stops of a sweep of `shape` from `start` (rad, calibrated frame) over `joints` (default: all),
+    within sweep_bounds, the view kept from `base_T_camera` (view_keeper), each loaded joint's span
+    centred on its balance (balance_centres) where that keeps the view and `balance` is set.
+    `sweepable_only` leaves out the joints no span keeps in view (none left: no stops) instead of
+    raising ExcitationError."""
+    names = robot.model.joint_names if joints is None else list(joints)
+    lower, upper = sweep_bounds(robot)
+    keeps_view = view_keeper(robot, camera, base_T_camera, start)
+    centres = balance_centres(robot, start) if balance else None
+    if sweepable_only:
+        names = sweepable_joints(start, lower, upper, names, share=shape.share, levels=shape.levels,
+                                 keeps_view=keeps_view, centres=centres)
+        if not names:
+            return []
+    return excitation_stops(start, lower, upper, names, share=shape.share, levels=shape.levels, cycles=shape.cycles,
+                            keeps_view=keeps_view, centres=centres)
 
 
 def run_sweep(arm: SweepArm, look: Callable[[int], list[tuple[np.ndarray, float]]], stops: Sequence[Stop],
@@ -101,6 +122,31 @@ def solve_sweep(robot: Robot, camera: CameraIntrinsics, frames: Sequence[SweepFr
                 raise SweepError(f"no board was tracked in the sweep's first {count} frames: is the arm in view?")
             solved.append(calibration)
     return solved
+
+
+BALANCE_SCAN = 181  # angles tried per joint for where its load's torque turns over
+
+
+def balance_centres(robot: Robot, start: dict[str, float]) -> dict[str, float]:
+    """Per joint that gravity loads, the angle (rad) at which its load's torque turns over with the
+    other joints at `start` (rad; the few degrees of miscalibration move it little): the middle of
+    the one band inside its sweep bounds where reading_model.gravity_sides knows no side between a
+    side and the other. Joints with no such band, or more than one, are left out."""
+    names = robot.model.joint_names
+    lower, upper = sweep_bounds(robot)
+    pose = np.array([start[n] for n in names], float)
+    centres = {}
+    for j, name in enumerate(names):
+        grid = np.linspace(lower[name], upper[name], BALANCE_SCAN)
+        angles = np.tile(pose, (len(grid), 1))
+        angles[:, j] = grid
+        sides = gravity_sides(robot.model, angles)[:, j]
+        known = np.flatnonzero(sides != UNKNOWN)
+        turns = [k for k in range(len(known) - 1) if sides[known[k]] != sides[known[k + 1]]]
+        if len(turns) == 1:
+            k = turns[0]
+            centres[name] = float((grid[known[k]] + grid[known[k + 1]]) / 2)
+    return centres
 
 
 def view_keeper(robot: Robot, camera: CameraIntrinsics, base_T_camera: np.ndarray,

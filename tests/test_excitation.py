@@ -95,3 +95,19 @@ def test_unknown_joints_are_refused(setting):
     start, lower, upper, names = setting
     with pytest.raises(ExcitationError, match="no start or bounds"):
         excitation_stops(start, lower, upper, ["elbow"])
+
+
+def test_a_span_centres_on_the_angle_asked_for_unless_the_view_refuses_it(setting):
+    start, lower, upper, names = setting
+    centre = 0.5 * (lower["elbow_flex"] + upper["elbow_flex"]) + 0.3
+    stops = excitation_stops(start, lower, upper, names, share=0.4, centres={"elbow_flex": centre})
+    levels = [s.targets["elbow_flex"] for s in stops if s.joint == "elbow_flex" and s.capture]
+    low, high = min(levels[1:-3]), max(levels[1:-3])  # the levels, not the approach or the way back
+    assert (low + high) / 2 == pytest.approx(centre, abs=APPROACH_RAD)
+    # a centre whose span the camera refuses falls back to a span around the start
+    keeps = lambda pose: abs(pose["elbow_flex"] - start["elbow_flex"]) < 0.5  # noqa: E731
+    refused = excitation_stops(start, lower, upper, names, share=0.4, centres={"elbow_flex": start["elbow_flex"] + 1.2},
+                               keeps_view=keeps)
+    plain = excitation_stops(start, lower, upper, names, share=0.4, keeps_view=keeps)
+    assert refused == plain
+

@@ -66,3 +66,32 @@ def test_the_view_check_keeps_the_start_and_refuses_the_arm_turned_away(so100, s
 def test_checkpoints_must_fit_the_frames(so100):
     with pytest.raises(SweepError, match="do not fit"):
         solve_sweep(so100, sample_scene(so100, np.random.default_rng(0)).camera, [], [1])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_loaded_joints_balance_is_where_gravity_turns_its_side_over_and_the_sweep_straddles_it(so100, seed):
+    from fidex_graph.graph.reading_model import gravity_sides
+    from fidex.service.excitation import SweepShape
+    from fidex.service.sweep import balance_centres, plan_sweep
+
+    names = so100.model.joint_names
+    scene = sample_scene(so100, np.random.default_rng(seed))
+    start = dict(zip(names, scene.angles.tolist()))
+    centres = balance_centres(so100, start)
+    assert "shoulder_lift" in centres and "shoulder_pan" not in centres  # the pan's axis is vertical: no load
+    for name, centre in centres.items():
+        j = names.index(name)
+        steps = np.linspace(0.0, 0.5, 26)
+        around = np.tile(scene.angles, (2 * len(steps), 1))
+        around[:, j] = np.concatenate([centre - steps, centre + steps])
+        sides = gravity_sides(so100.model, around)[:, j].reshape(2, -1)
+        below, above = (row[np.flatnonzero(row)[0]] for row in sides)  # the nearest known side each way
+        assert below * above == -1.0, name  # the load's torque turns over there
+    stops = plan_sweep(so100, scene.camera, scene.base_T_camera, start, SweepShape(cycles=1))
+    for name, centre in centres.items():
+        rests = [s.targets[name] for s in stops if s.joint == name and s.capture]
+        straddles = min(rests) < centre < max(rests)
+        around_start = plan_sweep(so100, scene.camera, scene.base_T_camera, start, SweepShape(cycles=1), balance=False)
+        rests_start = [s.targets[name] for s in around_start if s.joint == name and s.capture]
+        # centred on the balance where the view allows it: never straddling less than around the start
+        assert straddles or not (min(rests_start) < centre < max(rests_start)), name

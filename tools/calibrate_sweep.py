@@ -20,10 +20,10 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.graph.reading_model import ReadingModel
 from fidex_graph.model.robots import Robot
 from fidex_graph.solve.pipeline import FramePipeline
-from fidex.service.excitation import ExcitationError, Stop, excitation_stops
+from fidex.service.excitation import ExcitationError, Stop, SweepShape
 from fidex.service.frame_sources import SourceError, camera_info
 from fidex.service.move_client import FrameWatch, MoveError, ZenohArm
-from fidex.service.sweep import SweepError, run_sweep, solve_sweep, sweep_bounds, view_keeper
+from fidex.service.sweep import SweepError, plan_sweep, run_sweep, solve_sweep
 from fidex.service.zenoh_args import describe_error, zenoh_config
 
 # The arm's reading may rest this far from a stop's target and still be there: a loaded servo rests
@@ -90,9 +90,8 @@ def _sweep(args, robot: Robot, joints: list[str], session: zenoh.Session, say) -
         if first.base_T_camera is None:
             raise SweepFailed(f"the first frame places no camera ({first.status}: {'; '.join(first.reasons)}): "
                               "is the arm in view with its base board?")
-        lower, upper = sweep_bounds(robot)
-        stops = excitation_stops(start, lower, upper, joints, share=args.share, levels=args.levels,
-                                 cycles=args.cycles, keeps_view=view_keeper(robot, camera, first.base_T_camera, start))
+        stops = plan_sweep(robot, camera, first.base_T_camera, start,
+                           SweepShape(args.cycles, args.levels, args.share, args.frames_per_stop), joints)
         say(f"sweeping {', '.join(joints)}: {len(stops)} stops, {sum(s.capture for s in stops)} to look at")
         began = time.monotonic()
         checked = _CheckedArm(arm)

@@ -33,10 +33,10 @@ from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic.scenes import sample_scene
 from fidex.service.control import calibrated_goal, hold, move, observed_joints, reading_goal
-from fidex.service.excitation import SweepShape, excitation_stops, sweepable_joints
+from fidex.service.excitation import SweepShape
 from fidex.service.sim.ramped_arm import RampedArm
 from fidex.service.sim.world import SimWorld
-from fidex.service.sweep import run_sweep, solve_sweep, sweep_bounds, view_keeper
+from fidex.service.sweep import plan_sweep, run_sweep, solve_sweep
 from fidex.tools.bench.metrics import FrameScore, score
 
 CONTROL_METHODS = ("naive_move", "middle_pose", "single_image", "ours_no_delta", "ours_delta")
@@ -85,16 +85,10 @@ def _sweep(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: Sweep
     """The calibration sweep on the simulated arm, as `fidex calibrate --sweep` runs it, the view kept
     from `base_T_camera` (the start image's estimate), over the joints it can sweep from there
     (None: none); the arm is left where the sweep ends."""
-    names = robot.model.joint_names
-    start = arm.reading()
-    lower, upper = sweep_bounds(robot)
-    keeps_view = view_keeper(robot, arm.world.camera, base_T_camera, start)
-    joints = sweepable_joints(start, lower, upper, names, share=shape.share, levels=shape.levels, keeps_view=keeps_view)
-    if not joints:
+    stops = plan_sweep(robot, arm.world.camera, base_T_camera, arm.reading(), shape, sweepable_only=True)
+    if not stops:
         return None
-    stops = excitation_stops(start, lower, upper, joints, share=shape.share, levels=shape.levels, cycles=shape.cycles,
-                             keeps_view=keeps_view)
-    frames = run_sweep(arm, arm.look, stops, names, shape.frames_per_stop)
+    frames = run_sweep(arm, arm.look, stops, robot.model.joint_names, shape.frames_per_stop)
     return solve_sweep(robot, arm.world.camera, frames)[-1]
 
 

@@ -13,8 +13,9 @@ command under load, by ~0.04 rad on a loaded SO-100 joint, and the motor-side en
 it rests. So a move is aimed at a *reading*, not a command:
 
 1. the goal g = target - offset + play * side (`reading_goal`), with `side` the stop the link will
-   rest on at the target (`resting_sides`): gravity's where a load holds the link, else none (the
-   play's middle: a free link's side, after the motor stops, is not told by the approach);
+   rest on at the target as the calibration counts sides (`resting_sides`): gravity's for the
+   joints whose calibration took gravity's sides (the sweep's batch judges that from the readings,
+   reading_model.held_by_gravity), the motion's for the others: every move arrives from below;
 2. `hold`: every command is reached from `approach_rad` below (the friction's deadband then always
    leaves the motor short the same way), the reading compared with g and the command moved by the
    difference, up to `holds` times, until every reading is within a tick of its goal. That takes
@@ -28,7 +29,7 @@ enters the next goal with the opposite sign.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -86,15 +87,18 @@ class MoveResult:
         return self.steps[-1].command
 
 
-def resting_sides(model: RobotModel, target: Mapping[str, float],
-                  others: Mapping[str, float] | None = None) -> dict[str, float]:
+def resting_sides(model: RobotModel, target: Mapping[str, float], gravity_sided: Collection[str] = ()
+                  ) -> dict[str, float]:
     """The side of the play each joint's link will rest on at `target` (rad, link frame), as the
-    reading model counts it: gravity's where a load holds the link (reading_model.gravity_sides,
-    the base upright), 0 where none does. The model's joints missing from `target` are at their
-    angle in `others` (rad, link frame), else at 0."""
-    pose = {**(others or {}), **target}
-    angles = np.array([pose.get(name, 0.0) for name in model.joint_names], float)
-    return dict(zip(model.joint_names, gravity_sides(model, angles[None])[0].tolist()))
+    calibration counts it: for the joints it took as `gravity_sided`, gravity's at the target
+    (reading_model.gravity_sides, the base upright; 0, the play's middle, where gravity tells
+    none), for the others the motion's, +1: every move arrives from below. Gravity needs the whole
+    pose: `target` must name every joint of the model when `gravity_sided` names any."""
+    sides = {name: 1.0 for name in model.joint_names}
+    if gravity_sided:
+        gravity = gravity_sides(model, np.array([target[name] for name in model.joint_names], float)[None])[0]
+        sides.update({name: float(gravity[j]) for j, name in enumerate(model.joint_names) if name in gravity_sided})
+    return sides
 
 
 def reading_goal(target: Mapping[str, float], offsets: Mapping[str, float], play: Mapping[str, float] | None = None,
@@ -107,11 +111,10 @@ def reading_goal(target: Mapping[str, float], offsets: Mapping[str, float], play
 
 
 def calibrated_goal(model: RobotModel, target: Mapping[str, float], offsets: Mapping[str, float],
-                    play: Mapping[str, float] | None = None, others: Mapping[str, float] | None = None
-                    ) -> dict[str, float]:
+                    play: Mapping[str, float] | None = None, gravity_sided: Collection[str] = ()) -> dict[str, float]:
     """reading_goal for `target` (rad, link frame) with a calibration's offsets and play (rad), the play
-    on the side it will rest on there (resting_sides, the joints not in `target` at `others`)."""
-    return reading_goal(target, offsets, play, resting_sides(model, target, others) if play else None)
+    on the side it will rest on there (resting_sides)."""
+    return reading_goal(target, offsets, play, resting_sides(model, target, gravity_sided) if play else None)
 
 
 def approach_point(command: Mapping[str, float], approach_rad: float) -> dict[str, float]:

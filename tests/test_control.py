@@ -163,18 +163,20 @@ def test_rejects_bad_settings():
         move(plant, lambda: None, _seeing(plant), TARGET, GOAL, holds=-1)
 
 
-def test_gravity_tells_the_loaded_joints_side_and_not_the_vertical_pan_joint(so100):
+def test_a_gravity_sided_joint_rests_on_gravity_s_side_and_every_other_on_the_approach_s(so100):
     names = so100.model.joint_names
     lift_out = dict.fromkeys(names, 0.0) | {"shoulder_lift": -0.8}  # the arm leaning out to one side of the lift
-    sides = resting_sides(so100.model, lift_out)
-    assert sides["shoulder_pan"] == 0.0
-    assert sides["shoulder_lift"] != 0.0
+    assert set(resting_sides(so100.model, lift_out).values()) == {1.0}  # the motion's sides: every move ends going up
+    sides = resting_sides(so100.model, lift_out, ["shoulder_pan", "shoulder_lift"])
+    assert sides["shoulder_pan"] == 0.0  # a vertical axis: gravity tells no side, the play's middle
+    assert sides["shoulder_lift"] != 0.0 and sides["elbow_flex"] == 1.0
     # leaning the other way turns the torque over, and with it the stop the link rests on
-    assert resting_sides(so100.model, {"shoulder_lift": -2.6}, lift_out)["shoulder_lift"] == -sides["shoulder_lift"]
+    lift_in = lift_out | {"shoulder_lift": -2.6}
+    assert resting_sides(so100.model, lift_in, ["shoulder_lift"])["shoulder_lift"] == -sides["shoulder_lift"]
     play = dict.fromkeys(names, 0.01)
-    goal = calibrated_goal(so100.model, lift_out, {}, play)
+    goal = calibrated_goal(so100.model, lift_out, {}, play, ["shoulder_lift"])
     assert goal["shoulder_lift"] == pytest.approx(-0.8 + 0.01 * sides["shoulder_lift"])
-    assert goal["shoulder_pan"] == 0.0 and calibrated_goal(so100.model, lift_out, {}) == lift_out
+    assert goal["shoulder_pan"] == pytest.approx(0.01) and calibrated_goal(so100.model, lift_out, {}) == lift_out
 
 
 def test_the_true_calibration_puts_the_loaded_links_on_target_without_the_camera(so100):
@@ -194,11 +196,12 @@ def test_the_true_calibration_puts_the_loaded_links_on_target_without_the_camera
         straight, held = [], []
         for _ in range(3):
             target = dict(zip(names, sample_scene(so100, rng).angles.tolist()))
-            loaded = [i for i, side in enumerate(resting_sides(so100.model, target).values()) if side != 0]
+            sides = resting_sides(so100.model, target, names)
+            loaded = [i for i, name in enumerate(names) if sides[name] != 0]
             arm.command(reading_goal(target, offsets))
             arm.settle()
             straight += list(np.abs(world.link_angles() - list(target.values()))[loaded])
-            hold(arm, calibrated_goal(so100.model, target, offsets, play))
+            hold(arm, calibrated_goal(so100.model, target, offsets, play, names))
             held += list(np.abs(world.link_angles() - list(target.values()))[loaded])
     assert len(held) >= 3
     assert np.median(straight) > np.radians(0.5)

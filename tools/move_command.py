@@ -21,10 +21,10 @@ examples:
   fidex move --degrees '{"shoulder_pan": 20}' --max-corrections 5
 
 Needs `fidex serve` (estimates and offsets) and `fidex actuate` (the servos) running on the same
-Zenoh network. The first move aims the readings at target - offset + play (the play on the
-side gravity rests each link at the target), approached from below and held there against the
-servos' sag; each correction moves that aim by the error the estimator sees. Joints not named
-keep their targets.
+Zenoh network. The first move aims the readings at target - offset + play (the estimator's,
+whose sides are the motion's: every move arrives from below), approached from below and held
+there against the servos' sag; each correction moves that aim by the error the estimator sees.
+Joints not named keep their targets.
 """
 
 
@@ -60,8 +60,7 @@ def run(args) -> int:
                                                                                             args.timeout)
             try:
                 calibration = estimator_calibration(session, robot.name, args.timeout)
-                here = {name: reading + calibration.offsets.get(name, 0.0) for name, reading in arm.reading().items()}
-                goal = calibrated_goal(robot.model, target, calibration.offsets, calibration.play, here)
+                goal = calibrated_goal(robot.model, target, calibration.offsets, calibration.play)
                 result = move(arm, watch.capture, watch.estimate, target, goal,
                               tolerance_rad=np.radians(args.tolerance_deg), max_corrections=args.max_corrections)
             finally:

@@ -169,6 +169,8 @@ class ReadingModel:
     scales: np.ndarray | None = None  # rad per reading unit, when the readings are in the recording's units
     scale_sigmas: np.ndarray | None = None
     covariance: np.ndarray | None = field(default=None, repr=False)  # joint, offsets then play (then scales)
+    # (n,) bool: the joints whose play's side is gravity's (held_by_gravity), not the motion's; None: all the motion's
+    gravity_sided: np.ndarray | None = None
 
     def mean_and_covariance(self) -> tuple[np.ndarray, np.ndarray]:
         scaled = self.scales is not None

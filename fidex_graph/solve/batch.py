@@ -327,4 +327,4 @@ class _Graph:
         n = self.n
         scaled = self.calibration.scales is not None
         return ReadingModel(mean[:n], sigmas[:n], mean[n:2 * n], sigmas[n:2 * n], mean[2 * n:] if scaled else None,
-                            sigmas[2 * n:] if scaled else None, covariance)
+                            sigmas[2 * n:] if scaled else None, covariance, self.held_by_gravity.copy())

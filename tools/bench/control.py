@@ -13,7 +13,8 @@ it (fidex.service.sim.ramped_arm):
   at their goal);
 - ours_no_delta: the calibration sweep's offsets and play (fidex.service.sweep, over the joints
   whose boards stay in view as they sweep; the solve still estimates every joint), the same policy,
-  the play on the side gravity rests it at the target (fidex.service.control.calibrated_goal);
+  the play on the side the link will rest on, as the sweep counted sides: gravity's or the
+  approach's (fidex.service.control.calibrated_goal);
 - ours_delta: the same, then up to CORRECTIONS delta-refinement steps (fidex.service.control.move).
 
 Scores compare the true final pose with the target: end-effector error, the IoU of the
@@ -118,6 +119,8 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
                                       else world.base_T_camera, sweep)
             offsets, play = ({}, {}) if swept is None else (dict(zip(names, swept.offsets.tolist())),
                                                              dict(zip(names, swept.play.tolist())))
+            gravity_sided = [] if swept is None or swept.gravity_sided is None else \
+                [name for name, held in zip(names, swept.gravity_sided) if held]
             for t in range(targets_per_world):
                 scene = sample_scene(robot, rng)
                 world.set_camera(scene.base_T_camera)
@@ -133,7 +136,7 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
                 _go(arm, start)
                 recorder = _Recorder(arm)
                 result = move(recorder, recorder.capture, _estimate(pipeline, arm), target,
-                              calibrated_goal(robot.model, target, offsets, play),
+                              calibrated_goal(robot.model, target, offsets, play, gravity_sided),
                               tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
                 finals["ours_no_delta"], finals["ours_delta"] = recorder.finals[0], recorder.finals[-1]
                 corrections.append(len(result.steps) - 1)

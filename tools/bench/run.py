@@ -39,14 +39,14 @@ class BenchSize:
     control_worlds: int = 2  # the control table: worlds, each calibrated once ...
     control_targets_per_world: int = 4  # ... and sent to this many targets
     # ... after its calibration sweep: `fidex calibrate --sweep`'s default in a full run, one narrow
-    # cycle (docs/calibration.md's quick look) in a quick one
+    # cycle (docs/calibration.md's quick look) with a frame a rest in a quick one
     control_sweep: SweepShape = SweepShape()
     latency_frames: int = 30  # estimator frames timed in the latency table
 
     @classmethod
     def quick(cls) -> "BenchSize":
         return cls(worlds=4, poses_per_world=10, robustness_frames=12, hand_eye_worlds=2, control_worlds=2,
-                   control_targets_per_world=4, control_sweep=SweepShape(cycles=1, levels=2, share=0.3),
+                   control_targets_per_world=4, control_sweep=SweepShape(cycles=1, levels=2, share=0.3, frames_per_stop=1),
                    latency_frames=30)
 
     @classmethod

@@ -35,7 +35,7 @@ import numpy as np
 # every move of fidex.service.control starts; also the least step between two levels here, so each
 # level is reached from a known side.
 APPROACH_RAD = float(np.radians(3.0))
-SHRINK = 0.85  # a span end past which the camera would not see the boards comes this much closer to the start
+SHRINK = 0.85  # a span end past which the camera would not see the boards comes this much closer to the centre
 MIN_SPAN_SHARE = 0.05  # ...until it is under this share of the range: then the sweep fails for that joint
 
 
@@ -66,7 +66,7 @@ class Stop:
 def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upper: Mapping[str, float],
                      joints: Sequence[str], *, share: float = 0.6, levels: int = 3, cycles: int = 1,
                      keeps_view: Callable[[dict[str, float]], bool] | None = None,
-                     centres: Mapping[str, float] | None = None) -> list[Stop]:
+                     centres: Mapping[str, float] | None = None, skip_unsweepable: bool = False) -> list[Stop]:
     """The sweep's stops, joint by joint in the order of `joints`, `cycles` times over.
 
     `start` (rad), clipped into the bounds, is every joint's pose between phases (the first stop
@@ -74,7 +74,8 @@ def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upp
     points included. Each joint's levels span `share` of its range, centred on its start, or on
     its angle in `centres` where one is given and a span around it keeps the view, as far as the
     bounds allow, and its end on the side of any stop `keeps_view` refuses (the caller's test
-    that the camera still sees the boards there) pulled toward the centre until none is.
+    that the camera still sees the boards there) pulled toward the centre until none is. A joint
+    no span fits raises ExcitationError, or with `skip_unsweepable` is left out of the sweep.
     """
     if not 0 < share <= 1:
         raise ExcitationError(f"share {share!r} must be in (0, 1]")
@@ -87,31 +88,19 @@ def excitation_stops(start: Mapping[str, float], lower: Mapping[str, float], upp
         raise ExcitationError("every lower bound must lie below its upper bound")
     home = {name: float(np.clip(angle, lower[name], upper[name]) if name in joints else angle)
             for name, angle in start.items()}
-    spans = {name: _span(home, name, lower[name], upper[name], share, levels, keeps_view, (centres or {}).get(name))
-             for name in joints}
-    stops: list[Stop] = []
-    for _ in range(cycles):
-        for name in joints:
-            stops += _phase(home, name, np.linspace(*spans[name], levels), lower[name], upper[name])
-    return stops
-
-
-def sweepable_joints(start: Mapping[str, float], lower: Mapping[str, float], upper: Mapping[str, float],
-                     joints: Sequence[str], *, share: float = 0.6, levels: int = 3,
-                     keeps_view: Callable[[dict[str, float]], bool] | None = None,
-                     centres: Mapping[str, float] | None = None) -> list[str]:
-    """The joints of `joints` that excitation_stops can sweep from `start` (the same arguments): those
-    with room in their bounds and a span the camera keeps the boards in view across."""
-    home = {name: float(np.clip(angle, lower[name], upper[name]) if name in joints else angle)
-            for name, angle in start.items()}
-    sweepable = []
+    spans = {}
     for name in joints:
         try:
-            _span(home, name, lower[name], upper[name], share, levels, keeps_view, (centres or {}).get(name))
+            spans[name] = _span(home, name, lower[name], upper[name], share, levels, keeps_view,
+                                (centres or {}).get(name))
         except ExcitationError:
-            continue
-        sweepable.append(name)
-    return sweepable
+            if not skip_unsweepable:
+                raise
+    stops: list[Stop] = []
+    for _ in range(cycles):
+        for name, span in spans.items():
+            stops += _phase(home, name, np.linspace(*span, levels), lower[name], upper[name])
+    return stops
 
 
 def _span(home: dict[str, float], name: str, lower: float, upper: float, share: float, levels: int,

@@ -26,7 +26,7 @@ from fidex_graph.model.robots import Robot
 from fidex_graph.synthetic.scenes import Scene, facing_boards, is_above_mount
 from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
 from fidex_graph.vision.camera import CameraIntrinsics
-from fidex.service.excitation import Stop, SweepShape, excitation_stops, sweepable_joints
+from fidex.service.excitation import Stop, SweepShape, excitation_stops
 
 
 # The targets are readings (true - offset) and the offsets are what the sweep is after: the bounds keep
@@ -70,17 +70,12 @@ def plan_sweep(robot: Robot, camera: CameraIntrinsics, base_T_camera: np.ndarray
     centred on its balance (balance_centres) where that keeps the view and `balance` is set.
     `sweepable_only` leaves out the joints no span keeps in view (none left: no stops) instead of
     raising ExcitationError."""
-    names = robot.model.joint_names if joints is None else list(joints)
     lower, upper = sweep_bounds(robot)
-    keeps_view = view_keeper(robot, camera, base_T_camera, start)
-    centres = balance_centres(robot, start) if balance else None
-    if sweepable_only:
-        names = sweepable_joints(start, lower, upper, names, share=shape.share, levels=shape.levels,
-                                 keeps_view=keeps_view, centres=centres)
-        if not names:
-            return []
-    return excitation_stops(start, lower, upper, names, share=shape.share, levels=shape.levels, cycles=shape.cycles,
-                            keeps_view=keeps_view, centres=centres)
+    return excitation_stops(start, lower, upper, robot.model.joint_names if joints is None else list(joints),
+                            share=shape.share, levels=shape.levels, cycles=shape.cycles,
+                            keeps_view=view_keeper(robot, camera, base_T_camera, start),
+                            centres=balance_centres(robot, start) if balance else None,
+                            skip_unsweepable=sweepable_only)
 
 
 def run_sweep(arm: SweepArm, look: Callable[[int], list[tuple[np.ndarray, float]]], stops: Sequence[Stop],

@@ -5,7 +5,7 @@ the view kept, and a longer sweep extending a shorter one."""
 import numpy as np
 import pytest
 
-from fidex.service.excitation import APPROACH_RAD, ExcitationError, excitation_stops, sweepable_joints
+from fidex.service.excitation import APPROACH_RAD, ExcitationError, excitation_stops
 from fidex.service.sweep import sweep_bounds
 
 
@@ -77,9 +77,10 @@ def test_a_joint_whose_stops_would_leave_the_view_sweeps_less(setting):
     frozen = lambda pose: pose["wrist_roll"] == start["wrist_roll"]  # noqa: E731  (any roll loses the view)
     with pytest.raises(ExcitationError, match="wrist_roll: no span"):
         excitation_stops(start, lower, upper, names, keeps_view=frozen)
-    others = sweepable_joints(start, lower, upper, names, keeps_view=frozen)
+    skipped = excitation_stops(start, lower, upper, names, keeps_view=frozen, skip_unsweepable=True)
+    others = list(dict.fromkeys(s.joint for s in skipped))
     assert others == [n for n in names if n != "wrist_roll"]
-    assert excitation_stops(start, lower, upper, others, keeps_view=frozen)  # the rest sweep as before
+    assert skipped == excitation_stops(start, lower, upper, others, keeps_view=frozen)  # the rest sweep as before
 
 
 @pytest.mark.parametrize("options, message", [

@@ -25,7 +25,7 @@ from fidex.service import protocol
 from fidex.service.actuator import SafetyLimits, check_offsets
 from fidex.service.actuator.lerobot_calibration import CalibrationError, apply_offsets, load_calibration, save_calibration
 from fidex.service.excitation import SweepShape
-from fidex.service.move_client import MoveError, estimator_calibration
+from fidex.service.move_client import RAMP_SPEED_RAD_S, MoveError, estimator_calibration
 from fidex.tools.calibrate_sweep import (SweepFailed, check_sweep_options, progress_printer, sweep_calibration,
                                          sweep_json, sweep_table)
 from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
@@ -103,7 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "(default: %(default)s)")
     sweep.add_argument("--frames-per-stop", type=int, default=SWEEP.frames_per_stop, help="frames looked at per rest (default: %(default)s)")
     sweep.add_argument("--joints", metavar="A,B", help="the joints to sweep (default: all)")
-    sweep.add_argument("--speed", type=float, default=0.5, metavar="RAD_S",
+    sweep.add_argument("--speed", type=float, default=RAMP_SPEED_RAD_S, metavar="RAD_S",
                        help="how fast the arm moves between rests (default: %(default)s rad/s)")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
                         help="how long --live or --sweep waits for an answer (default: %(default)s s)")

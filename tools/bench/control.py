@@ -23,8 +23,6 @@ robot's masks at the two poses, from the target's camera, and the largest joint 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
@@ -47,28 +45,6 @@ TOLERANCE_RAD = np.radians(0.1)
 # (not measured): each link lands within a normal error of this sigma of the middle pose, a person
 # lining links up by eye to a few degrees (3 deg is 5 mm at the end of a 10 cm link).
 MIDDLE_POSE_SIGMA_DEG = 3.0
-
-
-@dataclass
-class _Recorder:
-    """The arm as fidex.service.control's plant; `capture` (once per step, at rest) also keeps the true
-    link angles (rad)."""
-
-    arm: RampedArm
-    finals: list[np.ndarray] = field(default_factory=list)
-
-    def command(self, targets: dict[str, float]) -> dict[str, float]:
-        return self.arm.command(targets)
-
-    def settle(self) -> None:
-        self.arm.settle()
-
-    def reading(self) -> dict[str, float]:
-        return self.arm.reading()
-
-    def capture(self) -> np.ndarray:
-        self.finals.append(self.arm.world.link_angles())
-        return self.arm.world.render()
 
 
 def middle_pose_offsets(world: SimWorld, rng: np.random.Generator) -> dict[str, float]:
@@ -134,11 +110,16 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
                 hold(arm, reading_goal(target, single_offsets))
                 finals["single_image"] = world.link_angles()
                 _go(arm, start)
-                recorder = _Recorder(arm)
-                result = move(recorder, recorder.capture, _estimate(pipeline, arm), target,
+                at_rest = []  # the true link angles at each step's capture
+
+                def capture() -> np.ndarray:
+                    at_rest.append(world.link_angles())
+                    return world.render()
+
+                result = move(arm, capture, _estimate(pipeline, arm), target,
                               calibrated_goal(robot.model, target, offsets, play, gravity_sided),
                               tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
-                finals["ours_no_delta"], finals["ours_delta"] = recorder.finals[0], recorder.finals[-1]
+                finals["ours_no_delta"], finals["ours_delta"] = at_rest[0], at_rest[-1]
                 corrections.append(len(result.steps) - 1)
                 target_mask = world.render_robot_mask_at(scene.angles, scene.base_T_camera)
                 for name, final in finals.items():

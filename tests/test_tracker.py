@@ -253,13 +253,13 @@ def test_an_indeterminate_window_restarts_the_track_instead_of_raising(so100, mo
     tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))
     for f in rec.frames[:10]:
         tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
-    real = window_smoother.WindowSmoother.iterate
+    real = window_smoother.WindowSmoother.update
 
-    def fails_once(self):
-        monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", real)
+    def fails_once(self, *args, **kwargs):
+        monkeypatch.setattr(window_smoother.WindowSmoother, "update", real)
         raise RuntimeError("Indeterminate linear system detected while working near variable c0")
 
-    monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", fails_once)
+    monkeypatch.setattr(window_smoother.WindowSmoother, "update", fails_once)
     f = rec.frames[10]
     estimate = tracker.update(TrackedFrame(f.stamp, f.observations, f.readings))
     assert NUMERIC_RESTART_REASON in estimate.reasons and estimate.status != FAILED
@@ -359,15 +359,15 @@ def test_a_restart_that_is_indeterminate_too_starts_from_the_frame_alone(so100, 
     tracker = FixedLagTracker(so100.model, rec.camera, SIZE, EstimatorConfig(marker_corner_sigma_px=0.3))
     for f in rec.frames[:10]:
         tracker.update(TrackedFrame(f.stamp, f.observations, None))
-    real, failures = window_smoother.WindowSmoother.iterate, []
+    real, failures = window_smoother.WindowSmoother.update, []
 
-    def fails_twice(self):
+    def fails_twice(self, *args, **kwargs):
         failures.append(1)
         if len(failures) == 2:
-            monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", real)
+            monkeypatch.setattr(window_smoother.WindowSmoother, "update", real)
         raise RuntimeError("Indeterminate linear system detected while working near variable c19")
 
-    monkeypatch.setattr(window_smoother.WindowSmoother, "iterate", fails_twice)
+    monkeypatch.setattr(window_smoother.WindowSmoother, "update", fails_twice)
     f = rec.frames[10]
     estimate = tracker.update(TrackedFrame(f.stamp, f.observations, None))
     assert len(failures) == 2 and NUMERIC_RESTART_REASON in estimate.reasons and estimate.status != FAILED

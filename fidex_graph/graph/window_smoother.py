@@ -35,13 +35,23 @@ from fidex_graph.graph.temporal_factors import make_state_prior_factor
 class WindowSmoother:
     """iSAM2 over the frames since it was started or condensed."""
 
-    def __init__(self, params: gtsam.ISAM2Params):
-        self.params = params
+    def __init__(self, thresholds: dict[str, float | tuple[float, ...]]):
+        """`thresholds`: how far each kind of variable (keys' letters, fidex_graph.graph.keys; a
+        6-tuple for a pose) may move from its linearisation point before it is relinearised."""
+        self.thresholds = thresholds
+        threshold_map = gtsam.ISAM2ThresholdMap()
+        for letter, threshold in thresholds.items():
+            threshold_map.insert((letter, np.atleast_1d(np.asarray(threshold, float))))
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(threshold_map)
+        params.relinearizeSkip = 1  # look for variables to relinearise at every update
         self.isam = gtsam.ISAM2(params)
         self._made_at: dict[int, float] = {}  # key -> stamp of the update that added it
         self.started_at: float | None = None  # stamp of the first update
         self.result: gtsam.ISAM2Result | None = None
         self._held = gtsam.KeyList()  # the past frames' variables, kept at their linearisation point
+        self._free = gtsam.KeyVector()  # the others: the newest frame's and the shared ones
+        self._free_limits: np.ndarray | None = None  # their relinearisation thresholds, stacked
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float,
                shared: tuple[int, ...] = (), remove: list[int] = ()) -> None:
@@ -54,10 +64,12 @@ class WindowSmoother:
             self._made_at[key] = stamp
         shared = set(shared)
         groups, top = self._groups(shared)
-        self._held = gtsam.KeyList()
+        self._held, self._free, self._free_limits = gtsam.KeyList(), gtsam.KeyVector(), None
         for key, made in self._made_at.items():
             if made < stamp and key not in shared:
                 self._held.push_back(key)
+            else:
+                self._free.append(key)
         self.result = self.isam.update(factors, values, list(remove), groups, self._held,
                                        self._reeliminated(new, top))
 
@@ -65,6 +77,15 @@ class WindowSmoother:
         """One more Gauss-Newton step: a new frame starts from its prediction, and one step from
         there leaves it short of the minimum (the next step relinearises what moved)."""
         self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, self._held)
+
+    def moved_beyond(self) -> bool:
+        """Whether a variable the next step may relinearise (the newest and the shared ones) has a
+        delta beyond its kind's threshold: else that step would relinearise nothing and only
+        repeat the solution."""
+        if self._free_limits is None:
+            self._free_limits = np.concatenate([np.broadcast_to(self.thresholds[chr(gtsam.Symbol(key).chr())],
+                                                                keys.dimension(key)) for key in self._free])
+        return bool(np.any(np.abs(self.isam.getDelta().vector(self._free)) > self._free_limits))
 
     def new_factor_index(self, position: int) -> int:
         """The smoother's index of the factor at `position` in the last update's new factors."""
@@ -89,7 +110,7 @@ class WindowSmoother:
                 insert_double(values, key, self.estimate(key))
         prior = gtsam.NonlinearFactorGraph()
         prior.add(make_state_prior_factor(kept, values, self.joint_covariance(kept)))
-        fresh = WindowSmoother(self.params)
+        fresh = WindowSmoother(self.thresholds)
         fresh.update(prior, values, max(self._made_at.values()), ())
         return fresh
 

@@ -47,15 +47,15 @@ from fidex_graph.model.transforms import rotation_angle
 from fidex_graph.graph.window_smoother import WindowSmoother
 
 # A variable is relinearised when its estimate moves this far from where its factors were linearised,
-# per kind (keys' letters, fidex_graph.graph.keys; rad, m, px or rad/s): below it the linearisation
-# error is far under the corner noise. The camera, offsets and play are 3x looser: every frame of the
-# window has a factor on them, so each relinearisation of theirs relinearises the whole window, and
-# at 3e-3 the second-order error is still ~0.01 px (measured: docs/tracking.md).
-RELINEARIZE_THRESHOLDS = {"c": (3e-3,) * 6, "o": 3e-3, "p": 3e-3, "q": 1e-3, "v": 1e-3, "k": 1e-3, "f": 1e-3,
-                          "s": 1e-3}
-# iSAM2 looks for variables to relinearise at every update (the tracker makes two a frame: the
-# second relinearises the new frame where the first moved it).
-RELINEARIZE_SKIP = 1
+# per kind (keys' letters, fidex_graph.graph.keys; rad, m, px or rad/s), and a frame's second update
+# runs only when its first moved some variable that far. A joint's second-order error is about
+# f / z * lever * delta^2 / 2: at 1e-2 rad, a 0.4 m lever 0.5 m from a 900 px camera, 0.04 px, a
+# sixth of the corner noise. The camera, offsets and play are tighter: every frame of the window
+# has a factor on them, and at 3e-3 their second-order error is still ~0.01 px. The velocities and
+# the corner shift enter only linear terms (the motion factor; the shift along fixed directions):
+# relinearising them changes nothing. Measured: docs/tracking.md, "The second update".
+RELINEARIZE_THRESHOLDS = {"c": (3e-3,) * 6, "o": 3e-3, "p": 3e-3, "q": 1e-2, "v": np.inf, "k": 1e-3, "f": 1e-3,
+                          "s": np.inf}
 
 # The lone solve is trusted over the track when its corners fit within this (RMS, sigmas).
 LONE_FIT_RMS_SIGMAS = 2.0
@@ -211,7 +211,7 @@ class FixedLagTracker:
         t = self._frame
         angles = np.array([lone.joints[n] for n in self.model.joint_names])
         shift = lone.corner_shift_px or 0.0
-        self._window = WindowSmoother(_isam_params())
+        self._window = WindowSmoother(RELINEARIZE_THRESHOLDS)
         self._track = _Track(angles, frame.stamp, np.zeros(self._n), shift, frame.stamp)
         self._segments = _Segments(t, None, frame.stamp)
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -383,9 +383,11 @@ class FixedLagTracker:
         return added
 
     def _update(self, factors, values, stamp: float, remove: list[int] = ()) -> None:
-        """One smoother update and one more iteration; the shared variables stay at the tree's root."""
+        """One smoother update, and one more iteration if it moved a variable beyond its threshold; the
+        shared variables stay at the tree's root."""
         self._window.update(factors, values, stamp, tuple(self._shared_keys()), list(remove))
-        self._window.iterate()
+        if self._window.moved_beyond():
+            self._window.iterate()
         self._track.updated = stamp
 
     def _carried_forward(self, t: int) -> list[int]:
@@ -529,12 +531,3 @@ def _places_camera(lone: FrameEstimate) -> bool:
     sigmas = np.sqrt(np.maximum(np.diag(lone.camera_covariance), 0.0))
     return bool(np.all(sigmas[:3] <= BUMP_CAMERA_SIGMA[0]) and np.all(sigmas[3:] <= BUMP_CAMERA_SIGMA[1]))
 
-
-def _isam_params() -> gtsam.ISAM2Params:
-    thresholds = gtsam.ISAM2ThresholdMap()
-    for letter, threshold in RELINEARIZE_THRESHOLDS.items():
-        thresholds.insert((letter, np.atleast_1d(np.asarray(threshold, float))))
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(thresholds)
-    params.relinearizeSkip = RELINEARIZE_SKIP
-    return params

@@ -103,14 +103,21 @@ class ExoskeletonSpec:
 
 def load_spec(path: Path, links: tuple[str, ...]) -> ExoskeletonSpec:
     """Read and validate exoskeleton.toml against the robot's link names."""
+    return parse_spec(read_toml(path), links, source=str(path))
+
+
+def read_toml(path: Path) -> dict:
+    """A spec file's tables; SpecError naming the file when it cannot be read as TOML."""
     try:
-        data = tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError) as err:
         raise SpecError(f"{path}: {err or type(err).__name__}") from None
-    return parse_spec(data, links, source=str(path))
 
 
-def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec") -> ExoskeletonSpec:
+def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec", body: str | None = None) -> ExoskeletonSpec:
+    """The `dictionary` and `[[boards]]` of a spec file, validated. With `body`, every board is on
+    that one rigid body and its table names no link (an object.toml's boards, `links` unused); else
+    each board's `link` must be one of `links`."""
     dictionary_name = data.get("dictionary")
     if not isinstance(dictionary_name, str) or not dictionary_name.startswith("DICT_") \
             or not hasattr(cv2.aruco, dictionary_name):
@@ -119,10 +126,10 @@ def parse_spec(data: dict, links: tuple[str, ...], source: str = "spec") -> Exos
     entries = data.get("boards", [])
     if not isinstance(entries, list) or not all(isinstance(entry, dict) for entry in entries):
         raise SpecError(f"{source}: boards must be [[boards]] tables")
-    boards = [_parse_board(entry, source) for entry in entries]
+    boards = [_parse_board(entry, source, body) for entry in entries]
     if not boards:
         raise SpecError(f"{source}: no [[boards]]")
-    _validate(boards, links, dictionary_size, source)
+    _validate(boards, links if body is None else (body,), dictionary_size, source)
     return ExoskeletonSpec(dictionary_name, tuple(boards))
 
 
@@ -131,42 +138,50 @@ def spec_toml(spec: ExoskeletonSpec, header: str = "") -> str:
     lengths to 0.01 um and angles to 1e-9 rad, so it reads back as the same boards."""
     lines = [f"# {line}".rstrip() for line in header.splitlines()] + [f'dictionary = "{spec.dictionary_name}"']
     for board in spec.boards:
-        xyz = board.link_T_board[:3, 3]
-        rpy = matrix_to_rpy(board.link_T_board[:3, :3])
-        lines += ["", "[[boards]]", f'name = "{board.name}"', f'link = "{board.link}"', f"rows = {board.rows}",
-                  f"cols = {board.cols}", f"marker_length = {board.marker_length:.8g}",
-                  f"marker_separation = {board.marker_separation:.8g}",
-                  f"ids = [{', '.join(str(i) for i in board.ids)}]",
-                  f"xyz = [{', '.join(f'{v:.8f}' for v in xyz)}]", f"rpy = [{', '.join(f'{v:.9f}' for v in rpy)}]",
-                  f"outline = {board.outline:.8g}"]
+        lines += ["", *board_toml_lines(board, with_link=True)]
     return "\n".join(lines) + "\n"
 
 
-def _parse_board(entry: dict, source: str) -> BoardSpec:
+def board_toml_lines(board: BoardSpec, with_link: bool) -> list[str]:
+    """One [[boards]] table as TOML lines, to the precision spec_toml promises; `link` left out for
+    a board whose file places it on one body (an object's)."""
+    xyz = board.link_T_board[:3, 3]
+    rpy = matrix_to_rpy(board.link_T_board[:3, :3])
+    return ["[[boards]]", f'name = "{board.name}"', *([f'link = "{board.link}"'] if with_link else []),
+            f"rows = {board.rows}", f"cols = {board.cols}", f"marker_length = {board.marker_length:.8g}",
+            f"marker_separation = {board.marker_separation:.8g}", f"ids = [{', '.join(str(i) for i in board.ids)}]",
+            f"xyz = [{', '.join(f'{v:.8f}' for v in xyz)}]", f"rpy = [{', '.join(f'{v:.9f}' for v in rpy)}]",
+            f"outline = {board.outline:.8g}"]
+
+
+def _parse_board(entry: dict, source: str, body: str | None) -> BoardSpec:
     name = entry.get("name", "<unnamed>")
-    required = ("name", "link", "rows", "cols", "marker_length", "marker_separation", "ids", "xyz", "rpy")
+    required = ("name", "rows", "cols", "marker_length", "marker_separation", "ids", "xyz", "rpy") \
+        + (("link",) if body is None else ())
     missing = [key for key in required if key not in entry]
     if missing:
         raise SpecError(f"{source}: board {name!r} lacks {', '.join(missing)}")
     where = f"{source}: board {name!r}"
-    if not isinstance(name, str) or not isinstance(entry["link"], str):
+    link = entry["link"] if body is None else body
+    if not isinstance(name, str) or not isinstance(link, str):
         raise SpecError(f"{where}: name and link must be strings")
     rows, cols = _whole(entry, "rows", where), _whole(entry, "cols", where)
     ids = entry["ids"]
     if not isinstance(ids, (list, tuple)) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
         raise SpecError(f"{where}: ids must be a list of integers")
-    marker_length, separation = _length(entry, "marker_length", where), _length(entry, "marker_separation", where)
-    xyz, rpy = _triple(entry, "xyz", where), _triple(entry, "rpy", where)
+    marker_length = length_field(entry, "marker_length", where)
+    separation = length_field(entry, "marker_separation", where)
+    xyz, rpy = triple_field(entry, "xyz", where), triple_field(entry, "rpy", where)
     grid = max(rows, cols) * (marker_length + separation) - separation
-    outline = _length(entry, "outline", where) if "outline" in entry else grid + 2 * DEFAULT_MARGIN_M
+    outline = length_field(entry, "outline", where) if "outline" in entry else grid + 2 * DEFAULT_MARGIN_M
     try:
-        return BoardSpec(name, entry["link"], rows, cols, marker_length, separation, tuple(ids),
+        return BoardSpec(name, link, rows, cols, marker_length, separation, tuple(ids),
                          transform_from_xyz_rpy(xyz, rpy), outline)
     except SpecError as err:
         raise SpecError(f"{source}: {err}") from None
 
 
-def _number(value) -> bool:
+def is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -181,16 +196,16 @@ def _whole(entry: dict, key: str, where: str) -> int:
     return value
 
 
-def _length(entry: dict, key: str, where: str) -> float:
+def length_field(entry: dict, key: str, where: str) -> float:
     value = entry[key]
-    if not (_number(value) and 0 <= value <= 10):
+    if not (is_number(value) and 0 <= value <= 10):
         raise SpecError(f"{where}: {key} must be a length in metres, 0..10")
     return float(value)
 
 
-def _triple(entry: dict, key: str, where: str) -> np.ndarray:
+def triple_field(entry: dict, key: str, where: str) -> np.ndarray:
     value = entry[key]
-    if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(_number(v) for v in value)):
+    if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(is_number(v) for v in value)):
         raise SpecError(f"{where}: xyz and rpy need three numbers each, finite ({key} does not)")
     return np.array(value, float)
 

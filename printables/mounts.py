@@ -350,6 +350,14 @@ def _moving_obstacles(moving: list[Neighbour], board_T_link: np.ndarray) -> list
     return out
 
 
+def board_recess(board: BoardSpec, design: MountDesign) -> manifold3d.Manifold:
+    """The space the cut board lies in, in its board frame: its outline plus the recess clearance
+    each side, the sheet's thickness deep, so the printed face lies in the board plane; it reaches
+    1 mm out in front of that plane, so that cutting it away leaves no skin over the recess."""
+    half = design.recess_half(board)
+    return box((-half, -half, -design.sheet_thickness), (half, half, 0.001))
+
+
 def build_mount(board: BoardSpec, link_mesh: trimesh.Trimesh, design: MountDesign = MountDesign(),
                 link_T_mounting_plane: np.ndarray | None = None, moving: list[Neighbour] = ()) -> Mount:
     """The mount for `board` on its link, whose mesh is given in the link frame (m).
@@ -373,8 +381,7 @@ def build_mount(board: BoardSpec, link_mesh: trimesh.Trimesh, design: MountDesig
     obstacles = [_obstacle(near)] + _moving_obstacles(list(moving), board_T_link)
     lengths, meets = column_lengths(obstacles, grid, design, SAMPLES_PER_CELL, plane)
     body = terrain_solid(grid, lengths) - near  # the columns already keep clear: this only makes sure
-    recess = design.recess_half(board)
-    body = body - box((-recess, -recess, -design.sheet_thickness), (recess, recess, 0.001))
+    body = body - board_recess(board, design)
     if plane is not None:  # a hair above the plane, where the link's own base face may lie
         body = body.trim_by_plane(tuple(plane[0]), plane[1] + PLANE_LIFT_M)
     pieces = body.decompose()
@@ -406,14 +413,20 @@ FACE_DOWN = np.diag([1.0, -1.0, -1.0, 1.0])
 
 def build_plate_3mf(mounts: list[Mount], path, gap: float = 0.005) -> None:
     """All mounts face down in a row on one plate, as a 3MF in millimetres."""
+    write_plate_3mf([(f"mount_{mount.board.name}", to_trimesh(transform(mount.solid, FACE_DOWN))) for mount in mounts],
+                    path, gap)
+
+
+def write_plate_3mf(parts: list[tuple[str, trimesh.Trimesh]], path, gap: float = 0.005) -> None:
+    """Named meshes (m) as they are oriented, in a row `gap` (m) apart along the plate's x, each
+    standing on the plate (z = 0), as a 3MF in millimetres."""
     scene = trimesh.Scene()
     x = 0.0
-    for mount in mounts:
-        mesh = to_trimesh(transform(mount.solid, FACE_DOWN))
+    for name, part in parts:
+        mesh = part.copy()
         lower, upper = mesh.bounds
         mesh.apply_translation((x - lower[0], -(lower[1] + upper[1]) / 2, -lower[2]))
         x += (upper[0] - lower[0]) + gap
         mesh.apply_scale(1e3)
-        name = f"mount_{mount.board.name}"
         scene.add_geometry(mesh, geom_name=name, node_name=name)
     scene.export(str(path), file_type="3mf")

@@ -1,4 +1,4 @@
-"""Printable PDF sheets at exact scale: the exoskeleton's boards, and the ChArUco calibration board.
+"""Printable PDF sheets at exact scale: the exoskeleton's and objects' boards, and the ChArUco calibration board.
 
 Every marker is drawn as vector rectangles, one filled path per marker, never as an embedded
 image: rasterised at 600 dpi by poppler a vector 45 mm grid measured 44.995 mm (-0.010 %)
@@ -140,9 +140,10 @@ def _id_range(ids: tuple[int, ...]) -> str:
     return f"{ids[0]}–{ids[-1]}" if consecutive and len(ids) > 1 else ", ".join(map(str, ids))
 
 
-def board_label(board: BoardSpec) -> list[str]:
-    """What is printed under a board besides its mount note: name, link, ids, sizes."""
-    return [f"{board.name}  ·  link {board.link}  ·  ids {_id_range(board.ids)}",
+def board_label(board: BoardSpec, carrier: str = "link") -> list[str]:
+    """What is printed under a board besides its note: name, what it is on (`carrier` names what
+    its `link` is: a robot's link, or an object), ids, sizes."""
+    return [f"{board.name}  ·  {carrier} {board.link}  ·  ids {_id_range(board.ids)}",
             f"{board.rows}×{board.cols} markers of {board.marker_length * 1e3:.2f} mm, gaps "
             f"{board.marker_separation * 1e3:.2f} mm; cut {board.outline * 1e3:.1f} mm square"]
 
@@ -189,21 +190,22 @@ def draw_board(canvas: Canvas, board: BoardSpec, dictionary: cv2.aruco.Dictionar
     draw_cut_marks(canvas, centre_pt, board.outline)
 
 
-def write_board_sheets(path: Path, spec: ExoskeletonSpec, robot_name: str, paper: str,
-                       notes: dict[str, list[str]]) -> list[BoardPlacement]:
-    """Every board of the spec, labelled, with `notes[board name]` (e.g. where its mount goes) under it."""
+def write_board_sheets(path: Path, spec: ExoskeletonSpec, title: str, paper: str, notes: dict[str, list[str]],
+                       carrier: str = "link") -> list[BoardPlacement]:
+    """Every board of the spec, labelled, with `notes[board name]` (e.g. where its mount goes) under it;
+    `title` heads every page ("fidex exoskeleton boards — robot so100"), `carrier` as board_label's."""
     page_size = paper_size(paper)
-    texts = {board.name: [line for text in board_label(board) + notes.get(board.name, [])
+    texts = {board.name: [line for text in board_label(board, carrier) + notes.get(board.name, [])
                           for line in _wrap(text, FONT, LABEL_PT, _pt(max(board.outline, LABEL_WIDTH_M)))]
              for board in spec.boards}
     placements = layout_boards(spec.boards, page_size, {name: len(lines) for name, lines in texts.items()})
     pages = max(p.page for p in placements) + 1
     canvas = Canvas(str(path), pagesize=page_size, pageCompression=1)
-    canvas.setTitle(f"fidex exoskeleton boards: {robot_name}")
+    canvas.setTitle(title)
     for page in range(pages):
-        _header(canvas, page_size, f"fidex exoskeleton boards — robot {robot_name} — page {page + 1} of {pages}",
+        _header(canvas, page_size, f"{title} — page {page + 1} of {pages}",
                 f"PRINT AT 100 % (actual size, no 'fit to page'). Dictionary {spec.dictionary_name}; marker ids run "
-                f"row by row from the top-left. Cut each board on its marks and lay it in its mount's recess, "
+                f"row by row from the top-left. Cut each board on its marks and lay it in its recess, "
                 f"printed face up.")
         for placement in (p for p in placements if p.page == page):
             board = placement.board

@@ -20,6 +20,7 @@ from fidex.printables.mounts import (SWEEP_STEP_RAD, MountDesign, build_mount, d
                                      mount_filename)
 from fidex.printables.solids import SolidError, closed_solid, to_manifold, transform
 from fidex.tools.cli import main
+from recess_checks import check_front_face_is_the_board_plane, check_recess_is_the_board_plus_its_clearance
 
 pytestmark = pytest.mark.integration
 
@@ -59,6 +60,7 @@ def test_every_file_is_written(printed, so100):
     expected = {"boards.pdf", "charuco.pdf", "mounts.3mf"} | {mount_filename(b) for b in so100.spec.boards} \
         | {f"preview_{b.name}.png" for b in so100.spec.boards}
     assert expected <= names
+    assert not [name for name in names if name.startswith("object")], "objects written without --objects"
 
 
 @pytest.mark.parametrize("name", BOARDS)
@@ -69,49 +71,12 @@ def test_mount_is_a_closed_volume(name, mounts):
 
 @pytest.mark.parametrize("name", BOARDS)
 def test_front_face_is_the_board_plane(name, mounts, so100):
-    """Nothing stands in front of the board plane, and the rim around the recess lies in it
-    within 0.05 mm, in link coordinates."""
-    board = so100.spec.board(name)
-    mesh = mounts[name]
-    normal, origin = board.link_T_board[:3, 2], board.link_T_board[:3, 3]
-    height = (mesh.vertices - origin) @ normal  # signed distance from the spec plane (m)
-    assert height.max() < 0.05 * MM
-    facing = mesh.face_normals @ normal > 0.9999
-    on_plane = np.all(np.abs(height[mesh.faces]) < 0.05 * MM, axis=1)
-    rim = (2 * DESIGN.plate_half(board)) ** 2 - (2 * DESIGN.recess_half(board)) ** 2
-    assert mesh.area_faces[facing & on_plane].sum() > 0.5 * rim, "the front face is mostly missing"
-    floor = np.all(np.abs(height[mesh.faces] + DESIGN.sheet_thickness) < 0.05 * MM, axis=1)
-    assert mesh.area_faces[facing & floor].sum() > 0.5 * (2 * DESIGN.recess_half(board)) ** 2, "no recess floor"
-
-
-def board_frame_solid(mesh: trimesh.Trimesh, board: BoardSpec) -> manifold3d.Manifold:
-    return transform(to_manifold(mesh), invert(board.link_T_board))
+    check_front_face_is_the_board_plane(mounts[name], so100.spec.board(name), DESIGN)
 
 
 @pytest.mark.parametrize("name", BOARDS)
 def test_recess_is_the_board_plus_its_clearance(name, mounts, so100):
-    """Halfway down the recess its edges lie at the board's half outline plus the clearance
-    (measured on each side where the rim is), nothing is inside it, and it has a floor."""
-    board = so100.spec.board(name)
-    solid = board_frame_solid(mounts[name], board)
-    section = solid.slice(-DESIGN.sheet_thickness / 2)
-    expected = board.outline / 2 + DESIGN.recess_clearance
-    measured = []
-    for axis in range(2):
-        for sign in (-1, 1):
-            lower, upper = [-0.001, -0.001], [0.001, 0.001]  # a 2 mm strip across the centre line...
-            lower[axis], upper[axis] = sorted((0.0, sign * (expected + DESIGN.rim + 0.001)))  # ...out to one side
-            strip = manifold3d.CrossSection.square((upper[0] - lower[0], upper[1] - lower[1])).translate(tuple(lower))
-            rim = section ^ strip
-            if rim.area() > 0:
-                bounds = rim.bounds()  # (x min, y min, x max, y max)
-                measured.append(bounds[axis] if sign > 0 else -bounds[axis + 2])
-    assert len(measured) >= 3, f"the rim is on only {len(measured)} sides"
-    assert np.allclose(measured, expected, atol=0.005 * MM), (np.array(measured) / MM, expected / MM)
-    inside = manifold3d.CrossSection.square((2 * expected - 0.0001, 2 * expected - 0.0001), center=True)
-    assert (section ^ inside).area() < 1e-8  # under 0.01 mm^2
-    floor = solid.slice(-DESIGN.sheet_thickness - 0.05 * MM)
-    assert (floor ^ inside).area() > 0.5 * inside.area()
+    check_recess_is_the_board_plus_its_clearance(mounts[name], so100.spec.board(name), DESIGN)
 
 
 @pytest.mark.parametrize("name", BOARDS)

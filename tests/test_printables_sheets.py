@@ -4,11 +4,15 @@ pixels against the spec."""
 
 import shutil
 import subprocess
+from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from fidex_graph.model.exoskeleton import ExoskeletonSpec
+from fidex_graph.model.objects import load_object
 from fidex_graph.vision.charuco import DEFAULT_CHARUCO, CharucoSpec, CharucoSpecError, parse_charuco_spec
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex.printables.sheets import PAPERS, write_board_sheets, write_charuco_sheet
@@ -33,55 +37,100 @@ def pdf_text(pdf) -> str:
     return subprocess.run(["pdftotext", "-layout", str(pdf), "-"], check=True, capture_output=True, text=True).stdout
 
 
-@pytest.fixture(scope="module", params=sorted(PAPERS))
+@dataclass(frozen=True)
+class Sheet:
+    spec: ExoskeletonSpec  # the boards printed
+    carrier: str  # what the labels call a board's link: "link", or "object"
+    paper: str
+    pdf: Path
+    pages: list[np.ndarray]  # rasterised at DPI
+    placements: list
+
+
+# The SO-100's boards on both papers, and each shipped object's (cube: every face's board) on one.
+SHEETS = [("so100", paper) for paper in sorted(PAPERS)] + [("puck", "a4"), ("cube", "letter")]
+
+
+@pytest.fixture(scope="module", params=SHEETS, ids=[f"{owner}-{paper}" for owner, paper in SHEETS])
 def board_pages(request, so100, tmp_path_factory):
-    folder = tmp_path_factory.mktemp(f"sheets_{request.param}")
-    pdf = folder / "boards.pdf"
-    notes = {board.name: [f"note for {board.name}"] for board in so100.spec.boards}
-    placements = write_board_sheets(pdf, so100.spec, so100.name, request.param, notes)
-    return request.param, pdf, rasterise(pdf), placements
+    owner, paper = request.param
+    spec, carrier = (so100.spec, "link") if owner == "so100" else (load_object(owner).fiducials, "object")
+    pdf = tmp_path_factory.mktemp(f"sheets_{owner}_{paper}") / "boards.pdf"
+    notes = {board.name: [f"note for {board.name}"] for board in spec.boards}
+    placements = write_board_sheets(pdf, spec, f"fidex boards — {owner}", paper, notes, carrier=carrier)
+    return Sheet(spec, carrier, paper, pdf, rasterise(pdf), placements)
 
 
-def test_every_spec_id_is_printed_once_and_no_other(board_pages, so100):
-    paper, _, pages, placements = board_pages
-    detector = make_detector(so100.spec)
-    found = [m.marker_id for page in pages for m in detect_markers(detector, page)]
-    expected = [i for board in so100.spec.boards for i in board.ids]
-    assert sorted(found) == sorted(expected), paper
-    assert len(pages) == max(p.page for p in placements) + 1
+def test_every_spec_id_is_printed_once_and_no_other(board_pages):
+    sheet = board_pages
+    found = [m.marker_id for page in sheet.pages for m in detect_markers(make_detector(sheet.spec), page)]
+    expected = [i for board in sheet.spec.boards for i in board.ids]
+    assert sorted(found) == sorted(expected), sheet.paper
+    assert len(sheet.pages) == max(p.page for p in sheet.placements) + 1
 
 
-def test_markers_are_spaced_at_the_spec_pitch(board_pages, so100):
+def test_markers_are_the_spec_size(board_pages):
+    """Each marker's black border, measured across its top row of modules and down its left column
+    as the ink poppler lays there (anti-aliased edges count by their darkness), is marker_length
+    long within 0.1 %. (The detector's corners sit up to a pixel inside the ink: the pitch is
+    measured from them, a marker's size from the ink.)"""
+    sheet = board_pages
+    lookup = sheet.spec.marker_lookup()
+    measured = set()
+    for page in sheet.pages:
+        darkness = 1.0 - page.astype(float) / 255.0
+        for marker in detect_markers(make_detector(sheet.spec), page):
+            board = sheet.spec.boards[lookup[marker.marker_id][0]]
+            side_px = board.marker_length * PX_PER_M
+            module_px = side_px / (sheet.spec.dictionary.markerSize + 2)
+            reach = int(0.4 * board.marker_separation * PX_PER_M)  # into the gap, short of any neighbour
+            top_left = marker.corners[0]
+            row = int(round(top_left[1] + module_px / 2))  # through the top border's modules
+            col = int(round(top_left[0] + module_px / 2))  # down the left border's
+            x0, y0 = int(top_left[0]) - reach, int(top_left[1]) - reach
+            width = darkness[row, x0:x0 + int(side_px) + 2 * reach].sum()
+            height = darkness[y0:y0 + int(side_px) + 2 * reach, col].sum()
+            assert abs(width / side_px - 1) < SCALE_TOLERANCE and abs(height / side_px - 1) < SCALE_TOLERANCE, \
+                (board.name, marker.marker_id, width / side_px, height / side_px)
+            measured.add(board.name)
+    assert measured == {board.name for board in sheet.spec.boards}
+
+
+def test_markers_are_spaced_at_the_spec_pitch(board_pages):
     """The marker centres of each board, fitted to its grid (row r, column c at (c, r) pitches,
     x right and y down as printed) by a least-squares similarity, lie one spec pitch apart
     within 0.1 %, in the right order (no turn or mirror), each within 1 px of its place.
 
     One pair alone is off by up to 0.16 %: poppler snaps each marker's edges to the 42 um
-    pixel grid; the fit over a board averages that out.
+    pixel grid; the fit over a board averages that out. A 2x2 board (the objects') has only
+    one pitch to fit over: there the bound is the snap itself, half a pixel at either centre,
+    1 px in 365 (0.27 %); test_markers_are_the_spec_size holds its markers to 0.1 %.
     """
-    paper, _, pages, _ = board_pages
-    detector = make_detector(so100.spec)
-    lookup = so100.spec.marker_lookup()
+    spec, paper = board_pages.spec, board_pages.paper
+    detector = make_detector(spec)
+    lookup = spec.marker_lookup()
     measured = set()
-    for page in pages:
+    for page in board_pages.pages:
         centres = {m.marker_id: m.corners.mean(axis=0) for m in detect_markers(detector, page)}
         for index in {lookup[i][0] for i in centres}:
-            board = so100.spec.boards[index]
+            board = spec.boards[index]
             grid = np.array([divmod(k, board.cols)[::-1] for k in range(len(board.ids))], float)  # (col, row)
             seen = np.array([centres[i] for i in board.ids])
             g, s = grid - grid.mean(axis=0), seen - seen.mean(axis=0)
             scale = np.sum(g * s) / np.sum(g * g)  # px per pitch, if the fit has no turn
             turn = np.sum(g[:, 0] * s[:, 1] - g[:, 1] * s[:, 0]) / np.sum(g * g)
             residual = np.linalg.norm(s - scale * g - turn * np.stack([-g[:, 1], g[:, 0]], axis=1), axis=1)
-            assert abs(scale / (board.pitch * PX_PER_M) - 1) < SCALE_TOLERANCE, (paper, board.name, scale)
+            one_pitch = min(board.rows, board.cols) == 2
+            tolerance = 1.0 / (board.pitch * PX_PER_M) if one_pitch else SCALE_TOLERANCE
+            assert abs(scale / (board.pitch * PX_PER_M) - 1) < tolerance, (paper, board.name, scale)
             assert abs(turn) < 1e-3 * scale and residual.max() < 1.0, (paper, board.name, turn, residual.max())
             measured.add(board.name)
-    assert measured == {board.name for board in so100.spec.boards}
+    assert measured == {board.name for board in spec.boards}
 
 
 def test_each_page_has_a_true_100_mm_ruler(board_pages):
     """The ruler's 0 and 100 mm ticks lie 100 mm apart at 600 dpi, within 0.1 %."""
-    for page in board_pages[2]:
+    for page in board_pages.pages:
         assert abs(measure_ruler_mm(page) - 100.0) < 0.1
 
 
@@ -97,12 +146,11 @@ def measure_ruler_mm(page: np.ndarray) -> float:
     return (ticks[-1].mean() - ticks[0].mean()) / PX_PER_M * 1e3
 
 
-def test_labels_say_what_each_board_is(board_pages, so100):
-    _, pdf, _, _ = board_pages
-    text = " ".join(pdf_text(pdf).split())
+def test_labels_say_what_each_board_is(board_pages):
+    text = " ".join(pdf_text(board_pages.pdf).split())
     assert "PRINT AT 100 %" in text
-    for board in so100.spec.boards:
-        assert f"{board.name} · link {board.link} · ids {board.ids[0]}–{board.ids[-1]}" in text
+    for board in board_pages.spec.boards:
+        assert f"{board.name} · {board_pages.carrier} {board.link} · ids {board.ids[0]}–{board.ids[-1]}" in text
         assert f"note for {board.name}" in text
         assert f"cut {board.outline * 1e3:.1f} mm square" in text
 

@@ -34,7 +34,7 @@ COMMANDS = {  # name: (module, help), in the order `fidex --help` lists them
     "certs": ("fidex.tools.certs_command",
               "make a CA and one TLS certificate per process for a secured deployment (--secure DIR)"),
     "printables": ("fidex.tools.printables_command",
-                   "board sheets (PDF), mounts (STL, 3MF) and the ChArUco sheet for a robot"),
+                   "board sheets (PDF), mounts (STL, 3MF) and the ChArUco sheet for a robot; objects' solids"),
     "intrinsics": ("fidex.tools.intrinsics_command",
                    "camera intrinsics from views of the ChArUco board (OpenCV and ROS YAML)"),
     "design": ("fidex.tools.design_command", "propose where an arm's boards go (writes an exoskeleton.toml)"),

@@ -1,5 +1,8 @@
 """Open an arm device by backend name; each backend's modules are imported only when it is chosen.
 
+The feetech and lerobot backends read LeRobot's angles; open_device returns them through the
+robot's `[lerobot]` map (fidex.service.actuator.urdf_frame), in the URDF's frame like the others.
+
 - feetech: port; calibration (a LeRobot calibration file) or robot_id (LeRobot's robot id, for its
   file at LeRobot's default place); baudrate; write_calibration (write the file into the servos);
   reply_timeout_ms.
@@ -17,6 +20,7 @@ from pathlib import Path
 from fidex_graph.model.robots import Robot
 from fidex.service.actuator.device import ArmDevice
 from fidex.service.actuator.lerobot_calibration import calibration_path, load_calibration
+from fidex.service.actuator.urdf_frame import InUrdfFrame
 
 
 class BackendError(ValueError):
@@ -35,16 +39,23 @@ def _feetech(robot: Robot, *, port: str, calibration: str | Path | None = None, 
     if (calibration is None) == (robot_id is None):
         raise BackendError("feetech: give exactly one of calibration (a file) and robot_id (LeRobot's robot id)")
     path = Path(calibration) if calibration is not None else calibration_path(robot_id)
-    return FeetechArm(port, load_calibration(path), robot.facts.motor_ids, baudrate=baudrate or DEFAULT_BAUDRATE,
-                      write_calibration=write_calibration,
-                      reply_timeout_ms=reply_timeout_ms or DEFAULT_REPLY_TIMEOUT_MS)
+    return _in_urdf_frame(robot, "feetech", FeetechArm(
+        port, load_calibration(path), robot.facts.motor_ids, baudrate=baudrate or DEFAULT_BAUDRATE,
+        write_calibration=write_calibration, reply_timeout_ms=reply_timeout_ms or DEFAULT_REPLY_TIMEOUT_MS))
 
 
 def _lerobot(robot: Robot, *, port: str, robot_id: str, calibration_dir: str | Path | None = None) -> ArmDevice:
     from fidex.service.actuator.lerobot_backend import so_follower_arm
 
-    return so_follower_arm(port, robot_id, robot.facts.motor_ids,
-                           None if calibration_dir is None else Path(calibration_dir))
+    return _in_urdf_frame(robot, "lerobot", so_follower_arm(port, robot_id, robot.facts.motor_ids,
+                                                            None if calibration_dir is None else Path(calibration_dir)))
+
+
+def _in_urdf_frame(robot: Robot, backend: str, device: ArmDevice) -> ArmDevice:
+    if robot.facts.lerobot_map is None:
+        raise BackendError(f"backend {backend!r} reads LeRobot's angles, and {robot.name}'s robot.toml has no "
+                           "[lerobot] map to turn them into the URDF's (docs/robot-toml.md)")
+    return InUrdfFrame(device, robot.facts.lerobot_map)
 
 
 def _sim(robot: Robot, *, world) -> ArmDevice:

@@ -40,7 +40,6 @@ import numpy as np
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, FrameEstimate
-from fidex_graph.model.meshes import MeshError, load_link_meshes
 from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert, transform_points
@@ -193,6 +192,8 @@ class RerunView:
     def _log_scene(self) -> None:
         rr, rec = self._rr, self.recording
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        from fidex_graph.model.meshes import MeshError, load_link_meshes  # trimesh: ~1 s, only with a view
+
         try:
             meshes = load_link_meshes(self.robot)
         except MeshError as err:

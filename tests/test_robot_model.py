@@ -217,6 +217,41 @@ def test_rejects_prismatic_joints(tmp_path):
         RobotModel.from_urdf(path)
 
 
+@pytest.mark.parametrize("body, message", [
+    ('<link name="a"/><link name="b"/><joint name="j" type="revolute"><child link="b"/></joint>',
+     r"joint 'j' has no <parent link=\.\.\.>"),
+    ('<link name="a"/><link name="b"/><joint name="j" type="revolute"><parent link="a"/><child link="b"/>'
+     '<origin xyz="1 2"/></joint>', r"joint 'j': <origin xyz> must be three finite numbers, not '1 2'"),
+    ('<link name="a"/><link name="b"/><joint name="j" type="revolute"><parent link="a"/><child link="b"/>'
+     '<axis xyz="0 nan 1"/></joint>', r"<axis xyz> must be three finite numbers"),
+    ('<link name="a"/><link name="b"/><joint name="j" type="revolute"><parent link="a"/><child link="b"/>'
+     '<limit lower="low"/></joint>', r"joint 'j': <limit lower> is not a number"),
+    ('<link/>', r"a <link> has no name"),
+])
+def test_a_malformed_joint_is_one_line_naming_it(tmp_path, body, message):
+    with pytest.raises(RobotModelError, match=message):
+        RobotModel.from_urdf(write_urdf(tmp_path, body))
+
+
+def test_a_file_that_is_not_a_robot_is_refused(tmp_path):
+    path = tmp_path / "robot.urdf"
+    path.write_text("<sdf/>")
+    with pytest.raises(RobotModelError, match="root element is <sdf>"):
+        RobotModel.from_urdf(path)
+
+
+def test_the_estimator_starts_without_importing_the_meshes():
+    """trimesh and yourdfpy (with scipy) take about a second to import: a restarted estimator
+    must not wait for them (docs/reliability.md)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, fidex.tools.serve_command, fidex_graph.model; "
+            "from fidex_graph.model.robots import load_robot; load_robot('so100'); "
+            "print(sorted({'trimesh', 'yourdfpy', 'scipy'} & set(sys.modules)))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+
+
 def test_rejects_two_roots(tmp_path):
     path = write_urdf(tmp_path, '<link name="a"/><link name="b"/><link name="c"/>'
                       '<joint name="j" type="revolute"><parent link="a"/><child link="b"/>'

@@ -9,7 +9,6 @@ layer of fidex_graph.
 """
 
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec, SpecError, load_spec
-from fidex_graph.model.meshes import load_link_meshes
 from fidex_graph.model.objects import ObjectSpec, UnknownObjectError, available_objects, load_object, load_objects
 from fidex_graph.model.robot_facts import RobotFacts
 from fidex_graph.model.robot_model import RobotModel, RobotModelError
@@ -18,3 +17,10 @@ from fidex_graph.model.robots import Robot, UnknownRobotError, available_robots,
 __all__ = ["BoardSpec", "ExoskeletonSpec", "ObjectSpec", "Robot", "RobotFacts", "RobotModel", "RobotModelError",
            "SpecError", "UnknownObjectError", "UnknownRobotError", "available_objects", "available_robots",
            "load_bare_robot", "load_link_meshes", "load_object", "load_objects", "load_robot", "load_spec"]
+
+
+def __getattr__(name: str):
+    if name == "load_link_meshes":  # imported on use: an estimator needs no meshes
+        from fidex_graph.model.meshes import load_link_meshes
+        return load_link_meshes
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,8 +2,8 @@
 
 Each revolute joint places its child at `parent_T_child_zero` and then rotates it about
 `axis` (child frame, unit vector) by the joint angle, at the child origin — the URDF and
-MuJoCo convention. yourdfpy reads the file; forward kinematics is our own code so the
-estimator can take analytic derivatives.
+MuJoCo convention. The file is read with lxml (`_read_urdf`); forward kinematics is our own code
+so the estimator can take analytic derivatives.
 
 Fixed joints are folded away: a link hung from its parent by a fixed joint is a `FixedFrame`
 of the nearest "body" above it (the root or a revolute joint's child) at a constant
@@ -18,10 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yourdfpy
 from lxml import etree
 
-from fidex_graph.model.transforms import axis_angle_to_matrix, skew, transform_points
+from fidex_graph.model.transforms import axis_angle_to_matrix, skew, transform_from_xyz_rpy, transform_points
 
 
 class RobotModelError(ValueError):
@@ -73,30 +72,77 @@ class Kinematics:
         return np.concatenate([self.base_axes, np.cross(self.base_origins, self.base_axes)], axis=1)
 
 
-def _origin(joint: yourdfpy.Joint, path: Path) -> np.ndarray:
-    """A joint's child pose in its parent (4x4, m) at zero angle."""
-    origin = np.eye(4) if joint.origin is None else np.array(joint.origin, float)
-    if origin.shape != (4, 4) or not np.all(np.isfinite(origin)):
-        raise RobotModelError(f"{path}: joint {joint.name!r} has a non-finite origin")
-    return origin
+@dataclass(frozen=True)
+class _UrdfJoint:
+    """A URDF <joint> as the kinematic model needs it."""
+
+    name: str
+    type: str
+    parent: str
+    child: str
+    origin: np.ndarray  # 4x4, the child's pose in the parent at zero angle (m)
+    axis: np.ndarray  # (3,) in the child frame
+    lower: float  # rad; -inf when the URDF gives none
+    upper: float  # rad; +inf when the URDF gives none
 
 
-def _load_urdf(path: Path) -> yourdfpy.URDF:
-    """yourdfpy's URDF, or RobotModelError with one line.
+def _read_urdf(path: Path) -> tuple[str, list[str], list[_UrdfJoint]]:
+    """The robot's name, its links and its joints from a URDF, or RobotModelError with one line.
 
-    The XML is parsed strictly first: given malformed XML, yourdfpy logs errors and retries with a
-    recovering parser that can yield a half-read robot.
+    Read with lxml here rather than yourdfpy, which imports trimesh and scipy (about a second, the
+    most of an estimator's start: docs/reliability.md); yourdfpy reads the meshes (meshes.py), and
+    tests check this reading against its forward kinematics. Strict XML, no entities, no network.
     """
     try:
-        etree.parse(str(path), etree.XMLParser(resolve_entities=False, no_network=True))
+        root = etree.parse(str(path), etree.XMLParser(resolve_entities=False, no_network=True)).getroot()
     except (OSError, etree.XMLSyntaxError) as err:
         raise RobotModelError(f"{path}: not a URDF (XML: {' '.join(str(err).split())})") from None
-    try:
-        with np.errstate(all="ignore"):  # non-finite origins are refused by the caller, not warned about
-            return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
-    except Exception as err:  # yourdfpy raises whatever its element parsers hit (KeyError, TypeError, ValueError...)
-        raise RobotModelError(f"{path}: not a URDF yourdfpy can read ({type(err).__name__}: "
-                              f"{' '.join(str(err).split())[:200]})") from None
+    if root.tag != "robot":
+        raise RobotModelError(f"{path}: not a URDF (its root element is <{root.tag}>, not <robot>)")
+    links = [_name(element, "link", path) for element in root.findall("link")]
+    return root.get("name", path.stem), links, [_joint(element, path) for element in root.findall("joint")]
+
+
+def _name(element, what: str, path: Path) -> str:
+    name = element.get("name")
+    if not name:
+        raise RobotModelError(f"{path}: a <{what}> has no name")
+    return name
+
+
+def _joint(element, path: Path) -> _UrdfJoint:
+    name = _name(element, "joint", path)
+    where = f"{path}: joint {name!r}"
+
+    def link_of(tag: str) -> str:
+        child = element.find(tag)
+        if child is None or not child.get("link"):
+            raise RobotModelError(f"{where} has no <{tag} link=...>")
+        return child.get("link")
+
+    def numbers(tag: str, attribute: str, default: str) -> np.ndarray:
+        child = element.find(tag)
+        text = default if child is None else child.get(attribute, default)
+        try:
+            values = np.array([float(v) for v in text.split()])
+        except ValueError:
+            values = np.array([])
+        if values.shape != (3,) or not np.all(np.isfinite(values)):
+            raise RobotModelError(f"{where}: <{tag} {attribute}> must be three finite numbers, not {text!r}")
+        return values
+
+    def bound(attribute: str, unbounded: float) -> float:
+        limit = element.find("limit")
+        if limit is None or limit.get(attribute) is None:
+            return unbounded
+        try:
+            return float(limit.get(attribute))
+        except ValueError:
+            raise RobotModelError(f"{where}: <limit {attribute}> is not a number") from None
+
+    origin = transform_from_xyz_rpy(numbers("origin", "xyz", "0 0 0"), numbers("origin", "rpy", "0 0 0"))
+    return _UrdfJoint(name, element.get("type", ""), link_of("parent"), link_of("child"), origin,
+                      numbers("axis", "xyz", "1 0 0"), bound("lower", -np.inf), bound("upper", np.inf))
 
 
 class RobotModel:
@@ -120,22 +166,23 @@ class RobotModel:
 
     @classmethod
     def from_urdf(cls, path: Path) -> "RobotModel":
-        urdf = _load_urdf(Path(path))
+        path = Path(path)
+        robot_name, links, urdf_joints = _read_urdf(path)
         by_child = {}
-        for joint in urdf.robot.joints:
+        for joint in urdf_joints:
             if joint.type not in ("revolute", "continuous", "fixed"):
                 raise RobotModelError(f"{path}: joint {joint.name!r} is {joint.type}; only revolute and fixed "
                                       "joints are supported")
             if joint.child in by_child:
                 raise RobotModelError(f"{path}: link {joint.child!r} has two parent joints")
             by_child[joint.child] = joint
-        roots = [link.name for link in urdf.robot.links if link.name not in by_child]
+        roots = [link for link in links if link not in by_child]
         if len(roots) != 1:
             raise RobotModelError(f"{path}: expected one root link, found {roots}")
         ordered, frontier = [], [roots[0]]
         while frontier:  # breadth-first, so every joint comes after its parent's joint
             parent = frontier.pop(0)
-            for joint in urdf.robot.joints:
+            for joint in urdf_joints:
                 if joint.parent == parent:
                     ordered.append(joint)
                     frontier.append(joint.child)
@@ -145,24 +192,21 @@ class RobotModel:
         body_of, body_T = {roots[0]: roots[0]}, {roots[0]: np.eye(4)}
         joints, frames = [], []
         for joint in ordered:
-            origin = _origin(joint, path)
+            origin = joint.origin
             if joint.type == "fixed":
                 body_of[joint.child] = body_of[joint.parent]
                 body_T[joint.child] = body_T[joint.parent] @ origin
                 frames.append(FixedFrame(joint.child, body_of[joint.child], body_T[joint.child]))
                 continue
-            axis = np.array(joint.axis, float)
-            limit = joint.limit
-            lower = -np.inf if limit is None or limit.lower is None else float(limit.lower)
-            upper = np.inf if limit is None or limit.upper is None else float(limit.upper)
-            if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
+            axis, lower, upper = joint.axis, joint.lower, joint.upper
+            if np.linalg.norm(axis) < 1e-9:
                 raise RobotModelError(f"{path}: joint {joint.name!r} needs a finite, non-zero axis")
             if np.isnan(lower) or np.isnan(upper) or not lower <= upper:
                 raise RobotModelError(f"{path}: joint {joint.name!r} has limits {lower}..{upper}: lower must be <= upper")
             body_of[joint.child], body_T[joint.child] = joint.child, np.eye(4)
             joints.append(Joint(joint.name, body_of[joint.parent], joint.child, body_T[joint.parent] @ origin,
                                 axis / np.linalg.norm(axis), lower, upper))
-        return cls(urdf.robot.name, roots[0], tuple(joints), tuple(frames))
+        return cls(robot_name, roots[0], tuple(joints), tuple(frames))
 
     def body_of(self, link: str) -> str:
         """The link `link` moves with: itself, or for a fixed frame the body it hangs from."""

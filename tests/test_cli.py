@@ -65,6 +65,37 @@ def test_images_with_camera_and_encoders(capsys, scene_files, so100):
         assert np.linalg.norm(base_T_camera[:3, 3] - scene.base_T_camera[:3, 3]) < 0.005
 
 
+def test_objects_are_located_in_the_base_frame(capsys, so100, tmp_path):
+    # The puck and the cube on the table in a rendered photo: their poses against the truth, within
+    # their sigmas' reach; an object asked for but not in view is absent.
+    from fidex_graph.model.objects import load_object
+    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+
+    rng = np.random.default_rng(13)
+    scene = sample_scene(so100, rng)
+    table = so100.facts.base_p_workspace.copy()
+    placed = {}
+    for name, offset, yaw in (("puck", (0.04, -0.05), 0.4), ("cube", (-0.04, 0.05), -0.9)):
+        spec = load_object(name)
+        xyz = table + np.array([*offset, 0.0])
+        xyz[2] = so100.facts.mounting_plane_z + spec.shape.height / 2
+        placed[name] = (spec, make_transform(rpy_to_matrix([0.0, 0.0, yaw]), xyz))
+    path, camera = tmp_path / "objects.png", tmp_path / "camera.yaml"
+    cv2.imwrite(str(path), render_scene(so100, scene, rng, objects=list(placed.values())))
+    save_camera_yaml(camera, scene.camera)
+    code, rows, err = run(capsys, path, "--camera", camera, "--objects", "all")
+    assert code == 0, err
+    located = rows[0]["objects"]
+    assert set(located) == {"puck", "cube"}, (rows[0]["markers_detected"], located.keys())
+    for name, (spec, truth) in placed.items():
+        base_T_object = np.array(located[name]["base_T_object"])
+        sigma_m = np.array(located[name]["sigmas"]["translation_m"])
+        assert np.linalg.norm(base_T_object[:3, 3] - truth[:3, 3]) < max(0.005, 4 * np.linalg.norm(sigma_m)), name
+        assert located[name]["markers"] >= 2
+    code, _, err = run(capsys, path, "--camera", camera, "--objects", "marble")
+    assert code == 2 and err.count("\n") == 1 and "unknown object 'marble'" in err
+
+
 def test_uncalibrated_photo_estimates_focal_and_says_degraded(capsys, scene_files):
     paths, _, _, _ = scene_files
     code, rows, _ = run(capsys, paths[0])

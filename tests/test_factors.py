@@ -6,7 +6,8 @@ import pytest
 
 from fidex_graph.graph import keys
 from fidex_graph.vision.board_observation import BoardObservation
-from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, corner_residual, corner_setup,
+from fidex_graph.graph.factors import (KinematicsCache, PosePriorSetup, body_corner_residual, corner_residual,
+                                       corner_setup, make_body_corner_factor,
                                        huber_loss_blocks, huber_weighted_blocks, huber_whitened_norm,
                                        joint_limit_residual, make_corner_factor, make_joint_limit_factor,
                                        make_pose_prior_factor, pose_prior_residuals)
@@ -76,6 +77,48 @@ def test_corner_jacobians(so100, board_names, focal, shift):
     for j in range(6):
         rows_moved = np.repeat([model.depends_on(o.board.link)[j] for o in observations], [8 * 4] * len(observations))
         assert np.all(analytic[~rows_moved, 6 + j] == 0)
+
+
+@pytest.mark.parametrize("focal,shift", [(None, None), (None, 0.6), (880.0, -0.3)])
+def test_body_corner_jacobians(focal, shift):
+    # The cube's five boards on one free body, at a random pose in front of a random camera.
+    from fidex_graph.model.objects import load_object
+
+    rng = np.random.default_rng(5)
+    observations = [observation_for(board, rng=rng) for board in load_object("cube").boards]
+    base_T_body = random_pose(rng, 0.3)
+    base_T_camera = camera_facing(base_T_body[:3, 3])
+    setup = corner_setup(None, observations, sigma_px=0.5, huber_k=4.5,
+                         camera_matrix=np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]),
+                         estimate_focal=focal is not None, model_shift=shift is not None)
+    extra = [v for v in (focal, shift) if v is not None]
+
+    def residual(x):
+        camera = gtsam.Pose3(base_T_camera).retract(x[:6]).matrix()
+        body = gtsam.Pose3(base_T_body).retract(x[6:12]).matrix()
+        moved = np.array(extra) + x[12:]
+        return body_corner_residual(setup, camera, body, moved[0] if focal is not None else None,
+                                    moved[-1] if shift is not None else 0.0, False)[0].ravel()
+
+    numeric = numeric_jacobian(residual, np.zeros(12 + len(extra)), lambda x, dx: x + dx)
+    blocks, block_jacobians = body_corner_residual(setup, base_T_camera, base_T_body, focal, shift or 0.0, True)
+    np.testing.assert_allclose(block_jacobians.reshape(blocks.size, -1), numeric,
+                               atol=1e-4 * max(1, np.abs(numeric).max()))
+
+    # The gtsam factor gives the IRLS-weighted blocks of the same Jacobian, keys in order.
+    camera_key, body_key = keys.camera_key(), keys.object_key(0)
+    focal_key, shift_key = (keys.focal_key() if focal is not None else None), (
+        keys.shift_key() if shift is not None else None)
+    factor = make_body_corner_factor(setup, camera_key, body_key, focal_key, shift_key)
+    values = gtsam.Values()
+    values.insert(camera_key, gtsam.Pose3(base_T_camera))
+    values.insert(body_key, gtsam.Pose3(base_T_body))
+    for key, value in ((focal_key, focal), (shift_key, shift)):
+        if key is not None:
+            values.insert(key, value)
+    whitened = huber_weighted_blocks(blocks, block_jacobians, 4.5)[1].reshape(blocks.size, -1)
+    linear = factor.linearize(values)
+    np.testing.assert_allclose(np.hstack([linear.jacobian()[0]]), whitened, atol=1e-9)
 
 
 @pytest.mark.parametrize("board_names", [("shoulder",), ("gripper", "jaw"), ("base", "upper_arm", "wrist")])

@@ -19,6 +19,7 @@ from fidex_graph.vision.images import ImageError, read_image
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex_graph.recordings import RecordingError, read_encoders
 from fidex_graph.solve.report import frame_json
+from fidex_graph.model.objects import UnknownObjectError, load_objects
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.rerun_view import SPAWN_VIEWER, RerunUnavailable, RerunView
@@ -32,10 +33,15 @@ examples:
   fidex estimate photo.png                       uncalibrated camera: the focal length is estimated too
   fidex estimate *.png --camera cam.yaml --rerun run.rrd      also record a Rerun view (`rerun run.rrd`)
   fidex estimate *.png --rerun 127.0.0.1:9876    send it to a running Rerun viewer (bare --rerun spawns one)
+  fidex estimate photo.png --camera cam.yaml --objects puck,cube    also locate the marked objects
 
 --encoders takes a .json object {"shoulder_pan": 0.1, ...} (rad) applied to every image, or a
 .jsonl file with one such object per image, in order. Readings are angles under the current
 calibration: true angle = reading + offset, and the offsets are estimated.
+
+--objects NAMES (comma-separated, or all: robots/objects, docs/objects.md) locates each object seen
+in the robot's base frame from the same image and adds it under "objects" with its sigmas; an
+object not seen is absent.
 
 --rerun (pip install 'fidex[viz]') shows each image with the detected and reprojected corners, the
 robot's meshes posed by the estimate with the camera's frustum, and every joint's estimate with its
@@ -69,6 +75,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "miscalibrated encoders) and estimate it; prints the truth beside the estimate on stderr")
     parser.add_argument("--seed", type=int, default=16, help="scene seed for --demo (default: %(default)s)")
     parser.add_argument("--save-image", type=Path, metavar="PNG", help="with --demo, also write the rendered image")
+    parser.add_argument("--objects", metavar="NAMES", default="",
+                        help="objects to locate too: names under robots/objects, comma-separated, or all")
     parser.add_argument("--rerun", nargs="?", const=SPAWN_VIEWER, metavar="ADDRESS|FILE.rrd",
                         help="also show the estimates in Rerun: write FILE.rrd, send to a viewer at HOST:PORT, "
                         "or spawn a viewer when given alone")
@@ -98,7 +106,8 @@ def run(args) -> int:
         robot = load_robot(args.robot)
         camera = load_camera_yaml(args.camera) if args.camera else None
         encoders = read_encoders(args.encoders, len(args.images)) if args.encoders else None
-    except (UnknownRobotError, SpecError, RobotModelError, CameraError, RecordingError) as err:
+        objects = load_objects(args.objects, robot) if args.objects else ()
+    except (UnknownRobotError, UnknownObjectError, SpecError, RobotModelError, CameraError, RecordingError) as err:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 2
     config = EstimatorConfig.for_robot(robot, formulation=args.formulation, marker_corner_sigma_px=args.corner_sigma)
@@ -112,7 +121,7 @@ def run(args) -> int:
                 return 2
         if args.demo:
             return run_demo(robot, config, args, view)
-        return estimate_images(robot, camera, config, args, encoders, view)
+        return estimate_images(robot, camera, config, args, encoders, view, objects)
 
 
 def open_view(robot, target: str | None, camera) -> RerunView:
@@ -122,8 +131,8 @@ def open_view(robot, target: str | None, camera) -> RerunView:
     return view
 
 
-def estimate_images(robot, camera, config: EstimatorConfig, args, encoders, view) -> int:
-    pipeline = FramePipeline(robot, camera, config, args.refinement)
+def estimate_images(robot, camera, config: EstimatorConfig, args, encoders, view, objects=()) -> int:
+    pipeline = FramePipeline(robot, camera, config, args.refinement, objects)
     failures = 0
     for index, path in enumerate(args.images):
         try:

@@ -125,9 +125,10 @@ class CornerFactorSetup:
     model_shift: bool
 
 
-def corner_setup(model: RobotModel, observations: list[BoardObservation], sigma_px: float,
+def corner_setup(model: RobotModel | None, observations: list[BoardObservation], sigma_px: float,
                  recovered_sigma_scale: float = 1.0, **kwargs) -> CornerFactorSetup:
-    """The image's corners as one factor's data; recovered markers get `recovered_sigma_scale` x sigma."""
+    """The image's corners as one factor's data; recovered markers get `recovered_sigma_scale` x sigma.
+    `model` None: the boards ride one free body (an object), which no joint moves."""
     links, link_p, depends, pixels = [], [], [], []
     recovered = np.concatenate([o.recovered for o in observations])
     sigmas = np.where(recovered, sigma_px * recovered_sigma_scale, sigma_px)
@@ -135,7 +136,8 @@ def corner_setup(model: RobotModel, observations: list[BoardObservation], sigma_
         board = observation.board
         link_p.append(transform_points(board.link_T_board, observation.board_p.reshape(-1, 3)).reshape(-1, 4, 3))
         links += [board.link] * len(observation.marker_ids)
-        depends.append(np.tile(model.depends_on(board.link), (4 * len(observation.marker_ids), 1)))
+        moved_by = model.depends_on(board.link) if model is not None else np.zeros(0, bool)
+        depends.append(np.tile(moved_by, (4 * len(observation.marker_ids), 1)))
         pixels.append(observation.pixels)
     distinct = tuple(dict.fromkeys(links))
     corner_link = np.repeat([distinct.index(link) for link in links], 4)
@@ -156,38 +158,72 @@ def corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, kinemat
     Jacobian columns: camera pose tangent (6), one per joint, then focal and shift when present
     (FrameKeys.marker_keys' order).
     """
-    camera_matrix = setup.camera_matrix.copy()
-    if focal is not None:
-        camera_matrix[0, 0] = camera_matrix[1, 1] = focal
-    n = len(setup.pixels)
-    # Straight to the camera frame: camera_T_link for each distinct link, gathered per corner.
-    camera_T_base = invert(base_T_camera)
-    camera_T_links = np.array([camera_T_base @ kinematics.base_T_link[link] for link in setup.links])
-    per_corner = camera_T_links[setup.corner_link]
-    camera_p = np.einsum("nij,nj->ni", per_corner[:, :3, :3], setup.link_p) + per_corner[:, :3, 3]
+    projection = _CornerProjection(setup, base_T_camera, kinematics.base_T_link, focal, shift, want_jacobians)
     if not want_jacobians:
-        predicted = project(camera_matrix, camera_p).reshape(n, 4, 2) + shift * setup.inward
-        return ((predicted - setup.pixels) / setup.sigma_px[:, None, None]).reshape(n, 8), None
-    pixel, d_pixel = project_with_jacobian(camera_matrix, camera_p)
-    predicted = pixel.reshape(n, 4, 2) + shift * setup.inward
-    residual = ((predicted - setup.pixels) / setup.sigma_px[:, None, None]).reshape(n, 8)
-
-    # d camera_p / d [pose tangent | joints], per point. A joint turns a point about its axis,
-    # which in the camera frame is the rotated axis through the rotated joint centre.
-    rotation = camera_T_base[:3, :3]
-    camera_axes = kinematics.base_axes @ rotation.T
+        return projection.residual, None
+    # A joint turns a point about its axis, which in the camera frame is the rotated axis through
+    # the rotated joint centre.
+    camera_T_base = projection.camera_T_base
+    camera_axes = kinematics.base_axes @ camera_T_base[:3, :3].T
     camera_origins = transform_points(camera_T_base, kinematics.base_origins)
-    d_joints = _turn_rates(camera_axes, camera_origins, camera_p) * setup.depends[:, None, :]
-    d_point = np.concatenate([skew_many(camera_p), -np.broadcast_to(np.eye(3), (len(camera_p), 3, 3)),
-                              d_joints], axis=2)
-    # Through the pinhole, written out: batched 2x3 products are slow in numpy.
-    columns = [_project_derivative(d_pixel, d_point)]
-    if focal is not None:
-        columns.append(normalized(camera_p)[:, :, None])
-    if setup.model_shift:
-        columns.append(setup.inward.reshape(-1, 2, 1))
-    d_predicted = np.concatenate(columns, axis=2) if len(columns) > 1 else columns[0]
-    return residual, d_predicted.reshape(n, 8, -1) / setup.sigma_px[:, None, None]
+    d_joints = _turn_rates(camera_axes, camera_origins, projection.camera_p) * setup.depends[:, None, :]
+    return projection.residual, projection.jacobian(d_joints)
+
+
+def body_corner_residual(setup: CornerFactorSetup, base_T_camera: np.ndarray, base_T_body: np.ndarray,
+                         focal: float | None, shift: float, want_jacobians: bool):
+    """corner_residual for markers on one free rigid body (an object: `setup.links` is its one
+    body) whose pose `base_T_body` (4x4, m) is a variable. Jacobian columns: camera pose tangent
+    (6), body pose tangent (6, gtsam order: rotation then translation, right perturbation), then
+    focal and shift when present."""
+    projection = _CornerProjection(setup, base_T_camera, {setup.links[0]: base_T_body}, focal, shift, want_jacobians)
+    if not want_jacobians:
+        return projection.residual, None
+    # base_T_body Exp(xi) moves body point p by R (omega x p + v) in the base, R the body's rotation:
+    # in the camera frame, camera_R_body (-[p]x omega + v).
+    camera_R_body = projection.camera_T_base[:3, :3] @ base_T_body[:3, :3]
+    identity = np.broadcast_to(np.eye(3), (len(setup.link_p), 3, 3))
+    d_body = camera_R_body @ np.concatenate([-skew_many(setup.link_p), identity], axis=2)
+    return projection.residual, projection.jacobian(d_body)
+
+
+class _CornerProjection:
+    """The setup's corners projected at one camera pose and one pose per link: the whitened
+    residual, and the pieces every Jacobian of it shares."""
+
+    def __init__(self, setup: CornerFactorSetup, base_T_camera: np.ndarray, base_T_link: dict[str, np.ndarray],
+                 focal: float | None, shift: float, want_jacobians: bool):
+        self.setup, self.focal = setup, focal
+        camera_matrix = setup.camera_matrix.copy()
+        if focal is not None:
+            camera_matrix[0, 0] = camera_matrix[1, 1] = focal
+        n = len(setup.pixels)
+        # Straight to the camera frame: camera_T_link for each distinct link, gathered per corner.
+        self.camera_T_base = invert(base_T_camera)
+        camera_T_links = np.array([self.camera_T_base @ base_T_link[link] for link in setup.links])
+        per_corner = camera_T_links[setup.corner_link]
+        self.camera_p = np.einsum("nij,nj->ni", per_corner[:, :3, :3], setup.link_p) + per_corner[:, :3, 3]
+        if want_jacobians:
+            pixel, self.d_pixel = project_with_jacobian(camera_matrix, self.camera_p)
+        else:
+            pixel = project(camera_matrix, self.camera_p)
+        predicted = pixel.reshape(n, 4, 2) + shift * setup.inward
+        self.residual = ((predicted - setup.pixels) / setup.sigma_px[:, None, None]).reshape(n, 8)
+
+    def jacobian(self, d_point_variables: np.ndarray) -> np.ndarray:
+        """(n, 8, d): the camera pose's columns, those of d camera_p / d (the other variables)
+        (N, 3, k) through the pinhole, then focal and shift when the setup has them."""
+        setup, camera_p = self.setup, self.camera_p
+        d_point = np.concatenate([skew_many(camera_p), -np.broadcast_to(np.eye(3), (len(camera_p), 3, 3)),
+                                  d_point_variables], axis=2)
+        # Through the pinhole, written out: batched 2x3 products are slow in numpy.
+        columns = [_project_derivative(self.d_pixel, d_point)]
+        if self.focal is not None:
+            columns.append(normalized(camera_p)[:, :, None])
+        if setup.model_shift:
+            columns.append(setup.inward.reshape(-1, 2, 1))
+        d_predicted = np.concatenate(columns, axis=2) if len(columns) > 1 else columns[0]
+        return d_predicted.reshape(len(setup.pixels), 8, -1) / setup.sigma_px[:, None, None]
 
 
 def _turn_rates(axes: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -227,6 +263,28 @@ def make_corner_factor(cache: KinematicsCache, setup: CornerFactorSetup, camera:
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * len(setup.pixels)), factor_keys,
                               _robust_callback(read, residual, widths, setup.huber_k))
+
+
+def make_body_corner_factor(setup: CornerFactorSetup, camera: int, body: int, focal: int | None = None,
+                            shift: int | None = None) -> gtsam.CustomFactor:
+    """The corner factor of markers on one free rigid body (an object) on the camera pose, the
+    body's pose and, when the setup asks for them, the focal length and the corner shift."""
+    if setup.estimate_focal != (focal is not None) or setup.model_shift != (shift is not None) or len(setup.links) != 1:
+        raise ValueError("a body's corner setup has one body, and focal/shift keys as it models them")
+    extra_keys = [k for k in (focal, shift) if k is not None]
+
+    def read(values: gtsam.Values):
+        return (values.atPose3(camera).matrix(), values.atPose3(body).matrix(),
+                np.array([values.atDouble(key) for key in extra_keys]))
+
+    def residual(inputs, want_jacobians: bool):
+        base_T_camera, base_T_body, extra = inputs
+        focal_value = extra[0] if focal is not None else None
+        shift_value = extra[-1] if shift is not None else 0.0
+        return body_corner_residual(setup, base_T_camera, base_T_body, focal_value, shift_value, want_jacobians)
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * len(setup.pixels)), [camera, body, *extra_keys],
+                              _robust_callback(read, residual, [6, 6] + [1] * len(extra_keys), setup.huber_k))
 
 
 @dataclass(frozen=True)

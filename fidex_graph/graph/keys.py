@@ -10,6 +10,7 @@
 | k | reading scale j (rad per reading unit), when a recording's units are unknown | double | j |
 | f | focal length (px), only when the intrinsics are unknown | double | 0 |
 | s | inward corner shift of the detector (px) | double | frame |
+| b | base_T_object, an object's pose in the robot base frame | Pose3 | segment * MAX_OBJECTS + object |
 
 One image is frame 0 and segment 0 throughout, so `q3` is joint 3 of that image; in a
 recording `q1203` is frame 12's joint 3. A segment is a stretch of frames sharing one value
@@ -22,7 +23,8 @@ import gtsam
 
 MAX_JOINTS = 100  # joints per robot the frame-major indices leave room for
 # Tangent dimension of each kind of variable; every kind not listed is a double.
-DIMENSIONS = {"c": 6}
+DIMENSIONS = {"c": 6, "b": 6}
+MAX_OBJECTS = 1000  # objects per scene the segment-major indices leave room for
 
 
 def _indexed(letter: str, index: int, j: int) -> int:
@@ -61,6 +63,13 @@ def focal_key() -> int:
 
 def shift_key(frame: int = 0) -> int:
     return gtsam.symbol("s", frame)
+
+
+def object_key(index: int, segment: int = 0) -> int:
+    """Object `index` (its place in the caller's list of objects) in static stretch `segment`."""
+    if not 0 <= index < MAX_OBJECTS:
+        raise ValueError(f"object index {index} outside 0..{MAX_OBJECTS - 1}")
+    return gtsam.symbol("b", segment * MAX_OBJECTS + index)
 
 
 def dimension(key: int) -> int:

@@ -27,7 +27,10 @@ from fidex_graph.graph.frame_graph import (FORMULATIONS, FrameKeys, ImageData, M
 from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKERS, InitialGuess, kinematic_guesses,
                                               link_hypotheses)
 from fidex_graph.graph.reading_model import FrameReadings
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve.objects import (ObjectEstimate, ObjectFactor, add_object_factors, object_estimates,
+                                       objects_without_wrong_detections)
 from fidex_graph.solve.policy import (DEGRADED, FAILED, FOCAL_REASON, OK, judge, lm_params, without_markers,
                                       wrong_detections)
 
@@ -71,6 +74,7 @@ class FrameEstimate:
     # (2n, 2n) offsets then play, joint order: a lone solve given the calibration so far (FrameReadings)
     # sets it, for whoever fuses frames.
     calibration_covariance: np.ndarray | None = field(default=None, repr=False)
+    objects: dict[str, ObjectEstimate] = field(default_factory=dict)  # by name: the objects seen (solve/objects.py)
 
 
 @dataclass(frozen=True)
@@ -96,13 +100,15 @@ class _Problem:
 
 def estimate_frame(model: RobotModel, observations: list[BoardObservation], camera: CameraIntrinsics | None,
                    image_size: tuple[int, int], encoders: dict[str, float] | None = None,
-                   config: EstimatorConfig = EstimatorConfig(), known: FrameReadings | None = None) -> FrameEstimate:
+                   config: EstimatorConfig = EstimatorConfig(), known: FrameReadings | None = None,
+                   objects: dict[str, tuple[ObjectSpec, list[BoardObservation]]] | None = None) -> FrameEstimate:
     """Camera pose, joint angles and encoder offsets from one image's board observations.
 
     `camera` None means uncalibrated: the focal length joins the graph with the principal point
     at the image centre and no distortion. `encoders` maps joint name -> reading (rad). `known`:
     the calibration so far and each joint's side of the play, from a caller that follows the
-    readings (then the play is estimated too); without it every side is unknown.
+    readings (then the play is estimated too); without it every side is unknown. `objects`: name ->
+    (spec, board observations) of the objects seen, located in the same graph (solve/objects.py).
     """
     start = time.perf_counter()
     width, height = image_size
@@ -149,6 +155,8 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         problem = _problem(model, config, without_markers(observations, outliers), camera_matrix, estimate_focal,
                            readings, known)
         solutions.append(best := _solve(problem, best.as_guess()))
+    if objects and problem.formulation.finds_outlier_markers:
+        solutions.append(best := _with_objects(problem, best, objects))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)
     estimate.estimate_ms = _ms(start)
@@ -224,6 +232,8 @@ class _Solution:
     iterations: int
     converged: bool
     lm_ms: float
+    objects: list[ObjectFactor] = field(default_factory=list)
+    object_rejected: dict[str, list[int]] = field(default_factory=dict)
 
     @property
     def rms_sigmas(self) -> float:
@@ -250,14 +260,34 @@ def _solve(problem: _Problem, guess: InitialGuess) -> _Solution:
     add_weak_joint_priors(graph, frame_keys.joints, config)
     if problem.encoders is not None:
         add_encoder_factors(graph, values, frame_keys.joints, problem.encoders, guess.angles, config, problem.known)
+    return _optimised(graph, values, frame_keys, marker, config)
+
+
+def _optimised(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, frame_keys: FrameKeys, marker: MarkerFactor,
+               config: EstimatorConfig, **extra) -> _Solution:
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(config))
     start = time.perf_counter()
     result = optimizer.optimize()
     lm_ms = _ms(start)
     iterations = optimizer.iterations()
     return _Solution(result, graph, frame_keys, marker, optimizer.error(), marker.chi2(result), iterations,
-                     iterations < config.max_iterations, lm_ms)
+                     iterations < config.max_iterations, lm_ms, **extra)
 
+
+def _with_objects(problem: _Problem, best: _Solution, seen: dict[str, tuple[ObjectSpec, list[BoardObservation]]]
+                  ) -> _Solution:
+    """The robot's solution solved again with the objects' corners; once more without their wrong
+    detections, if any."""
+    rejected: dict[str, list[int]] = {}
+    while True:
+        graph, values = gtsam.NonlinearFactorGraph(best.graph), gtsam.Values(best.values)
+        added = add_object_factors(graph, values, seen, best.frame_keys, problem.image.camera_matrix, problem.config)
+        solution = _optimised(graph, values, best.frame_keys, best.marker, problem.config, objects=added,
+                              object_rejected=rejected)
+        kept, outliers = objects_without_wrong_detections(added, solution.values, problem.config, seen)
+        if not outliers or rejected:
+            return solution
+        seen, rejected = kept, outliers
 
 def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int],
             rivals: list[_Solution]) -> FrameEstimate:
@@ -311,6 +341,7 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
             estimate.play = dict(zip(names, [values.atDouble(k) for k in play_keys]))
             estimate.play_sigmas = {name: covariance.sigma(k) for name, k in zip(names, play_keys)}
             estimate.calibration_covariance = covariance.joint(offset_keys + play_keys)
+    estimate.objects = object_estimates(solution.objects, values, covariance.block, config, solution.object_rejected)
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate
 

@@ -9,17 +9,19 @@ tracker where the boards should be, to look again for markers the detector misse
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.vision.board_observation import BoardObservation, group_by_board
+from fidex_graph.vision.board_observation import BoardObservation, group_by_board, group_by_object
 from fidex_graph.vision.camera import CameraError, CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import MarkerDetection, detect_markers, make_detector
 from fidex_graph.graph.reading_model import FrameReadings
 from fidex_graph.solve.estimator import FrameEstimate, estimate_frame
 from fidex_graph.vision.guided_detection import expected_markers, guided_detect
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robots import Robot
 from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
 
@@ -32,6 +34,7 @@ class ImageObservations:
     observations: list[BoardObservation]  # the spec's markers by board, corners undistorted
     image_size: tuple[int, int]  # width, height (px)
     detect_ms: float
+    objects: dict[str, tuple[ObjectSpec, list[BoardObservation]]] = field(default_factory=dict)  # those seen, by name
 
 
 @dataclass(frozen=True)
@@ -48,11 +51,12 @@ class FramePipeline:
     """Holds what is reused across frames: robot, intrinsics, detector and settings."""
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig | None = None,
-                 refinement: str = "contour"):
+                 refinement: str = "contour", objects: Sequence[ObjectSpec] = ()):
         self.robot = robot
         self.camera = camera
         self.config = config or EstimatorConfig.for_robot(robot)  # the robot's offset priors (robot.toml)
         self.detector = make_detector(robot.spec, refinement)
+        self.objects = tuple(objects)  # located in each image too (fidex_graph.model.objects.load_objects)
 
     def observe(self, image: np.ndarray) -> ImageObservations:
         """Detect the markers of one BGR or grey image and sort them onto the boards."""
@@ -62,14 +66,15 @@ class FramePipeline:
             raise CameraError(f"image is {width}x{height} but the camera was calibrated at "
                               f"{self.camera.width}x{self.camera.height}")
         detections = detect_markers(self.detector, image)
+        objects = group_by_object(self.objects, detections, self._undistorting((width, height))) if self.objects else {}
         return ImageObservations(detections, self._grouped(detections, (width, height)), (width, height),
-                                 (time.perf_counter() - start) * 1e3)
+                                 (time.perf_counter() - start) * 1e3, objects)
 
     def estimate(self, seen: ImageObservations, encoders: dict[str, float] | None = None,
                  known: FrameReadings | None = None) -> FrameResult:
         """The image's estimate; `known` what a caller following the readings knows (estimate_frame)."""
         estimate = estimate_frame(self.robot.model, seen.observations, self.camera, seen.image_size, encoders,
-                                  self.config, known)
+                                  self.config, known, seen.objects)
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
                            observations=tuple(seen.observations))
 
@@ -78,8 +83,10 @@ class FramePipeline:
         return self.estimate(self.observe(image), encoders, known)
 
     def _grouped(self, detections: list[MarkerDetection], image_size: tuple[int, int]) -> list[BoardObservation]:
-        undistorting = self.camera if self.camera is not None else CameraIntrinsics.pinhole(1.0, *image_size)
-        return group_by_board(self.robot.spec, detections, undistorting)
+        return group_by_board(self.robot.spec, detections, self._undistorting(image_size))
+
+    def _undistorting(self, image_size: tuple[int, int]) -> CameraIntrinsics:
+        return self.camera if self.camera is not None else CameraIntrinsics.pinhole(1.0, *image_size)
 
 
 class TrackingPipeline(FramePipeline):
@@ -120,4 +127,4 @@ class TrackingPipeline(FramePipeline):
             return seen, 0
         detections = seen.detections + extra
         return ImageObservations(detections, self._grouped(detections, seen.image_size), seen.image_size,
-                                 seen.detect_ms + (time.perf_counter() - start) * 1e3), len(extra)
+                                 seen.detect_ms + (time.perf_counter() - start) * 1e3, seen.objects), len(extra)

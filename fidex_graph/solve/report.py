@@ -50,9 +50,23 @@ def frame_json(image: str, robot: str, result: FrameResult) -> dict:
     if estimate.offsets is not None:
         out["offsets"] = estimate.offsets
         out["offset_sigmas"] = estimate.offset_sigmas
+    if estimate.objects:
+        out["objects"] = {name: _object_json(located) for name, located in sorted(estimate.objects.items())}
     if estimate.smoothed:
         out.update(smoothed=True, predicted=estimate.predicted, lag_s=estimate.lag_s, guided_markers=result.guided_markers)
         if estimate.play is not None:
             out["play"] = estimate.play
             out["play_sigmas"] = estimate.play_sigmas
+    return out
+
+
+def _object_json(located) -> dict:
+    rotation, translation = located.sigmas
+    out = {"base_T_object": _matrix(located.base_T_object),
+           "sigmas": {"rotation_rad": rotation.tolist(), "translation_m": translation.tolist()},
+           "markers": located.markers, "boards": list(located.boards)}
+    if located.rejected_markers:
+        out["rejected_markers"] = list(located.rejected_markers)
+    if located.reasons:
+        out["reasons"] = list(located.reasons)
     return out

@@ -18,6 +18,7 @@ Only the board outlines and markers are drawn: the robot's own links occlude not
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
 
@@ -28,9 +29,10 @@ from fidex_graph.vision import board_visibility
 from fidex_graph.vision.board_visibility import board_marker_pixels, cos_view_angle, faces_camera
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.model.exoskeleton import BoardSpec
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.vision.projection import project
 from fidex_graph.model.robots import Robot
-from fidex_graph.model.transforms import axis_angle_to_matrix, make_transform, transform_points
+from fidex_graph.model.transforms import axis_angle_to_matrix, invert, make_transform, transform_points
 
 # The joint ranges scenes are drawn from, the arm's front and the point cameras look at are the
 # robot's (robot.toml: working_range_rad, workspace).
@@ -223,6 +225,19 @@ def project_corners(robot: Robot, scene: Scene) -> dict[int, np.ndarray]:
     return out
 
 
+def project_object_corners(spec: ObjectSpec, base_T_object: np.ndarray, base_T_camera: np.ndarray,
+                           camera: CameraIntrinsics) -> dict[int, np.ndarray]:
+    """Ground truth, as project_corners: marker id -> (4, 2) pixels of the object's visible markers
+    (on boards facing the camera, in front of it, fully inside the image; no occlusion)."""
+    camera_T_object = invert(base_T_camera) @ base_T_object
+    out = {}
+    for board in spec.boards:
+        camera_T_board = camera_T_object @ board.link_T_board
+        if faces_camera(camera_T_board):
+            out.update(board_marker_pixels(board, camera_T_board, camera))
+    return out
+
+
 # ---------------------------------------------------------------- rendering
 
 
@@ -374,8 +389,10 @@ def _add_sensor_noise(image: np.ndarray, std: float, rng: np.random.Generator) -
 
 
 def render_scene(robot: Robot, scene: Scene, rng: np.random.Generator, *, blur_sigma_px: float = 0.6,
-                 noise_std: float = 2.0, supersample: int = 4) -> np.ndarray:
-    """A photo-like BGR uint8 image (height, width, 3) of the scene's facing, unhidden boards.
+                 noise_std: float = 2.0, supersample: int = 4,
+                 objects: Sequence[tuple[ObjectSpec, np.ndarray]] = ()) -> np.ndarray:
+    """A photo-like BGR uint8 image (height, width, 3) of the scene's facing, unhidden boards, and
+    of the facing boards of `objects` ((spec, base_T_object) pairs) too.
 
     Boards are drawn far to near so nearer ones occlude farther ones; blur (sigma in px) and
     additive sensor noise (std in intensity units) are applied to the whole image.
@@ -388,12 +405,15 @@ def render_scene(robot: Robot, scene: Scene, rng: np.random.Generator, *, blur_s
     exposure = rng.uniform(0.7, 1.0)
     image = _background(camera, exposure, rng)
     poses = camera_T_boards(robot, scene)
-    drawn = [board for board in robot.spec.boards
-             if board.name not in scene.hidden_boards and faces_camera(poses[board.name])]
-    drawn.sort(key=lambda board: -np.linalg.norm(poses[board.name][:3, 3]))
-    for board in drawn:
-        paper_bgr, ink_bgr = _board_levels(cos_view_angle(poses[board.name]), exposure, rng)
-        raster = rasterize_board(board, poses[board.name], camera, robot.spec.dictionary, supersample)
+    drawn = [(board, poses[board.name]) for board in robot.spec.boards if board.name not in scene.hidden_boards]
+    for spec, base_T_object in objects:
+        camera_T_object = invert(scene.base_T_camera) @ base_T_object
+        drawn += [(board, camera_T_object @ board.link_T_board) for board in spec.boards]
+    drawn = [(board, pose) for board, pose in drawn if faces_camera(pose)]
+    drawn.sort(key=lambda entry: -np.linalg.norm(entry[1][:3, 3]))
+    for board, camera_T_board in drawn:
+        paper_bgr, ink_bgr = _board_levels(cos_view_angle(camera_T_board), exposure, rng)
+        raster = rasterize_board(board, camera_T_board, camera, robot.spec.dictionary, supersample)
         if raster is not None:
             _composite(image, raster, paper_bgr, ink_bgr)
     if blur_sigma_px > 0:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -10,6 +11,7 @@ import numpy as np
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.detection import MarkerDetection
 from fidex_graph.model.exoskeleton import BoardSpec, ExoskeletonSpec
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.vision.projection import project_with_jacobian
 from fidex_graph.model.transforms import make_transform, skew_many, transform_points
 
@@ -64,6 +66,18 @@ def group_by_board(spec: ExoskeletonSpec, detections: list[MarkerDetection],
         observations.append(BoardObservation(board, tuple(e[0] for e in entries), corners[[e[1] for e in entries]],
                                              pixels, np.array([e[3] for e in entries])))
     return observations
+
+
+def group_by_object(objects: Sequence[ObjectSpec], detections: list[MarkerDetection], camera: CameraIntrinsics
+                    ) -> dict[str, tuple[ObjectSpec, list[BoardObservation]]]:
+    """The detections of each object sorted onto its boards: name -> (spec, observations), for the
+    objects with at least one marker seen."""
+    out = {}
+    for spec in objects:
+        observations = group_by_board(spec.fiducials, detections, camera)
+        if observations:
+            out[spec.name] = (spec, observations)
+    return out
 
 
 def board_pose_hypotheses(observation: BoardObservation, camera_matrix: np.ndarray) -> list[PoseHypothesis]:

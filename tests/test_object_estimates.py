@@ -1,0 +1,102 @@
+"""Objects located by the per-frame estimate from projected corners (fidex_graph/solve/objects.py)."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from corner_scenes import corner_frame
+from fidex_graph.graph.config import EstimatorConfig
+from fidex_graph.model.objects import load_object
+from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+from fidex_graph.solve.estimator import estimate_frame
+from fidex_graph.synthetic.scenes import project_object_corners
+from fidex_graph.vision.board_observation import group_by_object
+from fidex_graph.vision.detection import MarkerDetection
+
+
+def on_the_table(robot, spec, rng):
+    """The object resting on the mounting plane near the middle of the arm's reach, turned at random."""
+    xyz = robot.facts.base_p_workspace + np.array([*rng.uniform(-0.05, 0.05, 2), 0.0])
+    xyz[2] = robot.facts.mounting_plane_z + spec.shape.height / 2
+    return make_transform(rpy_to_matrix([0.0, 0.0, rng.uniform(-np.pi, np.pi)]), xyz)
+
+
+def scene_with_objects(robot, seed, noise_px, names=("puck", "cube")):
+    """A corner frame of the robot with the objects on the table: (frame, true poses, seen objects)."""
+    rng = np.random.default_rng([seed, 40])
+    # Zero true offsets: the offset prior (mean 0) then biases nothing, and a noise-free scene is exact.
+    frame = corner_frame(robot, seed, noise_px=noise_px, min_markers_per_board=1, offset_scale_rad=0.0)
+    specs = [load_object(name) for name in names]
+    truth = {spec.name: on_the_table(robot, spec, rng) for spec in specs}
+    detections = [MarkerDetection(i, c + rng.normal(scale=noise_px, size=c.shape))
+                  for spec in specs for i, c in project_object_corners(
+                      spec, truth[spec.name], frame.scene.base_T_camera, frame.scene.camera).items()]
+    return frame, truth, group_by_object(specs, detections, frame.scene.camera)
+
+
+def solve(robot, frame, seen, **config):
+    camera = frame.scene.camera
+    return estimate_frame(robot.model, frame.observations, camera, (camera.width, camera.height), frame.encoders,
+                          EstimatorConfig.for_robot(robot, **config), objects=seen)
+
+
+def pose_error(estimated, true):
+    """(rotation rad, translation m) of true^-1 estimated: the tangent the covariance is in."""
+    error = gtsam.Pose3.Logmap(gtsam.Pose3(true).between(gtsam.Pose3(estimated)))
+    return error[:3], error[3:]
+
+
+def test_noise_free_objects_are_recovered_exactly(so100):
+    for seed in range(40):
+        frame, truth, seen = scene_with_objects(so100, seed, 0.0)
+        if len(seen) == 2:
+            break
+    estimate = solve(so100, frame, seen)
+    assert set(estimate.objects) == {"puck", "cube"}
+    for name, located in estimate.objects.items():
+        rotation, translation = pose_error(located.base_T_object, truth[name])
+        assert np.max(np.abs(rotation)) < 1e-6 and np.max(np.abs(translation)) < 1e-6, name
+        assert located.markers == sum(len(o.marker_ids) for o in seen[name][1])
+
+
+def test_object_errors_agree_with_their_sigmas(so100):
+    # Normalised errors over many noisy scenes: their spread is about one when the sigmas are honest.
+    normalised, cube_seen = [], 0
+    for seed in range(60):
+        frame, truth, seen = scene_with_objects(so100, seed, 0.3, names=("cube",))
+        if "cube" not in seen or sum(len(o.marker_ids) for o in seen["cube"][1]) < 8:
+            continue
+        located = solve(so100, frame, seen, marker_corner_sigma_px=0.3).objects["cube"]
+        error = np.concatenate(pose_error(located.base_T_object, truth["cube"]))
+        normalised.append(error / np.sqrt(np.diag(located.covariance)))
+        cube_seen += 1
+    assert cube_seen >= 15
+    spread = np.std(np.array(normalised), axis=0)
+    assert np.all(spread > 0.5) and np.all(spread < 1.6), spread
+
+
+def test_an_object_not_seen_is_absent_and_the_robot_is_unchanged(so100):
+    frame, truth, seen = scene_with_objects(so100, 3, 0.2)
+    alone = solve(so100, frame, {})
+    assert alone.objects == {}
+    with_objects = solve(so100, frame, seen)
+    for name in so100.model.joint_names:  # another body's corners move the robot's estimate very little
+        assert abs(with_objects.joints[name] - alone.joints[name]) < 3 * alone.joint_sigmas[name]
+
+
+def test_a_wrong_object_marker_is_rejected(so100):
+    for seed in range(40):
+        frame, truth, seen = scene_with_objects(so100, seed, 0.2, names=("cube",))
+        if "cube" in seen and sum(len(o.marker_ids) for o in seen["cube"][1]) >= 8:
+            break
+    spec, observations = seen["cube"]
+    board = max(observations, key=lambda o: len(o.marker_ids))
+    wrong = board.marker_ids[0]
+    moved = board.pixels.copy()
+    moved[0] += 25.0  # one marker 25 px off: a misread or a reflection
+    corrupted = [type(board)(board.board, board.marker_ids, board.board_p, moved, board.recovered)
+                 if o is board else o for o in observations]
+    located = solve(so100, frame, {"cube": (spec, corrupted)}).objects["cube"]
+    assert located.rejected_markers == [wrong]
+    rotation, translation = pose_error(located.base_T_object, truth["cube"])
+    assert np.linalg.norm(translation) < 2e-3

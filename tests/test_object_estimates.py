@@ -2,7 +2,6 @@
 
 import gtsam
 import numpy as np
-import pytest
 
 from corner_scenes import corner_frame
 from fidex_graph.graph.config import EstimatorConfig

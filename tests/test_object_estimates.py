@@ -99,3 +99,46 @@ def test_a_wrong_object_marker_is_rejected(so100):
     assert located.rejected_markers == [wrong]
     rotation, translation = pose_error(located.base_T_object, truth["cube"])
     assert np.linalg.norm(translation) < 2e-3
+
+
+def test_the_tracker_holds_a_static_object_and_reacquires_it_when_moved(so100):
+    """Objects through the fixed-lag tracker: one pose per static stretch, shared by the frames that
+    see it; the cube moved 3 cm halfway starts a new stretch at once; the errors stay within the
+    reported sigmas; an object the frame does not see is absent from its estimate."""
+    from fidex_graph.graph.config import TrackerConfig
+    from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
+    from fidex_graph.synthetic.recording import corner_recording
+    from fidex_graph.synthetic.scenes import sample_scene
+    from fidex_graph.synthetic.trajectories import waypoint_trajectory
+
+    rng = np.random.default_rng(23)
+    scene = sample_scene(so100, rng)
+    trajectory = waypoint_trajectory(so100, rng, 3.0, 30, seen_by=scene)
+    rec = corner_recording(so100, trajectory, scene, rng, noise_px=0.3)
+    cube = load_object("cube")
+    for attempt in range(50):  # a resting place in view
+        first = on_the_table(so100, cube, rng)
+        second = first.copy()
+        second[:2, 3] += [0.03, 0.0]
+        if all(len(project_object_corners(cube, pose, scene.base_T_camera, rec.camera)) >= 8 for pose in (first, second)):
+            break
+    tracker = FixedLagTracker(so100.model, rec.camera, (rec.camera.width, rec.camera.height),
+                              EstimatorConfig.for_robot(so100, marker_corner_sigma_px=0.3), TrackerConfig())
+    moved_at, errors, hidden_frame = len(rec.frames) // 2, {}, len(rec.frames) // 4
+    for k, frame in enumerate(rec.frames):
+        truth = first if k < moved_at else second
+        detections = [MarkerDetection(i, c + rng.normal(scale=0.3, size=c.shape)) for i, c in
+                      project_object_corners(cube, truth, scene.base_T_camera, rec.camera).items()]
+        seen = {} if k == hidden_frame else group_by_object([cube], detections, rec.camera)
+        estimate = tracker.update(TrackedFrame(frame.stamp, frame.observations, frame.readings, seen))
+        if k == hidden_frame:
+            assert "cube" not in estimate.objects
+            continue
+        located = estimate.objects["cube"]
+        errors[k] = np.linalg.norm(located.base_T_object[:3, 3] - truth[:3, 3])
+        if k > 10:
+            rotation, translation = pose_error(located.base_T_object, truth)
+            within = np.abs(np.concatenate([rotation, translation])) <= 4 * np.sqrt(np.diag(located.covariance))
+            assert within.all(), (k, rotation, translation, located.sigmas)
+    # The stretch's frames pool their corners; the move is taken up in its own frame, not dragged.
+    assert errors[moved_at - 1] < 5e-4 and errors[moved_at] < 5e-3 and errors[len(rec.frames) - 1] < 5e-4, errors

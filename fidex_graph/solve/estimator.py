@@ -29,7 +29,7 @@ from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKER
 from fidex_graph.graph.reading_model import FrameReadings
 from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robot_model import RobotModel
-from fidex_graph.solve.objects import (ObjectEstimate, ObjectFactor, add_object_factors, object_estimates,
+from fidex_graph.solve.objects import (ObjectEstimate, ObjectFactor, add_object_factors, located_object,
                                        objects_without_wrong_detections)
 from fidex_graph.solve.policy import (DEGRADED, FAILED, FOCAL_REASON, OK, judge, lm_params, without_markers,
                                       wrong_detections)
@@ -341,7 +341,10 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
             estimate.play = dict(zip(names, [values.atDouble(k) for k in play_keys]))
             estimate.play_sigmas = {name: covariance.sigma(k) for name, k in zip(names, play_keys)}
             estimate.calibration_covariance = covariance.joint(offset_keys + play_keys)
-    estimate.objects = object_estimates(solution.objects, values, covariance.block, config, solution.object_rejected)
+    estimate.objects = {entry.spec.name: located_object(values.atPose3(entry.key).matrix(), covariance.block(entry.key),
+                                                        entry.marker.observations, entry.rival_base_T_object,
+                                                        solution.object_rejected.get(entry.spec.name, []))
+                        for entry in solution.objects}
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate
 

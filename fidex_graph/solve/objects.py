@@ -66,42 +66,49 @@ def add_object_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     factor, added to `graph` and `values`; `seen` maps name -> (spec, its board observations)."""
     added = []
     for index, (name, (spec, observations)) in enumerate(sorted(seen.items())):
-        key = keys.object_key(index)
-        setup = corner_setup(None, observations, sigma_px=config.marker_corner_sigma_px,
-                             recovered_sigma_scale=config.recovered_corner_sigma_scale, huber_k=config.huber_k,
-                             camera_matrix=camera_matrix, estimate_focal=frame_keys.focal is not None,
-                             model_shift=frame_keys.shift is not None)
-        factor = make_body_corner_factor(setup, frame_keys.camera, key, frame_keys.focal, frame_keys.shift)
-        marker = MarkerFactor(factor, list(observations), 8)
-        starts = sorted(((marker.chi2(_with(values, key, start)), start) for start in
-                         _starts(values.atPose3(frame_keys.camera).matrix(), observations, camera_matrix)),
-                        key=lambda pair: pair[0])
-        values.insert(key, gtsam.Pose3(starts[0][1]))
-        graph.add(factor)
-        rival = starts[1][1] if len(starts) > 1 and (starts[1][0] - starts[0][0]) / 2 < AMBIGUITY_ERROR else None
-        added.append(ObjectFactor(spec, key, marker, rival))
+        entry = started_object(values, spec, observations, keys.object_key(index), frame_keys, camera_matrix, config)
+        graph.add(entry.marker.factor)
+        added.append(entry)
     return added
 
 
-def object_estimates(added: list[ObjectFactor], values: gtsam.Values, covariance_of, config: EstimatorConfig,
-                     rejected: dict[str, list[int]] | None = None) -> dict[str, ObjectEstimate]:
-    """The objects' poses at the solution `values`; `covariance_of(key)` gives a variable's 6x6
-    marginal covariance there."""
-    out = {}
-    for entry in added:
-        base_T_object = values.atPose3(entry.key).matrix()
-        covariance = np.array(covariance_of(entry.key))
-        reasons = []
-        if entry.rival_base_T_object is not None:
-            turn = gtsam.Rot3.Logmap(gtsam.Rot3(base_T_object[:3, :3]).between(
-                gtsam.Rot3(entry.rival_base_T_object[:3, :3])))
-            covariance[:3, :3] += np.diag((turn / 2) ** 2)
-            reasons.append(AMBIGUOUS_REASON)
-        observations = entry.marker.observations
-        out[entry.spec.name] = ObjectEstimate(base_T_object, covariance, sum(len(o.marker_ids) for o in observations),
-                                              [o.board.name for o in observations],
-                                              (rejected or {}).get(entry.spec.name, []), reasons)
-    return out
+def object_marker_factor(observations: list[BoardObservation], key: int, frame_keys: FrameKeys,
+                         camera_matrix: np.ndarray, config: EstimatorConfig) -> MarkerFactor:
+    """The corner factor of an object's boards on its pose `key` and the frame's camera (and its
+    focal length and corner shift, when the frame has them)."""
+    setup = corner_setup(None, observations, sigma_px=config.marker_corner_sigma_px,
+                         recovered_sigma_scale=config.recovered_corner_sigma_scale, huber_k=config.huber_k,
+                         camera_matrix=camera_matrix, estimate_focal=frame_keys.focal is not None,
+                         model_shift=frame_keys.shift is not None)
+    factor = make_body_corner_factor(setup, frame_keys.camera, key, frame_keys.focal, frame_keys.shift)
+    return MarkerFactor(factor, list(observations), 8)
+
+
+def started_object(values: gtsam.Values, spec: ObjectSpec, observations: list[BoardObservation], key: int,
+                   frame_keys: FrameKeys, camera_matrix: np.ndarray, config: EstimatorConfig) -> ObjectFactor:
+    """A new pose variable `key` for the object, inserted into `values` (which hold the frame's
+    camera and shift) at the better-fitting of its best board's IPPE poses, with its corner factor
+    (not yet added to a graph)."""
+    marker = object_marker_factor(observations, key, frame_keys, camera_matrix, config)
+    starts = sorted(((marker.chi2(_with(values, key, start)), start) for start in
+                     _starts(values.atPose3(frame_keys.camera).matrix(), observations, camera_matrix)),
+                    key=lambda pair: pair[0])
+    values.insert(key, gtsam.Pose3(starts[0][1]))
+    rival = starts[1][1] if len(starts) > 1 and (starts[1][0] - starts[0][0]) / 2 < AMBIGUITY_ERROR else None
+    return ObjectFactor(spec, key, marker, rival)
+
+
+def located_object(base_T_object: np.ndarray, covariance: np.ndarray, observations: list[BoardObservation],
+                   rival_base_T_object: np.ndarray | None = None, rejected: list[int] = ()) -> ObjectEstimate:
+    """An object's estimate from its solved pose and 6x6 marginal covariance; with a rival start that
+    fit about as well, the rotation's variance grows by the square of half the turn between them."""
+    covariance, reasons = np.array(covariance, float), []
+    if rival_base_T_object is not None:
+        turn = gtsam.Rot3.Logmap(gtsam.Rot3(base_T_object[:3, :3]).between(gtsam.Rot3(rival_base_T_object[:3, :3])))
+        covariance[:3, :3] += np.diag((turn / 2) ** 2)
+        reasons.append(AMBIGUOUS_REASON)
+    return ObjectEstimate(np.array(base_T_object, float), covariance, sum(len(o.marker_ids) for o in observations),
+                          [o.board.name for o in observations], list(rejected), reasons)
 
 
 def objects_without_wrong_detections(added: list[ObjectFactor], values: gtsam.Values, config: EstimatorConfig,

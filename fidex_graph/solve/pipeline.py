@@ -94,8 +94,8 @@ class TrackingPipeline(FramePipeline):
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, image_size: tuple[int, int],
                  config: EstimatorConfig | None = None, tracking: TrackerConfig = TrackerConfig(),
-                 refinement: str = "contour", guided: bool = True):
-        super().__init__(robot, camera, config, refinement)
+                 refinement: str = "contour", guided: bool = True, objects: Sequence[ObjectSpec] = ()):
+        super().__init__(robot, camera, config, refinement, objects)
         self.tracker = FixedLagTracker(robot.model, camera, image_size, self.config, tracking)
         self.guided = guided
 
@@ -109,7 +109,7 @@ class TrackingPipeline(FramePipeline):
         another thread: it holds no state of the track)."""
         seen, guided = self.look_again(image, stamp, seen)
         self.last_observations = seen.observations  # what went into the track, guided markers included
-        estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders))
+        estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders, seen.objects))
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
                            guided, tuple(seen.observations))
 

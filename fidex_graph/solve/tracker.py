@@ -24,7 +24,7 @@ first frame, and the first after a gap longer than TrackerConfig.max_gap_s, star
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -39,7 +39,9 @@ from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, a
                                            add_marker_factor, add_weak_joint_priors)
 from fidex_graph.solve.policy import (CAMERA_SETTLED_M, FAILED, OK, borrowed_camera_covariance, borrowed_focal_sigma,
                                       judge_smoothed, regularised, without_markers, wrong_detections_in)
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve.objects import ObjectFactor, located_object, object_marker_factor, started_object
 from fidex_graph.graph.reading_model import (FrameReadings, PlaySide, ReadingModel, add_calibration,
                                              make_reading_factor, unknown_side_sigmas)
 from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
@@ -50,12 +52,12 @@ from fidex_graph.graph.window_smoother import WindowSmoother
 # per kind (keys' letters, fidex_graph.graph.keys; rad, m, px or rad/s), and a frame's second update
 # runs only when its first moved some variable that far. A joint's second-order error is about
 # f / z * lever * delta^2 / 2: at 1e-2 rad, a 0.4 m lever 0.5 m from a 900 px camera, 0.04 px, a
-# sixth of the corner noise. The camera, offsets and play are tighter: every frame of the window
-# has a factor on them, and at 3e-3 their second-order error is still ~0.01 px. The velocities and
+# sixth of the corner noise. The camera, the objects, offsets and play are tighter: every frame of
+# the window has a factor on them, and at 3e-3 their second-order error is still ~0.01 px. The velocities and
 # the corner shift enter only linear terms (the motion factor; the shift along fixed directions):
 # relinearising them changes nothing. Measured: docs/tracking.md, "The second update".
-RELINEARIZE_THRESHOLDS = {"c": (3e-3,) * 6, "o": 3e-3, "p": 3e-3, "q": 1e-2, "v": np.inf, "k": 1e-3, "f": 1e-3,
-                          "s": np.inf}
+RELINEARIZE_THRESHOLDS = {"c": (3e-3,) * 6, "b": (3e-3,) * 6, "o": 3e-3, "p": 3e-3, "q": 1e-2, "v": np.inf,
+                          "k": 1e-3, "f": 1e-3, "s": np.inf}
 
 # The lone solve is trusted over the track when its corners fit within this (RMS, sigmas).
 LONE_FIT_RMS_SIGMAS = 2.0
@@ -76,6 +78,8 @@ class TrackedFrame:
     stamp: float  # s, the image's capture time
     observations: list[BoardObservation]
     readings: dict[str, float] | None = None  # rad, true = reading + offset - play * side
+    # The objects seen: name -> (spec, board observations) (fidex_graph.vision.board_observation.group_by_object)
+    objects: dict[str, tuple[ObjectSpec, list[BoardObservation]]] = field(default_factory=dict)
 
 
 @dataclass
@@ -114,6 +118,14 @@ class _Segments:
 
 
 @dataclass
+class _ObjectTrack:
+    """An object's pose variable in its current static stretch (a shared variable of the window)."""
+
+    key: int
+    rival_base_T_object: np.ndarray | None  # its other start, when the two fit about as well
+
+
+@dataclass
 class _Reporting:
     """What the reports so far have seen, kept across restarts."""
 
@@ -144,6 +156,9 @@ class FixedLagTracker:
         self._window: WindowSmoother | None = None
         self._track: _Track | None = None
         self._segments: _Segments | None = None
+        self._objects: dict[str, _ObjectTrack] = {}  # the objects of this track, by name
+        self._object_stretches: dict[str, int] = {}  # by name: static stretches started, over every track
+        self._object_names: list[str] = []  # every object ever seen, in order: its key index
 
     # -------------------------------------------------------------- public
 
@@ -214,6 +229,7 @@ class FixedLagTracker:
         self._window = WindowSmoother(RELINEARIZE_THRESHOLDS)
         self._track = _Track(angles, frame.stamp, np.zeros(self._n), shift, frame.stamp)
         self._segments = _Segments(t, None, frame.stamp)
+        self._objects = {}
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(keys.camera_key(t), gtsam.Pose3(base_T_camera))
         factors.add(gtsam.PriorFactorPose3(keys.camera_key(t), gtsam.Pose3(base_T_camera),
@@ -232,6 +248,7 @@ class FixedLagTracker:
         if readings is not None or carried.calibration_mean is not None:
             self._add_calibration(factors, values, t)
         marker = self._add_frame(factors, values, t, frame, readings, angles, shift)
+        self._add_objects(factors, values, t, frame)
         self._update(factors, values, frame.stamp)
         kept = [r for r in lone.reasons if r.startswith("ambiguous")]
         return self._report(frame, t, reasons + kept, marker is not None, [])
@@ -288,7 +305,9 @@ class FixedLagTracker:
         self._add_motion(factors, values, t, dt)
         self._renew_shared(factors, values, frame.stamp, dt, t, readings is not None)
         added = self._add_frame(factors, values, t, frame, readings, predicted, self._track.shift_px)
+        objects = self._add_objects(factors, values, t, frame)
         self._update(factors, values, frame.stamp)
+        moved = self._reacquire_moved_objects(frame, t, objects)
         reasons: list[str] = []
         rejected: list[int] = []
         if added is not None:
@@ -317,9 +336,10 @@ class FixedLagTracker:
             return self._start(frame, readings, [BUMP_REASON])
         estimate = self._report(frame, t, reasons, added is not None, rejected)
         # A new static-camera segment leaves the old pose in the window tied to it by its walk alone;
-        # condensed at once, it goes (iSAM2 re-eliminating it later met an indeterminate system).
+        # condensed at once, it goes (iSAM2 re-eliminating it later met an indeterminate system). So
+        # does a moved object's old pose.
         new_segment = self.tracking.camera_motion == "static" and self._segments.camera == t
-        if new_segment or frame.stamp - self._window.started_at >= self.tracking.lag_s:
+        if new_segment or moved or frame.stamp - self._window.started_at >= self.tracking.lag_s:
             self._window = self._window.condensed(self._carried_forward(t))
         return estimate
 
@@ -406,6 +426,60 @@ class FixedLagTracker:
         self._update(replacement, gtsam.Values(), frame.stamp, [index])
         return marker
 
+    def _add_objects(self, factors, values, t: int, frame: TrackedFrame) -> list[tuple[str, int, ObjectFactor]]:
+        """Each seen object's corner factor on its pose in the current stretch, a new stretch started
+        from its boards for one not yet tracked; (name, position among `factors`, factor) each."""
+        added = []
+        for name, (spec, observations) in sorted(frame.objects.items()):
+            track = self._objects.get(name)
+            if track is None:
+                entry = self._started_object(values, t, spec, observations)
+            else:
+                marker = object_marker_factor(observations, track.key, self._frame_keys(t), self._image([]).camera_matrix,
+                                              self.config)
+                entry = ObjectFactor(spec, track.key, marker, track.rival_base_T_object)
+            factors.add(entry.marker.factor)
+            added.append((name, factors.size() - 1, entry))
+        return added
+
+    def _started_object(self, values, t: int, spec: ObjectSpec, observations: list[BoardObservation]) -> ObjectFactor:
+        """A new static stretch of the object: its pose from its boards through the current camera."""
+        if spec.name not in self._object_names:
+            self._object_names.append(spec.name)
+        stretch = self._object_stretches.get(spec.name, 0)
+        self._object_stretches[spec.name] = stretch + 1
+        key = keys.object_key(self._object_names.index(spec.name), stretch)
+        frame_keys = self._frame_keys(t)
+        context = gtsam.Values()  # what the starts are judged against: the camera, shift and focal now
+        context.insert(frame_keys.camera, values.atPose3(frame_keys.camera) if values.exists(frame_keys.camera)
+                       else gtsam.Pose3(self._camera_estimate()))
+        for extra in (frame_keys.shift, frame_keys.focal):
+            if extra is not None:
+                insert_double(context, extra, values.atDouble(extra) if values.exists(extra) else
+                              self._window.estimate(extra))
+        entry = started_object(context, spec, observations, key, frame_keys, self._image([]).camera_matrix, self.config)
+        values.insert(key, context.atPose3(key))
+        self._objects[spec.name] = _ObjectTrack(key, entry.rival_base_T_object)
+        return entry
+
+    def _reacquire_moved_objects(self, frame: TrackedFrame, t: int, added: list[tuple[str, int, ObjectFactor]]) -> bool:
+        """Objects whose corners no longer fit their stretch's pose have moved: each gets a new
+        stretch from this frame's boards, its factor moved there. Whether any moved."""
+        if not added:
+            return False
+        estimate = self._window.isam.calculateEstimate()
+        moved = [(name, position, entry) for name, position, entry in added
+                 if np.sqrt(entry.marker.chi2(estimate) / entry.marker.rows) > self.tracking.refit_rms_sigmas]
+        if not moved:
+            return False
+        factors, values, removed = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        for name, position, entry in moved:
+            removed.append(self._window.new_factor_index(position))
+            started = self._started_object(values, t, entry.spec, entry.marker.observations)
+            factors.add(started.marker.factor)
+        self._update(factors, values, frame.stamp, removed)
+        return True
+
     def _camera_moved(self, lone: FrameEstimate) -> bool:
         """Whether the lone solve's camera is further from the track's than their covariances allow."""
         tracked = gtsam.Pose3(self._camera_estimate())
@@ -428,6 +502,8 @@ class FixedLagTracker:
             reported.append(keys.focal_key())
         if calibration_segment is not None:
             reported += list(self._calibration_keys(calibration_segment))
+        seen_objects = {name: self._objects[name] for name in frame.objects if name in self._objects}
+        reported += [track.key for track in seen_objects.values()]
         # One joint marginal of everything reported: they all sit in the root clique (window_smoother),
         # and one query costs what each single one would.
         marginal = self._window.joint_covariance(reported)
@@ -467,6 +543,11 @@ class FixedLagTracker:
             estimate.offset_sigmas = dict(zip(names, [sigma(k) for k in offset_keys]))
             estimate.play = dict(zip(names, [smoother.calculateEstimateDouble(k) for k in play_keys]))
             estimate.play_sigmas = dict(zip(names, [sigma(k) for k in play_keys]))
+        estimate.objects = {name: located_object(smoother.calculateEstimatePose3(track.key).matrix(),
+                                                 marginal[row[track.key]:row[track.key] + 6,
+                                                          row[track.key]:row[track.key] + 6],
+                                                 frame.objects[name][1], track.rival_base_T_object)
+                            for name, track in seen_objects.items()}
         judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration_segment is not None,
                        self._estimate_focal)
         return estimate
@@ -523,7 +604,7 @@ class FixedLagTracker:
             out.append(keys.focal_key())
         if self._segments.calibration is not None:
             out += self._calibration_keys(self._segments.calibration)
-        return out
+        return out + [track.key for track in self._objects.values()]
 
 
 def _places_camera(lone: FrameEstimate) -> bool:

@@ -209,6 +209,7 @@ def _example_messages() -> dict[str, bytes]:
         p.CameraInfoMessage("so100", 640, 360, np.array([[450.0, 0, 320], [0, 450, 180], [0, 0, 1]]),
                             np.zeros(5)),
         p.SimTruthMessage("so100", 1.7e9, 2.5, angles, angles, pose),
+        p.ObjectMessage("so100", "puck", 1.7e9, 3, pose, [0.01] * 3, [0.002] * 3, 4, ["top"]),
     ]
     return {type(m).SCHEMA: m.to_json().encode() for m in messages}
 

@@ -20,16 +20,19 @@ import statistics
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robots import Robot
 from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
-from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
+from fidex.service.protocol import (EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage, ProtocolError,
+                                    StateMessage)
 from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
 from fidex.service.state_estimators import SMOOTHING, Calibration, FixedLagEstimator, PerFrameEstimator
 
@@ -158,7 +161,7 @@ class EstimatorService:
 
     def __init__(self, session: zenoh.Session, robot: Robot, source: FrameSource, *,
                  config: EstimatorConfig | None = None, settings: ServiceSettings = ServiceSettings(),
-                 refinement: str = "contour", view=None):
+                 refinement: str = "contour", view=None, objects: Sequence[ObjectSpec] = ()):
         config = config or EstimatorConfig.for_robot(robot)  # the robot's offset priors (robot.toml)
         self.robot = robot
         self.settings = settings
@@ -166,10 +169,10 @@ class EstimatorService:
         self._view = view  # a fidex.service.rerun_view.RerunView, logged after each state is published
         if settings.smoothing == "fixed-lag":
             self._estimator = FixedLagEstimator(robot, source.camera, config, settings.tracking, refinement,
-                                                settings.guided_detection)
+                                                settings.guided_detection, objects)
         else:
             self._estimator = PerFrameEstimator(robot, source.camera, config, settings.tracking,
-                                                settings.offset_sigma_floor_rad, refinement)
+                                                settings.offset_sigma_floor_rad, refinement, objects)
         self._encoders = LatestEncoders(robot.model.joint_names)
         self._seq = 0
         self._offsets_seq = 0
@@ -181,6 +184,10 @@ class EstimatorService:
             self._state_publisher = declared.enter_context(_undeclaring(session.declare_publisher(
                 protocol.state_key(name), encoding=protocol.encoding(StateMessage), express=True,
                 congestion_control=zenoh.CongestionControl.DROP)))
+            # One per object: the freshest pose matters, as the state's.
+            self._object_publishers = {spec.name: declared.enter_context(_undeclaring(session.declare_publisher(
+                protocol.object_key(name, spec.name), encoding=protocol.encoding(ObjectMessage), express=True,
+                congestion_control=zenoh.CongestionControl.DROP))) for spec in objects}
             # Rare and stateful: never dropped under congestion.
             self._offsets_publisher = declared.enter_context(_undeclaring(session.declare_publisher(
                 protocol.offsets_key(name), encoding=protocol.encoding(OffsetsMessage),
@@ -230,6 +237,8 @@ class EstimatorService:
         payload = message.to_json()
         self._state_publisher.put(payload)
         published_ms = (time.perf_counter() - arrival) * 1e3
+        for name, located in estimate.objects.items():
+            self._publish_object(message, name, located)
         self._latest_state = payload
         if calibration_changed:
             self._publish_offsets(stamp, calibration)
@@ -258,6 +267,13 @@ class EstimatorService:
                 break
             done += 1
         return done
+
+    def _publish_object(self, state: StateMessage, name: str, located) -> None:
+        rotation, translation = located.sigmas
+        message = ObjectMessage(self.robot.name, name, state.stamp, state.seq, located.base_T_object,
+                                rotation.tolist(), translation.tolist(), located.markers, list(located.boards),
+                                list(located.reasons), state.smoothed, state.capture_stamp)
+        self._object_publishers[name].put(message.to_json())
 
     def _publish_offsets(self, stamp: float, calibration: Calibration) -> None:
         message = OffsetsMessage(self.robot.name, stamp, self._offsets_seq, calibration.offsets,

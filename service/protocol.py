@@ -100,6 +100,18 @@ def camera_alive_key(robot: str) -> str:
     return f"{_robot(robot)}/alive/camera"
 
 
+def object_key(robot: str, name: str) -> str:
+    """Published by the estimator for each object it sees in a frame: ObjectMessage."""
+    if not _ROBOT_NAME.match(name):
+        raise ValueError(f"object name {name!r} cannot be a key chunk: use letters, digits, '_', '-' or '.'")
+    return f"{_robot(robot)}/objects/{name}"
+
+
+def objects_pattern(robot: str) -> str:
+    """Every object's key, for a subscriber that wants them all."""
+    return f"{_robot(robot)}/objects/*"
+
+
 # The simulated world's own keys (`fidex sim`): its servo bus and its ground truth. A real arm has neither.
 
 
@@ -384,6 +396,51 @@ class StateMessage:
             _optional_number(obj, "capture_stamp"))
 
 
+@dataclass(frozen=True, eq=False)
+class ObjectMessage:
+    """One object seen in one image: its pose in the robot's base frame (robots/objects, docs/objects.md)."""
+
+    SCHEMA: ClassVar[str] = "fidex.object/1"
+    robot: str
+    object: str  # the object's name (its object.toml)
+    stamp: float  # s, UNIX time the image arrived at the estimator: the state message's
+    seq: int  # the state message's seq of the same image
+    base_T_object: np.ndarray  # 4x4, m: the object frame in the base frame
+    rotation_sigmas: list[float]  # rad, 1 sigma, base_T_object . Exp(xi) in the object frame
+    translation_sigmas: list[float]  # m, 1 sigma, likewise
+    markers: int  # markers its pose rests on in this image
+    boards: list[str] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)  # e.g. an ambiguous tilt
+    smoothed: bool = False  # one pose per static stretch, pooled over the frames that saw it (the tracker)
+    capture_stamp: float | None = None  # s, UNIX time the camera captured the image; None: not known
+
+    def to_json(self) -> str:
+        return _dumps({
+            "schema": self.SCHEMA, "robot": self.robot, "object": self.object, "stamp": float(self.stamp),
+            "seq": int(self.seq), "base_T_object": np.asarray(self.base_T_object, float).tolist(),
+            "sigmas": {"rotation_rad": [float(v) for v in self.rotation_sigmas],
+                       "translation_m": [float(v) for v in self.translation_sigmas]},
+            "markers": int(self.markers), "boards": list(self.boards), "reasons": list(self.reasons),
+            "smoothed": bool(self.smoothed),
+            "capture_stamp": None if self.capture_stamp is None else float(self.capture_stamp)})
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> "ObjectMessage":
+        obj = _load(payload, cls.SCHEMA)
+        sigmas = _field(obj, "sigmas", dict)
+        triples = []
+        for name in ("rotation_rad", "translation_m"):
+            values = sigmas.get(name)
+            if not (isinstance(values, list) and len(values) == 3 and
+                    all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in values)):
+                raise ProtocolError(f"{cls.SCHEMA}: sigmas.{name} must be three non-negative numbers")
+            triples.append([float(v) for v in values])
+        return cls(_field(obj, "robot", str), _field(obj, "object", str), float(_field(obj, "stamp", (int, float))),
+                   _field(obj, "seq", int), _pose(_field(obj, "base_T_object", list), "base_T_object"), *triples,
+                   _field(obj, "markers", int), _names(obj, "boards", []), _names(obj, "reasons", []),
+                   _flag(obj, "smoothed"), _optional_number(obj, "capture_stamp"))
+
+
 @dataclass(frozen=True)
 class ErrorMessage:
     """The payload of a query's error reply: why the queryable could not answer."""
@@ -493,9 +550,10 @@ class SimTruthMessage:
 
 
 MESSAGE_TYPES = {cls.SCHEMA: cls for cls in (StateMessage, OffsetsMessage, EncoderMessage, CommandMessage,
-                                              ErrorMessage, ImageHeader, CameraInfoMessage, SimTruthMessage)}
+                                              ErrorMessage, ImageHeader, CameraInfoMessage, SimTruthMessage,
+                                              ObjectMessage)}
 Message = (StateMessage | OffsetsMessage | EncoderMessage | CommandMessage | ErrorMessage | ImageHeader
-           | CameraInfoMessage | SimTruthMessage)
+           | CameraInfoMessage | SimTruthMessage | ObjectMessage)
 
 
 def encoding(message_type: type) -> zenoh.Encoding:

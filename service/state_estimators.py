@@ -13,6 +13,7 @@ calibration the daemon publishes:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FAILED
 from fidex_graph.solve.pipeline import FramePipeline, FrameResult, TrackingPipeline
 from fidex_graph.solve.running_calibration import Republication, RunningCalibration
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robots import Robot
 from fidex.service.frame_sources import Frame
 
@@ -47,8 +49,9 @@ class PerFrameEstimator:
     lag_s = None
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig,
-                 tracking: TrackerConfig, offset_sigma_floor_rad: float, refinement: str):
-        self._pipeline = FramePipeline(robot, camera, config, refinement)
+                 tracking: TrackerConfig, offset_sigma_floor_rad: float, refinement: str,
+                 objects: Sequence[ObjectSpec] = ()):
+        self._pipeline = FramePipeline(robot, camera, config, refinement, objects)
         self._calibration = RunningCalibration(robot.model.joint_names, config, tracking, offset_sigma_floor_rad)
 
     def process(self, frame: Frame, readings: dict[str, float] | None) -> tuple[FrameResult, bool]:
@@ -72,9 +75,9 @@ class FixedLagEstimator:
     smoothed = True
 
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, config: EstimatorConfig,
-                 tracking: TrackerConfig, refinement: str, guided: bool = True):
+                 tracking: TrackerConfig, refinement: str, guided: bool = True, objects: Sequence[ObjectSpec] = ()):
         self._robot, self._camera, self._config, self._tracking = robot, camera, config, tracking
-        self._refinement, self._guided = refinement, guided
+        self._refinement, self._guided, self._objects = refinement, guided, tuple(objects)
         self._pipeline: TrackingPipeline | None = None  # made at the first frame, which gives the image size
         self._calibration: Calibration | None = None
         self._frames = 0
@@ -85,7 +88,7 @@ class FixedLagEstimator:
         if self._pipeline is None:
             height, width = frame.image.shape[:2]
             self._pipeline = TrackingPipeline(self._robot, self._camera, (width, height), self._config,
-                                              self._tracking, self._refinement, self._guided)
+                                              self._tracking, self._refinement, self._guided, self._objects)
         result = self._pipeline.process_at(frame.image, frame.stamp, readings)
         estimate = result.estimate
         if readings is None or estimate.status == FAILED or estimate.offsets is None:

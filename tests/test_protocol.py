@@ -10,7 +10,7 @@ import pytest
 
 from fidex.service import protocol
 from fidex.service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ErrorMessage, ImageHeader,
-                              OffsetsMessage, ProtocolError, SimTruthMessage, StateMessage)
+                                    ObjectMessage, OffsetsMessage, ProtocolError, SimTruthMessage, StateMessage)
 
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 
@@ -50,6 +50,8 @@ MESSAGES = {
                                      np.array([0.1, -0.05, 0.0, 0.0])),
     "camera info, no distortion": CameraInfoMessage("so100", 640, 360, np.eye(3), np.zeros(0)),
     "sim truth": SimTruthMessage("so100", 1.7e9, 12.5, angles(), angles(0.01), pose(0.4)),
+    "object": ObjectMessage("so100", "puck", 1.7e9, 7, pose(0.2), [0.01, 0.02, 0.005], [0.002, 0.001, 0.004], 4,
+                            ["top"], ["ambiguous tilt"], True, 1.7e9 - 0.03),
 }
 
 
@@ -69,6 +71,10 @@ def test_keys_are_the_documented_ones():
     assert protocol.sim_truth_key("so100") == "fidex/so100/sim/truth"
     assert protocol.latest_state_key("so100") == "fidex/so100/state/latest"
     assert protocol.calibrate_key("so100") == "fidex/so100/calibrate"
+    assert protocol.object_key("so100", "puck") == "fidex/so100/objects/puck"
+    assert protocol.objects_pattern("so100") == "fidex/so100/objects/*"
+    with pytest.raises(ValueError, match="object name 'a/b'"):
+        protocol.object_key("so100", "a/b")
 
 
 @pytest.mark.parametrize("name", ["", "a/b", "arm*", "x$y", "so 100", "**"])

@@ -23,7 +23,7 @@ from fidex_graph.graph.config import EstimatorConfig
 from fidex.service import protocol
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.frame_sources import Frame, FrameSource, SimSource, SourceError, VideoSource
-from fidex.service.protocol import EncoderMessage, ErrorMessage, OffsetsMessage, StateMessage
+from fidex.service.protocol import EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage, StateMessage
 from fidex.service.ros2 import topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
 
@@ -183,6 +183,39 @@ def test_run_processes_until_the_source_ends_or_stop_is_set(so100, sim, peers):
     stop.set()
     with EstimatorService(service_side, so100, Frames([image], sim.camera)) as service:
         assert service.run(stop) == 0
+
+
+@pytest.mark.parametrize("smooth", ["fixed-lag", "off"])
+def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
+    from fidex_graph.model.objects import load_objects
+    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.synthetic.scenes import render_scene, sample_scene
+
+    service_side, client_side = peers
+    rng = np.random.default_rng(13)
+    scene = sample_scene(so100, rng)
+    puck, cube = load_objects("puck,cube", so100)
+    where = so100.facts.base_p_workspace + np.array([0.04, -0.05, 0.0])
+    where[2] = so100.facts.mounting_plane_z + puck.shape.height / 2
+    truth = make_transform(rpy_to_matrix([0.0, 0.0, 0.4]), where)
+    image = render_scene(so100, scene, rng, objects=[(puck, truth)])  # the cube is asked for but not in view
+    objects, states = Inbox(), Inbox()
+    subscribers = [client_side.declare_subscriber(protocol.objects_pattern("so100"), objects),
+                   client_side.declare_subscriber(protocol.state_key("so100"), states)]
+    time.sleep(0.3)  # the subscriptions reach the service's session
+    with EstimatorService(service_side, so100, Frames([image] * 3, scene.camera),
+                          settings=ServiceSettings(smoothing=smooth), objects=(puck, cube)) as service:
+        assert service.run(threading.Event()) == 3
+        samples, state_samples = objects.wait_for(3), states.wait_for(3)
+    for subscriber in subscribers:
+        subscriber.undeclare()
+    assert len(samples) == 3 and {str(s.key_expr) for s in samples} == {"fidex/so100/objects/puck"}
+    message = validate(samples[-1], ObjectMessage)
+    state = StateMessage.from_json(state_samples[-1].payload.to_bytes())
+    assert (message.object, message.seq, message.stamp, message.smoothed) == ("puck", state.seq, state.stamp,
+                                                                             smooth == "fixed-lag")
+    error = np.linalg.norm(message.base_T_object[:3, 3] - truth[:3, 3])
+    assert error < max(0.005, 4 * np.linalg.norm(message.translation_sigmas)), (error, message.translation_sigmas)
 
 
 def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):

@@ -15,6 +15,7 @@ from fidex_graph.vision.camera import CameraError, CameraIntrinsics, load_camera
 from fidex_graph.graph.config import CAMERA_MOTIONS, EstimatorConfig, TrackerConfig
 from fidex_graph.vision.detection import REFINEMENTS
 from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic.scenes import scene_camera
@@ -35,6 +36,7 @@ examples:
   fidex serve --camera-source rtsp://cam/stream --uncalibrated -e tcp/192.168.1.10:7447
   fidex serve --camera-source sim --ros2                 also sensor_msgs/JointState for rmw_zenoh
   fidex serve --camera-source 0 --camera cam.yaml --smooth off
+  fidex serve --camera-source 0 --camera cam.yaml --objects puck,cube   also fidex/so100/objects/<name>
                                                          every frame on its own
   fidex serve --camera-source 0 --camera cam.yaml --camera-motion moving
                                                          a camera that moves (hand-held, on the arm)
@@ -82,6 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lag", type=float, default=TrackerConfig.lag_s, metavar="SECONDS",
                         help="history the fixed-lag smoother keeps before folding it into its prior "
                              "(default: %(default)s s)")
+    parser.add_argument("--objects", metavar="NAMES", default="",
+                        help="also locate these objects (names under robots/objects, comma-separated, or all) and "
+                             "publish each one seen on fidex/<robot>/objects/<name> (docs/protocol.md)")
     parser.add_argument("--sim-resolution", default="1280x720", metavar="WxH",
                         help="sim image size; the focal length scales with the width (900 px at 1280)")
     parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
@@ -101,6 +106,7 @@ def run(args) -> int:
     try:
         camera, settings = _check_options(args)
         robot = load_robot(args.robot)
+        objects = load_objects(args.objects, robot) if args.objects else ()
         config = zenoh_config(args)
     except (ValueError, UnknownRobotError, SpecError, RobotModelError, CameraError, ZenohConfigError) as err:
         print(f"fidex serve: {err}", file=sys.stderr)
@@ -132,7 +138,7 @@ def run(args) -> int:
                         return 2
                 service = closing.enter_context(EstimatorService(
                     session, robot, source, config=EstimatorConfig.for_robot(robot), settings=settings,
-                    refinement=args.refinement, view=view))
+                    refinement=args.refinement, view=view, objects=objects))
                 try:
                     service.run(stop)
                 except CameraError as err:

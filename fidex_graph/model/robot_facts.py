@@ -42,6 +42,21 @@ class LeRobotJoint:
 
 
 @dataclass(frozen=True)
+class FingerFacts:
+    """How the jaws hold an object: a fixed finger on `link` and a moving one on the gripper joint's child."""
+
+    link: str  # the link that carries the fixed finger, the gripper joint's parent
+    approach: np.ndarray = field(repr=False)  # (3,) unit, link frame: the way the fingers point; grasps come in along it
+    closing: np.ndarray = field(repr=False)  # (3,) unit, link frame, across approach: from the fixed finger to the other
+    link_p_finger: np.ndarray = field(repr=False)  # (3,) m: on the fixed finger's inner face, where objects are held
+    fingers_from_m: float  # m along approach from the link origin: the finger meshes are what lies beyond
+
+    def link_p_grasp(self, width: float) -> np.ndarray:
+        """Where the middle of an object `width` (m) across sits when the jaws hold it (link frame, m)."""
+        return self.link_p_finger + self.closing * width / 2
+
+
+@dataclass(frozen=True)
 class RobotFacts:
     gripper_joint: str | None  # the jaw's joint: half-turn homing can leave it far off; None without one
     end_effector_link: str  # the link the end-effector point rides on
@@ -54,6 +69,7 @@ class RobotFacts:
     base_p_workspace: np.ndarray = field(repr=False)  # (3,) m: the middle of its reach, where cameras look
     mounting_plane_z: float = 0.0  # base z (m) of the plane the base stands on (table or ceiling)
     lerobot_map: dict[str, LeRobotJoint] | None = None  # joint -> LeRobot's angle map; None: no LeRobot driver
+    fingers: FingerFacts | None = None  # how the jaws hold objects; None: not measured for this arm
 
 
 def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
@@ -68,7 +84,7 @@ def load_robot_facts(path: Path, model: RobotModel) -> RobotFacts:
 def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml") -> RobotFacts:
     names = model.joint_names
     known = {"gripper_joint", "end_effector", "lerobot", "motors", "offset_prior_sigma_rad", "working_range_rad",
-             "workspace"}
+             "workspace", "fingers"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise RobotFactsError(f"{source}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
@@ -108,9 +124,30 @@ def parse_robot_facts(data: dict, model: RobotModel, source: str = "robot.toml")
     if not (_number(plane) and abs(plane) < 1):
         raise RobotFactsError(f"{source}: workspace.mounting_plane_z must be a height in metres, under 1 m")
     lerobot_map = _lerobot_map(data, names, source) if "lerobot" in data else None
+    fingers = _fingers(data, model, gripper, source) if "fingers" in data else None
     return RobotFacts(gripper, link, point, {name: motors[name] for name in names},
                       tuple(float(sigmas[name]) for name in names), lower, upper, front, centre, float(plane),
-                      lerobot_map)
+                      lerobot_map, fingers)
+
+
+def _fingers(data: dict, model: RobotModel, gripper: str | None, source: str) -> FingerFacts:
+    table = _table(data, "fingers", source)
+    if gripper is None:
+        raise RobotFactsError(f"{source}: [fingers] needs gripper_joint: its child carries the moving finger")
+    link = table.get("link")
+    jaw_parent = model.joints[model.joint_index(gripper)].parent
+    if link not in model.links or model.body_of(link) != jaw_parent:
+        raise RobotFactsError(f"{source}: fingers.link {link!r} must be the link {gripper}'s jaw hangs from, "
+                              f"{jaw_parent!r}")
+    approach, closing = (_vector(table.get(key), f"{source}: fingers.{key}") for key in ("approach", "closing"))
+    if not (math.isclose(np.linalg.norm(approach), 1.0, abs_tol=1e-6)
+            and math.isclose(np.linalg.norm(closing), 1.0, abs_tol=1e-6) and abs(approach @ closing) < 1e-6):
+        raise RobotFactsError(f"{source}: fingers.approach and fingers.closing must be unit vectors at right angles")
+    depth = table.get("fingers_from")
+    if not (_number(depth) and 0 < depth < 1):
+        raise RobotFactsError(f"{source}: fingers.fingers_from must be a distance in metres, between 0 and 1")
+    return FingerFacts(link, approach, closing, _vector(table.get("finger"), f"{source}: fingers.finger"),
+                       float(depth))
 
 
 def _lerobot_map(data: dict, names: tuple[str, ...], source: str) -> dict[str, LeRobotJoint]:

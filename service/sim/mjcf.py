@@ -16,7 +16,7 @@ at world_T_base (fidex_graph.synthetic.scenes: z up, the base turned over when h
 ceiling). The mounting surface (table or ceiling) is the plane base z = 0.
 
 Link mass properties come from the meshes (trimesh), at PRINTED_DENSITY for printed parts and
-SERVO_DENSITY for servos. Boards are massless. Nothing collides.
+SERVO_DENSITY for servos. Boards are massless.
 """
 
 from __future__ import annotations
@@ -38,8 +38,10 @@ import yourdfpy  # noqa: E402
 from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.exoskeleton import BoardSpec  # noqa: E402
 from fidex_graph.model.meshes import MeshError, resolve_mesh_filename  # noqa: E402
+from fidex_graph.model.objects import ObjectSpec  # noqa: E402
 from fidex_graph.model.robot_model import Joint  # noqa: E402
 from fidex_graph.model.robots import Robot  # noqa: E402
+from fidex_graph.model.transforms import invert  # noqa: E402
 from fidex.service.sim.camera import fovy_deg  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, FaultError, ServoModel  # noqa: E402
 from fidex.service.sim.style import SceneStyle  # noqa: E402
@@ -67,7 +69,27 @@ SURFACE_DROP_M = 0.0005  # just below the base's bottom face, on robot.toml's mo
 SHADOW_MAP_PX = 2048
 ZNEAR_M, ZFAR_M = 0.01, 20.0  # clipping planes (the model's extent is 1 m, so these are in metres)
 ROBOT_GROUPS = (0, 1)  # geom groups: 0 link meshes, 1 boards
-SURFACE_GROUP = 2
+SURFACE_GROUP = 2  # the mounting surface, and objects with their boards
+HIDDEN_GROUP = 3  # the fingers' collision hulls: MuJoCo draws groups 0-2 unless told otherwise
+# Who touches whom: MuJoCo collides two geoms when one's contype shares a bit with the other's conaffinity.
+# Objects have both bits, the surface and the fingers only the affinity, links and boards neither.
+TOUCHES_OBJECTS = 1
+# Objects are printed like the arm (PRINTED_DENSITY): the puck weighs 46 g, the cube 48 g. Dry PLA slides on
+# PLA, or on a wooden or laminate table, at a friction coefficient of about 0.3-0.5: 0.4 for every surface
+# that touches an object. Torsional friction (condim 4), 2 mm times the normal force, is what a contact
+# patch a few mm across resists turning with; it keeps a held object from swinging about the jaws' line.
+OBJECT_FRICTION = (0.4, 0.002, 0.0)  # sliding, torsional (m), rolling (m)
+OBJECT_CONDIM = 4
+# Contacts as stiff as the 1 ms step allows (MuJoCo's default 0.02 s lets a squeezed object sink mm into
+# the fingers), with elliptic friction cones and frictional impedance 10x the normal's, so a held object
+# does not creep through the fingers' friction: MuJoCo's advice for grasping.
+CONTACT_SOLREF = (0.002, 1.0)
+FRICTION_CONE, IMPEDANCE_RATIO = "elliptic", 10.0
+# Even so, a puck squeezed between the SO-100's fingers at 0.57 rad, a wedge opening 32 deg towards the tips,
+# slid out within 0.5 s of lifting at friction 0.4 (the wedge holds from 0.29 up). MuJoCo's noslip pass
+# removes that slip; it also touches the joints' friction, so only a world with objects has it.
+NOSLIP_ITERATIONS = 10
+BOARD_LIFT_M = 1e-4  # an object's board face stands this far off its face: coplanar faces would flicker
 MAIN_CAMERA, PROBE_CAMERA = "main", "probe"
 
 
@@ -84,6 +106,9 @@ class SimModel:
     geom_board: np.ndarray  # (ngeom,) index in spec.boards of the board each geom is, -1 for other geoms
     main_camera: int  # camera id the world renders through
     probe_camera: int  # camera id for renders at other poses (robot masks)
+    object_qpos: dict[str, int]  # object name -> qpos address of its free joint (position, then quaternion w x y z)
+    object_dof: dict[str, int]  # object name -> dof address of its free joint (linear, then angular velocity)
+    object_solid: dict[str, int]  # object name -> geom id of its solid
 
     def link_angles(self, qpos: np.ndarray) -> np.ndarray:
         """Link-side joint angles (rad, URDF convention) from a qpos vector."""
@@ -99,8 +124,9 @@ class _Visual:
 
 
 def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: SceneStyle,
-                camera: CameraIntrinsics, world_T_base: np.ndarray) -> SimModel:
-    """Compile the scene: robot, boards, mounting surface, lights, and two cameras sized for `camera`."""
+                camera: CameraIntrinsics, world_T_base: np.ndarray, objects: tuple[ObjectSpec, ...] = ()) -> SimModel:
+    """Compile the scene: robot, boards, mounting surface, lights, two cameras sized for `camera`, and
+    `objects` standing at the base origin (the world places them)."""
     joints = robot.model.joints
     if len(faults.backlash_rad) != len(joints):
         raise FaultError(f"faults are for {len(faults.backlash_rad)} joints; the robot has {len(joints)}")
@@ -108,8 +134,8 @@ def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: Scene
     assets: dict[str, bytes] = {}
     root = ElementTree.Element("mujoco", model=f"{robot.name}_sim")
     ElementTree.SubElement(root, "compiler", angle="radian", inertiafromgeom="false", autolimits="true")
-    option = ElementTree.SubElement(root, "option", timestep=_f(TIMESTEP_S), integrator="implicitfast")
-    ElementTree.SubElement(option, "flag", contact="disable")
+    ElementTree.SubElement(root, "option", timestep=_f(TIMESTEP_S), integrator="implicitfast", cone=FRICTION_CONE,
+                           impratio=_f(IMPEDANCE_RATIO), noslip_iterations=str(NOSLIP_ITERATIONS if objects else 0))
     ElementTree.SubElement(root, "statistic", extent="1", center="0 0 0")
     _add_visual_settings(root, style, camera)
     asset = ElementTree.SubElement(root, "asset")
@@ -119,8 +145,7 @@ def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: Scene
     fovy = _f(fovy_deg(camera))
     for name in (MAIN_CAMERA, PROBE_CAMERA):
         ElementTree.SubElement(world, "camera", name=name, mode="fixed", fovy=fovy)
-    _add_surface(world, world_T_base, SURFACE_AHEAD_M * robot.facts.base_front
-                 + (0.0, 0.0, robot.facts.mounting_plane_z))
+    _add_surface(world, world_T_base, SURFACE_AHEAD_M * robot.facts.base_front + (0.0, 0.0, surface_z(robot)))
 
     bodies = {robot.model.root: _add_body(world, robot.model.root, world_T_base)}
     frames = {frame.name: frame for frame in robot.model.frames}
@@ -137,14 +162,19 @@ def build_model(robot: Robot, servo: ServoModel, faults: ArmFaults, style: Scene
         for visual in link_visuals:
             _add_mesh_geom(bodies[link], asset, assets, visual)
         for board in (b for b in robot.spec.boards if b.link == link):
-            _add_board(bodies[link], asset, assets, board, robot.spec.dictionary, style)
+            _add_board(bodies[link], asset, assets, board, robot.spec.dictionary, style, board_geom_name(board),
+                       group=ROBOT_GROUPS[1])
+    if robot.facts.fingers is not None:
+        _add_finger_hulls(bodies, asset, assets, robot, visuals)
+    for spec in objects:
+        _add_object(world, asset, assets, spec, world_T_base, style)
     actuators = ElementTree.SubElement(root, "actuator")
     for joint in joints:
         limits = {"ctrlrange": _f(joint.lower, joint.upper)} if np.isfinite([joint.lower, joint.upper]).all() else {}
         ElementTree.SubElement(actuators, "position", name=joint.name, joint=f"{joint.name}/motor", kp=_f(servo.kp),
                                forcerange=_f(-servo.force_limit, servo.force_limit), **limits)
     model = mujoco.MjModel.from_xml_string(ElementTree.tostring(root, encoding="unicode"), assets)
-    return _index(model, robot, world_T_base)
+    return _index(model, robot, world_T_base, objects)
 
 
 # ---------------------------------------------------------------- robot
@@ -236,7 +266,7 @@ def _add_mesh_geom(body: ElementTree.Element, asset: ElementTree.Element, assets
     assets[_file(name, "stl")] = visual.mesh.export(file_type="stl")
     ElementTree.SubElement(asset, "mesh", name=name, file=_file(name, "stl"))
     ElementTree.SubElement(body, "geom", name=name, type="mesh", mesh=name, group=str(ROBOT_GROUPS[0]),
-                           material="servo" if _is_servo(visual) else "part")
+                           material="servo" if _is_servo(visual) else "part", contype="0", conaffinity="0")
 
 
 def board_geom_name(board: BoardSpec) -> str:
@@ -245,23 +275,77 @@ def board_geom_name(board: BoardSpec) -> str:
 
 
 def _add_board(body: ElementTree.Element, asset: ElementTree.Element, assets: dict[str, bytes], board: BoardSpec,
-               dictionary: cv2.aruco.Dictionary, style: SceneStyle) -> None:
-    """The board as a slab BOARD_THICKNESS_M thick behind its printed face (board z = 0)."""
+               dictionary: cv2.aruco.Dictionary, style: SceneStyle, name: str, group: int,
+               lift_m: float = 0.0) -> None:
+    """The board as a slab BOARD_THICKNESS_M thick behind its printed face (board z = lift_m), geom `name`."""
     texture = board_texture(board, dictionary, style.ink_level)
-    name = board_geom_name(board)
     assets[_file(name, "png")] = png_bytes(texture.image)
     ElementTree.SubElement(asset, "texture", name=name, type="2d", file=_file(name, "png"))
     ElementTree.SubElement(asset, "material", name=name, texture=name, rgba=_f(*style.paper_rgb, 1.0),
                            specular="0.05", shininess="0.1")
-    face = board.outline_corners()
+    face = board.outline_corners() + (0.0, 0.0, lift_m)
     back = face - (0.0, 0.0, BOARD_THICKNESS_M)
     # The back and the edges repeat the face's corner texels, which are blank paper.
     ElementTree.SubElement(asset, "mesh", name=name, vertex=_f(*face.ravel(), *back.ravel()),
                            texcoord=_f(*texture.texcoords.ravel(), *texture.texcoords.ravel()),
                            face=" ".join(str(i) for i in SLAB_TRIANGLES.ravel()))
-    ElementTree.SubElement(body, "geom", name=name, type="mesh", mesh=name, material=name,
-                           group=str(ROBOT_GROUPS[1]), pos=_f(*board.link_T_board[:3, 3]),
-                           quat=_f(*_quaternion(board.link_T_board[:3, :3])))
+    ElementTree.SubElement(body, "geom", name=name, type="mesh", mesh=name, material=name, group=str(group),
+                           pos=_f(*board.link_T_board[:3, 3]), quat=_f(*_quaternion(board.link_T_board[:3, :3])),
+                           contype="0", conaffinity="0")
+
+
+def _add_finger_hulls(bodies: dict[str, ElementTree.Element], asset: ElementTree.Element, assets: dict[str, bytes],
+                      robot: Robot, visuals: list[_Visual]) -> None:
+    """Each finger's collision hull: its link's printed part beyond `fingers_from` along the approach (the
+    jaw's cut where that plane lies at the jaw's zero angle), in HIDDEN_GROUP. Hulls of the fingers alone,
+    because MuJoCo collides a mesh by its convex hull, and the whole fixed jaw's would fill the gap."""
+    fingers = robot.facts.fingers
+    jaw = robot.model.joints[robot.model.joint_index(robot.facts.gripper_joint)]
+    link_T_jaw = invert(robot.model.body_T_link(fingers.link)) @ jaw.parent_T_child_zero
+    for link, link_T_part in ((fingers.link, np.eye(4)), (jaw.child, link_T_jaw)):
+        part_T_link = invert(link_T_part)
+        plane_origin = part_T_link[:3, :3] @ (fingers.approach * fingers.fingers_from_m) + part_T_link[:3, 3]
+        for visual in (v for v in visuals if v.link == link and not _is_servo(v)):
+            finger = visual.mesh.slice_plane(plane_origin, part_T_link[:3, :3] @ fingers.approach, cap=True)
+            if len(finger.faces) == 0:
+                continue
+            name = f"{visual.link}/{visual.name}/finger"
+            assets[_file(name, "stl")] = finger.convex_hull.export(file_type="stl")
+            ElementTree.SubElement(asset, "mesh", name=name, file=_file(name, "stl"))
+            ElementTree.SubElement(bodies[link], "geom", name=name, type="mesh", mesh=name, group=str(HIDDEN_GROUP),
+                                   contype="0", conaffinity=str(TOUCHES_OBJECTS), friction=_f(*OBJECT_FRICTION),
+                                   solref=_f(*CONTACT_SOLREF))
+
+
+def object_body_name(spec: ObjectSpec) -> str:
+    """The free body (and its free joint) that is the object."""
+    return f"object/{spec.name}"
+
+
+def _add_object(world: ElementTree.Element, asset: ElementTree.Element, assets: dict[str, bytes], spec: ObjectSpec,
+                world_T_base: np.ndarray, style: SceneStyle) -> None:
+    """The object as a free body at the base origin: its solid (printed, PRINTED_DENSITY), its boards."""
+    name = object_body_name(spec)
+    body = _add_body(world, name, world_T_base)
+    ElementTree.SubElement(body, "freejoint", name=name)
+    mass, centre, inertia = mass_properties([(_solid_mesh(spec), PRINTED_DENSITY)])
+    ElementTree.SubElement(body, "inertial", pos=_f(*centre), mass=_f(mass),
+                           fullinertia=_f(*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]))
+    half = spec.shape.extents / 2
+    size = (half[0], half[2]) if spec.shape.kind == "cylinder" else tuple(half)
+    ElementTree.SubElement(body, "geom", name=f"{name}/solid", type=spec.shape.kind, size=_f(*size), material="part",
+                           group=str(SURFACE_GROUP), contype=str(TOUCHES_OBJECTS), conaffinity=str(TOUCHES_OBJECTS),
+                           condim=str(OBJECT_CONDIM), friction=_f(*OBJECT_FRICTION), solref=_f(*CONTACT_SOLREF))
+    for board in spec.boards:
+        _add_board(body, asset, assets, board, spec.fiducials.dictionary, style, f"{name}/board/{board.name}",
+                   group=SURFACE_GROUP, lift_m=BOARD_LIFT_M)
+
+
+def _solid_mesh(spec: ObjectSpec) -> trimesh.Trimesh:
+    """The object's solid as a mesh in its frame, for its mass properties (a 128-sided cylinder is 0.04 % light)."""
+    if spec.shape.kind == "cylinder":
+        return trimesh.creation.cylinder(radius=spec.shape.radius, height=spec.shape.height, sections=128)
+    return trimesh.creation.box(spec.shape.extents)
 
 
 # ---------------------------------------------------------------- scene
@@ -300,18 +384,24 @@ def _add_lights(world: ElementTree.Element, style: SceneStyle, upside_down: bool
                                castshadow="true" if style.shadows and k == 0 else "false")
 
 
+def surface_z(robot: Robot) -> float:
+    """Base z (m) of the mounting surface's plane: what objects stand on."""
+    return robot.facts.mounting_plane_z - SURFACE_DROP_M
+
+
 def _add_surface(world: ElementTree.Element, world_T_base: np.ndarray, base_p_centre: np.ndarray) -> None:
-    """The mounting surface, centred on `base_p_centre` (m), just below it."""
+    """The mounting surface, centred on `base_p_centre` (m)."""
     base_T_surface = np.eye(4)
-    base_T_surface[:3, 3] = (base_p_centre[0], base_p_centre[1], base_p_centre[2] - SURFACE_DROP_M)
+    base_T_surface[:3, 3] = base_p_centre
     world_T_surface = world_T_base @ base_T_surface
     ElementTree.SubElement(world, "geom", name="mounting_surface", type="plane",
                            size=_f(*SURFACE_HALF_SIZE_M, 0.01), pos=_f(*world_T_surface[:3, 3]),
                            quat=_f(*_quaternion(world_T_surface[:3, :3])), material="surface",
-                           group=str(SURFACE_GROUP))
+                           group=str(SURFACE_GROUP), contype="0", conaffinity=str(TOUCHES_OBJECTS),
+                           friction=_f(*OBJECT_FRICTION), solref=_f(*CONTACT_SOLREF))
 
 
-def _index(model: mujoco.MjModel, robot: Robot, world_T_base: np.ndarray) -> SimModel:
+def _index(model: mujoco.MjModel, robot: Robot, world_T_base: np.ndarray, objects: tuple[ObjectSpec, ...]) -> SimModel:
     links = robot.model.links
     link_bodies = np.array([model.body(link).id for link in links])
     motor_qpos = np.array([model.jnt_qposadr[model.joint(f"{j.name}/motor").id] for j in robot.model.joints])
@@ -324,8 +414,12 @@ def _index(model: mujoco.MjModel, robot: Robot, world_T_base: np.ndarray) -> Sim
     geom_board = np.full(model.ngeom, -1)
     for index, board in enumerate(robot.spec.boards):
         geom_board[model.geom(board_geom_name(board)).id] = index
+    object_joints = [model.joint(object_body_name(spec)).id for spec in objects]
     return SimModel(model, world_T_base, link_bodies, motor_qpos, play_qpos, geom_link, geom_board,
-                    model.camera(MAIN_CAMERA).id, model.camera(PROBE_CAMERA).id)
+                    model.camera(MAIN_CAMERA).id, model.camera(PROBE_CAMERA).id,
+                    {spec.name: int(model.jnt_qposadr[j]) for spec, j in zip(objects, object_joints)},
+                    {spec.name: int(model.jnt_dofadr[j]) for spec, j in zip(objects, object_joints)},
+                    {spec.name: model.geom(f"{object_body_name(spec)}/solid").id for spec in objects})
 
 
 def _has_joint(model: mujoco.MjModel, name: str) -> bool:

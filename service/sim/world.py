@@ -4,8 +4,9 @@ Frames and units as in fidex: metres, radians, 4x4 `parent_T_child` poses, the r
 frame for everything the caller sees, OpenCV camera frames (x right, y down, z forward).
 Joint angle vectors are in RobotModel joint order; dicts are keyed by joint name.
 
-The world holds physics state that only `command`, `step` and `settle` change. Reading
-angles and rendering never change it.
+The world holds physics state that only `command`, `step`, `settle` and `place_object` change.
+Reading angles and rendering never change it. Objects (robots/objects) are free bodies on the
+table that the fingers can hold through contact (docs/simulation.md).
 """
 
 from __future__ import annotations
@@ -18,17 +19,20 @@ import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from fidex_graph.model.objects import ObjectSpec  # noqa: E402
 from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.robots import Robot  # noqa: E402
 from fidex_graph.synthetic.scenes import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
 from fidex_graph.model.transforms import invert  # noqa: E402
 from fidex.service.sim.camera import mujoco_camera_pose  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
-from fidex.service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model  # noqa: E402
+from fidex.service.sim.mjcf import ROBOT_GROUPS, SimModel, build_model, surface_z  # noqa: E402
+from fidex.service.sim.placement import sample_placements  # noqa: E402
 from fidex.service.sim.render import OffscreenRenderer  # noqa: E402
 from fidex.service.sim.style import SceneStyle  # noqa: E402
 
 SETTLE_CHUNK_S = 0.05  # settle() checks for rest this often (simulated time)
+CLEARANCE_M = 0.01  # a placed object keeps this far from the arm's meshes and boards and from other objects
 
 
 class SimWorldError(ValueError):
@@ -38,15 +42,20 @@ class SimWorldError(ValueError):
 class SimWorld:
     """The simulated arm with its faults, its scene and its camera.
 
-    `rng` draws the faults (unless given) and then the scene style (unless given), so a seed
-    fixes the world. The arm starts at rest with its links and motors at `initial_angles`
-    (rad, default zero within the limits) and its servos holding there; gravity has not yet
-    acted, so call `settle()` before reading a static pose.
+    `rng` draws the faults (unless given), then the scene style (unless given), then where the
+    `objects` stand unless `object_poses` (base_T_object by name) says (placement.sample_placements:
+    on the table, in view, clear of the arm and of each other, graspable), so a seed fixes the world,
+    and a world without objects is the one it always was. The arm starts at rest with its links and motors at `initial_angles` (rad, default
+    zero within the limits) and its servos holding there; gravity has not yet acted, so call
+    `settle()` before reading a static pose.
     """
 
     def __init__(self, robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics, base_T_camera: np.ndarray, *,
                  faults: ArmFaults | None = None, servo: ServoModel = ServoModel(), upside_down: bool = False,
-                 style: SceneStyle | None = None, initial_angles: np.ndarray | None = None):
+                 style: SceneStyle | None = None, initial_angles: np.ndarray | None = None,
+                 objects: tuple[ObjectSpec, ...] = (), object_poses: dict[str, np.ndarray] | None = None):
+        if objects and upside_down:
+            raise SimWorldError("objects stand on a table: a world hanging from the ceiling has none")
         self.robot = robot
         self.camera = camera
         self.servo = servo
@@ -55,7 +64,9 @@ class SimWorld:
                        else faults)
         self.style = SceneStyle.sample(rng) if style is None else style
         self._sensor_rng = np.random.default_rng(rng.integers(2**63))  # the camera's own noise, per render
-        self._sim: SimModel = build_model(robot, servo, self.faults, self.style, camera, world_T_base(upside_down))
+        self.objects = tuple(objects)
+        self._sim: SimModel = build_model(robot, servo, self.faults, self.style, camera, world_T_base(upside_down),
+                                          self.objects)
         self._model = self._sim.model
         self._data = mujoco.MjData(self._model)
         self._probe = mujoco.MjData(self._model)  # a second state for kinematic renders at other poses
@@ -70,6 +81,11 @@ class SimWorld:
         self._robot_only.geomgroup[:] = 0
         self._robot_only.geomgroup[list(ROBOT_GROUPS)] = 1
         self.set_camera(base_T_camera)
+        if object_poses is None and self.objects:
+            object_poses = sample_placements(robot, self.objects, rng, camera=camera, base_T_camera=self._base_T_camera,
+                                             arm_angles=start, table_z=surface_z(robot), is_clear=self._is_clear)
+        for name, base_T_object in (object_poses or {}).items():
+            self.place_object(name, base_T_object)
         mujoco.mj_forward(self._model, self._data)
 
     # ------------------------------------------------------------ physics
@@ -144,6 +160,23 @@ class SimWorld:
         (rad) without play; the physics state is untouched."""
         self._pose_probe(angles)
         return self._link_poses(self._probe)
+
+    def base_T_objects(self) -> dict[str, np.ndarray]:
+        """Every object's true pose (4x4, m) in the base frame, by name."""
+        self._refresh(self._data)
+        return {name: self._base_T_body(self._data, self._model.geom_bodyid[solid])
+                for name, solid in self._sim.object_solid.items()}
+
+    def place_object(self, name: str, base_T_object: np.ndarray) -> None:
+        """Put object `name` at `base_T_object` (4x4, m), at rest; it falls or settles from there when stepped."""
+        if name not in self._sim.object_qpos:
+            raise SimWorldError(f"no object named {name!r} (the world has {', '.join(self._sim.object_qpos) or 'none'})")
+        world_T_object = self._sim.world_T_base @ np.asarray(base_T_object, float)
+        quaternion = np.zeros(4)
+        mujoco.mju_mat2Quat(quaternion, np.ascontiguousarray(world_T_object[:3, :3]).ravel())
+        address, dof = self._sim.object_qpos[name], self._sim.object_dof[name]
+        self._data.qpos[address:address + 7] = (*world_T_object[:3, 3], *quaternion)
+        self._data.qvel[dof:dof + 6] = 0.0
 
     # ------------------------------------------------------------ camera and rendering
 
@@ -228,7 +261,7 @@ class SimWorld:
         angles = np.asarray(angles, float)
         if angles.shape != (len(self.robot.model.joints),):
             raise SimWorldError(f"angles must have shape ({len(self.robot.model.joints)},)")
-        self._probe.qpos[:] = 0.0
+        self._probe.qpos[:] = self._model.qpos0  # zero angles, and objects at their build pose (a valid quaternion)
         self._probe.qpos[self._sim.motor_qpos] = angles
 
     def _refresh(self, data: mujoco.MjData) -> None:
@@ -240,14 +273,27 @@ class SimWorld:
 
     def _link_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         self._refresh(data)
-        base_T_world = invert(self._sim.world_T_base)
-        out = {}
-        for link, body in zip(self.robot.model.links, self._sim.link_bodies):
-            world_T_link = np.eye(4)
-            world_T_link[:3, :3] = data.xmat[body].reshape(3, 3)
-            world_T_link[:3, 3] = data.xpos[body]
-            out[link] = base_T_world @ world_T_link
-        return out
+        return {link: self._base_T_body(data, body) for link, body in zip(self.robot.model.links, self._sim.link_bodies)}
+
+    def _base_T_body(self, data: mujoco.MjData, body: int) -> np.ndarray:
+        """A body's pose (4x4, m) in the base frame, from poses already computed."""
+        world_T_body = np.eye(4)
+        world_T_body[:3, :3] = data.xmat[body].reshape(3, 3)
+        world_T_body[:3, 3] = data.xpos[body]
+        return invert(self._sim.world_T_base) @ world_T_body
+
+    def _is_clear(self, spec: ObjectSpec, base_T_object: np.ndarray, placed: dict[str, np.ndarray]) -> bool:
+        """Whether the object at `base_T_object` keeps CLEARANCE_M from the arm's meshes and boards (their
+        convex hulls, in the present state) and from the objects `placed` (name -> pose), which are put there."""
+        for name, pose in {**placed, spec.name: base_T_object}.items():
+            self.place_object(name, pose)
+        mujoco.mj_kinematics(self._model, self._data)
+        solid = self._sim.object_solid[spec.name]
+        others = [g for g in range(self._model.ngeom) if self._model.geom_group[g] in ROBOT_GROUPS]
+        others += [self._sim.object_solid[name] for name in placed]
+        fromto = np.zeros(6)
+        return all(mujoco.mj_geomDistance(self._model, self._data, solid, other, CLEARANCE_M, fromto) >= CLEARANCE_M
+                   for other in others)
 
     def _links_seen(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption) -> np.ndarray:
         geoms = self._renderer.geom_ids(data, camera_id, option)

@@ -534,19 +534,27 @@ class SimTruthMessage:
     joints: dict[str, float]  # rad, true link-side angles (URDF convention)
     offsets: dict[str, float]  # rad, the servos' true calibration: true angle = reading + offset
     base_T_camera: np.ndarray  # 4x4, m
+    base_T_object: dict[str, np.ndarray] | None = None  # 4x4 per object name, m; None (left out): a world without
 
     def to_json(self) -> str:
-        return _dumps({"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp),
-                       "sim_time": float(self.sim_time), "joints": _floats(self.joints),
-                       "offsets": _floats(self.offsets),
-                       "base_T_camera": np.asarray(self.base_T_camera, float).tolist()})
+        fields = {"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp),
+                  "sim_time": float(self.sim_time), "joints": _floats(self.joints), "offsets": _floats(self.offsets),
+                  "base_T_camera": np.asarray(self.base_T_camera, float).tolist()}
+        if self.base_T_object is not None:
+            fields["base_T_object"] = {name: np.asarray(pose, float).tolist() for name, pose in self.base_T_object.items()}
+        return _dumps(fields)
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> "SimTruthMessage":
         obj = _load(payload, cls.SCHEMA)
+        objects = obj.get("base_T_object")
+        if objects is not None and not isinstance(objects, dict):
+            raise ProtocolError(f"{cls.SCHEMA}: 'base_T_object' must map object names to 4x4 poses")
         return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))),
                    float(_field(obj, "sim_time", (int, float))), _angles(obj, "joints"), _angles(obj, "offsets"),
-                   _pose(_field(obj, "base_T_camera", list), "base_T_camera"))
+                   _pose(_field(obj, "base_T_camera", list), "base_T_camera"),
+                   None if objects is None else {name: _pose(pose, f"base_T_object[{name!r}]")
+                                                 for name, pose in objects.items()})
 
 
 MESSAGE_TYPES = {cls.SCHEMA: cls for cls in (StateMessage, OffsetsMessage, EncoderMessage, CommandMessage,

@@ -13,7 +13,7 @@ test asks it for the truth.
   `fps`: it freezes the state under the physics lock, renders outside it, and publishes raw
   BGR8 frames on `fidex/<robot>/camera/image` with an ImageHeader attachment, holding the
   liveliness token `fidex/<robot>/alive/camera`; `fidex/<robot>/camera/info` answers its
-  intrinsics and `fidex/<robot>/sim/truth` the true angles, offsets and camera pose.
+  intrinsics and `fidex/<robot>/sim/truth` the true angles, offsets, camera pose and object poses.
 """
 
 from __future__ import annotations
@@ -116,7 +116,8 @@ class SimWorldService:
             world = self.world
             names = world.robot.model.joint_names
             truth = SimTruthMessage(self._name, time.time(), world.time, dict(zip(names, world.link_angles().tolist())),
-                                    world.true_offsets, world.base_T_camera)
+                                    world.true_offsets, world.base_T_camera,
+                                    world.base_T_objects() if world.objects else None)
         query.reply(protocol.sim_truth_key(self._name), truth.to_json(), encoding=protocol.encoding(SimTruthMessage))
 
     # -------------------------------------------------------------- camera, in the caller's thread

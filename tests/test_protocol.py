@@ -52,6 +52,8 @@ MESSAGES = {
     "sim truth": SimTruthMessage("so100", 1.7e9, 12.5, angles(), angles(0.01), pose(0.4)),
     "object": ObjectMessage("so100", "puck", 1.7e9, 7, pose(0.2), [0.01, 0.02, 0.005], [0.002, 0.001, 0.004], 4,
                             ["top"], ["ambiguous tilt"], True, 1.7e9 - 0.03),
+    "sim truth with objects": SimTruthMessage("so100", 1.7e9, 12.5, angles(), angles(0.01), pose(0.4),
+                                              {"puck": pose(0.2), "cube": pose(0.3)}),
 }
 
 

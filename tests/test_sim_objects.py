@@ -252,3 +252,14 @@ def test_robot_toml_fingers_match_the_meshes(so100):
     assert inner == pytest.approx(fingers.link_p_finger @ fingers.closing, abs=2e-4)
     tip = depth.max()
     assert 0.010 < tip - fingers.link_p_finger @ fingers.approach < 0.011
+
+
+# ---------------------------------------------------------------- fidex sim --objects
+
+
+def test_fidex_sim_refuses_an_unknown_object_in_one_line(capsys):
+    from fidex.tools.cli import main
+
+    assert main(["sim", "--objects", "puck,nope"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("fidex sim: unknown object 'nope'")

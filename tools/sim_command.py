@@ -10,6 +10,8 @@ import threading
 import numpy as np
 
 from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.grasping import GraspError
+from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robot_model import RobotModelError
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex_graph.synthetic.scenes import scene_camera
@@ -26,6 +28,7 @@ examples:
   fidex serve --camera-source zenoh -l tcp/127.0.0.1:7448 -e tcp/127.0.0.1:7447
                                               the estimator watching its camera
   fidex sim --seed 3 --resolution 640x360 --fps 15
+  fidex sim --objects puck,cube               objects on the table (--objects all: every shipped one)
 
 One world (a seed fixes its faults, scene and start pose) shared by every process: frames on
 fidex/<robot>/camera/image (raw BGR8, docs/protocol.md), intrinsics from fidex/<robot>/camera/info,
@@ -48,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame-rate cap (default: %(default)s; rendering 1280x720 on the CPU takes ~0.17 s)")
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
+    parser.add_argument("--objects", default="", metavar="NAMES",
+                        help="objects on the table, comma-separated names under robots/objects/ or paths, or 'all' "
+                             "(default: none); their true poses come with the truth")
     add_zenoh_arguments(parser, identity="world")
 
 
@@ -58,6 +64,7 @@ def run(args) -> int:
         if args.fps <= 0 or args.physics_rate < 50:
             raise ValueError("--fps must be positive and --physics-rate at least 50 Hz (the encoders' rate)")
         config = zenoh_config(args)
+        objects = load_objects(args.objects, robot)
     except (ValueError, UnknownRobotError, SpecError, RobotModelError) as err:
         print(f"fidex sim: {err}", file=sys.stderr)
         return 2
@@ -65,10 +72,14 @@ def run(args) -> int:
     restore = stop_on_signals(stop)
     try:
         try:
-            world = load_sim().sample_world_at_scale(robot, np.random.default_rng(args.seed), camera)
+            sim = load_sim()
+            world = sim.sample_world_at_scale(robot, np.random.default_rng(args.seed), camera, objects=objects)
         except SimUnavailable as err:
             print(f"fidex sim: {err}", file=sys.stderr)
             return 1
+        except (sim.PlacementError, GraspError) as err:  # nowhere to put the objects, or an arm that cannot grasp
+            print(f"fidex sim: {err}", file=sys.stderr)
+            return 2
         from fidex.service.sim_world_service import SimWorldService  # with MuJoCo, now loaded
         with world:
             try:

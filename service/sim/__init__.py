@@ -5,8 +5,9 @@ synthetic scenes. See docs/simulation.md.
 """
 
 from fidex.service.sim.faults import ArmFaults, ServoModel
+from fidex.service.sim.placement import PlacementError
 from fidex.service.sim.style import SceneStyle
 from fidex.service.sim.world import SimWorld, SimWorldError, sample_world, sample_world_at_scale
 
-__all__ = ["ArmFaults", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world",
+__all__ = ["ArmFaults", "PlacementError", "SceneStyle", "ServoModel", "SimWorld", "SimWorldError", "sample_world",
            "sample_world_at_scale"]

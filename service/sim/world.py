@@ -303,19 +303,20 @@ class SimWorld:
 def sample_world(robot: Robot, rng: np.random.Generator, camera: CameraIntrinsics | None = None, *,
                  upside_down: bool = False, faults: ArmFaults | None = None, style: SceneStyle | None = None,
                  distance_range: tuple[float, float] = DEFAULT_DISTANCE_M,
-                 elevation_deg_range: tuple[float, float] = (30.0, 65.0), settle_seconds: float = 3.0) -> SimWorld:
+                 elevation_deg_range: tuple[float, float] = (30.0, 65.0), settle_seconds: float = 3.0,
+                 objects: tuple[ObjectSpec, ...] = ()) -> SimWorld:
     """A seeded world like fidex_graph.synthetic.scenes's scenes, at rest.
 
     synthetic.sample_scene draws the intended link angles and a camera that sees at least three
     boards; the arm starts there, is commanded to hold them (targets = angles - true offsets, as a
     perfectly calibrated user would send) and settles under gravity, so its true angles end up
     within the play and the servos' compliance of the intended ones. `camera` defaults to
-    sample_scene's (f = 900 px, 1280x720).
+    sample_scene's (f = 900 px, 1280x720). `objects` stand where SimWorld's rng puts them.
     """
     scene = sample_scene(robot, rng, camera, distance_range=distance_range, elevation_deg_range=elevation_deg_range,
                          upside_down=upside_down)
     world = SimWorld(robot, rng, scene.camera, scene.base_T_camera, faults=faults, upside_down=upside_down,
-                     style=style, initial_angles=scene.angles)
+                     style=style, initial_angles=scene.angles, objects=objects)
     world.command(dict(zip(robot.model.joint_names, (scene.angles - world.faults.offsets_rad).tolist())))
     world.settle(settle_seconds)
     return world

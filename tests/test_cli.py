@@ -142,11 +142,15 @@ def test_bad_yaml_and_bad_encoders(capsys, scene_files, tmp_path):
 
 
 def test_demo_and_console_script():
-    done = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--demo"], capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--demo", "--objects", "all"],
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     row = json.loads(done.stdout)
     assert row["status"] == "ok" and "camera position error" in done.stderr
+    # The puck and the cube on the simulated table, located against the world's truth.
+    assert set(row["objects"]) == {"puck", "cube"}
+    for name, error_mm, sigma_mm in re.findall(r"(\w+): position error ([\d.]+) mm \(sigma ([\d.]+) mm\)", done.stderr):
+        assert float(error_mm) < max(5.0, 4 * float(sigma_mm)), (name, error_mm, sigma_mm)
     helped = subprocess.run([sys.executable, "-m", "fidex.tools.cli", "estimate", "--help"], capture_output=True, text=True)
     assert helped.returncode == 0 and "--encoders" in helped.stdout and "examples:" in helped.stdout
 

@@ -34,6 +34,7 @@ examples:
   fidex estimate *.png --camera cam.yaml --rerun run.rrd      also record a Rerun view (`rerun run.rrd`)
   fidex estimate *.png --rerun 127.0.0.1:9876    send it to a running Rerun viewer (bare --rerun spawns one)
   fidex estimate photo.png --camera cam.yaml --objects puck,cube    also locate the marked objects
+  fidex estimate --demo --objects all            the simulated arm with the puck and the cube on its table
 
 --encoders takes a .json object {"shoulder_pan": 0.1, ...} (rad) applied to every image, or a
 .jsonl file with one such object per image, in order. Readings are angles under the current
@@ -120,7 +121,7 @@ def run(args) -> int:
                 print(f"fidex estimate: {err}", file=sys.stderr)
                 return 2
         if args.demo:
-            return run_demo(robot, config, args, view)
+            return run_demo(robot, config, args, view, objects)
         return estimate_images(robot, camera, config, args, encoders, view, objects)
 
 
@@ -154,22 +155,29 @@ def estimate_images(robot, camera, config: EstimatorConfig, args, encoders, view
     return 1 if failures else 0
 
 
-def run_demo(robot, config: EstimatorConfig, args, view=None) -> int:
-    """Render the simulated arm (seeded faults and pose), estimate it, and compare with the truth."""
+def run_demo(robot, config: EstimatorConfig, args, view=None, objects=()) -> int:
+    """Render the simulated arm (seeded faults and pose, the objects on its table), estimate it,
+    and compare with the truth."""
     try:
-        world = load_sim().sample_world(robot, np.random.default_rng(args.seed))
+        sim = load_sim()
     except SimUnavailable as err:
         print(f"fidex estimate: {err}", file=sys.stderr)
         return 1
+    try:
+        world = sim.sample_world(robot, np.random.default_rng(args.seed), objects=tuple(objects))
+    except sim.SimWorldError as err:  # objects this robot's world cannot place (no [fingers], a ceiling)
+        print(f"fidex estimate: {err}", file=sys.stderr)
+        return 2
     names = robot.model.joint_names
     with world:
         image, readings = world.render(), world.encoder_readings()
         true_angles, true_offsets = world.link_angles(), world.faults.offsets_rad
         true_base_T_camera, camera = world.base_T_camera, world.camera
+        true_objects = world.base_T_objects()
     if args.save_image:
         cv2.imwrite(str(args.save_image), image)
         print(f"rendered scene written to {args.save_image}", file=sys.stderr)
-    result = FramePipeline(robot, camera, config, args.refinement).process(image, readings)
+    result = FramePipeline(robot, camera, config, args.refinement, objects).process(image, readings)
     print(json.dumps(frame_json(f"demo-seed-{args.seed}", robot.name, result)))
     if view is not None:
         view.camera = camera
@@ -184,6 +192,12 @@ def run_demo(robot, config: EstimatorConfig, args, view=None) -> int:
         true, est = np.degrees(true_angles[j]), np.degrees(estimate.joints[name])
         print(f"{name:<14}{true:>9.2f}{est:>10.2f}{est - true:>8.2f}{np.degrees(estimate.joint_sigmas[name]):>8.2f}   "
               f"{np.degrees(true_offsets[j]):>8.2f}{np.degrees(estimate.offsets[name]):>10.2f}", file=sys.stderr)
+    for name, located in sorted(estimate.objects.items()):
+        off_mm = np.linalg.norm(located.base_T_object[:3, 3] - true_objects[name][:3, 3]) * 1e3
+        print(f"{name}: position error {off_mm:.2f} mm (sigma {np.linalg.norm(located.sigmas[1]) * 1e3:.2f} mm), "
+              f"{located.markers} markers", file=sys.stderr)
+    for name in sorted(set(true_objects) - set(estimate.objects)):
+        print(f"{name}: not seen", file=sys.stderr)
     error_mm = np.linalg.norm(estimate.base_T_camera[:3, 3] - true_base_T_camera[:3, 3]) * 1e3
     print(f"camera position error {error_mm:.2f} mm; boards {', '.join(estimate.boards)}; status {estimate.status}"
           f"{' (' + '; '.join(estimate.reasons) + ')' if estimate.reasons else ''}; "

@@ -101,35 +101,73 @@ def test_a_wrong_object_marker_is_rejected(so100):
     assert np.linalg.norm(translation) < 2e-3
 
 
+def cube_recording(robot, seed, seconds):
+    """A corner recording of the arm with the cube resting in view, moved 3 cm halfway: (recording,
+    scene, cube spec, its pose before and after the move)."""
+    from fidex_graph.synthetic.recording import corner_recording
+    from fidex_graph.synthetic.scenes import sample_scene
+    from fidex_graph.synthetic.trajectories import waypoint_trajectory
+
+    rng = np.random.default_rng(seed)
+    scene = sample_scene(robot, rng)
+    rec = corner_recording(robot, waypoint_trajectory(robot, rng, seconds, 30, seen_by=scene), scene, rng, noise_px=0.3)
+    cube = load_object("cube")
+    for _ in range(50):  # a resting place in view, before and after the move
+        first = on_the_table(robot, cube, rng)
+        second = first.copy()
+        second[:2, 3] += [0.03, 0.0]
+        if all(len(project_object_corners(cube, pose, scene.base_T_camera, rec.camera)) >= 8 for pose in (first, second)):
+            return rec, scene, cube, first, second
+    raise AssertionError("no resting place in view")
+
+
+def seen_cube(cube, pose, scene, camera, rng):
+    detections = [MarkerDetection(i, c + rng.normal(scale=0.3, size=c.shape)) for i, c in
+                  project_object_corners(cube, pose, scene.base_T_camera, camera).items()]
+    return group_by_object([cube], detections, camera)
+
+
+def test_the_batch_shares_each_static_stretch_of_an_object_across_its_frames(so100):
+    """fidex smooth's batch: one pose per static stretch, solved with every frame of the recording:
+    all the stretch's frames report the same pose, within its sigmas of the truth, with sigmas no
+    wider than the causal pass's last frame of the stretch."""
+    from fidex_graph.solve.pipeline import ImageObservations
+    from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
+
+    rec, scene, cube, first, second = cube_recording(so100, 29, 2.0)
+    size = (rec.camera.width, rec.camera.height)
+    smoother = EpisodeSmoother(so100, rec.camera, size, SmoothingOptions(guided=False),
+                               EstimatorConfig.for_robot(so100, marker_corner_sigma_px=0.3), objects=(cube,))
+    rng, moved_at, names = np.random.default_rng(3), len(rec.frames) // 2, so100.model.joint_names
+    blank = np.zeros((size[1], size[0]), np.uint8)
+    for k, f in enumerate(rec.frames):
+        seen = seen_cube(cube, first if k < moved_at else second, scene, rec.camera, rng)
+        smoother.add(blank, f.stamp, np.array([f.readings[n] for n in names]),
+                     ImageObservations([], f.observations, size, 0.0, seen))
+    episode = smoother.finish()
+    for stretch, truth in ((range(0, moved_at), first), (range(moved_at + 1, len(rec.frames)), second)):
+        poses = [episode.estimates[k].objects["cube"] for k in stretch]
+        assert len({p.key for p in poses}) == 1  # one variable for the stretch
+        located, causal = poses[-1], episode.causal[stretch[-1]].objects["cube"]
+        rotation, translation = pose_error(located.base_T_object, truth)
+        assert np.all(np.abs(np.concatenate([rotation, translation])) <= 4 * np.sqrt(np.diag(located.covariance)))
+        assert np.all(np.diag(located.covariance) <= 1.05 * np.diag(causal.covariance))
+
+
 def test_the_tracker_holds_a_static_object_and_reacquires_it_when_moved(so100):
     """Objects through the fixed-lag tracker: one pose per static stretch, shared by the frames that
     see it; the cube moved 3 cm halfway starts a new stretch at once; the errors stay within the
     reported sigmas; an object the frame does not see is absent from its estimate."""
     from fidex_graph.graph.config import TrackerConfig
     from fidex_graph.solve.tracker import FixedLagTracker, TrackedFrame
-    from fidex_graph.synthetic.recording import corner_recording
-    from fidex_graph.synthetic.scenes import sample_scene
-    from fidex_graph.synthetic.trajectories import waypoint_trajectory
 
-    rng = np.random.default_rng(23)
-    scene = sample_scene(so100, rng)
-    trajectory = waypoint_trajectory(so100, rng, 3.0, 30, seen_by=scene)
-    rec = corner_recording(so100, trajectory, scene, rng, noise_px=0.3)
-    cube = load_object("cube")
-    for attempt in range(50):  # a resting place in view
-        first = on_the_table(so100, cube, rng)
-        second = first.copy()
-        second[:2, 3] += [0.03, 0.0]
-        if all(len(project_object_corners(cube, pose, scene.base_T_camera, rec.camera)) >= 8 for pose in (first, second)):
-            break
+    rec, scene, cube, first, second = cube_recording(so100, 23, 3.0)
     tracker = FixedLagTracker(so100.model, rec.camera, (rec.camera.width, rec.camera.height),
                               EstimatorConfig.for_robot(so100, marker_corner_sigma_px=0.3), TrackerConfig())
-    moved_at, errors, hidden_frame = len(rec.frames) // 2, {}, len(rec.frames) // 4
+    rng, moved_at, errors, hidden_frame = np.random.default_rng(3), len(rec.frames) // 2, {}, len(rec.frames) // 4
     for k, frame in enumerate(rec.frames):
         truth = first if k < moved_at else second
-        detections = [MarkerDetection(i, c + rng.normal(scale=0.3, size=c.shape)) for i, c in
-                      project_object_corners(cube, truth, scene.base_T_camera, rec.camera).items()]
-        seen = {} if k == hidden_frame else group_by_object([cube], detections, rec.camera)
+        seen = {} if k == hidden_frame else seen_cube(cube, truth, scene, rec.camera, rng)
         estimate = tracker.update(TrackedFrame(frame.stamp, frame.observations, frame.readings, seen))
         if k == hidden_frame:
             assert "cube" not in estimate.objects

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 import pytest
 
@@ -286,3 +287,36 @@ def test_episodes_through_a_local_ray_give_the_states_of_worker_processes(record
             a, b = ({key: v for key, v in s.items() if key not in timings} for s in (a, b))
             assert [s["status"] for s in (a, b)] == [a["status"]] * 2
             assert np.max(np.abs(np.subtract(numbers(a), numbers(b))), initial=0.0) <= 1e-9, episode
+
+
+def test_objects_in_images_get_one_pose_per_static_stretch_in_the_states(so100, tmp_path):
+    """A folder of rendered photos of the arm with the cube on its table, through `fidex smooth
+    --objects cube`: every frame's state carries the cube, the batch's one pose for the stretch,
+    near the truth."""
+    from fidex_graph.model.objects import load_object
+    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.synthetic.scenes import render_scene, sample_scene
+    from fidex_graph.vision.camera import save_camera_yaml
+
+    rng = np.random.default_rng(13)
+    scene = sample_scene(so100, rng)
+    cube = load_object("cube")
+    where = so100.facts.base_p_workspace + np.array([-0.04, 0.05, 0.0])
+    where[2] = so100.facts.mounting_plane_z + cube.shape.height / 2
+    truth = make_transform(rpy_to_matrix([0.0, 0.0, -0.9]), where)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(8):  # the same view, fresh sensor noise each frame
+        cv2.imwrite(str(folder / f"{k:03d}.png"), render_scene(so100, scene, rng, objects=[(cube, truth)]))
+    save_camera_yaml(tmp_path / "camera.yaml", scene.camera)
+    run = fidex("smooth", str(folder), "--camera", str(tmp_path / "camera.yaml"), "--objects", "cube",
+                "--out", str(tmp_path / "out"))
+    assert run.returncode == 0, run.stderr
+    states = read_states(tmp_path / "out" / "states.jsonl")
+    poses = [np.array(s["objects"]["cube"]["base_T_object"]) for s in states]
+    assert len(poses) == 8 and all(np.allclose(p, poses[0]) for p in poses)  # one static stretch
+    sigma_m = np.linalg.norm(states[0]["objects"]["cube"]["sigmas"]["translation_m"])
+    assert np.linalg.norm(poses[0][:3, 3] - truth[:3, 3]) < max(0.004, 4 * sigma_m)
+    bad = fidex("smooth", str(folder), "--camera", str(tmp_path / "camera.yaml"), "--objects", "marble",
+                "--out", str(tmp_path / "bad"))
+    assert bad.returncode == 2 and "unknown object 'marble'" in bad.stderr and bad.stderr.count("\n") == 1

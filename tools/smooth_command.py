@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--causal", action="store_true",
                         help="only the causal filter `fidex serve` runs: each state from the frames up to it")
     parser.add_argument("--overlay", action="store_true", help="also write overlay.mp4: the state drawn on each frame")
+    parser.add_argument("--objects", metavar="NAMES", default="",
+                        help="also locate these objects (names under robots/objects, comma-separated, or all): "
+                             "each frame's states.jsonl line gains \"objects\", one pose per static stretch")
     parser.add_argument("--camera-motion", choices=("static", "moving"), default="static",
                         help="static: one camera pose (a bump starts a new one); moving: a pose per frame "
                              "(default: %(default)s)")
@@ -72,6 +75,7 @@ def run(args) -> int:
     from fidex_graph.model.exoskeleton import SpecError
     from fidex_graph.recordings import DATASET_UNITS, RecordingError, open_recording
     from fidex_graph.model.robot_model import RobotModelError
+    from fidex_graph.model.objects import UnknownObjectError, load_objects
     from fidex_graph.model.robots import UnknownRobotError, load_robot
     from fidex.service.rerun_view import RerunUnavailable
     from fidex.tools.smooth.episode import EpisodeJob
@@ -90,6 +94,8 @@ def run(args) -> int:
     try:
         _check_rerun(args.rerun)
         robot = load_robot(args.robot)
+        if args.objects:
+            load_objects(args.objects, robot)  # a bad name is one line now, not one per episode later
         if args.camera:
             load_camera_yaml(args.camera)  # a bad file is one line now, not one per episode later
         episodes = open_recording(args.input, encoders=args.encoders, video_key=args.video_key,
@@ -103,7 +109,8 @@ def run(args) -> int:
             raise RecordingError(f"{args.input}: --write-dataset needs the dataset's named readings "
                                  "(observation.state) to map the smoothed angles into")
         args.out.mkdir(parents=True, exist_ok=True)
-    except (RecordingError, CameraError, UnknownRobotError, SpecError, RobotModelError, RerunUnavailable) as err:
+    except (RecordingError, CameraError, UnknownRobotError, UnknownObjectError, SpecError, RobotModelError,
+            RerunUnavailable) as err:
         print(f"fidex smooth: {err}", file=sys.stderr)
         return 2
     except OSError as err:
@@ -111,7 +118,7 @@ def run(args) -> int:
         return 2
     dataset = any(e.index is not None for e in episodes)
     jobs = [EpisodeJob(e, args.robot, args.camera, args.out / e.name if dataset else args.out, args.causal,
-                       args.overlay, args.camera_motion, rerun=args.rerun) for e in episodes]
+                       args.overlay, args.camera_motion, rerun=args.rerun, objects=args.objects) for e in episodes]
     progress = Progress(sys.stderr, sum(e.frame_count for e in episodes), len(jobs))
     try:
         pool = Ray(args.ray) if args.ray else (Processes(min(args.workers, len(jobs))) if args.workers > 1 and

@@ -19,7 +19,7 @@ it lies deepest in.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -33,6 +33,7 @@ from fidex_graph.solve.estimator import FrameEstimate
 from fidex_graph.graph.frame_graph import (FrameKeys, ImageData, MarkerFactor, add_frame_factors, add_marker_factor,
                                            add_weak_joint_priors)
 from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve.objects import located_object, object_marker_factor
 from fidex_graph.graph.reading_model import (ReadingModel, add_calibration, gravity_sides, make_reading_factor,
                                              play_sides, unknown_runs, unknown_side_sigmas)
 from fidex_graph.graph.temporal_factors import frame_interval, make_constant_velocity_factor
@@ -53,6 +54,9 @@ class BatchFrame:
     start_base_T_camera: np.ndarray  # 4x4, m
     start_camera_covariance: np.ndarray  # 6x6
     camera_segment: int = 0  # which static camera pose this frame sees from
+    # name -> (board observations, pose key, start base_T_object): the objects the causal pass located
+    # here, each on its static stretch's pose variable
+    objects: dict[str, tuple[list[BoardObservation], int, np.ndarray]] = field(default_factory=dict)
 
 
 @dataclass
@@ -195,6 +199,11 @@ class _Graph:
                                    frame.start_angles)
         if marker is not None:
             self.markers[t] = (self.graph.size() - 1, marker)
+        camera_matrix = self._image([]).camera_matrix
+        for observations, key, start in frame.objects.values():
+            if not self.values.exists(key):
+                self.values.insert(key, gtsam.Pose3(start))
+            self.graph.add(object_marker_factor(observations, key, frame_keys, camera_matrix, config).factor)
         constant_velocity = tracking.motion_model == "constant_velocity"
         if constant_velocity:
             self._add_velocity(t, frame)
@@ -273,6 +282,7 @@ class _Graph:
         shared = [] if self.tracking.camera_motion == "moving" else \
             sorted({self._camera_key(t) for t in range(len(self.frames))})
         shared += self.calibration_keys() if self.has_readings else []
+        shared += sorted({key for frame in self.frames for _, key, _ in frame.objects.values()})
         return Layout(frames, shared + ([keys.focal_key()] if self.estimate_focal else []))
 
     def report(self, values: gtsam.Values, rejected: dict[int, list[int]], iterations: int,
@@ -309,6 +319,9 @@ class _Graph:
                 marker = self.markers[t][1]
                 estimate.residual_rms_px = float(np.sqrt(marker.chi2(values) / marker.rows)) * \
                     self.config.marker_corner_sigma_px
+            estimate.objects = {name: located_object(values.atPose3(key).matrix(), marginals.of(key), observations,
+                                                     key=key)
+                                for name, (observations, key, _) in frame.objects.items()}
             if calibration is not None:
                 estimate.offsets = dict(zip(names, calibration.offsets.tolist()))
                 estimate.offset_sigmas = dict(zip(names, calibration.offset_sigmas.tolist()))

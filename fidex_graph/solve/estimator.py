@@ -343,7 +343,7 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
             estimate.calibration_covariance = covariance.joint(offset_keys + play_keys)
     estimate.objects = {entry.spec.name: located_object(values.atPose3(entry.key).matrix(), covariance.block(entry.key),
                                                         entry.marker.observations, entry.rival_base_T_object,
-                                                        solution.object_rejected.get(entry.spec.name, []))
+                                                        solution.object_rejected.get(entry.spec.name, []), entry.key)
                         for entry in solution.objects}
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate

@@ -41,6 +41,7 @@ class ObjectEstimate:
     boards: list[str] = field(default_factory=list)
     rejected_markers: list[int] = field(default_factory=list)
     reasons: list[str] = field(default_factory=list)
+    key: int | None = None  # the graph's pose variable it came from: one per static stretch in a track
 
     @property
     def sigmas(self) -> tuple[np.ndarray, np.ndarray]:
@@ -99,7 +100,8 @@ def started_object(values: gtsam.Values, spec: ObjectSpec, observations: list[Bo
 
 
 def located_object(base_T_object: np.ndarray, covariance: np.ndarray, observations: list[BoardObservation],
-                   rival_base_T_object: np.ndarray | None = None, rejected: list[int] = ()) -> ObjectEstimate:
+                   rival_base_T_object: np.ndarray | None = None, rejected: list[int] = (),
+                   key: int | None = None) -> ObjectEstimate:
     """An object's estimate from its solved pose and 6x6 marginal covariance; with a rival start that
     fit about as well, the rotation's variance grows by the square of half the turn between them."""
     covariance, reasons = np.array(covariance, float), []
@@ -108,7 +110,7 @@ def located_object(base_T_object: np.ndarray, covariance: np.ndarray, observatio
         covariance[:3, :3] += np.diag((turn / 2) ** 2)
         reasons.append(AMBIGUOUS_REASON)
     return ObjectEstimate(np.array(base_T_object, float), covariance, sum(len(o.marker_ids) for o in observations),
-                          [o.board.name for o in observations], list(rejected), reasons)
+                          [o.board.name for o in observations], list(rejected), reasons, key)
 
 
 def objects_without_wrong_detections(added: list[ObjectFactor], values: gtsam.Values, config: EstimatorConfig,

@@ -109,6 +109,7 @@ class TrackingPipeline(FramePipeline):
         another thread: it holds no state of the track)."""
         seen, guided = self.look_again(image, stamp, seen)
         self.last_observations = seen.observations  # what went into the track, guided markers included
+        self.last_objects = seen.objects
         estimate = self.tracker.update(TrackedFrame(stamp, seen.observations, encoders, seen.objects))
         return FrameResult(estimate, len(seen.detections), seen.detect_ms, seen.detect_ms + estimate.estimate_ms,
                            guided, tuple(seen.observations))

@@ -15,6 +15,7 @@ refines the map's scales and offsets with everything else.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
 from fidex_graph.solve.estimator import FAILED, FrameEstimate
 from fidex_graph.solve.pipeline import FrameResult, ImageObservations, TrackingPipeline
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robots import Robot
 from fidex_graph.solve.policy import CAMERA_SETTLED_M, unseen_joints
 from fidex_graph.solve.tracker import BUMP_REASON, MISFIT_REASON, FixedLagTracker, TrackedFrame
@@ -71,12 +73,14 @@ class SmoothedEpisode:
 class EpisodeSmoother:
     def __init__(self, robot: Robot, camera: CameraIntrinsics | None, image_size: tuple[int, int],
                  options: SmoothingOptions = SmoothingOptions(), config: EstimatorConfig | None = None,
-                 tracking: TrackerConfig = TrackerConfig()):
+                 tracking: TrackerConfig = TrackerConfig(), objects: Sequence[ObjectSpec] = ()):
         self.robot, self.camera, self.image_size = robot, camera, image_size
-        self._pipeline = TrackingPipeline(robot, camera, image_size, config, tracking, guided=options.guided)
+        self._pipeline = TrackingPipeline(robot, camera, image_size, config, tracking, guided=options.guided,
+                                          objects=objects)
         self.options, self.config, self.tracking = options, self._pipeline.config, tracking
         self._results: list[FrameResult] = []
         self._observations, self._stamps, self._readings, self._segments = [], [], [], []
+        self._objects: list[dict] = []  # per frame: name -> (spec, observations) of the objects seen
         self._segment = 0
 
     def observe(self, image: np.ndarray) -> ImageObservations:
@@ -94,6 +98,7 @@ class EpisodeSmoother:
             self._segment += 1
         self._results.append(result)
         self._observations.append(self._pipeline.last_observations)
+        self._objects.append(self._pipeline.last_objects)
         self._stamps.append(stamp)
         self._readings.append(np.full(len(names), np.nan) if readings is None else np.asarray(readings, float))
         self._segments.append(self._segment)
@@ -170,9 +175,12 @@ class EpisodeSmoother:
                             angles[j] = joint_map.angle(frame_readings[j])
                 if not np.isfinite(frame_readings).any():
                     frame_readings = None
+            # The objects the causal pass located in this frame, on the pose of the stretch it put them in.
+            objects = {name: (self._objects[k][name][1], located.key, located.base_T_object)
+                       for name, located in estimate.objects.items() if name in self._objects[k]}
             frames.append(batch.BatchFrame(self._stamps[k], self._observations[k], frame_readings,
                                            self.robot.model.within_limits(angles), start.base_T_camera,
-                                           start.camera_covariance, self._segments[k]))
+                                           start.camera_covariance, self._segments[k], objects))
         return frames
 
     def _calibration_prior(self, maps) -> batch.ReadingModel:

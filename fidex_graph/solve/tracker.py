@@ -546,7 +546,7 @@ class FixedLagTracker:
         estimate.objects = {name: located_object(smoother.calculateEstimatePose3(track.key).matrix(),
                                                  marginal[row[track.key]:row[track.key] + 6,
                                                           row[track.key]:row[track.key] + 6],
-                                                 frame.objects[name][1], track.rival_base_T_object)
+                                                 frame.objects[name][1], track.rival_base_T_object, key=track.key)
                             for name, track in seen_objects.items()}
         judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration_segment is not None,
                        self._estimate_focal)

@@ -22,8 +22,9 @@ from fidex_graph.vision.camera import load_camera_yaml
 from fidex_graph.graph.config import TrackerConfig
 from fidex_graph.solve.pipeline import FrameResult
 from fidex_graph.recordings import RecordingError
+from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import load_robot
-from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothedEpisode, SmoothingOptions
+from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
 from fidex.tools.smooth import EPISODE_RRD, PER_EPISODE, outputs
 
 LOOKAHEAD_FRAMES = 4  # decoded and detected frames waiting for the tracker at most
@@ -40,6 +41,7 @@ class EpisodeJob:
     camera_motion: str = "static"
     lag_s: float = TrackerConfig.lag_s
     rerun: str | None = None  # FILE.rrd, a viewer's address, or PER_EPISODE: rerun.rrd in `out`; None: none
+    objects: str = ""  # objects to locate too (names, comma-separated, or "all": fidex_graph.model.objects)
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,8 @@ def smooth_episode(job: EpisodeJob, progress: Callable[[int], None] = lambda don
     episode = job.episode
     options = SmoothingOptions(causal=job.causal, reading_units=episode.reading_units)
     tracking = TrackerConfig(camera_motion=job.camera_motion, lag_s=job.lag_s)
-    smoother = EpisodeSmoother(robot, camera, episode.size, options, tracking=tracking)
+    objects = load_objects(job.objects, robot) if job.objects else ()
+    smoother = EpisodeSmoother(robot, camera, episode.size, options, tracking=tracking, objects=objects)
     columns = reading_columns(episode, robot.model.joint_names)
     for frame, seen in _observed(episode, smoother):
         smoother.add(frame.image, frame.stamp, _in_joint_order(frame.readings, columns), seen)

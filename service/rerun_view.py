@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import socket
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import cv2
@@ -41,6 +41,7 @@ from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.solve.estimator import DEGRADED, FAILED, OK, FrameEstimate
 from fidex_graph.vision.projection import project
+from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import invert, transform_points
 
@@ -51,7 +52,7 @@ JPEG_QUALITY = 90
 FRUSTUM_DEPTH_M = 0.08  # how far from the camera the image plane is drawn in 3D
 DETECTED_RGB, REPROJECTED_RGB, REJECTED_RGB = (40, 220, 40), (230, 40, 230), (250, 60, 30)
 ESTIMATE_RGB, SIGMA_RGB, READING_RGB, OFFSET_RGB = (60, 120, 230), (160, 190, 240), (240, 150, 30), (40, 170, 90)
-MESH_RGB, BOARD_RGB = (200, 200, 205), (20, 20, 20)
+MESH_RGB, BOARD_RGB, OBJECT_RGB = (200, 200, 205), (20, 20, 20), (230, 180, 60)
 STATUS_LEVELS = {OK: "INFO", DEGRADED: "WARN", FAILED: "ERROR"}
 
 
@@ -143,12 +144,14 @@ class RerunView:
     """
 
     def __init__(self, robot: Robot, target: str | None, camera: CameraIntrinsics | None = None,
-                 recording=None):
+                 recording=None, objects: Sequence[ObjectSpec] = ()):
         self._rr = _rerun()
         self.robot = robot
         self.camera = camera
+        self.objects = tuple(objects)  # drawn where the estimates put them (fidex_graph.model.objects)
         self.recording = recording if recording is not None else open_recording(target)
         self._log_scene()
+        self._log_object_shapes()
 
     def __enter__(self) -> "RerunView":
         return self
@@ -221,11 +224,27 @@ class RerunView:
             rec.log(f"joints/{name}/reading", rr.SeriesLines(colors=[READING_RGB], widths=1.0, names="reading"),
                     static=True)
 
+    def _log_object_shapes(self) -> None:
+        """Each object's solid in its own frame, once: posed by `world/objects/<name>` frame by frame."""
+        rr, rec = self._rr, self.recording
+        for spec in self.objects:
+            shape, path = spec.shape, f"world/objects/{spec.name}/shape"
+            if shape.kind == "cylinder":
+                rec.log(path, rr.Cylinders3D(lengths=[shape.height], radii=[shape.radius], colors=[OBJECT_RGB],
+                                             fill_mode="solid"), static=True)
+            else:
+                rec.log(path, rr.Boxes3D(half_sizes=[np.asarray(shape.extents) / 2], colors=[OBJECT_RGB],
+                                         fill_mode="solid"), static=True)
+
     def _log_poses(self, estimate: FrameEstimate, image: np.ndarray | None) -> None:
         rr, rec = self._rr, self.recording
         angles = np.array([estimate.joints[name] for name in self.robot.model.joint_names])
         for link, base_T_link in self.robot.model.link_poses(angles).items():
             rec.log(f"world/robot/{link}", rr.Transform3D(translation=base_T_link[:3, 3], mat3x3=base_T_link[:3, :3]))
+        for name, located in estimate.objects.items():
+            base_T_object = located.base_T_object
+            rec.log(f"world/objects/{name}", rr.Transform3D(translation=base_T_object[:3, 3],
+                                                            mat3x3=base_T_object[:3, :3]))
         base_T_camera = estimate.base_T_camera
         rec.log("world/camera", rr.Transform3D(translation=base_T_camera[:3, 3], mat3x3=base_T_camera[:3, :3]))
         size = (image.shape[1], image.shape[0]) if image is not None else \

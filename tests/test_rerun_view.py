@@ -184,3 +184,25 @@ def test_a_missing_folder_or_viewer_is_one_line(tmp_path, capsys):
     cv2.imwrite(str(photo), np.zeros((720, 1280, 3), np.uint8))
     assert cli.main(["estimate", str(photo), "--rerun", str(tmp_path / "nowhere" / "run.rrd")]) == 2
     assert capsys.readouterr().err.strip().endswith(f"no folder {tmp_path / 'nowhere'}")
+
+
+def test_objects_are_drawn_where_the_estimate_puts_them(so100, tmp_path):
+    from fidex_graph.model.objects import load_objects
+    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+
+    puck, cube = load_objects("puck,cube", so100)
+    rng = np.random.default_rng(13)
+    scene = sample_scene(so100, rng)
+    where = so100.facts.base_p_workspace + np.array([-0.04, 0.05, 0.0])
+    where[2] = so100.facts.mounting_plane_z + cube.shape.height / 2
+    image = render_scene(so100, scene, rng, objects=[(cube, make_transform(rpy_to_matrix([0, 0, -0.9]), where))])
+    estimate = FramePipeline(so100, scene.camera, objects=(puck, cube)).process(image).estimate
+    assert set(estimate.objects) == {"cube"}
+    path = tmp_path / "objects.rrd"
+    with RerunView(so100, str(path), scene.camera, objects=(puck, cube)) as view:
+        view.log_frame(0, image, [], estimate)
+    recording = read_recording(path)
+    pose = recording["/world/objects/cube"]
+    assert np.allclose(pose["Transform3D:translation"][0][0], estimate.objects["cube"].base_T_object[:3, 3], atol=1e-6)
+    assert np.allclose(recording["/world/objects/cube/shape"]["Boxes3D:half_sizes"][None][0], [0.02] * 3)
+    assert recording["/world/objects/puck/shape"]["Cylinders3D:radii"][None][0] == pytest.approx(0.028)

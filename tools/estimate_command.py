@@ -116,7 +116,7 @@ def run(args) -> int:
         view = None
         if args.rerun is not None:
             try:
-                view = closing.enter_context(open_view(robot, target, camera))
+                view = closing.enter_context(open_view(robot, target, camera, objects))
             except RerunUnavailable as err:
                 print(f"fidex estimate: {err}", file=sys.stderr)
                 return 2
@@ -125,8 +125,8 @@ def run(args) -> int:
         return estimate_images(robot, camera, config, args, encoders, view, objects)
 
 
-def open_view(robot, target: str | None, camera) -> RerunView:
-    view = RerunView(robot, target, camera)
+def open_view(robot, target: str | None, camera, objects=()) -> RerunView:
+    view = RerunView(robot, target, camera, objects=objects)
     if target is not None and target.endswith(".rrd"):
         print(f"fidex estimate: recording to {target} (open it with `rerun {target}`)", file=sys.stderr)
     return view

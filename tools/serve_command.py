@@ -132,7 +132,8 @@ def run(args) -> int:
                 if args.rerun is not None:
                     try:
                         view = closing.enter_context(RerunView(
-                            robot, None if args.rerun == SPAWN_VIEWER else args.rerun, source.camera))
+                            robot, None if args.rerun == SPAWN_VIEWER else args.rerun, source.camera,
+                            objects=objects))
                     except RerunUnavailable as err:
                         print(f"fidex serve: {err}", file=sys.stderr)
                         return 2

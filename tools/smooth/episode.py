@@ -80,7 +80,8 @@ def smooth_episode(job: EpisodeJob, progress: Callable[[int], None] = lambda don
     outputs.plot_joints(job.out / "joints.png", robot, episode, smoothed)
     if job.overlay or job.rerun is not None:
         rerun = str(job.out / EPISODE_RRD) if job.rerun == PER_EPISODE else job.rerun
-        outputs.write_views(robot, episode, smoothed, camera, job.out / "overlay.mp4" if job.overlay else None, rerun)
+        outputs.write_views(robot, episode, smoothed, camera, job.out / "overlay.mp4" if job.overlay else None, rerun,
+                            objects)
     names = robot.model.joint_names
     angles = np.array([[e.joints.get(n, np.nan) for n in names] for e in smoothed.estimates], float)
     sigmas = np.array([[e.joint_sigmas.get(n, np.nan) for n in names] for e in smoothed.estimates], float)

@@ -139,7 +139,7 @@ def _mapped_readings(robot: Robot, smoothed: SmoothedEpisode) -> np.ndarray | No
 
 
 def write_views(robot: Robot, episode, smoothed: SmoothedEpisode, camera, overlay: Path | None,
-                rerun: str | None) -> None:
+                rerun: str | None, objects=()) -> None:
     """The episode decoded once more, each frame at its smoothed state: drawn into `overlay` (MP4)
     and logged to `rerun` (FILE.rrd or a viewer's address) with its observations and the readings
     as angles; either may be None."""
@@ -157,7 +157,7 @@ def write_views(robot: Robot, episode, smoothed: SmoothedEpisode, camera, overla
             writer = OverlayWriter(overlay, robot, episode.size, episode.fps)
             closing.callback(writer.close)
         if rerun is not None:
-            view = closing.enter_context(RerunView(robot, rerun, camera))
+            view = closing.enter_context(RerunView(robot, rerun, camera, objects=objects))
         for frame in episode.frames():
             k, estimate = frame.index, smoothed.estimates[frame.index]
             if writer is not None:

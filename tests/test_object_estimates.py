@@ -180,3 +180,14 @@ def test_the_tracker_holds_a_static_object_and_reacquires_it_when_moved(so100):
             assert within.all(), (k, rotation, translation, located.sigmas)
     # The stretch's frames pool their corners; the move is taken up in its own frame, not dragged.
     assert errors[moved_at - 1] < 5e-4 and errors[moved_at] < 5e-3 and errors[len(rec.frames) - 1] < 5e-4, errors
+
+
+def test_objects_are_located_with_the_pose_prior_formulation_too(so100):
+    # The robot's boards as one PnP pose each (the released code's way); the objects keep their corners.
+    for seed in range(40):
+        frame, truth, seen = scene_with_objects(so100, seed, 0.0, names=("cube",))
+        if seen:
+            break
+    located = solve(so100, frame, seen, formulation="pose_priors").objects["cube"]
+    rotation, translation = pose_error(located.base_T_object, truth["cube"])
+    assert np.max(np.abs(rotation)) < 1e-6 and np.max(np.abs(translation)) < 1e-6

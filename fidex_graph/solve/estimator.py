@@ -155,7 +155,7 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         problem = _problem(model, config, without_markers(observations, outliers), camera_matrix, estimate_focal,
                            readings, known)
         solutions.append(best := _solve(problem, best.as_guess()))
-    if objects and problem.formulation.finds_outlier_markers:
+    if objects:
         solutions.append(best := _with_objects(problem, best, objects))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)

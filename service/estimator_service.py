@@ -33,7 +33,8 @@ from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
 from fidex.service.protocol import (EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage, ProtocolError,
                                     StateMessage)
-from fidex.service.ros2 import JOINT_STATE_TYPE_HASH, JointStatePublisher
+from fidex.service.ros2 import (JOINT_STATE_TYPE_HASH, POSE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, JointStatePublisher,
+                                PosePublisher, object_topic)
 from fidex.service.state_estimators import SMOOTHING, Calibration, FixedLagEstimator, PerFrameEstimator
 
 log = logging.getLogger(__name__)
@@ -199,10 +200,19 @@ class EstimatorService:
             declared.enter_context(_undeclaring(session.declare_queryable(
                 protocol.calibrate_key(name), self._answer_calibrate, complete=True)))
             self._ros2 = None
+            self._ros2_objects: dict[str, PosePublisher] = {}
             if settings.ros2_topic is not None:
                 self._ros2 = JointStatePublisher(session, settings.ros2_topic, settings.ros2_domain_id,
                                                  settings.ros2_type_hash)
                 declared.callback(self._ros2.close)
+                # Each object's pose beside the joints, under the same ROS 2 flags (Humble: no type hashes).
+                hashless = settings.ros2_type_hash == TYPE_HASH_NOT_SUPPORTED
+                for spec in objects:
+                    publisher = PosePublisher(session, object_topic(spec.name), robot.model.root,
+                                              settings.ros2_domain_id,
+                                              TYPE_HASH_NOT_SUPPORTED if hashless else POSE_TYPE_HASH)
+                    declared.callback(publisher.close)
+                    self._ros2_objects[spec.name] = publisher
             declared.enter_context(_undeclaring(session.liveliness().declare_token(protocol.estimator_alive_key(name))))
             self._declared = declared.pop_all()
         log.info("estimator for %s up: publishing %s%s", name, protocol.state_key(name),
@@ -239,6 +249,8 @@ class EstimatorService:
         published_ms = (time.perf_counter() - arrival) * 1e3
         for name, located in estimate.objects.items():
             self._publish_object(message, name, located)
+            if name in self._ros2_objects:
+                self._ros2_objects[name].publish(stamp, located.base_T_object, located.covariance)
         self._latest_state = payload
         if calibration_changed:
             self._publish_offsets(stamp, calibration)

@@ -11,16 +11,64 @@ import zenoh
 import zenoh.ext
 from rosbags.typesys import Stores, get_typestore
 
-from fidex.service.ros2 import (JOINT_STATE_TYPE_HASH, JointStatePublisher, encode_joint_state, rmw_attachment,
-                          topic_key)
+from fidex.service.ros2 import (JOINT_STATE_TYPE_HASH, POSE_TYPE_HASH, JointStatePublisher,
+                                encode_joint_state, encode_pose_with_covariance, object_topic, quaternion_xyzw,
+                                rmw_attachment, topic_key)
 from fidex.service.zenoh_args import add_zenoh_arguments, zenoh_config
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
+POSE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
 def test_the_type_hash_is_the_one_rosbags_computes_for_jazzy():
     assert TYPESTORE.hash_rihs01(JOINT_STATE) == JOINT_STATE_TYPE_HASH
+    assert TYPESTORE.hash_rihs01(POSE) == POSE_TYPE_HASH
+
+
+def test_quaternions_agree_with_gtsam_on_every_branch():
+    import gtsam
+
+    rng = np.random.default_rng(4)
+    turns = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]  # each branch
+    turns += [gtsam.Rot3.Expmap(rng.normal(size=3) * 2).matrix() for _ in range(50)]
+    for rotation in turns:
+        q = gtsam.Rot3(rotation).toQuaternion()
+        expected, got = np.array([q.x(), q.y(), q.z(), q.w()]), quaternion_xyzw(rotation)
+        assert got[3] >= 0 and (np.allclose(got, expected, atol=1e-12) or np.allclose(got, -expected, atol=1e-12))
+
+
+def test_rosbags_decodes_an_objects_pose_and_its_covariance_in_the_base_frame():
+    import gtsam
+
+    rng = np.random.default_rng(8)
+    base_T_object = gtsam.Pose3(gtsam.Rot3.Ypr(0.7, 0.2, -0.3), np.array([0.2, -0.05, 0.0125])).matrix()
+    root = rng.normal(size=(6, 6))
+    covariance = root @ root.T * 1e-6  # fidex's tangent: rotation then translation, object frame
+    payload = encode_pose_with_covariance(1_712_345_678.5, "base", base_T_object, covariance)
+    message = TYPESTORE.deserialize_cdr(payload, POSE)
+    assert (message.header.stamp.sec, message.header.stamp.nanosec, message.header.frame_id) == \
+        (1_712_345_678, 500_000_000, "base")
+    position, orientation = message.pose.pose.position, message.pose.pose.orientation
+    assert np.allclose([position.x, position.y, position.z], base_T_object[:3, 3])
+    q = gtsam.Rot3(base_T_object[:3, :3]).toQuaternion()
+    assert np.allclose([orientation.x, orientation.y, orientation.z, orientation.w], [q.x(), q.y(), q.z(), q.w()])
+    # Sampled perturbations of the pose, measured as ROS reads them (base-frame translation, then the
+    # base-frame rotation vector), have the covariance the message gives.
+    samples = rng.multivariate_normal(np.zeros(6), covariance, 20000)
+    measured = []
+    for xi in samples:
+        moved = gtsam.Pose3(base_T_object).retract(xi).matrix()
+        turn = gtsam.Rot3.Logmap(gtsam.Rot3(moved[:3, :3] @ base_T_object[:3, :3].T))
+        measured.append(np.concatenate([moved[:3, 3] - base_T_object[:3, 3], turn]))
+    np.testing.assert_allclose(np.array(message.pose.covariance).reshape(6, 6), np.cov(np.array(measured).T),
+                               atol=0.05 * np.abs(covariance).max())
+    assert bytes(TYPESTORE.serialize_cdr(message, POSE)) == payload
+
+
+def test_object_topics_are_ros_names():
+    assert object_topic("puck") == "/fidex/objects/puck"
+    assert object_topic("cube-2.b") == "/fidex/objects/cube_2_b"
 
 
 def test_keys_follow_rmw_zenoh():

@@ -24,7 +24,7 @@ from fidex.service import protocol
 from fidex.service.estimator_service import EstimatorService, ServiceSettings
 from fidex.service.frame_sources import Frame, FrameSource, SimSource, SourceError, VideoSource
 from fidex.service.protocol import EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage, StateMessage
-from fidex.service.ros2 import topic_key
+from fidex.service.ros2 import POSE_DDS_TYPE, POSE_TYPE_HASH, topic_key
 from zenoh_helpers import REPO, TIMEOUT_S, Inbox, config, free_endpoint, validate
 
 pytestmark = pytest.mark.integration
@@ -199,14 +199,17 @@ def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
     where[2] = so100.facts.mounting_plane_z + puck.shape.height / 2
     truth = make_transform(rpy_to_matrix([0.0, 0.0, 0.4]), where)
     image = render_scene(so100, scene, rng, objects=[(puck, truth)])  # the cube is asked for but not in view
-    objects, states = Inbox(), Inbox()
+    objects, states, ros = Inbox(), Inbox(), Inbox()
     subscribers = [client_side.declare_subscriber(protocol.objects_pattern("so100"), objects),
-                   client_side.declare_subscriber(protocol.state_key("so100"), states)]
+                   client_side.declare_subscriber(protocol.state_key("so100"), states),
+                   client_side.declare_subscriber(topic_key("/fidex/objects/puck", 0, POSE_TYPE_HASH, POSE_DDS_TYPE),
+                                                  ros)]
     time.sleep(0.3)  # the subscriptions reach the service's session
-    with EstimatorService(service_side, so100, Frames([image] * 3, scene.camera),
-                          settings=ServiceSettings(smoothing=smooth), objects=(puck, cube)) as service:
+    settings = ServiceSettings(smoothing=smooth, ros2_topic="/joint_states")
+    with EstimatorService(service_side, so100, Frames([image] * 3, scene.camera), settings=settings,
+                          objects=(puck, cube)) as service:
         assert service.run(threading.Event()) == 3
-        samples, state_samples = objects.wait_for(3), states.wait_for(3)
+        samples, state_samples, ros_samples = objects.wait_for(3), states.wait_for(3), ros.wait_for(3)
     for subscriber in subscribers:
         subscriber.undeclare()
     assert len(samples) == 3 and {str(s.key_expr) for s in samples} == {"fidex/so100/objects/puck"}
@@ -216,6 +219,12 @@ def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
                                                                              smooth == "fixed-lag")
     error = np.linalg.norm(message.base_T_object[:3, 3] - truth[:3, 3])
     assert error < max(0.005, 4 * np.linalg.norm(message.translation_sigmas)), (error, message.translation_sigmas)
+    # The same pose for ROS 2, as rmw_zenoh carries a PoseWithCovarianceStamped, in the base link's frame.
+    pose = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(ros_samples[-1].payload.to_bytes(),
+                                                            "geometry_msgs/msg/PoseWithCovarianceStamped")
+    position = pose.pose.pose.position
+    assert pose.header.frame_id == so100.model.root
+    np.testing.assert_allclose([position.x, position.y, position.z], message.base_T_object[:3, 3], atol=1e-9)
 
 
 def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):

@@ -33,6 +33,7 @@ from fidex.service import protocol
 from fidex.service.frame_sources import FrameSource
 from fidex.service.protocol import (EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage, ProtocolError,
                                     StateMessage)
+from fidex.service.zenoh_camera import ZenohCamera
 from fidex.service.ros2 import (JOINT_STATE_TYPE_HASH, POSE_TYPE_HASH, TYPE_HASH_NOT_SUPPORTED, JointStatePublisher,
                                 PosePublisher, object_topic)
 from fidex.service.state_estimators import SMOOTHING, Calibration, FixedLagEstimator, PerFrameEstimator
@@ -137,6 +138,9 @@ class ServiceSettings:
     tracking: TrackerConfig = TrackerConfig()
     # Look again where the track expects markers the detector missed (fidex_graph.vision.guided_detection).
     guided_detection: bool = True
+    # Also publish every frame read as a Zenoh camera (fidex.service.zenoh_camera), for programs that
+    # need the images themselves (`fidex calibrate --sweep`); needs the source's intrinsics.
+    publish_frames: bool = False
     # Also publish joints as a ROS 2 JointState on this topic (rmw_zenoh keys); None: off.
     ros2_topic: str | None = None
     ros2_domain_id: int = 0
@@ -199,6 +203,12 @@ class EstimatorService:
                 protocol.latest_state_key(name), self._answer_latest_state, complete=True)))
             declared.enter_context(_undeclaring(session.declare_queryable(
                 protocol.calibrate_key(name), self._answer_calibrate, complete=True)))
+            self._camera_out = None
+            if settings.publish_frames:
+                if source.camera is None:
+                    raise ValueError("publishing the frames needs the camera's intrinsics (--camera)")
+                self._camera_out = ZenohCamera(session, name, source.camera)
+                declared.callback(self._camera_out.close)
             self._ros2 = None
             self._ros2_objects: dict[str, PosePublisher] = {}
             if settings.ros2_topic is not None:
@@ -226,6 +236,8 @@ class EstimatorService:
         if frame is None:
             return None
         arrival, stamp = time.perf_counter(), time.time()
+        if self._camera_out is not None:
+            self._camera_out.publish(frame.image, frame.stamp)
         reading = self._encoders.fresh(arrival, self.settings.max_encoder_age_s)
         readings = self._encoders.at(frame.stamp, reading) if reading else None
         result, calibration_changed = self._estimator.process(frame, readings)

@@ -26,9 +26,9 @@ import time
 import zenoh
 
 from fidex.service import protocol
-from fidex.service.protocol import (CameraInfoMessage, CommandMessage, EncoderMessage, ImageHeader, ProtocolError,
-                              SimTruthMessage)
+from fidex.service.protocol import CommandMessage, EncoderMessage, ProtocolError, SimTruthMessage
 from fidex.service.sim.world import SimWorld, SimWorldError
+from fidex.service.zenoh_camera import ZenohCamera
 
 log = logging.getLogger(__name__)
 
@@ -48,9 +48,6 @@ class SimWorldService:
         self._name = world.robot.name
         self._lock = threading.Lock()  # the world's physics state: stepped, commanded, captured, read
         self._servo_seq = 0
-        camera = world.camera
-        self._info = CameraInfoMessage(self._name, camera.width, camera.height, camera.camera_matrix,
-                                       camera.distortion).to_json()
         name = self._name
         with contextlib.ExitStack() as declared:
             def declare(entity):
@@ -60,16 +57,12 @@ class SimWorldService:
             self._servos = declare(session.declare_publisher(
                 protocol.sim_servos_key(name), encoding=protocol.encoding(EncoderMessage), express=True,
                 congestion_control=zenoh.CongestionControl.DROP))
-            # A slow subscriber loses frames rather than stalling the world.
-            self._images = declare(session.declare_publisher(
-                protocol.camera_image_key(name), encoding=protocol.image_encoding(),
-                congestion_control=zenoh.CongestionControl.DROP))
+            self._camera = ZenohCamera(session, name, world.camera)
+            declared.callback(self._camera.close)
             declare(session.declare_subscriber(protocol.sim_goal_key(name), self._on_goal))
-            declare(session.declare_queryable(protocol.camera_info_key(name), self._answer_info, complete=True))
             declare(session.declare_queryable(protocol.sim_truth_key(name), self._answer_truth, complete=True))
-            declare(session.liveliness().declare_token(protocol.camera_alive_key(name)))
             self._declared = declared.pop_all()
-        log.info("simulated %s up: camera %dx%d on %s, servos on %s at %g Hz", name, camera.width, camera.height,
+        log.info("simulated %s up: camera %dx%d on %s, servos on %s at %g Hz", name, world.camera.width, world.camera.height,
                  protocol.camera_image_key(name), protocol.sim_servos_key(name), physics_hz)
 
     # -------------------------------------------------------------- physics thread
@@ -108,9 +101,6 @@ class SimWorldService:
 
     # -------------------------------------------------------------- queryables
 
-    def _answer_info(self, query: zenoh.Query) -> None:
-        query.reply(protocol.camera_info_key(self._name), self._info, encoding=protocol.encoding(CameraInfoMessage))
-
     def _answer_truth(self, query: zenoh.Query) -> None:
         with self._lock:
             world = self.world
@@ -134,9 +124,7 @@ class SimWorldService:
                 with self._lock:
                     self.world.capture()
                     stamp = time.time()
-                image = self.world.render_captured()
-                header = ImageHeader(self._name, stamp, self.frames, image.shape[1], image.shape[0])
-                self._images.put(image.tobytes(), attachment=header.to_json())
+                self._camera.publish(self.world.render_captured(), stamp)
                 self.frames += 1
         finally:
             stop.set()

@@ -227,6 +227,27 @@ def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
     np.testing.assert_allclose([position.x, position.y, position.z], message.base_T_object[:3, 3], atol=1e-9)
 
 
+def test_the_frames_read_are_published_as_a_zenoh_camera(so100, sim, peers):
+    """--publish-frames: what `fidex calibrate --sweep` looks through (FrameWatch, the camera's info)."""
+    from fidex.service.move_client import FrameWatch
+    from fidex.service.protocol import CameraInfoMessage
+
+    service_side, client_side = peers
+    images = [sim.read().image for _ in range(2)]
+    watch = FrameWatch(client_side, "so100")
+    time.sleep(0.3)  # the subscription reaches the service's session
+    with EstimatorService(service_side, so100, Frames(images, sim.camera),
+                          settings=ServiceSettings(publish_frames=True)) as service:
+        service.step()
+        (image, stamp), = watch.after(0.0)
+        info = [r.ok for r in client_side.get(protocol.camera_info_key("so100"), timeout=TIMEOUT_S) if r.ok]
+    watch.close()
+    np.testing.assert_array_equal(image, images[0])
+    assert stamp == 1e9  # the frame's capture stamp
+    camera = CameraInfoMessage.from_json(info[0].payload.to_bytes())
+    np.testing.assert_allclose(camera.camera_matrix, sim.camera.camera_matrix)
+
+
 def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):
     service_side, _ = peers
     path = tmp_path / "arm.avi"
@@ -268,6 +289,7 @@ def run_fidex(*argv, timeout=60):
     (["--camera-source", "zenoh", "--uncalibrated"], "tells its intrinsics"),
     (["--camera-source", "sim", "--sim-resolution", "wide"], "expected WIDTHxHEIGHT"),
     (["--camera-source", "sim", "--cfg", "mode:client"], "not JSON5"),
+    (["--camera-source", "zenoh", "--publish-frames"], "publish the camera's own frames back"),
 ])
 def test_bad_sources_and_options_fail_in_one_line(argv, message):
     result = run_fidex("serve", *argv, "-l", free_endpoint())

@@ -37,6 +37,7 @@ examples:
   fidex serve --camera-source sim --ros2                 also sensor_msgs/JointState for rmw_zenoh
   fidex serve --camera-source 0 --camera cam.yaml --smooth off
   fidex serve --camera-source 0 --camera cam.yaml --objects puck,cube   also fidex/so100/objects/<name>
+  fidex serve --camera-source 0 --camera cam.yaml --publish-frames      the frames too, for fidex calibrate --sweep
                                                          every frame on its own
   fidex serve --camera-source 0 --camera cam.yaml --camera-motion moving
                                                          a camera that moves (hand-held, on the arm)
@@ -87,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objects", metavar="NAMES", default="",
                         help="also locate these objects (names under robots/objects, comma-separated, or all) and "
                              "publish each one seen on fidex/<robot>/objects/<name> (docs/protocol.md)")
+    parser.add_argument("--publish-frames", action="store_true",
+                        help="also publish every frame read on fidex/<robot>/camera/image as a Zenoh camera "
+                             "(what `fidex calibrate --sweep` looks through); not with --camera-source zenoh")
     parser.add_argument("--sim-resolution", default="1280x720", metavar="WxH",
                         help="sim image size; the focal length scales with the width (900 px at 1280)")
     parser.add_argument("--seed", type=int, default=0, help="sim world seed (default: %(default)s)")
@@ -161,6 +165,10 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
                          "(or --uncalibrated to estimate the focal length)")
     if args.camera and args.uncalibrated:
         raise ValueError("--camera and --uncalibrated exclude each other")
+    if args.publish_frames and args.camera_source == ZENOH_SOURCE:
+        raise ValueError("--publish-frames with --camera-source zenoh would publish the camera's own frames back")
+    if args.publish_frames and args.uncalibrated:
+        raise ValueError("--publish-frames needs the intrinsics a Zenoh camera answers: give --camera")
     camera = load_camera_yaml(args.camera) if args.camera else None
     domain = args.ros2_domain
     if domain is None:
@@ -175,7 +183,8 @@ def _check_options(args) -> tuple[CameraIntrinsics | None, ServiceSettings]:
     settings = ServiceSettings(max_encoder_age_s=args.max_encoder_age, rate_hz=args.rate, log_every=args.log_every,
                                ros2_topic=args.ros2_topic if args.ros2 else None, ros2_domain_id=domain,
                                ros2_type_hash=args.ros2_type_hash, smoothing=args.smooth,
-                               tracking=TrackerConfig(camera_motion=args.camera_motion, lag_s=args.lag))
+                               tracking=TrackerConfig(camera_motion=args.camera_motion, lag_s=args.lag),
+                               publish_frames=args.publish_frames)
     _sim_camera(args.sim_resolution)
     return camera, settings
 

@@ -13,7 +13,8 @@ import zenoh
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.control import calibrated_goal, move
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
-from fidex.service.zenoh_args import DEFAULT_LISTEN, ZenohConfigError, add_zenoh_arguments, describe_error, zenoh_config
+from fidex.service.zenoh_args import ZenohConfigError, describe_error, zenoh_config
+from fidex.tools.move_arguments import add_move_arguments, check_move_arguments
 
 EXAMPLES = """
 examples:
@@ -35,24 +36,17 @@ DESCRIPTION = ("Command a target through the running actuator, look with the run
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("target", help="JSON object {joint: angle}, true link angles (rad, or deg with --degrees)")
     parser.add_argument("--degrees", action="store_true", help="the target is in degrees")
-    parser.add_argument("--robot", default="so100", help="robot name (default: %(default)s)")
-    parser.add_argument("--tolerance-deg", type=float, default=0.2, help="stop within this (default: %(default)s)")
-    parser.add_argument("--max-corrections", type=int, default=3, help="refinement steps (default: %(default)s)")
-    parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                        help="wait this long for readings, states and answers (default: %(default)s)")
-    add_zenoh_arguments(parser, listen=(), connect=DEFAULT_LISTEN, identity="commander")
+    add_move_arguments(parser)
 
 
 def run(args) -> int:
     try:
         robot = load_robot(args.robot)
         target = _target(args.target, args.degrees, robot.model.joint_names)
+        check_move_arguments(args)
         config = zenoh_config(args)
     except (UnknownRobotError, ValueError, ZenohConfigError) as err:
         print(f"fidex move: {err}", file=sys.stderr)
-        return 2
-    if args.tolerance_deg <= 0 or args.max_corrections < 0 or args.timeout <= 0:
-        print("fidex move: --tolerance-deg and --timeout must be positive, --max-corrections >= 0", file=sys.stderr)
         return 2
     try:
         with zenoh.open(config) as session:

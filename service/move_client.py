@@ -20,7 +20,8 @@ import zenoh
 
 from fidex_graph.solve.estimator import FrameEstimate
 from fidex.service import protocol
-from fidex.service.protocol import CommandMessage, EncoderMessage, ErrorMessage, OffsetsMessage, ProtocolError, StateMessage
+from fidex.service.protocol import (CommandMessage, EncoderMessage, ErrorMessage, ObjectMessage, OffsetsMessage,
+                                    ProtocolError, StateMessage)
 
 log = logging.getLogger(__name__)
 
@@ -300,5 +301,43 @@ def estimator_calibration(session: zenoh.Session, robot: str, timeout_s: float =
         if replies[0].ok is None:
             raise MoveError(f"the estimator says: {ErrorMessage.from_json(replies[0].err.payload.to_bytes()).error}")
         return OffsetsMessage.from_json(replies[0].ok.payload.to_bytes())
+    except ProtocolError as err:
+        raise MoveError(f"malformed reply on {key}: {err}") from None
+
+
+def wait_for_object(session: zenoh.Session, robot: str, name: str, timeout_s: float = 5.0) -> ObjectMessage | None:
+    """The first pose of object `name` the estimator publishes after this call, within timeout_s; None
+    when none comes (the object is not in view, or the estimator was not started with it)."""
+    key = protocol.object_key(robot, name)
+    arrived: list[ObjectMessage] = []
+    done = threading.Condition()
+
+    def on_object(sample: zenoh.Sample) -> None:
+        try:
+            message = ObjectMessage.from_json(sample.payload.to_bytes())
+        except ProtocolError as err:
+            drop_once(key, err)
+            return
+        with done:
+            arrived.append(message)
+            done.notify_all()
+
+    subscriber = session.declare_subscriber(key, on_object)
+    try:
+        with done:
+            done.wait_for(lambda: arrived, timeout_s)
+            return arrived[0] if arrived else None
+    finally:
+        subscriber.undeclare()
+
+
+def latest_state(session: zenoh.Session, robot: str, timeout_s: float = 5.0) -> StateMessage:
+    """The running estimator's latest state, from its `state/latest` queryable."""
+    key = protocol.latest_state_key(robot)
+    replies = [reply.ok for reply in session.get(key, timeout=timeout_s) if reply.ok is not None]
+    if not replies:
+        raise MoveError(f"no state on {key} within {timeout_s:g} s (is `fidex serve` running?)")
+    try:
+        return StateMessage.from_json(replies[0].payload.to_bytes())
     except ProtocolError as err:
         raise MoveError(f"malformed reply on {key}: {err}") from None

@@ -28,6 +28,8 @@ COMMANDS = {  # name: (module, help), in the order `fidex --help` lists them
     "actuate": ("fidex.tools.actuate_command", "run the actuator: servo readings out and safe commands in on Zenoh"),
     "move": ("fidex.tools.move_command",
              "move the arm to a target with calibration and delta refinement (needs serve + actuate)"),
+    "grasp": ("fidex.tools.grasp_command",
+              "pick up an object where the estimator sees it: a top-down grasp (needs serve --objects + actuate)"),
     "sim": ("fidex.tools.sim_command", "run the simulated arm as a process: camera frames and a servo bus on Zenoh"),
     "smooth": ("fidex.tools.smooth_command",
                "smooth a recording (video, images or a LeRobot dataset): every frame's state"),

@@ -68,8 +68,10 @@ def motion_sides(previous: Mapping[str, float], target: Mapping[str, float]) -> 
 
 def carry_out(plant: Plant, plan: GraspPlan, joint_names: tuple[str, ...], jaw: str,
               calibrations: Callable[[], Calibration], refinement: Refinement | None = None,
-              say: Callable[[str], None] = lambda line: None) -> GraspOutcome:
-    """Open, pre-grasp, descend (and refine), close, lift, through `plant`; `say` hears each step.
+              say: Callable[[str], None] = lambda line: None,
+              before_closing: Callable[[], None] = lambda: None) -> GraspOutcome:
+    """Open, pre-grasp, descend (and refine), close, lift, through `plant`; `say` hears each step,
+    `before_closing` is called at the grasp pose (refined, if refining) before the jaw closes.
 
     `calibrations` is asked twice: before the arm moves, and again above the object, where the
     camera has seen the arm move and the answer may rest on more (a fresh estimator's first
@@ -108,6 +110,7 @@ def carry_out(plant: Plant, plan: GraspPlan, joint_names: tuple[str, ...], jaw: 
         for index, step in enumerate(result.steps):
             say(f"{'at the grasp' if index == 0 else f'correction {index}'}: observed - planned "
                 + ", ".join(f"{name} {np.degrees(error):+.2f}" for name, error in step.errors.items()) + " deg")
+    before_closing()
     goals["close"] = reading_goal({jaw: poses["lift"][jaw]}, offsets)
     say(f"closing the jaw toward {poses['lift'][jaw]:.2f} rad")
     hold(plant, goals["close"], approach_rad=0.0)

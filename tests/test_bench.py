@@ -128,3 +128,15 @@ def test_the_tracking_table_in_results_and_report(so100, tmp_path: Path):
     assert long_run["first_1000_median_cpu_ms"] == long_run["median_cpu_ms"] <= long_run["p99_cpu_ms"]
     report = (tmp_path / "REPORT.md").read_text()
     assert "## Tracking" in report and "| batch |" in report and "Long run (40 frames" in report
+
+
+def test_the_grasp_table_in_its_report_and_a_bad_count_refused(tmp_path: Path, capsys):
+    from fidex.tools.bench.report import write_grasp_report
+    from fidex.tools.cli import main
+
+    rows = [{"method": "naive", "grasps": 4, "success": 0.25, "lifted": 1, "grasp_error_mm": 41.5},
+            {"method": "ours_delta", "grasps": 4, "success": 1.0, "lifted": 4, "grasp_error_mm": None}]
+    text = write_grasp_report(tmp_path, rows, "header").read_text()
+    assert "| naive | 25.0% | 1 | 4 | 41.50 |" in text and "| ours_delta | 100.0% | 4 | 4 | – |" in text
+    assert main(["bench", "--grasp", "0", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == "fidex bench: --grasp must be >= 1"

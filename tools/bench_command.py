@@ -23,8 +23,10 @@ examples:
   fidex bench --quick                 5-15 minutes on 2 cores; results in bench-out/
   fidex bench --out /tmp/run --seed 3 the full run (30-60 minutes on 2 cores)
   fidex bench --quick --robot so101   the same rows for the SO-101
+  fidex bench --grasp 10 --quick      only the grasp table: 10 puck placements (~40 s each on 2 cores)
 
-Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots.
+Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots; with --grasp,
+DIR/grasp.json and DIR/GRASP.md instead.
 """
 
 
@@ -39,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("bench-out"), help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: %(default)s)")
     parser.add_argument("--robot", default="so100", help="robot name under robots/ or a folder (default: so100)")
+    parser.add_argument("--grasp", type=int, metavar="N",
+                        help="only the grasp table: N puck placements grasped by every calibration (docs/benchmark.md)")
 
 
 def run(args) -> int:
@@ -70,15 +74,21 @@ def run(args) -> int:
     except OSError as err:
         print(f"fidex bench: cannot create {args.out}: {err.strerror}", file=sys.stderr)
         return 2
+    if args.grasp is not None and args.grasp < 1:
+        print("fidex bench: --grasp must be >= 1", file=sys.stderr)
+        return 2
     size = BenchSize.quick() if args.quick else BenchSize.full()
     tracking_size = TrackingSize.quick() if args.quick else TrackingSize.full()
-    methods = Methods(robot)
     start = time.perf_counter()
 
     def progress(stage: str, done: int, total: int) -> None:
         print(f"\r{stage}: {done}/{total}  ({time.perf_counter() - start:.0f} s)", end="\n" if done == total else "",
               file=sys.stderr, flush=True)
 
+    machine = f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}"
+    if args.grasp is not None:
+        return _grasp_table(args, robot, size.control_sweep, progress, start, machine)
+    methods = Methods(robot)
     state = state_estimation(robot, methods, args.seed, size, progress)
     results = {
         "state_estimation": state_rows(state, methods.names),
@@ -93,7 +103,7 @@ def run(args) -> int:
         "robot": robot.name,
         "seed": args.seed,
         "quick": args.quick,
-        "machine": f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}",
+        "machine": machine,
         "date": datetime.date.today().isoformat(),
         "seconds": round(time.perf_counter() - start, 1),
     }
@@ -102,5 +112,26 @@ def run(args) -> int:
     paths = [write_results(args.out, results), write_report(args.out, results, header),
              *write_plots(args.out, state, methods.names)]
     print(open(paths[1]).read())
+    print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
+    return 0
+
+
+def _grasp_table(args, robot, sweep, progress, start: float, machine: str) -> int:
+    """`--grasp N`: the grasp table alone, into DIR/grasp.json and DIR/GRASP.md."""
+    from fidex.tools.bench.grasping import grasp_bench
+    from fidex.tools.bench.report import write_grasp_report, write_results
+
+    table = grasp_bench(robot, args.seed, args.grasp, progress, sweep)
+    seconds = time.perf_counter() - start
+    header = (f"{'Quick' if args.quick else 'Full'} sweep, seed {args.seed}, {datetime.date.today().isoformat()}, "
+              f"{machine}, {seconds:.0f} s. Simulated {robot.name} (MuJoCo), 1280x720, f = 900 px. Worlds passed "
+              f"over: {table.unreachable} with the puck out of the plan's reach, {table.unseen} with the puck not "
+              "located by the start image.")
+    paths = [write_results(args.out, {"grasp": table.rows, "unreachable": table.unreachable, "unseen": table.unseen,
+                                      "trials": table.trials,
+                                      "robot": robot.name, "seed": args.seed, "quick": args.quick,
+                                      "machine": machine, "seconds": round(seconds, 1)}, "grasp.json"),
+             write_grasp_report(args.out, table.rows, header)]
+    print(paths[1].read_text())
     print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0

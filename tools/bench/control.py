@@ -58,7 +58,7 @@ def middle_pose_offsets(world: SimWorld, rng: np.random.Generator) -> dict[str, 
     return dict(zip(world.robot.model.joint_names, (faults.offsets_rad - eye + play).tolist()))
 
 
-def _sweep(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: SweepShape) -> ReadingModel | None:
+def sweep_calibration(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: SweepShape) -> ReadingModel | None:
     """The calibration sweep on the simulated arm, as `fidex calibrate --sweep` runs it, the view kept
     from `base_T_camera` (the start image's estimate), over the joints it can sweep from there
     (None: none); the arm is left where the sweep ends."""
@@ -88,10 +88,10 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
             arm = RampedArm(world)
             pipeline = FramePipeline(robot, world.camera, EstimatorConfig.for_robot(robot))
             start = arm.reading()  # commanding the readings holds the arm where it is
-            single = _estimate(pipeline, arm)(world.render())
+            single = frame_estimator(pipeline, arm)(world.render())
             single_offsets = {name: single.offsets[name] for name in observed_joints(single)} if single.offsets else {}
             middle = middle_pose_offsets(world, np.random.default_rng([seed, 4, w, 1]))
-            swept = _sweep(robot, arm, single.base_T_camera if single.base_T_camera is not None
+            swept = sweep_calibration(robot, arm, single.base_T_camera if single.base_T_camera is not None
                                       else world.base_T_camera, sweep)
             offsets, play = ({}, {}) if swept is None else (dict(zip(names, swept.offsets.tolist())),
                                                              dict(zip(names, swept.play.tolist())))
@@ -103,20 +103,20 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
                 target = dict(zip(names, scene.angles.tolist()))
                 finals = {}
                 for method, goal in (("naive_move", target), ("middle_pose", reading_goal(target, middle))):
-                    _go(arm, start)
-                    _go(arm, goal)
+                    go(arm, start)
+                    go(arm, goal)
                     finals[method] = world.link_angles()
-                _go(arm, start)
+                go(arm, start)
                 hold(arm, reading_goal(target, single_offsets))
                 finals["single_image"] = world.link_angles()
-                _go(arm, start)
+                go(arm, start)
                 at_rest = []  # the true link angles at each step's capture
 
                 def capture() -> np.ndarray:
                     at_rest.append(world.link_angles())
                     return world.render()
 
-                result = move(arm, capture, _estimate(pipeline, arm), target,
+                result = move(arm, capture, frame_estimator(pipeline, arm), target,
                               calibrated_goal(robot.model, target, offsets, play, gravity_sided),
                               tolerance_rad=TOLERANCE_RAD, max_corrections=CORRECTIONS)
                 finals["ours_no_delta"], finals["ours_delta"] = at_rest[0], at_rest[-1]
@@ -135,13 +135,13 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
             for name in CONTROL_METHODS]
 
 
-def _estimate(pipeline: FramePipeline, arm: RampedArm):
+def frame_estimator(pipeline: FramePipeline, arm: RampedArm):
     def estimate(image: np.ndarray) -> FrameEstimate:
         return pipeline.process(image, arm.reading()).estimate
     return estimate
 
 
-def _go(arm: RampedArm, command: dict[str, float]) -> None:
+def go(arm: RampedArm, command: dict[str, float]) -> None:
     arm.command(command)
     arm.settle()
 

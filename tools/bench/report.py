@@ -26,8 +26,8 @@ STATE_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_t
                  "ms_per_frame", "fail_rate", "frames")
 
 
-def write_results(out: Path, results: dict) -> Path:
-    path = out / "results.json"
+def write_results(out: Path, results: dict, name: str = "results.json") -> Path:
+    path = out / name
     path.write_text(json.dumps(results, indent=2))
     return path
 
@@ -35,11 +35,11 @@ def write_results(out: Path, results: dict) -> Path:
 def _cell(value, key: str) -> str:
     if value is None:
         return "–"
-    if key == "frames" or key == "trials":
+    if key in ("frames", "trials", "grasps", "lifted"):
         return str(value)
     if key == "corrections":
         return f"{value:.1f}"
-    if key in ("fail_rate", "answered", "within_3_sigma"):
+    if key in ("fail_rate", "answered", "within_3_sigma", "success"):
         return f"{value:.1%}"
     if key == "bump_reacquired_frames":  # per recording; None: never
         return ", ".join("never" if v is None else str(v) for v in value)
@@ -57,6 +57,18 @@ def _table(rows: list[dict], columns) -> list[str]:
     for row in rows:
         lines.append("| " + " | ".join([row["method"]] + [_cell(row.get(c), c) for c in columns]) + " |")
     return lines
+
+
+def write_grasp_report(out: Path, rows: list[dict], header: str) -> Path:
+    """GRASP.md: the grasp table of `fidex bench --grasp N`."""
+    lines = ["# fidex bench --grasp", "", header, "",
+             "`success`: the puck 3 cm or more above where it stood after the lift and 2 s more; `grasp_error_mm`: "
+             "median distance of the fingers' holding point from the puck's grasp frame just before the jaw closes.",
+             "", *_table(rows, ("success", "lifted", "grasps", "grasp_error_mm")), "",
+             "Paper, real SO-100: 9/10 with its single-image calibration, 4/10 with LeRobot's manual calibration.", ""]
+    path = out / "GRASP.md"
+    path.write_text("\n".join(lines))
+    return path
 
 
 def write_report(out: Path, results: dict, header: str) -> Path:

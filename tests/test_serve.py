@@ -228,24 +228,21 @@ def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
 
 
 def test_the_frames_read_are_published_as_a_zenoh_camera(so100, sim, peers):
-    """--publish-frames: what `fidex calibrate --sweep` looks through (FrameWatch, the camera's info)."""
-    from fidex.service.move_client import FrameWatch
+    """--publish-frames: what `fidex calibrate --sweep` looks through, the frames and the camera's info."""
     from fidex.service.protocol import CameraInfoMessage
 
     service_side, client_side = peers
-    images = [sim.read().image for _ in range(2)]
-    watch = FrameWatch(client_side, "so100")
-    time.sleep(0.3)  # the subscription reaches the service's session
-    with EstimatorService(service_side, so100, Frames(images, sim.camera),
-                          settings=ServiceSettings(publish_frames=True)) as service:
-        service.step()
-        (image, stamp), = watch.after(0.0)
-        info = [r.ok for r in client_side.get(protocol.camera_info_key("so100"), timeout=TIMEOUT_S) if r.ok]
-    watch.close()
-    np.testing.assert_array_equal(image, images[0])
-    assert stamp == 1e9  # the frame's capture stamp
-    camera = CameraInfoMessage.from_json(info[0].payload.to_bytes())
-    np.testing.assert_allclose(camera.camera_matrix, sim.camera.camera_matrix)
+    image = sim.read().image
+    frames = Inbox()
+    with client_side.declare_subscriber(protocol.camera_image_key("so100"), frames), \
+            EstimatorService(service_side, so100, Frames([image] * 30, sim.camera),
+                             settings=ServiceSettings(publish_frames=True)) as service:
+        assert step_until(service, lambda _: frames.samples)
+        info = CameraInfoMessage.from_json(query(client_side, protocol.camera_info_key("so100")).ok.payload.to_bytes())
+    header, received = protocol.received_frame(frames.samples[0])
+    np.testing.assert_array_equal(received, image)
+    assert 1e9 <= header.stamp < 1e9 + 1  # a capture stamp of the source's frames, not the arrival
+    np.testing.assert_allclose(info.camera_matrix, sim.camera.camera_matrix)
 
 
 def test_a_video_file_is_a_camera_source(tmp_path, so100, sim, peers):

@@ -110,6 +110,11 @@ def _exoskeleton(data: bytes, scratch: Path) -> None:
     load_spec(_write(scratch, "exoskeleton.toml", data), _robot().model.links)
 
 
+def _object(data: bytes, scratch: Path) -> None:
+    from fidex_graph.model.objects import load_objects
+    load_objects([str(_write(scratch, "object.toml", data))], _robot())
+
+
 def _urdf(data: bytes, scratch: Path) -> None:
     model = RobotModel.from_urdf(_write(scratch, "robot.urdf", data))
     assert all(np.all(np.isfinite(p)) for p in model.link_poses(np.zeros(len(model.joints))).values())
@@ -164,6 +169,7 @@ def targets() -> dict[str, Target]:
                _image),
         Target("camera_yaml", "OpenCV camera calibration YAML", CameraError, _camera_yaml),
         Target("exoskeleton_toml", "exoskeleton.toml", SpecError, _exoskeleton),
+        Target("object_toml", "object.toml (robots/objects)", SpecError, _object),
         Target("urdf", "URDF", RobotModelError, _urdf),
         Target("encoders_json", "encoder readings .json", RecordingError, _encoders(".json", 1)),
         Target("encoders_jsonl", "encoder readings .jsonl", RecordingError, _encoders(".jsonl", 0)),
@@ -231,6 +237,9 @@ def seeds(name: str) -> list[bytes]:
                 b"   data: [ 0.1, -0.05, 0., 0., 0. ]\n", b"%YAML:1.0\n---\ncamera_matrix: [1,2\n"]
     if name == "exoskeleton_toml":
         return [(robot.folder / "exoskeleton.toml").read_bytes()]
+    if name == "object_toml":
+        from fidex_graph.model.objects import objects_root
+        return [(objects_root() / name / "object.toml").read_bytes() for name in ("puck", "cube")]
     if name == "urdf":
         return [next(robot.folder.glob("*.urdf")).read_bytes()]
     if name == "encoders_json":
@@ -313,7 +322,7 @@ def _structured(name: str, st):
                            st.text(alphabet="[]{},:-.!0123456789eE abc\"'", max_size=12))
         return st.builds(_camera_text, number, number, st.lists(number, max_size=12),
                          st.lists(number, max_size=8), st.sampled_from(["3", "2", "0", "-1", "x"])).map(str.encode)
-    if name in ("exoskeleton_toml", "urdf"):
+    if name in ("exoskeleton_toml", "object_toml", "urdf"):
         original = corpus(name)[0].decode()
         token = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers().map(str),
                           st.text(max_size=8), st.just(""), st.just("1e999"))

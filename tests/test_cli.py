@@ -68,8 +68,7 @@ def test_images_with_camera_and_encoders(capsys, scene_files, so100):
 def test_objects_are_located_in_the_base_frame(capsys, so100, tmp_path):
     # The puck and the cube on the table in a rendered photo: their poses against the truth, within
     # their sigmas' reach; an object asked for but not in view is absent.
-    from fidex_graph.model.objects import load_object
-    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.model.objects import load_object, standing_pose
 
     rng = np.random.default_rng(13)
     scene = sample_scene(so100, rng)
@@ -77,9 +76,7 @@ def test_objects_are_located_in_the_base_frame(capsys, so100, tmp_path):
     placed = {}
     for name, offset, yaw in (("puck", (0.04, -0.05), 0.4), ("cube", (-0.04, 0.05), -0.9)):
         spec = load_object(name)
-        xyz = table + np.array([*offset, 0.0])
-        xyz[2] = so100.facts.mounting_plane_z + spec.shape.height / 2
-        placed[name] = (spec, make_transform(rpy_to_matrix([0.0, 0.0, yaw]), xyz))
+        placed[name] = (spec, standing_pose(spec, table[:2] + offset, yaw, so100.facts.mounting_plane_z))
     path, camera = tmp_path / "objects.png", tmp_path / "camera.yaml"
     cv2.imwrite(str(path), render_scene(so100, scene, rng, objects=list(placed.values())))
     save_camera_yaml(camera, scene.camera)

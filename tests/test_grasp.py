@@ -18,7 +18,7 @@ from fidex_graph.model.transforms import axis_angle_to_matrix, transform_points
 from fidex.service import protocol
 from fidex.service.grasp import motion_sides, planning_bounds
 from fidex.service.protocol import ObjectMessage, SimTruthMessage
-from fidex.service.sim.placement import standing_pose
+from fidex_graph.model.objects import standing_pose
 from fidex.tools.cli import main
 from fidex.tools.demo.processes import Children
 from zenoh_helpers import REPO, config, free_endpoint

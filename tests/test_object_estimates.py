@@ -5,8 +5,7 @@ import numpy as np
 
 from corner_scenes import corner_frame
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.model.objects import load_object
-from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+from fidex_graph.model.objects import load_object, standing_pose
 from fidex_graph.solve.estimator import estimate_frame
 from fidex_graph.synthetic.scenes import project_object_corners
 from fidex_graph.vision.board_observation import group_by_object
@@ -15,9 +14,8 @@ from fidex_graph.vision.detection import MarkerDetection
 
 def on_the_table(robot, spec, rng):
     """The object resting on the mounting plane near the middle of the arm's reach, turned at random."""
-    xyz = robot.facts.base_p_workspace + np.array([*rng.uniform(-0.05, 0.05, 2), 0.0])
-    xyz[2] = robot.facts.mounting_plane_z + spec.shape.height / 2
-    return make_transform(rpy_to_matrix([0.0, 0.0, rng.uniform(-np.pi, np.pi)]), xyz)
+    xy = robot.facts.base_p_workspace[:2] + rng.uniform(-0.05, 0.05, 2)
+    return standing_pose(spec, xy, rng.uniform(-np.pi, np.pi), robot.facts.mounting_plane_z)
 
 
 def scene_with_objects(robot, seed, noise_px, names=("puck", "cube")):

@@ -187,15 +187,13 @@ def test_a_missing_folder_or_viewer_is_one_line(tmp_path, capsys):
 
 
 def test_objects_are_drawn_where_the_estimate_puts_them(so100, tmp_path):
-    from fidex_graph.model.objects import load_objects
-    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.model.objects import load_objects, standing_pose
 
     puck, cube = load_objects("puck,cube", so100)
     rng = np.random.default_rng(13)
     scene = sample_scene(so100, rng)
-    where = so100.facts.base_p_workspace + np.array([-0.04, 0.05, 0.0])
-    where[2] = so100.facts.mounting_plane_z + cube.shape.height / 2
-    image = render_scene(so100, scene, rng, objects=[(cube, make_transform(rpy_to_matrix([0, 0, -0.9]), where))])
+    placed = standing_pose(cube, so100.facts.base_p_workspace[:2] + [-0.04, 0.05], -0.9, so100.facts.mounting_plane_z)
+    image = render_scene(so100, scene, rng, objects=[(cube, placed)])
     estimate = FramePipeline(so100, scene.camera, objects=(puck, cube)).process(image).estimate
     assert set(estimate.objects) == {"cube"}
     path = tmp_path / "objects.rrd"

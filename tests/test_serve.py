@@ -187,17 +187,14 @@ def test_run_processes_until_the_source_ends_or_stop_is_set(so100, sim, peers):
 
 @pytest.mark.parametrize("smooth", ["fixed-lag", "off"])
 def test_objects_seen_are_published_on_their_keys(so100, peers, smooth):
-    from fidex_graph.model.objects import load_objects
-    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.model.objects import load_objects, standing_pose
     from fidex_graph.synthetic.scenes import render_scene, sample_scene
 
     service_side, client_side = peers
     rng = np.random.default_rng(13)
     scene = sample_scene(so100, rng)
     puck, cube = load_objects("puck,cube", so100)
-    where = so100.facts.base_p_workspace + np.array([0.04, -0.05, 0.0])
-    where[2] = so100.facts.mounting_plane_z + puck.shape.height / 2
-    truth = make_transform(rpy_to_matrix([0.0, 0.0, 0.4]), where)
+    truth = standing_pose(puck, so100.facts.base_p_workspace[:2] + [0.04, -0.05], 0.4, so100.facts.mounting_plane_z)
     image = render_scene(so100, scene, rng, objects=[(puck, truth)])  # the cube is asked for but not in view
     objects, states, ros = Inbox(), Inbox(), Inbox()
     subscribers = [client_side.declare_subscriber(protocol.objects_pattern("so100"), objects),

@@ -18,7 +18,8 @@ from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.vision.detection import detect_markers, make_detector
 from fidex.service.sim import ArmFaults, SceneStyle, SimWorld, SimWorldError
 from fidex.service.sim.mjcf import surface_z
-from fidex.service.sim.placement import in_view, standing_pose
+from fidex.service.sim.placement import in_view
+from fidex_graph.model.objects import standing_pose
 from fidex.service.sim.ramped_arm import RampedArm
 from fidex.service.sim.world import CLEARANCE_M
 

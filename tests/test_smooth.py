@@ -293,17 +293,14 @@ def test_objects_in_images_get_one_pose_per_static_stretch_in_the_states(so100, 
     """A folder of rendered photos of the arm with the cube on its table, through `fidex smooth
     --objects cube`: every frame's state carries the cube, the batch's one pose for the stretch,
     near the truth."""
-    from fidex_graph.model.objects import load_object
-    from fidex_graph.model.transforms import make_transform, rpy_to_matrix
+    from fidex_graph.model.objects import load_object, standing_pose
     from fidex_graph.synthetic.scenes import render_scene, sample_scene
     from fidex_graph.vision.camera import save_camera_yaml
 
     rng = np.random.default_rng(13)
     scene = sample_scene(so100, rng)
     cube = load_object("cube")
-    where = so100.facts.base_p_workspace + np.array([-0.04, 0.05, 0.0])
-    where[2] = so100.facts.mounting_plane_z + cube.shape.height / 2
-    truth = make_transform(rpy_to_matrix([0.0, 0.0, -0.9]), where)
+    truth = standing_pose(cube, so100.facts.base_p_workspace[:2] + [-0.04, 0.05], -0.9, so100.facts.mounting_plane_z)
     folder = tmp_path / "frames"
     folder.mkdir()
     for k in range(8):  # the same view, fresh sensor noise each frame

@@ -21,7 +21,8 @@ from fidex_graph.model.exoskeleton import (BoardSpec, ExoskeletonSpec, SpecError
                                            length_field, parse_spec, read_toml, triple_field)
 from fidex_graph.model.robots import Robot, robots_root
 from fidex_graph.model.shapes import SHAPE_KINDS, Face, ShapeSpec
-from fidex_graph.model.transforms import invert, matrix_to_rpy, transform_from_xyz_rpy, transform_points
+from fidex_graph.model.transforms import (invert, make_transform, matrix_to_rpy, transform_from_xyz_rpy,
+                                          transform_points)
 
 OBJECT_FILE = "object.toml"
 ALL_OBJECTS = "all"  # in a list of names: every shipped object
@@ -57,6 +58,14 @@ class ObjectSpec:
     def face_of(self, board: BoardSpec) -> Face:
         """The face the board lies on (the loader refuses a board that lies on none)."""
         return _board_face(board, self.shape, str(self.source))
+
+
+def standing_pose(spec: ObjectSpec, base_p_xy: np.ndarray, yaw: float, table_z: float) -> np.ndarray:
+    """base_T_object (4x4, m) of the object standing on its -z face on the plane z = table_z (m) at
+    (x, y) (m), turned `yaw` (rad) about the vertical."""
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    rotation = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+    return make_transform(rotation, (base_p_xy[0], base_p_xy[1], table_z + spec.shape.height / 2))
 
 
 def objects_root() -> Path:

@@ -14,9 +14,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from fidex_graph.model.grasping import solve_grasp
-from fidex_graph.model.objects import ObjectSpec
+from fidex_graph.model.objects import ObjectSpec, standing_pose
 from fidex_graph.model.robots import Robot
-from fidex_graph.model.transforms import invert, make_transform, transform_points
+from fidex_graph.model.transforms import invert, transform_points
 from fidex_graph.vision.camera import CameraIntrinsics
 
 PLACEMENT_TRIES = 400  # candidates per object before giving up
@@ -29,14 +29,6 @@ GRASP_CHECK_RESTARTS = 4  # a reachable placement converges from the closest sta
 
 class PlacementError(ValueError):
     """No placement passes every check."""
-
-
-def standing_pose(spec: ObjectSpec, base_p_xy: np.ndarray, yaw: float, table_z: float) -> np.ndarray:
-    """base_T_object (4x4, m) of the object standing on its -z face on the plane z = table_z (m) at
-    (x, y) (m), turned `yaw` (rad) about the vertical."""
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    rotation = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
-    return make_transform(rotation, (base_p_xy[0], base_p_xy[1], table_z + spec.shape.height / 2))
 
 
 def in_view(spec: ObjectSpec, base_T_object: np.ndarray, camera: CameraIntrinsics, base_T_camera: np.ndarray) -> bool:

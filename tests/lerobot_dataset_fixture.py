@@ -34,6 +34,39 @@ CODEC_OPTIONS = {"libx264": {"g": "2", "crf": "30"},
 NUMBER_BITS = 12  # frames 0..4095
 BLOCK_PX = 16
 
+# LeRobot's units for a simulated arm's readings (lerobot_readings): degrees around a mid-range
+# zero, not the URDF's, two servos counting against the URDF's axis, the gripper in percent.
+COUNTING_BACKWARDS = ("shoulder_lift", "wrist_flex")
+MID_RANGE_DEG = np.array([2.5, -7.0, 4.0, -3.0, 11.0])
+GRIPPER_RANGE_RAD = (-0.17, 1.75)  # what LeRobot's 0 and 100 percent stand for, in the tests' arm
+
+
+# ------------------------------------------------------------------ LeRobot's units
+
+def lerobot_readings(readings_rad: np.ndarray, names: Sequence[str] = JOINTS) -> np.ndarray:
+    """Readings (T, n) in rad, fidex's convention, as LeRobot 0.4.4 records them (the gripper last)."""
+    out = np.empty_like(readings_rad)
+    for j, name in enumerate(names[:-1]):
+        sign = -1.0 if name in COUNTING_BACKWARDS else 1.0
+        out[:, j] = sign * np.degrees(readings_rad[:, j]) + MID_RANGE_DEG[j]
+    low, high = GRIPPER_RANGE_RAD
+    out[:, -1] = (readings_rad[:, -1] - low) / (high - low) * 100.0
+    return out
+
+
+def true_motor_map(offsets: np.ndarray, names: Sequence[str] = JOINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, offset) per joint of URDF angle = scale * reading + offset, for lerobot_readings of
+    readings whose true angle is reading + `offsets`."""
+    scales, intercepts = np.empty(len(names)), np.empty(len(names))
+    for j, name in enumerate(names[:-1]):
+        sign = -1.0 if name in COUNTING_BACKWARDS else 1.0
+        scales[j] = sign * np.pi / 180
+        intercepts[j] = offsets[j] - scales[j] * MID_RANGE_DEG[j]
+    low, high = GRIPPER_RANGE_RAD
+    scales[-1] = (high - low) / 100.0
+    intercepts[-1] = low + offsets[-1]
+    return scales, intercepts
+
 
 # ------------------------------------------------------------------ numbered frames
 

@@ -14,6 +14,7 @@ import pytest
 
 from fidex_graph.recordings import DATASET_UNITS, RADIANS, RecordingError, open_recording, write_dataset_copy
 from fidex_graph.recordings.lerobot_dataset import parse_episodes
+from fidex_graph.recordings.lerobot_write import column_stats
 from lerobot_dataset_fixture import (STATE_NAMES, VIDEO_KEY, encode_video, frame_number, numbered_frame,
                                      write_lerobot_dataset)
 
@@ -344,6 +345,18 @@ def test_written_copy_has_the_new_columns_and_the_input_is_untouched(datasets, t
     else:
         lines = [json.loads(line) for line in (out / "meta" / "episodes_stats.jsonl").read_text().splitlines()]
         assert ["observation.state.fidex" in line["stats"] for line in lines] == [False, True, False, True, False]
+
+
+def test_the_statistics_of_a_column_hold_each_dimension_over_its_own_frames():
+    # A joint without a map is NaN in every frame; another is missing in some (an episode not smoothed).
+    values = np.array([[1.0, np.nan, 4.0], [3.0, np.nan, np.nan], [5.0, np.nan, 8.0], [np.nan, np.nan, np.nan]])
+    stats = column_stats(values)
+    assert stats["count"] == [3]
+    np.testing.assert_allclose(stats["mean"], [3.0, np.nan, 6.0])
+    np.testing.assert_allclose(stats["min"], [1.0, np.nan, 4.0])
+    np.testing.assert_allclose(stats["std"], [np.std([1.0, 3.0, 5.0]), np.nan, 2.0])
+    np.testing.assert_allclose(stats["q50"], [3.0, np.nan, 6.0])
+    assert column_stats(np.full((2, 3), np.nan)) is None
 
 
 def test_write_dataset_copy_refuses_what_it_cannot_do(datasets, tmp_path):

@@ -20,16 +20,13 @@ from fidex_graph.recordings import open_recording
 from fidex_graph.model.robots import load_robot
 from fidex.tools.bench.tracking import simulated_recording
 from fidex.service.sim.recorder import record
-from lerobot_dataset_fixture import STATE_NAMES, encode_video, write_lerobot_dataset
+from lerobot_dataset_fixture import STATE_NAMES, encode_video, lerobot_readings, true_motor_map, write_lerobot_dataset
 from rerun_reader import read_recording
 
 pytestmark = pytest.mark.integration
 
 SECONDS = 5.0
 RATE_HZ = 30
-COUNTING_BACKWARDS = ("shoulder_lift", "wrist_flex")  # readings = -angle, as LeRobot's calibration gives some
-MID_RANGE_DEG = np.array([2.5, -7.0, 4.0, -3.0, 11.0])  # LeRobot's zero is mid-range, not the URDF's zero
-GRIPPER_RANGE_RAD = (-0.17, 1.75)  # what LeRobot's 0 and 100 percent stand for, in this test's arm
 
 
 @pytest.fixture(scope="module")
@@ -51,33 +48,6 @@ def recording(tmp_path_factory):
     save_camera_yaml(camera_yaml, camera)
     return dict(robot=robot, frames=frames, readings=np.array(readings), truth=np.array(truth),
                 cameras=np.array(cameras), offsets=offsets, play=play, camera_yaml=camera_yaml, folder=folder, events=events)
-
-
-def lerobot_readings(readings_rad: np.ndarray) -> np.ndarray:
-    """The readings as LeRobot 0.4.4 records them: degrees around its mid-range zero, some servos
-    counting backwards, the gripper in percent of its range."""
-    out = np.empty_like(readings_rad)
-    names = load_robot("so100").model.joint_names
-    for j, name in enumerate(names[:-1]):
-        sign = -1.0 if name in COUNTING_BACKWARDS else 1.0
-        out[:, j] = sign * np.degrees(readings_rad[:, j]) + MID_RANGE_DEG[j]
-    low, high = GRIPPER_RANGE_RAD
-    out[:, -1] = (readings_rad[:, -1] - low) / (high - low) * 100.0
-    return out
-
-
-def true_motor_map(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(scale, offset) per joint of URDF angle = scale * reading + offset for lerobot_readings."""
-    names = load_robot("so100").model.joint_names
-    scales, intercepts = np.empty(len(names)), np.empty(len(names))
-    for j, name in enumerate(names[:-1]):
-        sign = -1.0 if name in COUNTING_BACKWARDS else 1.0
-        scales[j] = sign * np.pi / 180  # reading_rad = sign * (r - mid) in rad, true = reading_rad + offset
-        intercepts[j] = offsets[j] - scales[j] * MID_RANGE_DEG[j]
-    low, high = GRIPPER_RANGE_RAD
-    scales[-1] = (high - low) / 100.0
-    intercepts[-1] = low + offsets[-1]
-    return scales, intercepts
 
 
 def fidex(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:

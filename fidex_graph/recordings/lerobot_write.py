@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -84,14 +85,22 @@ def _copy_with_columns(source_root: Path, out: Path, info: dict, features: dict[
 
 
 def column_stats(values: np.ndarray) -> dict[str, list] | None:
-    """LeRobot's statistics of (frames, n) values over the frames whose values are all finite: min, max,
-    mean, std, count and quantiles (exact here; LeRobot's own come from histograms). None if none are."""
-    rows = values[np.all(np.isfinite(values), axis=1)].astype(float)
-    if not len(rows):
+    """LeRobot's statistics of (frames, n) values, each dimension over the frames where it is finite:
+    min, max, mean, std, quantiles (exact here; LeRobot's own come from histograms) and count, the
+    frames with any finite value. A dimension never finite (a joint without a map) is NaN in every
+    statistic, as LeRobot's numpy would give; None if no frame has a finite value."""
+    values = np.asarray(values, float)
+    finite = np.isfinite(values)
+    count = int(np.any(finite, axis=1).sum())
+    if not count:
         return None
-    stats = {"min": rows.min(0), "max": rows.max(0), "mean": rows.mean(0), "std": rows.std(0)}
-    stats.update({f"q{q:02d}": np.quantile(rows, q / 100, axis=0) for q in QUANTILES})
-    return {**{k: v.tolist() for k, v in stats.items()}, "count": [len(rows)]}
+    masked = np.where(finite, values, np.nan)
+    with warnings.catch_warnings():  # an all-NaN dimension: NaN is the answer, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        stats = {"min": np.nanmin(masked, 0), "max": np.nanmax(masked, 0), "mean": np.nanmean(masked, 0),
+                 "std": np.nanstd(masked, 0)}
+        stats.update({f"q{q:02d}": np.nanquantile(masked, q / 100, axis=0) for q in QUANTILES})
+    return {**{k: v.tolist() for k, v in stats.items()}, "count": [count]}
 
 
 # ------------------------------------------------------------------ checks
@@ -230,7 +239,7 @@ def _write_metadata(source_root: Path, out: Path, features: dict[str, dict], col
     if stats_path.exists() or is_v3(info):
         stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
         stats.update({c: s for c, s in dataset_stats.items() if s is not None})
-        _write_json(out / STATS_PATH, stats)
+        _write_json(out / STATS_PATH, stats, allow_nan=True)  # LeRobot's json writes and reads NaN
     if is_v3(info):
         for path in sorted((source_root / EPISODES_DIR).rglob("*")):
             target = out / path.relative_to(source_root)
@@ -260,6 +269,6 @@ def _add_episode_stats(source: Path, target: Path, columns: dict[str, int],
     pq.write_table(table, target, compression="snappy")
 
 
-def _write_json(path: Path, data) -> None:
+def _write_json(path: Path, data, allow_nan: bool = False) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=4, allow_nan=False))
+    path.write_text(json.dumps(data, indent=4, allow_nan=allow_nan))

@@ -30,6 +30,11 @@ from fidex.service.actuator.safety import SafetyLimits
 from fidex.service.control import HOLD_LIMIT_RAD, MoveResult, Plant, hold, move, reading_goal
 from fidex.service.excitation import APPROACH_RAD
 
+# A grasp succeeded when the object stands LIFTED_M or more above where it stood, HOLD_S after the
+# lift (the paper's criterion; `fidex bench --grasp` and `fidex demo` judge by it).
+LIFTED_M = 0.03
+HOLD_S = 2.0
+
 
 @dataclass(frozen=True)
 class Calibration:

@@ -98,6 +98,10 @@ def test_delta_refinement_beats_the_naive_move_and_outsiders_see_every_key(tmp_p
     assert ways["calibrated + delta"]["ee_trans_mm"] < ways["naive"]["ee_trans_mm"]
     assert ways["calibrated + delta"]["ee_trans_mm"] < ways["calibrated"]["ee_trans_mm"]
     assert "| calibrated + delta | 1 |" in stdout and (tmp_path / "demo.png").stat().st_size > 10_000
+    grasp = summary["grasp"]  # the world's truth: the puck up 3 cm and still there 2 s after the lift
+    assert grasp["object"] == "puck" and grasp["reason"] is None, grasp
+    assert grasp["success"] and grasp["lifted_mm"] >= 30 and grasp["holding"], grasp
+    assert "grasp of the puck: lifted and held" in stdout
     assert not (tmp_path / "live.png").exists()  # --headless
     assert {p.name for p in (tmp_path / "logs").iterdir()} == {"world.log", "actuator.log", "estimator.log"}
 
@@ -171,6 +175,8 @@ def test_a_busy_endpoint_is_one_line_not_a_traceback(tmp_path):
 @pytest.mark.parametrize("command, argv, message", [
     ("demo", ["--targets", "0"], "--targets must be >= 1"),
     ("demo", ["--seconds", "-5"], "--seconds and --fps positive"),
+    ("demo", ["--grasp", "teapot"], "unknown object 'teapot'"),
+    ("demo", ["--grasp", "all"], "names 2 objects: the demo grasps one"),
     ("sim", ["--resolution", "8x8"], "at least 16x16"),
     ("sim", ["--physics-rate", "20"], "at least 50 Hz"),
 ])

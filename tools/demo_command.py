@@ -1,5 +1,5 @@
-"""`fidex demo`: the simulated arm, its actuator and the estimator as separate processes, and
-targets reached three ways: naive, calibrated, calibrated + delta refinement."""
+"""`fidex demo`: the simulated arm, its actuator and the estimator as separate processes, targets
+reached three ways (naive, calibrated, calibrated + delta refinement), then one grasp of the puck."""
 
 from __future__ import annotations
 
@@ -15,11 +15,14 @@ import cv2
 import numpy as np
 import zenoh
 
+from fidex_graph.model.exoskeleton import SpecError
+from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import UnknownRobotError, load_robot
 from fidex.service.frame_sources import SourceError, camera_info
 from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration
 from fidex.service.zenoh_args import ZenohConfigError, add_zenoh_arguments, default_listen, describe_error, zenoh_config
 from fidex.tools.cli_shell import stop_on_signals
+from fidex.tools.demo.grasping import GraspResult, grasp_object
 from fidex.tools.demo.overlay import tile_strip
 from fidex.tools.demo.processes import ChildFailed, Children
 from fidex.tools.demo.run import DemoError, DemoRun, DemoStopped, Observer, Outcome, summary_rows
@@ -33,11 +36,14 @@ examples:
   fidex demo                        three targets, live picture in fidex-demo/live.png
   fidex demo --headless --seconds 60   for CI: plain progress lines, stop after a minute
   fidex demo --targets 5 --seed 3 --out /tmp/demo
+  fidex demo --grasp none            the targets only (no object on the table)
 
 Starts `fidex sim` (the simulated SO-100 with backlash, sag and miscalibrated encoders),
 `fidex actuate --backend sim-world` and `fidex serve --camera-source zenoh` as separate
 processes on one Zenoh network, whose router this command holds on tcp/127.0.0.1:7447 (-l to
 change it): any Zenoh program connecting there sees every fidex key, encoders included.
+After the targets the arm picks the object up as `fidex grasp NAME --refine` does, judged by
+the world's truth: lifted 3 cm or more and still held 2 s later.
 Writes demo.png (one row per target: naive, calibrated, calibrated + delta; green the target,
 magenta fidex's estimate), summary.md and summary.json, and the services' logs, to --out.
 Ctrl-C stops the run and every process cleanly; the results so far are kept.
@@ -61,18 +67,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", default="1280x720", metavar="WxH",
                         help="camera image size (default: %(default)s)")
     parser.add_argument("--fps", type=float, default=10.0, help="camera frame-rate cap (default: %(default)s)")
+    parser.add_argument("--grasp", default="puck", metavar="NAME",
+                        help="the object stood on the table and grasped at the end, a name under robots/objects/; "
+                             "none: no object, no grasp (default: %(default)s)")
     add_zenoh_arguments(parser, mode="router", identity="commander")  # the services connect to it as clients
 
 
 def run(args) -> int:
     try:
         robot = load_robot(args.robot)
+        args.grasp_spec = None if args.grasp == "none" else _one_object(args.grasp, robot)
         if args.targets < 1 or (args.seconds is not None and args.seconds <= 0) or args.fps <= 0:
             raise ValueError("--targets must be >= 1, --seconds and --fps positive")
         config = zenoh_config(args)
         endpoint = _local_endpoint((args.listen or default_listen(args))[0])
         args.out.mkdir(parents=True, exist_ok=True)
-    except (ValueError, UnknownRobotError, ZenohConfigError, OSError) as err:
+    except (ValueError, UnknownRobotError, SpecError, ZenohConfigError, OSError) as err:
         print(f"fidex demo: {err}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -112,13 +122,16 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
     client = ["-m", "client", "-e", endpoint] + (["--secure", str(args.secure.resolve())] if args.secure else [])
     say(f"Zenoh router on {endpoint}; logs in {args.out / 'logs'}")
     robot_arg = ["--robot", str(robot.folder)]
+    spec = args.grasp_spec
+    objects = [] if spec is None else ["--objects", str(spec.source.parent)]
     for name, fidex_args in (("world", ["sim", *robot_arg, "--seed", str(args.seed), "--resolution", args.resolution,
-                                        "--fps", str(args.fps)]),
+                                        "--fps", str(args.fps), *objects]),
                              ("actuator", ["actuate", *robot_arg, "--backend", "sim-world"]),
-                             ("estimator", ["serve", *robot_arg, "--camera-source", "zenoh"])):
+                             ("estimator", ["serve", *robot_arg, "--camera-source", "zenoh", *objects])):
         child = children.start(name, [*fidex_args, *client])
         say(f"started the {name}: fidex {' '.join(fidex_args)} (pid {child.process.pid})")
     outcomes: list[Outcome] = []
+    grasped: GraspResult | None = None
     stopped = None
     arm = watch = observer = None
     try:
@@ -147,23 +160,36 @@ def _demo(args, robot, session, endpoint, children, check, say) -> int:
 
         for index, target in enumerate(targets, 1):
             demo.reach(index, target, start_command, calibration.offsets, calibration.play, report, outcomes)
-            _write_results(args, outcomes, None)
+            _write_results(args, outcomes, None, None)
+        if spec is not None:
+            say(f"grasping the {spec.name}")
+            grasped = grasp_object(session, arm, watch, observer, robot, spec, check, say)
+            say(grasped.line())
     except DemoStopped as why:
         stopped = str(why)
         say(f"stopping: {stopped}")
     except (ChildFailed, DemoError, MoveError, SourceError, ValueError) as err:
         print(f"fidex demo: {err}", file=sys.stderr)
-        _write_results(args, outcomes, f"failed: {err}")
+        _write_results(args, outcomes, grasped, f"failed: {err}")
         return 1
     finally:
         for entity in (arm, watch, observer):
             if entity is not None:
                 entity.close()
-    _write_results(args, outcomes, stopped)
+    _write_results(args, outcomes, grasped, stopped)
     print(_table(summary_rows(outcomes)) if outcomes else "no target reached")
+    if grasped is not None:
+        print(grasped.line())
     say(f"wrote {args.out / 'demo.png'}, {args.out / 'summary.md'}, {args.out / 'summary.json'}"
         if outcomes else f"wrote {args.out / 'summary.md'}, {args.out / 'summary.json'} (no target reached)")
     return 130 if stopped == "interrupted" else 0
+
+
+def _one_object(name: str, robot):
+    specs = load_objects([name], robot)
+    if len(specs) != 1:
+        raise ValueError(f"--grasp {name!r} names {len(specs)} objects: the demo grasps one")
+    return specs[0]
 
 
 # ------------------------------------------------------------------ waiting for the services
@@ -214,16 +240,16 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write_results(args, outcomes: list[Outcome], stopped: str | None) -> None:
+def _write_results(args, outcomes: list[Outcome], grasped: GraspResult | None, stopped: str | None) -> None:
     """summary.json, summary.md and demo.png for the outcomes so far, each replaced whole."""
     rows = summary_rows(outcomes)
     summary = {"schema": "fidex.demo/1", "seed": args.seed, "targets_asked": args.targets, "stopped": stopped,
-               "summary": rows,
+               "summary": rows, "grasp": None if grasped is None else grasped.as_json(),
                "outcomes": [{"target": o.target, "way": o.way, "ee_trans_mm": o.ee_trans_mm,
                              "ee_rot_deg": o.ee_rot_deg, "max_joint_deg": o.max_joint_deg,
                              "joint_errors_deg": o.joint_errors_deg, "corrections": o.corrections} for o in outcomes]}
     _write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    note = f"\nStopped early: {stopped}.\n" if stopped else ""
+    note = (f"\n{grasped.line()}\n" if grasped else "") + (f"\nStopped early: {stopped}.\n" if stopped else "")
     _write_text(args.out / "summary.md", f"# fidex demo (seed {args.seed})\n\n{_table(rows)}\n{note}")
     if outcomes:  # one row per target, its ways in the order reached
         targets = sorted({o.target for o in outcomes})

@@ -65,7 +65,9 @@ def run(args) -> int:
             arm, watch = ZenohArm(session, robot.name, timeout_s=args.timeout), StateWatch(session, robot.name,
                                                                                             args.timeout)
             try:
-                seen, base_T_object, plan, outcome = grasp(session, arm, watch, robot, spec, args, say)
+                refine = (np.radians(args.tolerance_deg), args.max_corrections) if args.refine else None
+                seen, base_T_object, plan, outcome = grasp(session, arm, watch, robot, spec, say,
+                                                           timeout_s=args.timeout, refine=refine)
             finally:
                 arm.close()
                 watch.close()
@@ -84,22 +86,24 @@ def run(args) -> int:
     return 0
 
 
-def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec, args, say
-          ) -> tuple[ObjectMessage, np.ndarray, GraspPlan, GraspOutcome]:
-    """See the object, plan, carry the plan out: what was seen, the pose planned for, the plan, the outcome."""
-    seen = wait_for_object(session, robot.name, spec.name, args.timeout)
+def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec, say, *, timeout_s: float,
+          refine: tuple[float, int] | None) -> tuple[ObjectMessage, np.ndarray, GraspPlan, GraspOutcome]:
+    """See the object, plan, carry the plan out: what was seen, the pose planned for, the plan, the outcome.
+    `refine`: delta refinement's (tolerance rad, corrections) at the grasp pose, None for none; each
+    wait for the services up to `timeout_s`."""
+    seen = wait_for_object(session, robot.name, spec.name, timeout_s)
     if seen is None:
         raise MoveError(f"object {spec.name} not seen on {protocol.object_key(robot.name, spec.name)} "
-                        f"within {args.timeout:g} s")
+                        f"within {timeout_s:g} s")
     say(f"object {spec.name} at ({', '.join(f'{v * 1000:.1f}' for v in seen.base_T_object[:3, 3])}) mm "
         f"from {seen.markers} markers")
-    base_T_object = standing(robot, spec, seen, latest_state(session, robot.name, args.timeout), say)
-    first = estimator_calibration(session, robot.name, args.timeout)
+    base_T_object = standing(robot, spec, seen, latest_state(session, robot.name, timeout_s), say)
+    first = estimator_calibration(session, robot.name, timeout_s)
     answers = iter((first, None))
 
     def calibrations() -> Calibration:
         # the first answer as it stands; above the object, one that covers every joint
-        answer = next(answers) or full_calibration(session, robot.name, robot.model.joint_names, args.timeout)
+        answer = next(answers) or full_calibration(session, robot.name, robot.model.joint_names, timeout_s)
         say(f"calibration from {answer.frames} image(s): offsets " + ", ".join(
             f"{name} {np.degrees(v):+.2f}" for name, v in answer.offsets.items()) + " deg")
         return Calibration(answer.offsets, answer.play)
@@ -109,8 +113,7 @@ def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec,
     plan = plan_grasp(robot, spec, base_T_object, start, *planning_bounds(robot), np.random.default_rng(0))
     say("planned: " + "; ".join(f"{label} " + ", ".join(f"{np.degrees(a):.1f}" for a in angles)
                                 for label, angles in plan.poses().items()) + " deg")
-    refinement = Refinement(watch.capture, watch.estimate, np.radians(args.tolerance_deg),
-                            args.max_corrections) if args.refine else None
+    refinement = None if refine is None else Refinement(watch.capture, watch.estimate, *refine)
     outcome = carry_out(arm, plan, robot.model.joint_names, robot.facts.gripper_joint, calibrations, refinement, say)
     return seen, base_T_object, plan, outcome
 

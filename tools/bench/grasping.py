@@ -34,7 +34,7 @@ from fidex_graph.model.transforms import transform_points
 from fidex_graph.solve.pipeline import FramePipeline
 from fidex.service.control import observed_joints
 from fidex.service.excitation import SweepShape
-from fidex.service.grasp import Calibration, Refinement, carry_out, planning_bounds
+from fidex.service.grasp import HOLD_S, LIFTED_M, Calibration, Refinement, carry_out, planning_bounds
 from fidex.service.sim.ramped_arm import RampedArm
 from fidex.service.sim.world import sample_world
 from fidex.tools.bench.control import (CORRECTIONS, TOLERANCE_RAD, frame_estimator, go, middle_pose_offsets,
@@ -42,8 +42,6 @@ from fidex.tools.bench.control import (CORRECTIONS, TOLERANCE_RAD, frame_estimat
 
 GRASP_METHODS = ("naive", "middle_pose", "single_image", "ours", "ours_delta")
 OBJECT = "puck"  # the paper's
-LIFTED_M = 0.03
-HOLD_S = 2.0
 
 
 @dataclass(frozen=True)

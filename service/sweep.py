@@ -81,15 +81,22 @@ def plan_sweep(robot: Robot, camera: CameraIntrinsics, base_T_camera: np.ndarray
 def run_sweep(arm: SweepArm, look: Callable[[int], list[tuple[np.ndarray, float]]], stops: Sequence[Stop],
               joint_names: Sequence[str], frames_per_stop: int = 2,
               progress: Callable[[int, int, Stop], None] | None = None) -> list[SweepFrame]:
-    """Every stop commanded and settled in order; `frames_per_stop` frames at each capturing stop."""
-    frames = []
+    """`frames_per_stop` frames of the arm at rest where it starts, then every stop commanded and
+    settled in order, with as many frames at each capturing stop. The start's frames make the sweep
+    cover at least what one image of the start shows: a joint the sweep cannot move with the view
+    kept, or a sweep of no stops, keeps what that image gives."""
+
+    def look_at_rest() -> list[SweepFrame]:
+        reading = arm.reading()
+        readings = np.array([reading[name] for name in joint_names], float)
+        return [SweepFrame(image, stamp, readings) for image, stamp in look(frames_per_stop)]
+
+    frames = look_at_rest()
     for index, stop in enumerate(stops):
         arm.command(stop.targets)
         arm.settle()
         if stop.capture:
-            reading = arm.reading()
-            readings = np.array([reading[name] for name in joint_names], float)
-            frames += [SweepFrame(image, stamp, readings) for image, stamp in look(frames_per_stop)]
+            frames += look_at_rest()
         if progress is not None:
             progress(index + 1, len(stops), stop)
     return frames

@@ -27,7 +27,7 @@ class RecordingArm:
         return dict(self.pose)
 
 
-def test_every_stop_is_settled_in_order_and_only_rests_worth_it_are_looked_at(so100):
+def test_the_start_and_every_stop_are_settled_in_order_and_only_rests_worth_it_are_looked_at(so100):
     names = so100.model.joint_names
     lower, upper = sweep_bounds(so100)
     start = {n: (lower[n] + upper[n]) / 2 for n in names}
@@ -40,7 +40,7 @@ def test_every_stop_is_settled_in_order_and_only_rests_worth_it_are_looked_at(so
 
     frames = run_sweep(arm, look, stops, names, frames_per_stop=3)
     assert arm.calls == ["command", "settle"] * len(stops)
-    assert looked == [s.targets for s in stops if s.capture]
+    assert looked == [start] + [s.targets for s in stops if s.capture]  # the start at rest first
     assert len(frames) == 3 * len(looked)
     for k, frame in enumerate(frames):  # each frame carries the readings at its rest, in model order
         np.testing.assert_array_equal(frame.readings, [looked[k // 3][n] for n in names])

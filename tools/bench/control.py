@@ -58,13 +58,11 @@ def middle_pose_offsets(world: SimWorld, rng: np.random.Generator) -> dict[str, 
     return dict(zip(world.robot.model.joint_names, (faults.offsets_rad - eye + play).tolist()))
 
 
-def sweep_calibration(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: SweepShape) -> ReadingModel | None:
+def sweep_calibration(robot: Robot, arm: RampedArm, base_T_camera: np.ndarray, shape: SweepShape) -> ReadingModel:
     """The calibration sweep on the simulated arm, as `fidex calibrate --sweep` runs it, the view kept
-    from `base_T_camera` (the start image's estimate), over the joints it can sweep from there
-    (None: none); the arm is left where the sweep ends."""
+    from `base_T_camera` (the start image's estimate), over the joints it can sweep from there (none:
+    the start's frames alone); the arm is left where the sweep ends."""
     stops = plan_sweep(robot, arm.world.camera, base_T_camera, arm.reading(), shape, sweepable_only=True)
-    if not stops:
-        return None
     frames = run_sweep(arm, arm.look, stops, robot.model.joint_names, shape.frames_per_stop)
     return solve_sweep(robot, arm.world.camera, frames)[-1]
 
@@ -93,9 +91,8 @@ def control(robot: Robot, seed: int, worlds: int, targets_per_world: int, progre
             middle = middle_pose_offsets(world, np.random.default_rng([seed, 4, w, 1]))
             swept = sweep_calibration(robot, arm, single.base_T_camera if single.base_T_camera is not None
                                       else world.base_T_camera, sweep)
-            offsets, play = ({}, {}) if swept is None else (dict(zip(names, swept.offsets.tolist())),
-                                                             dict(zip(names, swept.play.tolist())))
-            gravity_sided = [] if swept is None or swept.gravity_sided is None else \
+            offsets, play = dict(zip(names, swept.offsets.tolist())), dict(zip(names, swept.play.tolist()))
+            gravity_sided = [] if swept.gravity_sided is None else \
                 [name for name, held in zip(names, swept.gravity_sided) if held]
             for t in range(targets_per_world):
                 scene = sample_scene(robot, rng)

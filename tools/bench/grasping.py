@@ -12,7 +12,8 @@ RampedArm (as `fidex grasp` drives the actuator):
 - middle_pose: LeRobot's manual calibration, simulated as the control table does
   (control.middle_pose_offsets, MIDDLE_POSE_SIGMA_DEG by eye);
 - single_image: the offsets of the joints the start image observes;
-- ours: the calibration sweep's offsets and play (control.sweep_calibration);
+- ours: the calibration sweep's offsets and play (control.sweep_calibration: the start's frames, then
+  the stops of the joints it can sweep with the view kept);
 - ours_delta: the same, then delta refinement at the grasp pose before the jaw closes.
 
 Success: the puck LIFTED_M or more above where it stood after the lift and HOLD_S more seconds.
@@ -95,8 +96,7 @@ def grasp_bench(robot: Robot, seed: int, placements: int, progress, sweep: Sweep
             single_offsets = {name: single.offsets[name] for name in observed_joints(single)} if single.offsets else {}
             swept = sweep_calibration(robot, arm, single.base_T_camera, sweep)
             names = robot.model.joint_names
-            ours = Calibration({}, None) if swept is None else Calibration(dict(zip(names, swept.offsets.tolist())),
-                                                                            dict(zip(names, swept.play.tolist())))
+            ours = Calibration(dict(zip(names, swept.offsets.tolist())), dict(zip(names, swept.play.tolist())))
             calibrations = {"naive": Calibration({}, None),
                             "middle_pose": Calibration(middle_pose_offsets(world, np.random.default_rng([seed, 9, drawn, 1])),
                                                        None),

@@ -131,12 +131,18 @@ def test_the_tracking_table_in_results_and_report(so100, tmp_path: Path):
 
 
 def test_the_grasp_table_in_its_report_and_a_bad_count_refused(tmp_path: Path, capsys):
-    from fidex.tools.bench.report import write_grasp_report
+    from fidex.tools.bench.report import write_grasp_plot, write_grasp_report, write_report
     from fidex.tools.cli import main
 
     rows = [{"method": "naive", "grasps": 4, "success": 0.25, "lifted": 1, "grasp_error_mm": 41.5},
             {"method": "ours_delta", "grasps": 4, "success": 1.0, "lifted": 4, "grasp_error_mm": None}]
-    text = write_grasp_report(tmp_path, rows, "header").read_text()
+    grasp = {"rows": rows, "unreachable": 1, "unseen": 0, "trials": []}
+    text = write_grasp_report(tmp_path, grasp, "header").read_text()
     assert "| naive | 25.0% | 1 | 4 | 41.50 |" in text and "| ours_delta | 100.0% | 4 | 4 | – |" in text
+    assert "passed over: 1 with the puck out of the plan's reach, 0 with" in text
+    report = write_report(tmp_path, {"state_estimation": [], "robustness": [], "extrinsics": [], "corner_noise_px": 0.25,
+                                     "recovered_corner_noise_px": 0.4, "grasp": grasp}, "tiny").read_text()
+    assert "## Grasping" in report and "| naive | 25.0% | 1 | 4 | 41.50 |" in report and "`grasp.png`" in report
+    assert write_grasp_plot(tmp_path, rows).stat().st_size > 1000
     assert main(["bench", "--grasp", "0", "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err.strip() == "fidex bench: --grasp must be >= 1"

@@ -25,8 +25,9 @@ examples:
   fidex bench --quick --robot so101   the same rows for the SO-101
   fidex bench --grasp 10 --quick      only the grasp table: 10 puck placements (~40 s each on 2 cores)
 
-Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and two plots; with --grasp,
-DIR/grasp.json and DIR/GRASP.md instead.
+Writes DIR/results.json (format in docs/benchmark.md), DIR/REPORT.md and three plots, the grasp
+table among them (2 placements in a quick run, 20 in a full one); with --grasp N, that table alone
+into DIR/grasp.json, DIR/GRASP.md and DIR/grasp.png instead.
 """
 
 
@@ -57,7 +58,8 @@ def run(args) -> int:
         from fidex.tools.bench.control import control
         from fidex.tools.bench.latency import latency
         from fidex.tools.bench.methods import Methods
-        from fidex.tools.bench.report import write_plots, write_report, write_results
+        from fidex.tools.bench.grasping import grasp_bench
+        from fidex.tools.bench.report import write_grasp_plot, write_plots, write_report, write_results
         from fidex.tools.bench.run import BenchSize, extrinsics, robustness, state_estimation, state_rows
         from fidex.tools.bench.tracking import TrackingSize, tracking
     except ModuleNotFoundError as err:
@@ -98,6 +100,7 @@ def run(args) -> int:
                            size.control_sweep),
         "latency": latency(robot, args.seed, size.latency_frames, progress),
         "tracking": tracking(robot, args.seed, tracking_size, progress),
+        "grasp": grasp_bench(robot, args.seed, size.grasp_placements, progress, size.control_sweep).as_json(),
         "corner_noise_px": state.corner_noise_px,
         "recovered_corner_noise_px": state.recovered_noise_px,
         "robot": robot.name,
@@ -110,7 +113,7 @@ def run(args) -> int:
     header = (f"{'Quick' if args.quick else 'Full'} run, seed {args.seed}, {results['date']}, {results['machine']}, "
               f"{results['seconds']:.0f} s. Simulated {robot.name} (MuJoCo), 1280x720, f = 900 px.")
     paths = [write_results(args.out, results), write_report(args.out, results, header),
-             *write_plots(args.out, state, methods.names)]
+             *write_plots(args.out, state, methods.names), write_grasp_plot(args.out, results["grasp"]["rows"])]
     print(open(paths[1]).read())
     print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0
@@ -119,7 +122,7 @@ def run(args) -> int:
 def _grasp_table(args, robot, sweep, progress, start: float, machine: str) -> int:
     """`--grasp N`: the grasp table alone, into DIR/grasp.json and DIR/GRASP.md."""
     from fidex.tools.bench.grasping import grasp_bench
-    from fidex.tools.bench.report import write_grasp_report, write_results
+    from fidex.tools.bench.report import write_grasp_plot, write_grasp_report, write_results
 
     table = grasp_bench(robot, args.seed, args.grasp, progress, sweep)
     seconds = time.perf_counter() - start
@@ -131,7 +134,7 @@ def _grasp_table(args, robot, sweep, progress, start: float, machine: str) -> in
                                       "trials": table.trials,
                                       "robot": robot.name, "seed": args.seed, "quick": args.quick,
                                       "machine": machine, "seconds": round(seconds, 1)}, "grasp.json"),
-             write_grasp_report(args.out, table.rows, header)]
+             write_grasp_report(args.out, table.as_json(), header), write_grasp_plot(args.out, table.rows)]
     print(paths[1].read_text())
     print("wrote " + ", ".join(str(p) for p in paths), file=sys.stderr)
     return 0

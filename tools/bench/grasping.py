@@ -54,6 +54,10 @@ class GraspTable:
     # grasp_error_mm, jaw_offset_error_rad (the calibration's jaw offset minus the true one)
     trials: list[dict]
 
+    def as_json(self) -> dict:
+        """The table as results.json's `grasp` (docs/benchmark.md)."""
+        return {"rows": self.rows, "unreachable": self.unreachable, "unseen": self.unseen, "trials": self.trials}
+
 
 def grasp_bench(robot: Robot, seed: int, placements: int, progress, sweep: SweepShape = SweepShape()) -> GraspTable:
     """Rows per method of GRASP_METHODS: `grasps` tried, `success` their share lifted and held,

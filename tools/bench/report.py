@@ -22,6 +22,7 @@ CONTROL_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "arm_joint_max_deg",
 TRACKING_COLUMNS = ("joint_median_deg", "joint_p90_deg", "ee_median_mm", "camera_base_covered_mm", "answered",
                     "within_3_sigma", "offset_error_after_deg", "offset_error_final_deg", "play_error_deg",
                     "update_ms_median", "update_ms_p99", "bump_reacquired_frames", "ok_with_camera_over_5mm")
+GRASP_COLUMNS = ("success", "lifted", "grasps", "grasp_error_mm")
 STATE_COLUMNS = ("mask_iou", "ee_trans_mm", "ee_rot_deg", "joint_l2_rad", "cam_trans_mm", "cam_rot_deg",
                  "ms_per_frame", "fail_rate", "frames")
 
@@ -59,16 +60,24 @@ def _table(rows: list[dict], columns) -> list[str]:
     return lines
 
 
-def write_grasp_report(out: Path, rows: list[dict], header: str) -> Path:
-    """GRASP.md: the grasp table of `fidex bench --grasp N`."""
-    lines = ["# fidex bench --grasp", "", header, "",
-             "`success`: the puck 3 cm or more above where it stood after the lift and 2 s more; `grasp_error_mm`: "
-             "median distance of the fingers' holding point from the puck's grasp frame just before the jaw closes.",
-             "", *_table(rows, ("success", "lifted", "grasps", "grasp_error_mm")), "",
-             "Paper, real SO-100: 9/10 with its single-image calibration, 4/10 with LeRobot's manual calibration.", ""]
+def write_grasp_report(out: Path, grasp: dict, header: str) -> Path:
+    """GRASP.md: the grasp table of `fidex bench --grasp N` (`grasp`: GraspTable.as_json())."""
     path = out / "GRASP.md"
-    path.write_text("\n".join(lines))
+    path.write_text("\n".join(["# fidex bench --grasp", "", header, "", *_grasp_section(grasp)]))
     return path
+
+
+def _grasp_section(grasp: dict) -> list[str]:
+    return ["## Grasping", "", *_table(grasp["rows"], GRASP_COLUMNS), "",
+            f"Seeded placements of the puck in view and within reach; worlds passed over: {grasp['unreachable']} with "
+            f"the puck out of the plan's reach, {grasp['unseen']} with the puck not located by the start image. "
+            "Every method grasps the same placement from the same start with the same plan, through its own "
+            "calibration: naive none, middle_pose LeRobot's manual one (simulated as in the control table), "
+            "single_image the start image's offsets, ours the calibration sweep's offsets and play, ours_delta the "
+            "same with delta refinement at the grasp pose. `success`: the puck 3 cm or more above where it stood "
+            "after the lift and 2 s more; `grasp_error_mm`: median distance of the fingers' holding point from the "
+            "puck's grasp frame just before the jaw closes. Plot: `grasp.png`.", "",
+            "Paper, real SO-100: 9/10 with its single-image calibration, 4/10 with LeRobot's manual calibration.", ""]
 
 
 def write_report(out: Path, results: dict, header: str) -> Path:
@@ -114,7 +123,9 @@ def write_report(out: Path, results: dict, header: str) -> Path:
                   "shared in process, a third session subscribing.", ""]
     if "tracking" in results:
         lines += _tracking_section(results["tracking"])
-    lines += ["Plots: `error_vs_distance.png`, `error_vs_boards.png`."]
+    if "grasp" in results:
+        lines += _grasp_section(results["grasp"])
+    lines += ["Plots: `error_vs_distance.png`, `error_vs_boards.png`" + (", `grasp.png`." if "grasp" in results else ".")]
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -169,3 +180,29 @@ def write_plots(out: Path, state: StateResults, names) -> list[Path]:
         plt.close(figure)
         paths.append(path)
     return paths
+
+
+def write_grasp_plot(out: Path, rows: list[dict]) -> Path:
+    """grasp.png: each method's grasp success, and its median grasp-point error beside it."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [row["method"] for row in rows]
+    x = np.arange(len(methods))
+    figure, success = plt.subplots(figsize=(6.4, 4.0))
+    success.bar(x - 0.2, [100 * row["success"] for row in rows], width=0.4, color="tab:green", label="success (%)")
+    success.set_ylabel("grasps lifted and held (%)")
+    success.set_ylim(0, 105)
+    error = success.twinx()
+    error.bar(x + 0.2, [np.nan if row["grasp_error_mm"] is None else row["grasp_error_mm"] for row in rows],
+              width=0.4, color="tab:grey", label="grasp-point error (mm)")
+    error.set_ylabel("median grasp-point error (mm)")
+    success.set_xticks(x, methods, rotation=20)
+    success.set_title(f"{rows[0]['grasps'] if rows else 0} puck placements")
+    figure.legend(loc="upper center", ncol=2, fontsize="small", bbox_to_anchor=(0.5, 0.92))
+    figure.tight_layout()
+    path = out / "grasp.png"
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path

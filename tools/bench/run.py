@@ -42,17 +42,18 @@ class BenchSize:
     # cycle (docs/calibration.md's quick look) with a frame a rest in a quick one
     control_sweep: SweepShape = SweepShape()
     latency_frames: int = 30  # estimator frames timed in the latency table
+    grasp_placements: int = 2  # the grasp table's puck placements, each grasped by every calibration
 
     @classmethod
     def quick(cls) -> "BenchSize":
         return cls(worlds=4, poses_per_world=10, robustness_frames=12, hand_eye_worlds=2, control_worlds=2,
                    control_targets_per_world=4, control_sweep=SweepShape(cycles=1, levels=2, share=0.3, frames_per_stop=1),
-                   latency_frames=30)
+                   latency_frames=30, grasp_placements=2)
 
     @classmethod
     def full(cls) -> "BenchSize":
         return cls(worlds=10, poses_per_world=20, robustness_frames=40, hand_eye_worlds=5, control_worlds=5,
-                   control_targets_per_world=8, latency_frames=100)
+                   control_targets_per_world=8, latency_frames=100, grasp_placements=20)
 
 
 @dataclass

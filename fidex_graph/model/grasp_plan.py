@@ -24,8 +24,10 @@ from fidex_graph.model.robots import Robot
 PRE_GRASP_M = 0.05  # back along the approach: the open fingers pass over the object's top edge
 LIFT_M = 0.05  # the lift raises the held object this far
 # The plan holds the object this far off the fixed finger, so the descent comes down clear of it and
-# the closing jaw pushes the object onto the fixed finger (tests/test_sim_objects.py grasps so).
-FINGER_CLEARANCE_M = 0.004
+# the closing jaw pushes the object onto the fixed finger (tests/test_sim_objects.py grasps so). It is
+# the margin for the calibration's error toward that finger: at 4 mm a grasp 3.5 mm off came down on
+# the puck's rim (`fidex bench --grasp`, 2026-12-25), and the open jaw leaves the puck 29 mm in all.
+FINGER_CLEARANCE_M = 0.008
 # SO-100 jaw angles measured in the simulation (tests/test_sim_objects.py): at 1.0 rad the tips stand
 # ~85 mm apart, wide of the puck (56 mm) and the cube (40 mm); 0.3 rad is short of either object, so
 # the servo stalls on the object and squeezes it instead of reaching its command.

@@ -39,9 +39,11 @@ class FrameKeys:
 
     @classmethod
     def of_frame(cls, joint_count: int, frame: int = 0, camera_segment: int = 0, *, shift: bool = True,
-                 focal: bool = False) -> "FrameKeys":
-        return cls(keys.camera_key(camera_segment), tuple(keys.joint_key(j, frame) for j in range(joint_count)),
-                   keys.shift_key(frame) if shift else None, keys.focal_key() if focal else None)
+                 focal: bool = False, camera: int = 0) -> "FrameKeys":
+        """Frame `frame`'s keys as seen by camera `camera` (its index among the cameras seeing the
+        frame): the joints are the frame's, whichever camera; the pose, shift and focal length the camera's."""
+        return cls(keys.camera_key(camera_segment, camera), tuple(keys.joint_key(j, frame) for j in range(joint_count)),
+                   keys.shift_key(frame, camera) if shift else None, keys.focal_key(camera) if focal else None)
 
 
 @dataclass(frozen=True)
@@ -149,19 +151,24 @@ FORMULATIONS = {f.name: f for f in (CornerFormulation(), PosePriorFormulation())
 def add_frame_factors(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, model: RobotModel,
                       image: ImageData, frame_keys: FrameKeys, config: EstimatorConfig, angles: np.ndarray,
                       shift_px: float = 0.0, guess_base_T_camera: np.ndarray | None = None,
-                      formulation: str = "corners") -> MarkerFactor | None:
+                      formulation: str = "corners", joints_added: bool = False) -> MarkerFactor | None:
     """Everything one image contributes, added to `graph`, its new variables to `values`: the joint
     angles (started at `angles`, brought within the limits) with their soft limits and, when boards
     were seen, the corner shift (started at `shift_px`) with its prior and the marker factor, the
     last factor added and returned (None when no board was seen). The camera's, the focal length's
     and the calibration's variables are the caller's: frames share them.
 
+    Several cameras seeing the same instant add one image each on the same joint keys:
+    `joints_added` says another camera's image added the joints (and their limits) already, so
+    this one adds only its own shift and marker factor (`angles` then only guides the pose priors).
+
     The guess matters only to the pose-prior formulation, which picks each board's IPPE pose by it;
     the tracker and the batch use corners only (they reject wrong detections marker by marker).
     """
-    for key, angle, lower, upper in zip(frame_keys.joints, angles, model.lower, model.upper):
-        insert_double(values, key, np.clip(angle, lower, upper))
-    graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, frame_keys.joints))
+    if not joints_added:
+        for key, angle, lower, upper in zip(frame_keys.joints, angles, model.lower, model.upper):
+            insert_double(values, key, np.clip(angle, lower, upper))
+        graph.add(make_joint_limit_factor(model.lower, model.upper, config.joint_limit_sigma_rad, frame_keys.joints))
     if not image.observations:
         return None
     if frame_keys.shift is not None:

@@ -29,6 +29,7 @@ from fidex_graph.graph.initialisation import (MIN_PNP_MARKERS, WEAK_BOARD_MARKER
 from fidex_graph.graph.reading_model import FrameReadings
 from fidex_graph.model.objects import ObjectSpec
 from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve.cameras import CameraEstimate, CameraView, best_seen_angles, candidate_poses, placed_camera
 from fidex_graph.solve.objects import (ObjectEstimate, ObjectFactor, add_object_factors, located_object,
                                        objects_without_wrong_detections)
 from fidex_graph.solve.policy import (DEGRADED, FAILED, FOCAL_REASON, OK, judge, lm_params, without_markers,
@@ -75,27 +76,57 @@ class FrameEstimate:
     # sets it, for whoever fuses frames.
     calibration_covariance: np.ndarray | None = field(default=None, repr=False)
     objects: dict[str, ObjectEstimate] = field(default_factory=dict)  # by name: the objects seen (solve/objects.py)
+    # estimate_views only: each camera's pose by name (base_T_camera and its kin above are the first's);
+    # empty for the one camera of estimate_frame.
+    cameras: dict[str, CameraEstimate] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _View:
+    """One camera's image in a problem: its place in the list is its index in the keys."""
+
+    image: ImageData
+    name: str | None = None  # None: the one camera of estimate_frame, reported as base_T_camera alone
 
 
 @dataclass(frozen=True)
 class _Problem:
     model: RobotModel
     config: EstimatorConfig
-    image: ImageData
+    views: tuple[_View, ...]
     encoders: np.ndarray | None
     known: FrameReadings | None = None
 
     @property
+    def image(self) -> ImageData:
+        """The first camera's image: the one of a one-camera problem."""
+        return self.views[0].image
+
+    @property
     def observations(self) -> list[BoardObservation]:
-        return self.image.observations
+        """Every camera's board observations, camera by camera."""
+        return [o for view in self.views for o in view.image.observations]
 
     @property
     def formulation(self):
         return FORMULATIONS[self.config.formulation]
 
-    def keys(self) -> FrameKeys:
+    def keys(self, camera: int = 0) -> FrameKeys:
         return FrameKeys.of_frame(len(self.model.joints), shift=self.formulation.models_shift(self.config),
-                                  focal=self.image.estimate_focal)
+                                  focal=self.views[camera].image.estimate_focal, camera=camera)
+
+
+@dataclass(frozen=True)
+class _Start:
+    """Where a solve starts: the joints, and every camera's pose by its index."""
+
+    base_T_cameras: tuple[np.ndarray, ...]  # 4x4 (m), one per view
+    angles: np.ndarray  # (n,) rad
+    label: str
+
+    @classmethod
+    def of(cls, guess: InitialGuess) -> "_Start":
+        return cls((guess.base_T_camera,), guess.angles, guess.label)
 
 
 def estimate_frame(model: RobotModel, observations: list[BoardObservation], camera: CameraIntrinsics | None,
@@ -122,16 +153,13 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
                                       "camera and joints cannot be separated"],
                              boards=[o.board.name for o in observations], estimate_ms=_ms(start))
     estimate_focal = camera is None
+    camera_matrix = _starting_camera_matrix(observations, camera, image_size)
     if estimate_focal:
-        focal = focal_from_boards(observations, width, height) or float(max(width, height))
-        camera_matrix = CameraIntrinsics.pinhole(focal, width, height).camera_matrix
         reasons.append(FOCAL_REASON)
         if not FORMULATIONS[config.formulation].refines_focal:
             reasons.append(f"{config.formulation} cannot refine the focal length: corner factors used")
             config = replace(config, formulation="corners")
-    else:
-        camera_matrix = camera.camera_matrix
-    problem = _problem(model, config, observations, camera_matrix, estimate_focal, readings, known)
+    problem = _problem(model, config, [(observations, camera_matrix, estimate_focal, None)], readings, known)
     guesses = _initial_guesses(problem)
     if not guesses:
         return FrameEstimate(FAILED, reasons + [f"no board shows {MIN_PNP_MARKERS} or more markers: nothing to place "
@@ -143,24 +171,112 @@ def estimate_frame(model: RobotModel, observations: list[BoardObservation], came
         if solutions and not guess.label.startswith("branch") and (
                 min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
             continue
-        solutions.append(_solve(problem, guess))
-    best = min(solutions, key=lambda s: s.error)
-    rivals = [s for s in solutions if s is not best and s.error - best.error < AMBIGUITY_ERROR
-              and np.max(np.abs(s.angles() - best.angles())) > AMBIGUITY_SEPARATION_RAD]
-    # Markers far off the solution are wrong detections: drop them and solve again from there.
-    outliers = wrong_detections(best.marker, best.values, config) if problem.formulation.finds_outlier_markers \
-        else set()
-    rejected = sorted(outliers)
-    if outliers:
-        problem = _problem(model, config, without_markers(observations, outliers), camera_matrix, estimate_focal,
-                           readings, known)
-        solutions.append(best := _solve(problem, best.as_guess()))
+        solutions.append(_solve(problem, _Start.of(guess)))
+    best, rivals = _best_and_rivals(solutions)
+    problem, best, rejected = _without_wrong_detections(problem, best, solutions)
     if objects:
         solutions.append(best := _with_objects(problem, best, objects))
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions)
     estimate.estimate_ms = _ms(start)
     return estimate
+
+
+def estimate_views(model: RobotModel, views: list[CameraView], encoders: dict[str, float] | None = None,
+                   config: EstimatorConfig = EstimatorConfig(), known: FrameReadings | None = None) -> FrameEstimate:
+    """Joint angles, encoder offsets and every camera's pose from several cameras' images of one instant.
+
+    Each view brings its own intrinsics (None: its focal length estimated), image size, pose and
+    corner shift; the joints, offsets and play are shared. Every camera's corners enter one graph
+    through the one frame builder. The start: each camera solved alone (estimate_frame), each
+    joint from the camera that sees it best, every camera placed against those angles; each lone
+    solution is a start of its own when the mixed one fits poorly. The estimate's `cameras` hold
+    each camera's pose by name; its `base_T_camera` is the first's that saw a board. A camera that
+    saw nothing, or nothing it can be placed from, is left out and said so.
+    """
+    start = time.perf_counter()
+    names = [view.name for view in views]
+    if not views or len(set(names)) != len(names):
+        raise ValueError(f"estimate_views needs one or more cameras with distinct names, got {names}")
+    readings = encoder_vector(model, encoders)
+    lone = {view.name: estimate_frame(model, view.observations, view.camera, view.image_size, encoders, config, known)
+            for view in views}
+    solved = [lone[view.name] for view in views if lone[view.name].status != FAILED]
+    seeing = [view for view in views if view.observations]
+    reasons = [f"camera {view.name}: no boards detected" for view in views if not view.observations]
+    if not solved:
+        return FrameEstimate(FAILED, [f"camera {view.name}: {'; '.join(lone[view.name].reasons)}" for view in views],
+                             estimate_ms=_ms(start))
+    if any(view.camera is None for view in seeing):
+        reasons.append(FOCAL_REASON)
+        if not FORMULATIONS[config.formulation].refines_focal:
+            config = replace(config, formulation="corners")
+    # A camera its lone solve could not place (one link seen, say) is placed against the others'
+    # joints; an uncalibrated one starts at the focal length its lone solve found.
+    problem = _problem(model, config, [(view.observations, lone[view.name].camera_matrix
+                                        if lone[view.name].camera_matrix is not None
+                                        else _starting_camera_matrix(view.observations, view.camera, view.image_size),
+                                        view.camera is None, view.name) for view in seeing], readings, known)
+    solutions = []
+    for angles, label in _view_starts(model, solved):
+        if solutions and (min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
+            break
+        poses = tuple(placed_camera(model, angles, view.image.observations, view.image.camera_matrix,
+                                    [p for p in [lone[view.name].base_T_camera] if p is not None]
+                                    + candidate_poses(model, angles, view.image.observations, view.image.hypotheses))[0]
+                      for view in problem.views)
+        solutions.append(_solve(problem, _Start(poses, angles, label)))
+    best, rivals = _best_and_rivals(solutions)
+    problem, best, rejected = _without_wrong_detections(problem, best, solutions)
+    estimate = _report(problem, best, reasons, rejected, rivals)
+    estimate.solve_ms = sum(s.lm_ms for s in solutions) + sum(e.solve_ms for e in lone.values())
+    estimate.estimate_ms = _ms(start)
+    return estimate
+
+
+def _view_starts(model: RobotModel, lone: list[FrameEstimate]) -> list[tuple[np.ndarray, str]]:
+    """Starting angles for the cameras' joint solve: each joint from the camera seeing it best, then
+    each camera's own solution, the one that observes most joints first."""
+    angles = [np.array([e.joints[n] for n in model.joint_names]) for e in lone]
+    sigmas = [np.array([e.joint_sigmas[n] for n in model.joint_names]) for e in lone]
+    order = sorted(range(len(lone)), key=lambda i: len(lone[i].unobserved_joints))
+    return [(best_seen_angles(angles, sigmas), "best seen")] + [(angles[i], f"camera {i}") for i in order]
+
+
+def _best_and_rivals(solutions: list["_Solution"]) -> tuple["_Solution", list["_Solution"]]:
+    """The lowest-error solution, and the others that fit about as well on another kinematic branch."""
+    best = min(solutions, key=lambda s: s.error)
+    rivals = [s for s in solutions if s is not best and s.error - best.error < AMBIGUITY_ERROR
+              and np.max(np.abs(s.angles() - best.angles())) > AMBIGUITY_SEPARATION_RAD]
+    return best, rivals
+
+
+def _without_wrong_detections(problem: "_Problem", best: "_Solution", solutions: list["_Solution"]
+                              ) -> tuple["_Problem", "_Solution", list[list[int]]]:
+    """Markers far off the solution are wrong detections: each camera's go, and the problem is
+    solved again from there (the new solution appended to `solutions`). Returns the problem, its
+    best solution and each camera's rejected marker ids."""
+    if not problem.formulation.finds_outlier_markers:
+        return problem, best, [[] for _ in problem.views]
+    outliers = [wrong_detections(marker, best.values, problem.config) for marker in best.markers]
+    if not any(outliers):
+        return problem, best, [[] for _ in problem.views]
+    views = [(without_markers(view.image.observations, wrong), view.image.camera_matrix, view.image.estimate_focal,
+              view.name) for view, wrong in zip(problem.views, outliers)]
+    problem = _problem(problem.model, problem.config, views, problem.encoders, problem.known)
+    solutions.append(best := _solve(problem, best.as_start()))
+    return problem, best, [sorted(wrong) for wrong in outliers]
+
+
+def _starting_camera_matrix(observations: list[BoardObservation], camera: CameraIntrinsics | None,
+                            image_size: tuple[int, int]) -> np.ndarray:
+    """The calibration's K, or (uncalibrated) a first focal length from the boards with the principal
+    point at the image centre."""
+    if camera is not None:
+        return camera.camera_matrix
+    width, height = image_size
+    focal = focal_from_boards(observations, width, height) or float(max(width, height))
+    return CameraIntrinsics.pinhole(focal, width, height).camera_matrix
 
 
 def _ms(start: float) -> float:
@@ -187,10 +303,12 @@ def _neutral_angles(model: RobotModel) -> np.ndarray:
     return np.clip(np.zeros(len(model.joints)), model.lower, model.upper)
 
 
-def _problem(model, config, observations, camera_matrix, estimate_focal, encoders, known) -> _Problem:
-    hypotheses = tuple(board_pose_hypotheses(o, camera_matrix) for o in observations)
-    return _Problem(model, config, ImageData(list(observations), camera_matrix, estimate_focal, hypotheses), encoders,
-                    known)
+def _problem(model, config, views, encoders, known) -> _Problem:
+    """`views`: (observations, camera_matrix, estimate_focal, name) per camera."""
+    return _Problem(model, config, tuple(
+        _View(ImageData(list(observations), camera_matrix, estimate_focal,
+                        tuple(board_pose_hypotheses(o, camera_matrix) for o in observations)), name)
+        for observations, camera_matrix, estimate_focal, name in views), encoders, known)
 
 
 def _initial_guesses(problem: _Problem) -> list[InitialGuess]:
@@ -225,8 +343,8 @@ def nearest_turn(model: RobotModel, angles: np.ndarray, expected: np.ndarray) ->
 class _Solution:
     values: gtsam.Values
     graph: gtsam.NonlinearFactorGraph
-    frame_keys: FrameKeys
-    marker: MarkerFactor
+    camera_keys: tuple[FrameKeys, ...]  # one per view, sharing the joints
+    markers: tuple[MarkerFactor, ...]  # one per view
     error: float  # the whole graph's at the solution
     marker_chi2: float  # sum of squared whitened marker residuals (robust cost x 2) at the solution
     iterations: int
@@ -236,42 +354,63 @@ class _Solution:
     object_rejected: dict[str, list[int]] = field(default_factory=dict)
 
     @property
+    def frame_keys(self) -> FrameKeys:
+        """The first camera's keys (the joints are every camera's)."""
+        return self.camera_keys[0]
+
+    @property
+    def marker(self) -> MarkerFactor:
+        return self.markers[0]
+
+    @property
+    def marker_rows(self) -> int:
+        return sum(m.rows for m in self.markers)
+
+    @property
     def rms_sigmas(self) -> float:
-        return float(np.sqrt(self.marker_chi2 / self.marker.rows))
+        return float(np.sqrt(self.marker_chi2 / self.marker_rows))
 
     def angles(self) -> np.ndarray:
         return np.array([self.values.atDouble(k) for k in self.frame_keys.joints])
 
-    def as_guess(self) -> InitialGuess:
-        return InitialGuess(self.values.atPose3(self.frame_keys.camera).matrix(), self.angles(), self.error, "previous")
+    def base_T_camera(self, camera: int = 0) -> np.ndarray:
+        return self.values.atPose3(self.camera_keys[camera].camera).matrix()
+
+    def as_start(self) -> _Start:
+        return _Start(tuple(self.base_T_camera(i) for i in range(len(self.camera_keys))), self.angles(), "previous")
 
 
-def _solve(problem: _Problem, guess: InitialGuess) -> _Solution:
-    """Initialise, add the image's factors, solve by Levenberg-Marquardt."""
+def _solve(problem: _Problem, start: _Start) -> _Solution:
+    """Initialise, add every camera's image through the one frame builder, solve by Levenberg-Marquardt."""
     model, config = problem.model, problem.config
-    frame_keys = problem.keys()
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    values.insert(frame_keys.camera, gtsam.Pose3(guess.base_T_camera))
-    if frame_keys.focal is not None:
-        values.insert(frame_keys.focal, float(problem.image.camera_matrix[0, 0]))
-    marker = add_frame_factors(graph, values, model, problem.image, frame_keys, config, guess.angles,
-                               guess_base_T_camera=guess.base_T_camera, formulation=config.formulation)
-    add_weak_joint_priors(graph, frame_keys.joints, config)
+    camera_keys, markers = [], []
+    for index, (view, base_T_camera) in enumerate(zip(problem.views, start.base_T_cameras)):
+        frame_keys = problem.keys(index)
+        values.insert(frame_keys.camera, gtsam.Pose3(base_T_camera))
+        if frame_keys.focal is not None:
+            values.insert(frame_keys.focal, float(view.image.camera_matrix[0, 0]))
+        markers.append(add_frame_factors(graph, values, model, view.image, frame_keys, config, start.angles,
+                                         guess_base_T_camera=base_T_camera, formulation=config.formulation,
+                                         joints_added=index > 0))
+        camera_keys.append(frame_keys)
+    joints = camera_keys[0].joints
+    add_weak_joint_priors(graph, joints, config)
     if problem.encoders is not None:
-        add_encoder_factors(graph, values, frame_keys.joints, problem.encoders, guess.angles, config, problem.known)
-    return _optimised(graph, values, frame_keys, marker, config)
+        add_encoder_factors(graph, values, joints, problem.encoders, start.angles, config, problem.known)
+    return _optimised(graph, values, tuple(camera_keys), tuple(markers), config)
 
 
-def _optimised(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, frame_keys: FrameKeys, marker: MarkerFactor,
-               config: EstimatorConfig, **extra) -> _Solution:
+def _optimised(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, camera_keys: tuple[FrameKeys, ...],
+               markers: tuple[MarkerFactor, ...], config: EstimatorConfig, **extra) -> _Solution:
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(config))
     start = time.perf_counter()
     result = optimizer.optimize()
     lm_ms = _ms(start)
     iterations = optimizer.iterations()
-    return _Solution(result, graph, frame_keys, marker, optimizer.error(), marker.chi2(result), iterations,
-                     iterations < config.max_iterations, lm_ms, **extra)
+    return _Solution(result, graph, camera_keys, markers, optimizer.error(), sum(m.chi2(result) for m in markers),
+                     iterations, iterations < config.max_iterations, lm_ms, **extra)
 
 
 def _with_objects(problem: _Problem, best: _Solution, seen: dict[str, tuple[ObjectSpec, list[BoardObservation]]]
@@ -282,24 +421,25 @@ def _with_objects(problem: _Problem, best: _Solution, seen: dict[str, tuple[Obje
     while True:
         graph, values = gtsam.NonlinearFactorGraph(best.graph), gtsam.Values(best.values)
         added = add_object_factors(graph, values, seen, best.frame_keys, problem.image.camera_matrix, problem.config)
-        solution = _optimised(graph, values, best.frame_keys, best.marker, problem.config, objects=added,
+        solution = _optimised(graph, values, best.camera_keys, best.markers, problem.config, objects=added,
                               object_rejected=rejected)
         kept, outliers = objects_without_wrong_detections(added, solution.values, problem.config, seen)
         if not outliers or rejected:
             return solution
         seen, rejected = kept, outliers
 
-def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[int],
+def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected: list[list[int]],
             rivals: list[_Solution]) -> FrameEstimate:
+    """The estimate at `solution`; `rejected`: each camera's markers dropped as wrong detections."""
     model, config, values, frame_keys = problem.model, problem.config, solution.values, solution.frame_keys
     names = model.joint_names
     # Without readings nothing tells the two sides of a +-pi seam apart: report the one within the limits.
     angles = solution.angles() if problem.encoders is not None else model.within_limits(solution.angles())
-    base_T_camera = values.atPose3(frame_keys.camera).matrix()
-    if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(base_T_camera))):
+    poses = [solution.base_T_camera(i) for i in range(len(problem.views))]
+    if not (np.all(np.isfinite(angles)) and np.all(np.isfinite(poses))):
         return FrameEstimate(FAILED, reasons + ["solver diverged"], iterations=solution.iterations)
-    free = 6 + len(names) + (frame_keys.focal is not None) + (frame_keys.shift is not None)
-    variance_factor = solution.marker_chi2 / max(solution.marker.rows - free, 1)
+    free = len(names) + sum(6 + (k.focal is not None) + (k.shift is not None) for k in solution.camera_keys)
+    variance_factor = solution.marker_chi2 / max(solution.marker_rows - free, 1)
     inflation = max(1.0, variance_factor)
     covariance = _Covariance(solution.graph, values, inflation)
     if not covariance.ok:
@@ -312,24 +452,25 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
         sigmas = np.sqrt(sigmas**2 + (spread / 2) ** 2)
         differing = [f"{n} {np.degrees(d):.1f} deg" for n, d in zip(names, spread) if d > AMBIGUITY_SEPARATION_RAD]
         reasons = reasons + [f"ambiguous: another kinematic branch fits as well ({', '.join(differing)} apart)"]
+    cameras = [_camera_estimate(view, keys_, values, covariance, wrong)
+               for view, keys_, wrong in zip(problem.views, solution.camera_keys, rejected)]
+    first = cameras[0]
     estimate = FrameEstimate(
         OK, reasons,
         joints=dict(zip(names, angles.tolist())),
         joint_sigmas=dict(zip(names, sigmas.tolist())),
-        base_T_camera=base_T_camera,
-        camera_covariance=covariance.block(frame_keys.camera),
-        camera_matrix=problem.image.camera_matrix.copy(),
-        boards=[o.board.name for o in problem.observations],
-        rejected_markers=rejected,
+        base_T_camera=first.base_T_camera,
+        camera_covariance=first.covariance,
+        camera_matrix=first.camera_matrix,
+        focal_sigma_px=first.focal_sigma_px,
+        corner_shift_px=first.corner_shift_px,
+        # Several cameras may see one board: each board once, in the order the cameras saw them.
+        boards=list(dict.fromkeys(o.board.name for o in problem.observations)),
+        rejected_markers=sorted({i for wrong in rejected for i in wrong}),
         variance_factor=float(variance_factor),
         iterations=solution.iterations,
+        cameras={view.name: camera for view, camera in zip(problem.views, cameras) if view.name is not None},
     )
-    if frame_keys.focal is not None:
-        focal = values.atDouble(frame_keys.focal)
-        estimate.camera_matrix[0, 0] = estimate.camera_matrix[1, 1] = focal
-        estimate.focal_sigma_px = covariance.sigma(frame_keys.focal)
-    if frame_keys.shift is not None:
-        estimate.corner_shift_px = values.atDouble(frame_keys.shift)
     if solution.marker.block_rows == 8:  # corner residuals are in pixels over the corner sigma
         estimate.residual_rms_px = solution.rms_sigmas * config.marker_corner_sigma_px
     if problem.encoders is not None:
@@ -347,6 +488,20 @@ def _report(problem: _Problem, solution: _Solution, reasons: list[str], rejected
                         for entry in solution.objects}
     _judge(problem, solution, estimate, angles, sigmas)
     return estimate
+
+
+def _camera_estimate(view: _View, frame_keys: FrameKeys, values: gtsam.Values, covariance: "_Covariance",
+                     rejected: list[int]) -> CameraEstimate:
+    """One camera's pose, intrinsics and corner shift at the solution."""
+    camera = CameraEstimate(values.atPose3(frame_keys.camera).matrix(), covariance.block(frame_keys.camera),
+                            view.image.camera_matrix.copy(), boards=[o.board.name for o in view.image.observations],
+                            rejected_markers=list(rejected))
+    if frame_keys.focal is not None:
+        camera.camera_matrix[0, 0] = camera.camera_matrix[1, 1] = values.atDouble(frame_keys.focal)
+        camera.focal_sigma_px = covariance.sigma(frame_keys.focal)
+    if frame_keys.shift is not None:
+        camera.corner_shift_px = values.atDouble(frame_keys.shift)
+    return camera
 
 
 class _Covariance:

@@ -50,6 +50,8 @@ def frame_json(image: str, robot: str, result: FrameResult) -> dict:
     if estimate.offsets is not None:
         out["offsets"] = estimate.offsets
         out["offset_sigmas"] = estimate.offset_sigmas
+    if estimate.cameras:
+        out["cameras"] = {name: _camera_json(camera) for name, camera in estimate.cameras.items()}
     if estimate.objects:
         out["objects"] = {name: _object_json(located) for name, located in sorted(estimate.objects.items())}
     if estimate.smoothed:
@@ -57,6 +59,17 @@ def frame_json(image: str, robot: str, result: FrameResult) -> dict:
         if estimate.play is not None:
             out["play"] = estimate.play
             out["play_sigmas"] = estimate.play_sigmas
+    return out
+
+
+def _camera_json(camera) -> dict:
+    rotation, translation = camera.sigmas
+    out = {"base_T_camera": _matrix(camera.base_T_camera),
+           "camera_sigmas": {"rotation_rad": rotation.tolist(), "translation_m": translation.tolist()},
+           "camera_matrix": _matrix(camera.camera_matrix), "boards": list(camera.boards),
+           "corner_shift_px": camera.corner_shift_px, "rejected_markers": list(camera.rejected_markers)}
+    if camera.focal_sigma_px is not None:
+        out["focal_sigma_px"] = camera.focal_sigma_px
     return out
 
 

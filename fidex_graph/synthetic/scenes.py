@@ -122,22 +122,59 @@ def _look_at(base_p_eye: np.ndarray, base_p_target: np.ndarray, base_up: np.ndar
 
 
 def sample_camera_pose(robot: Robot, rng: np.random.Generator, distance_range: tuple[float, float],
-                       elevation_deg_range: tuple[float, float], upside_down: bool) -> np.ndarray:
+                       elevation_deg_range: tuple[float, float], upside_down: bool,
+                       azimuth_deg: float | None = None) -> np.ndarray:
     """base_T_camera (4x4, m): on a sphere around a jittered look-at point (the robot's workspace
     centre), on the arm's front side, above the mounting plane.
 
     Distance (m) and elevation above the mounting plane (deg) are uniform in their ranges;
-    the image's up is the world's up, so a ceiling-mounted arm appears upside down.
+    the image's up is the world's up, so a ceiling-mounted arm appears upside down. The azimuth
+    (deg from the arm's front, counter-clockwise seen from above) is drawn within
+    +-AZIMUTH_FROM_FRONT_DEG unless `azimuth_deg` sets it.
     """
     target = robot.facts.base_p_workspace + rng.uniform(-LOOK_AT_JITTER_M, LOOK_AT_JITTER_M, 3)
     distance = rng.uniform(*distance_range)
     elevation = np.radians(rng.uniform(*elevation_deg_range))
-    azimuth = np.radians(rng.uniform(-AZIMUTH_FROM_FRONT_DEG, AZIMUTH_FROM_FRONT_DEG))
+    azimuth = np.radians(rng.uniform(-AZIMUTH_FROM_FRONT_DEG, AZIMUTH_FROM_FRONT_DEG) if azimuth_deg is None
+                         else azimuth_deg)
     roll = np.radians(rng.uniform(-ROLL_JITTER_DEG, ROLL_JITTER_DEG))
     horizontal = _turned_about_z(robot.facts.base_front, azimuth)  # azimuth 0 is in front of the arm
     eye = target + distance * (np.cos(elevation) * horizontal + np.array([0.0, 0.0, np.sin(elevation)]))
     base_up = world_T_base(upside_down)[2, :3]  # the world z axis in the base frame
     return _look_at(eye, target, base_up, roll)
+
+
+def camera_azimuth_deg(robot: Robot, base_T_camera: np.ndarray) -> float:
+    """Where a camera stands around the arm: the azimuth (deg, counter-clockwise from the arm's front
+    seen from above) of its position about the workspace centre."""
+    horizontal = base_T_camera[:3, 3] - robot.facts.base_p_workspace
+    front = robot.facts.base_front
+    return float(np.degrees(np.arctan2(front[0] * horizontal[1] - front[1] * horizontal[0],
+                                       front[0] * horizontal[0] + front[1] * horizontal[1])))
+
+
+CAMERA_SPACING_DEG = 90.0  # the azimuth between neighbouring cameras of sample_camera_ring
+
+
+def sample_camera_ring(robot: Robot, rng: np.random.Generator, base_T_first: np.ndarray, count: int, *,
+                       spacing_deg: float = CAMERA_SPACING_DEG,
+                       distance_range: tuple[float, float] = (0.45, 0.8),
+                       elevation_deg_range: tuple[float, float] = (30.0, 65.0),
+                       upside_down: bool = False) -> list[np.ndarray]:
+    """`count` camera poses (4x4, m) spread in azimuth around the arm: `base_T_first`, then cameras
+    `spacing_deg` apart on alternate sides of it, the first step towards the arm's front (so two
+    cameras both look at the arm's working side), each with its own drawn distance, elevation,
+    roll and look-at jitter (sample_camera_pose's ranges)."""
+    if count < 1:
+        raise SceneError(f"a camera ring needs at least one camera, not {count}")
+    first = camera_azimuth_deg(robot, base_T_first)
+    towards_front = -1.0 if first > 0 else 1.0
+    poses = [np.array(base_T_first, float)]
+    for k in range(1, count):
+        step = (k + 1) // 2 * (1 if k % 2 else -1) * towards_front
+        poses.append(sample_camera_pose(robot, rng, distance_range, elevation_deg_range, upside_down,
+                                        azimuth_deg=first + step * spacing_deg))
+    return poses
 
 
 def _turned_about_z(base_direction: np.ndarray, angle: float) -> np.ndarray:

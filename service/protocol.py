@@ -85,19 +85,31 @@ def calibrate_key(robot: str) -> str:
     return f"{_robot(robot)}/calibrate"
 
 
-def camera_image_key(robot: str) -> str:
-    """Camera frames over Zenoh: raw BGR8 pixels as the payload, an ImageHeader as the attachment."""
-    return f"{_robot(robot)}/camera/image"
+def _camera(robot: str, camera: str | None) -> str:
+    """The key prefix of `robot`'s camera: the one camera's (None), or camera `camera`'s among several."""
+    if camera is None:
+        return f"{_robot(robot)}/camera"
+    if not _ROBOT_NAME.match(camera):
+        raise ValueError(f"camera name {camera!r} cannot be a key chunk: use letters, digits, '_', '-' or '.'")
+    return f"{_robot(robot)}/camera/{camera}"
 
 
-def camera_info_key(robot: str) -> str:
+def camera_image_key(robot: str, camera: str | None = None) -> str:
+    """Camera frames over Zenoh: raw BGR8 pixels as the payload, an ImageHeader as the attachment.
+    One camera: `fidex/<robot>/camera/image`; several, each named: `fidex/<robot>/camera/<name>/image`."""
+    return f"{_camera(robot, camera)}/image"
+
+
+def camera_info_key(robot: str, camera: str | None = None) -> str:
     """Queryable of a camera publishing on camera_image_key: replies with its CameraInfoMessage."""
-    return f"{_robot(robot)}/camera/info"
+    return f"{_camera(robot, camera)}/info"
 
 
-def camera_alive_key(robot: str) -> str:
-    """Liveliness token held while a camera publishes on camera_image_key."""
-    return f"{_robot(robot)}/alive/camera"
+def camera_alive_key(robot: str, camera: str | None = None) -> str:
+    """Liveliness token held while a camera publishes on camera_image_key (`alive/camera`, or
+    `alive/camera-<name>` for a named one: one chunk, so alive_pattern still matches it)."""
+    _camera(robot, camera)  # the name's check
+    return f"{_robot(robot)}/alive/camera" + ("" if camera is None else f"-{camera}")
 
 
 def object_key(robot: str, name: str) -> str:
@@ -535,26 +547,33 @@ class SimTruthMessage:
     offsets: dict[str, float]  # rad, the servos' true calibration: true angle = reading + offset
     base_T_camera: np.ndarray  # 4x4, m
     base_T_object: dict[str, np.ndarray] | None = None  # 4x4 per object name, m; None (left out): a world without
+    # 4x4 per camera name, m, when the world has several named cameras (base_T_camera is then the first's);
+    # None (left out): one camera
+    base_T_cameras: dict[str, np.ndarray] | None = None
 
     def to_json(self) -> str:
         fields = {"schema": self.SCHEMA, "robot": self.robot, "stamp": float(self.stamp),
                   "sim_time": float(self.sim_time), "joints": _floats(self.joints), "offsets": _floats(self.offsets),
                   "base_T_camera": np.asarray(self.base_T_camera, float).tolist()}
-        if self.base_T_object is not None:
-            fields["base_T_object"] = {name: np.asarray(pose, float).tolist() for name, pose in self.base_T_object.items()}
+        for key, poses in (("base_T_object", self.base_T_object), ("base_T_cameras", self.base_T_cameras)):
+            if poses is not None:
+                fields[key] = {name: np.asarray(pose, float).tolist() for name, pose in poses.items()}
         return _dumps(fields)
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> "SimTruthMessage":
         obj = _load(payload, cls.SCHEMA)
-        objects = obj.get("base_T_object")
-        if objects is not None and not isinstance(objects, dict):
-            raise ProtocolError(f"{cls.SCHEMA}: 'base_T_object' must map object names to 4x4 poses")
+
+        def named_poses(key: str) -> dict[str, np.ndarray] | None:
+            poses = obj.get(key)
+            if poses is not None and not isinstance(poses, dict):
+                raise ProtocolError(f"{cls.SCHEMA}: {key!r} must map names to 4x4 poses")
+            return None if poses is None else {name: _pose(pose, f"{key}[{name!r}]") for name, pose in poses.items()}
+
         return cls(_field(obj, "robot", str), float(_field(obj, "stamp", (int, float))),
                    float(_field(obj, "sim_time", (int, float))), _angles(obj, "joints"), _angles(obj, "offsets"),
-                   _pose(_field(obj, "base_T_camera", list), "base_T_camera"),
-                   None if objects is None else {name: _pose(pose, f"base_T_object[{name!r}]")
-                                                 for name, pose in objects.items()})
+                   _pose(_field(obj, "base_T_camera", list), "base_T_camera"), named_poses("base_T_object"),
+                   named_poses("base_T_cameras"))
 
 
 MESSAGE_TYPES = {cls.SCHEMA: cls for cls in (StateMessage, OffsetsMessage, EncoderMessage, CommandMessage,

@@ -14,6 +14,10 @@ test asks it for the truth.
   BGR8 frames on `fidex/<robot>/camera/image` with an ImageHeader attachment, holding the
   liveliness token `fidex/<robot>/alive/camera`; `fidex/<robot>/camera/info` answers its
   intrinsics and `fidex/<robot>/sim/truth` the true angles, offsets, camera pose and object poses.
+- Several cameras (`cameras`: name -> base_T_camera, all with the world's intrinsics): each is
+  rendered from the same captured state, so their frames share one instant and one stamp, and
+  published on `fidex/<robot>/camera/<name>/image` with its own info and liveliness token; the
+  truth then carries every camera's pose by name.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import logging
 import threading
 import time
 
+import numpy as np
 import zenoh
 
 from fidex.service import protocol
@@ -39,9 +44,13 @@ class SimWorldService:
     """`world` on an open Zenoh session; drive it with run(stop_event). The caller keeps both."""
 
     def __init__(self, session: zenoh.Session, world: SimWorld, *, fps: float | None = 10.0,
-                 physics_hz: float = 100.0):
+                 physics_hz: float = 100.0, cameras: dict[str, np.ndarray] | None = None):
         if fps is not None and fps <= 0 or physics_hz <= 0:
             raise ValueError("fps and physics_hz must be positive")
+        if cameras is not None and not cameras:
+            raise ValueError("cameras: name at least one, or None for the world's one camera")
+        # None: the world's own camera on the unnamed keys; else each named camera's pose (4x4, m)
+        self.cameras = None if cameras is None else {name: np.array(pose, float) for name, pose in cameras.items()}
         self.world = world
         self.fps, self.physics_hz = fps, physics_hz
         self.frames = 0
@@ -57,13 +66,18 @@ class SimWorldService:
             self._servos = declare(session.declare_publisher(
                 protocol.sim_servos_key(name), encoding=protocol.encoding(EncoderMessage), express=True,
                 congestion_control=zenoh.CongestionControl.DROP))
-            self._camera = ZenohCamera(session, name, world.camera)
-            declared.callback(self._camera.close)
+            # (publisher, pose): the world's main camera renders a None pose
+            self._publishers = [(ZenohCamera(session, name, world.camera), None)] if self.cameras is None else [
+                (ZenohCamera(session, name, world.camera, camera), pose) for camera, pose in self.cameras.items()]
+            for publisher, _ in self._publishers:
+                declared.callback(publisher.close)
             declare(session.declare_subscriber(protocol.sim_goal_key(name), self._on_goal))
             declare(session.declare_queryable(protocol.sim_truth_key(name), self._answer_truth, complete=True))
             self._declared = declared.pop_all()
-        log.info("simulated %s up: camera %dx%d on %s, servos on %s at %g Hz", name, world.camera.width, world.camera.height,
-                 protocol.camera_image_key(name), protocol.sim_servos_key(name), physics_hz)
+        keys = [protocol.camera_image_key(name)] if self.cameras is None else [
+            protocol.camera_image_key(name, camera) for camera in self.cameras]
+        log.info("simulated %s up: %d camera(s) %dx%d on %s, servos on %s at %g Hz", name, len(keys), world.camera.width,
+                 world.camera.height, ", ".join(keys), protocol.sim_servos_key(name), physics_hz)
 
     # -------------------------------------------------------------- physics thread
 
@@ -106,8 +120,9 @@ class SimWorldService:
             world = self.world
             names = world.robot.model.joint_names
             truth = SimTruthMessage(self._name, time.time(), world.time, dict(zip(names, world.link_angles().tolist())),
-                                    world.true_offsets, world.base_T_camera,
-                                    world.base_T_objects() if world.objects else None)
+                                    world.true_offsets,
+                                    world.base_T_camera if self.cameras is None else next(iter(self.cameras.values())),
+                                    world.base_T_objects() if world.objects else None, self.cameras)
         query.reply(protocol.sim_truth_key(self._name), truth.to_json(), encoding=protocol.encoding(SimTruthMessage))
 
     # -------------------------------------------------------------- camera, in the caller's thread
@@ -124,7 +139,8 @@ class SimWorldService:
                 with self._lock:
                     self.world.capture()
                     stamp = time.time()
-                self._camera.publish(self.world.render_captured(), stamp)
+                for publisher, pose in self._publishers:
+                    publisher.publish(self.world.render_captured(pose), stamp)
                 self.frames += 1
         finally:
             stop.set()

@@ -4,6 +4,8 @@
 Raw BGR8 frames on `fidex/<robot>/camera/image` with an ImageHeader attachment (dropped rather than
 queued for a slow subscriber: the camera never stalls), the intrinsics answered on
 `fidex/<robot>/camera/info`, and the liveliness token `fidex/<robot>/alive/camera` while it is up.
+A named camera, one of several (`fidex sim --cameras N`), has the same under
+`fidex/<robot>/camera/<name>/` and holds `fidex/<robot>/alive/camera-<name>`.
 """
 
 from __future__ import annotations
@@ -19,10 +21,12 @@ from fidex.service.protocol import CameraInfoMessage, ImageHeader
 
 
 class ZenohCamera:
-    """`robot`'s camera with intrinsics `camera` on an open Zenoh session; `close()` undeclares it."""
+    """`robot`'s camera with intrinsics `camera` on an open Zenoh session; `close()` undeclares it.
+    `name`: the camera's, when it is one of several (None: the robot's one camera)."""
 
-    def __init__(self, session: zenoh.Session, robot: str, camera: CameraIntrinsics):
+    def __init__(self, session: zenoh.Session, robot: str, camera: CameraIntrinsics, name: str | None = None):
         self._robot = robot
+        self._name = name
         self.frames = 0
         self._info = CameraInfoMessage(robot, camera.width, camera.height, camera.camera_matrix,
                                        camera.distortion).to_json()
@@ -32,10 +36,10 @@ class ZenohCamera:
                 return entity
 
             self._images = declare(session.declare_publisher(
-                protocol.camera_image_key(robot), encoding=protocol.image_encoding(),
+                protocol.camera_image_key(robot, name), encoding=protocol.image_encoding(),
                 congestion_control=zenoh.CongestionControl.DROP))
-            declare(session.declare_queryable(protocol.camera_info_key(robot), self._answer_info, complete=True))
-            declare(session.liveliness().declare_token(protocol.camera_alive_key(robot)))
+            declare(session.declare_queryable(protocol.camera_info_key(robot, name), self._answer_info, complete=True))
+            declare(session.liveliness().declare_token(protocol.camera_alive_key(robot, name)))
             self._declared = declared.pop_all()
 
     def publish(self, image: np.ndarray, stamp: float) -> None:
@@ -48,4 +52,4 @@ class ZenohCamera:
         self._declared.close()
 
     def _answer_info(self, query: zenoh.Query) -> None:
-        query.reply(protocol.camera_info_key(self._robot), self._info, encoding=protocol.encoding(CameraInfoMessage))
+        query.reply(protocol.camera_info_key(self._robot, self._name), self._info, encoding=protocol.encoding(CameraInfoMessage))

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 from corner_scenes import corner_views
+from test_sim_world_service import SIZE, WorldThread
+from zenoh_helpers import Inbox, validate
 
 from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.transforms import invert, rotation_angle
@@ -11,6 +13,8 @@ from fidex_graph.solve.estimator import FAILED, OK, estimate_frame, estimate_vie
 from fidex_graph.solve.pipeline import FrameResult
 from fidex_graph.solve.report import frame_json
 from fidex_graph.synthetic.scenes import camera_azimuth_deg, sample_camera_ring, sample_scene
+from fidex.service import protocol
+from fidex.service.protocol import CameraInfoMessage, ImageHeader, SimTruthMessage
 
 DISTAL = ("wrist", "gripper", "jaw")  # boards the first camera is made blind to
 
@@ -127,3 +131,41 @@ def test_a_camera_ring_spreads_in_azimuth(so100):
     for pose in ring:  # every camera looks towards the arm
         towards = so100.facts.base_p_workspace - pose[:3, 3]
         assert pose[:3, 2] @ towards / np.linalg.norm(towards) > 0.99
+
+
+@pytest.mark.integration
+def test_the_sim_publishes_each_of_several_cameras_on_its_own_keys(so100, peers):
+    service_side, client = peers
+    world = WorldThread(so100, service_side, cameras=2)
+    try:
+        inboxes = {name: Inbox() for name in ("cam0", "cam1")}
+        subscribers = [client.declare_subscriber(protocol.camera_image_key("so100", name), inbox)
+                       for name, inbox in inboxes.items()]
+        frames = {name: inbox.wait_for(1)[0] for name, inbox in inboxes.items()}
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        images = {}
+        for name, sample in frames.items():
+            header = ImageHeader.from_json(sample.attachment.to_bytes())
+            images[name] = header.image(sample.payload.to_bytes())
+            reply = list(client.get(protocol.camera_info_key("so100", name), timeout=5))[0].ok
+            assert (validate(reply, CameraInfoMessage).width, images[name].shape[0]) == (SIZE[0], SIZE[1])
+        assert not np.array_equal(images["cam0"], images["cam1"])  # two viewpoints, not one image twice
+        assert list(client.get(protocol.camera_info_key("so100"), timeout=2)) == []  # no unnamed camera
+        truth = validate(list(client.get(protocol.sim_truth_key("so100"), timeout=5))[0].ok, SimTruthMessage)
+        assert set(truth.base_T_cameras) == {"cam0", "cam1"}
+        np.testing.assert_allclose(truth.base_T_camera, truth.base_T_cameras["cam0"])
+        np.testing.assert_allclose(truth.base_T_cameras["cam1"], world.cameras["cam1"])
+        tokens = {str(reply.ok.key_expr) for reply in client.liveliness().get(protocol.alive_pattern("so100"), timeout=2)}
+        assert {"fidex/so100/alive/camera-cam0", "fidex/so100/alive/camera-cam1"} <= tokens
+    finally:
+        world.close()
+
+
+@pytest.mark.parametrize("count", ["0", "-2"])
+def test_fidex_sim_says_in_one_line_that_it_needs_a_camera(count, capsys):
+    from fidex.tools.cli import main
+
+    assert main(["sim", "--cameras", count]) == 2
+    err = capsys.readouterr().err
+    assert err == f"fidex sim: --cameras must be 1 or more, not {count}\n"

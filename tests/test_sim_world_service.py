@@ -29,26 +29,28 @@ PHYSICS_HZ = 100.0  # one servo reading per physics tick
 class WorldThread:
     """A SimWorldService run in a thread of its own: the world's OpenGL context lives where it renders."""
 
-    def __init__(self, robot, session):
+    def __init__(self, robot, session, cameras: int = 1):
         self.stop = threading.Event()
         self.ready = threading.Event()
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, args=(robot, session), daemon=True)
+        self._thread = threading.Thread(target=self._run, args=(robot, session, cameras), daemon=True)
         self._thread.start()
         assert self.ready.wait(60), "the world did not start"
         if self.error:
             raise self.error
 
-    def _run(self, robot, session):
-        from fidex.service.sim import sample_world_at_scale
+    def _run(self, robot, session, cameras):
+        from fidex.service.sim import camera_ring, sample_world_at_scale
         from fidex.service.sim_world_service import SimWorldService
 
         try:
-            with sample_world_at_scale(robot, np.random.default_rng(SEED), scene_camera(*SIZE)) as world, \
-                    SimWorldService(session, world, fps=20.0, physics_hz=PHYSICS_HZ) as service:
+            with sample_world_at_scale(robot, np.random.default_rng(SEED), scene_camera(*SIZE)) as world:
+                self.cameras = None if cameras == 1 else camera_ring(world, np.random.default_rng(SEED), cameras)
+                service = SimWorldService(session, world, fps=20.0, physics_hz=PHYSICS_HZ, cameras=self.cameras)
                 self.world = world
                 self.ready.set()
-                service.run(self.stop)
+                with service:
+                    service.run(self.stop)
         except BaseException as err:  # reported to the test through `ready`
             self.error = err
             self.ready.set()

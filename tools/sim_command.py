@@ -29,11 +29,16 @@ examples:
                                               the estimator watching its camera
   fidex sim --seed 3 --resolution 640x360 --fps 15
   fidex sim --objects puck,cube               objects on the table (--objects all: every shipped one)
+  fidex sim --cameras 2                       two cameras 90 degrees apart, on fidex/so100/camera/cam0/image
+                                              and fidex/so100/camera/cam1/image
 
 One world (a seed fixes its faults, scene and start pose) shared by every process: frames on
 fidex/<robot>/camera/image (raw BGR8, docs/protocol.md), intrinsics from fidex/<robot>/camera/info,
 the servo bus on fidex/<robot>/sim/servos and fidex/<robot>/sim/goal, and the ground truth from
-fidex/<robot>/sim/truth. Physics runs in real time. Ctrl-C or SIGTERM stops it.
+fidex/<robot>/sim/truth. With --cameras N > 1, the cameras are named cam0 ... and each has its own
+fidex/<robot>/camera/<name>/image and .../info (cam0 is the seed's camera, the others stand 90 degrees
+apart around the arm, all rendered from one instant with one stamp; rendering takes N times as long).
+Physics runs in real time. Ctrl-C or SIGTERM stops it.
 """
 
 
@@ -51,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame-rate cap (default: %(default)s; rendering 1280x720 on the CPU takes ~0.17 s)")
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
+    parser.add_argument("--cameras", type=int, default=1, metavar="N",
+                        help="cameras around the arm, 90 degrees apart in azimuth (default: %(default)s: today's one "
+                             "camera on fidex/<robot>/camera/image; more: named cam0, cam1, ...)")
     parser.add_argument("--objects", default="", metavar="NAMES",
                         help="objects on the table, comma-separated names under robots/objects/ or paths, or 'all' "
                              "(default: none); their true poses come with the truth")
@@ -63,6 +71,8 @@ def run(args) -> int:
         camera = scene_camera(*image_size(args.resolution, "--resolution"))
         if args.fps <= 0 or args.physics_rate < 50:
             raise ValueError("--fps must be positive and --physics-rate at least 50 Hz (the encoders' rate)")
+        if args.cameras < 1:
+            raise ValueError(f"--cameras must be 1 or more, not {args.cameras}")
         config = zenoh_config(args)
         objects = load_objects(args.objects, robot)
     except (ValueError, UnknownRobotError, SpecError, RobotModelError) as err:
@@ -74,6 +84,9 @@ def run(args) -> int:
         try:
             sim = load_sim()
             world = sim.sample_world_at_scale(robot, np.random.default_rng(args.seed), camera, objects=objects)
+            # the extra cameras from a stream of their own: the seed's world stays the one it always was
+            cameras = None if args.cameras == 1 else sim.camera_ring(world, np.random.default_rng([args.seed, 1]),
+                                                                      args.cameras)
         except SimUnavailable as err:
             print(f"fidex sim: {err}", file=sys.stderr)
             return 1
@@ -87,7 +100,8 @@ def run(args) -> int:
             except ZenohSessionError as err:
                 print(f"fidex sim: {err}", file=sys.stderr)
                 return 1
-            with session, SimWorldService(session, world, fps=args.fps, physics_hz=args.physics_rate) as service:
+            with session, SimWorldService(session, world, fps=args.fps, physics_hz=args.physics_rate,
+                                                  cameras=cameras) as service:
                 frames = service.run(stop)
         logging.getLogger(__name__).info("simulated %s stopped after %d frames", robot.name, frames)
         return 0

@@ -22,7 +22,8 @@ import numpy as np  # noqa: E402
 from fidex_graph.model.objects import ObjectSpec  # noqa: E402
 from fidex_graph.vision.camera import CameraIntrinsics  # noqa: E402
 from fidex_graph.model.robots import Robot  # noqa: E402
-from fidex_graph.synthetic.scenes import DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_scene, world_T_base  # noqa: E402
+from fidex_graph.synthetic.scenes import (DEFAULT_DISTANCE_M, DEFAULT_FOCAL_PX, sample_camera_ring, sample_scene,  # noqa: E402
+                                          world_T_base)
 from fidex_graph.model.transforms import invert  # noqa: E402
 from fidex.service.sim.camera import mujoco_camera_pose  # noqa: E402
 from fidex.service.sim.faults import ArmFaults, ServoModel, encoder_readings  # noqa: E402
@@ -188,22 +189,28 @@ class SimWorld:
         """Move the camera (4x4 OpenCV camera pose in the base frame, m)."""
         self._base_T_camera = self._place_camera(self._sim.main_camera, base_T_camera)
 
-    def render(self) -> np.ndarray:
-        """What the camera sees, through the style's blur and sensor noise: BGR uint8 (height, width, 3)."""
-        return self._render_camera(self._data)
+    def render(self, base_T_camera: np.ndarray | None = None) -> np.ndarray:
+        """What the camera sees, through the style's blur and sensor noise: BGR uint8 (height, width, 3).
+        `base_T_camera` (4x4, m): what another camera with the same intrinsics sees from there instead."""
+        return self._render_camera(self._data, base_T_camera)
 
     def capture(self) -> None:
         """Freeze the present state for render_captured(). Cheap (a copy of the state), so a caller
         that steps the physics in another thread takes it under its lock and renders outside it."""
         mujoco.mj_copyData(self._captured, self._model, self._data)
 
-    def render_captured(self) -> np.ndarray:
+    def render_captured(self, base_T_camera: np.ndarray | None = None) -> np.ndarray:
         """render() of the state at the last capture(); the physics may move on meanwhile."""
-        return self._render_camera(self._captured)
+        return self._render_camera(self._captured, base_T_camera)
 
-    def _render_camera(self, data: mujoco.MjData) -> np.ndarray:
+    def _render_camera(self, data: mujoco.MjData, base_T_camera: np.ndarray | None = None) -> np.ndarray:
+        """Through the main camera, or (another camera's pose given) the probe camera put there."""
+        camera_id = self._sim.main_camera
+        if base_T_camera is not None:
+            camera_id = self._sim.probe_camera
+            self._place_camera(camera_id, base_T_camera)
         self._refresh(data)
-        bgr = np.ascontiguousarray(self._renderer.rgb(data, self._sim.main_camera, self._everything)[:, :, ::-1])
+        bgr = np.ascontiguousarray(self._renderer.rgb(data, camera_id, self._everything)[:, :, ::-1])
         if self.style.blur_sigma_px > 0:
             bgr = cv2.GaussianBlur(bgr, (0, 0), self.style.blur_sigma_px)
         if self.style.noise_std > 0:
@@ -326,5 +333,20 @@ def sample_world_at_scale(robot: Robot, rng: np.random.Generator, camera: Camera
                           **options) -> SimWorld:
     """sample_world with the camera's distance scaled by its focal length against DEFAULT_FOCAL_PX,
     so the markers keep the pixel size they have in the default scenes at any image size."""
+    return sample_world(robot, rng, camera, distance_range=distance_range_at_scale(camera), **options)
+
+
+def distance_range_at_scale(camera: CameraIntrinsics | None) -> tuple[float, float]:
+    """DEFAULT_DISTANCE_M (m) scaled by `camera`'s focal length against DEFAULT_FOCAL_PX: the markers
+    keep their pixel size at any image size."""
     scale = 1.0 if camera is None else camera.camera_matrix[0, 0] / DEFAULT_FOCAL_PX
-    return sample_world(robot, rng, camera, distance_range=tuple(d * scale for d in DEFAULT_DISTANCE_M), **options)
+    return tuple(d * scale for d in DEFAULT_DISTANCE_M)
+
+
+def camera_ring(world: SimWorld, rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
+    """`count` named cameras (cam0, cam1, ...) around the arm: the world's own camera first, the others
+    90 degrees apart in azimuth (fidex_graph.synthetic.scenes.sample_camera_ring), at the distances
+    sample_world_at_scale puts the first, all with the world's intrinsics. Poses 4x4 (m), base frame."""
+    poses = sample_camera_ring(world.robot, rng, world.base_T_camera, count,
+                               distance_range=distance_range_at_scale(world.camera), upside_down=world.upside_down)
+    return {f"cam{k}": pose for k, pose in enumerate(poses)}

@@ -82,11 +82,12 @@ def candidate_poses(model: RobotModel, angles: np.ndarray, observations: list[Bo
 
 
 def placed_camera(model: RobotModel, angles: np.ndarray, observations: list[BoardObservation],
-                  camera_matrix: np.ndarray, candidates: list[np.ndarray]) -> tuple[np.ndarray, float]:
+                  camera_matrix: np.ndarray, candidates: list[np.ndarray]) -> tuple[np.ndarray | None, float]:
     """The camera pose (4x4, m) that best reprojects all `observations`' corners onto the chain at
     `angles` (rad), and its corner RMS (px): iterative PnP from each of `candidates` (base_T_camera),
     the best fit kept. All boards at once make the points non-planar, so no mirror ambiguity is left
-    once the arm spreads its boards; trying every board's IPPE poses covers a view of one board."""
+    once the arm spreads its boards; trying every board's IPPE poses covers a view of one board.
+    (None, inf) when no candidate ends with every corner in front of the camera."""
     base_p = base_p_corners(model, angles, observations)
     pixels = np.concatenate([o.pixels.reshape(-1, 2) for o in observations])
     best, best_rms = None, np.inf
@@ -106,6 +107,4 @@ def placed_camera(model: RobotModel, angles: np.ndarray, observations: list[Boar
         rms = float(np.sqrt(np.mean(np.sum((project(camera_matrix, camera_p) - pixels) ** 2, axis=1))))
         if rms < best_rms:
             best, best_rms = invert(camera_T_base), rms
-    if best is None:
-        raise ValueError("no candidate pose puts the corners in front of the camera")
     return best, best_rms

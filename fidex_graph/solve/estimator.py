@@ -217,21 +217,35 @@ def estimate_views(model: RobotModel, views: list[CameraView], encoders: dict[st
                                         if lone[view.name].camera_matrix is not None
                                         else _starting_camera_matrix(view.observations, view.camera, view.image_size),
                                         view.camera is None, view.name) for view in seeing], readings, known)
+    starts = _view_starts(model, solved)
+    placeable = [pose is not None for pose in _placements(problem, starts[0][0], lone)]
+    reasons += [f"camera {view.name}: no pose puts its boards in front of it"
+                for view, ok in zip(problem.views, placeable) if not ok]
+    problem = replace(problem, views=tuple(view for view, ok in zip(problem.views, placeable) if ok))
+    if not problem.views:
+        return FrameEstimate(FAILED, reasons, estimate_ms=_ms(start))
     solutions = []
-    for angles, label in _view_starts(model, solved):
+    for angles, label in starts:
         if solutions and (min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
             break
-        poses = tuple(placed_camera(model, angles, view.image.observations, view.image.camera_matrix,
-                                    [p for p in [lone[view.name].base_T_camera] if p is not None]
-                                    + candidate_poses(model, angles, view.image.observations, view.image.hypotheses))[0]
-                      for view in problem.views)
-        solutions.append(_solve(problem, _Start(poses, angles, label)))
+        poses = _placements(problem, angles, lone)
+        if all(pose is not None for pose in poses):
+            solutions.append(_solve(problem, _Start(tuple(poses), angles, label)))
     best, rivals = _best_and_rivals(solutions)
     problem, best, rejected = _without_wrong_detections(problem, best, solutions)
     estimate = _report(problem, best, reasons, rejected, rivals)
     estimate.solve_ms = sum(s.lm_ms for s in solutions) + sum(e.solve_ms for e in lone.values())
     estimate.estimate_ms = _ms(start)
     return estimate
+
+
+def _placements(problem: _Problem, angles: np.ndarray, lone: dict[str, FrameEstimate]) -> list[np.ndarray | None]:
+    """Each camera placed against the chain at `angles` (rad), from its lone pose or its boards' IPPE
+    poses; None for a camera no candidate puts in front of its boards."""
+    return [placed_camera(problem.model, angles, view.image.observations, view.image.camera_matrix,
+                          [p for p in [lone[view.name].base_T_camera] if p is not None]
+                          + candidate_poses(problem.model, angles, view.image.observations, view.image.hypotheses))[0]
+            for view in problem.views]
 
 
 def _view_starts(model: RobotModel, lone: list[FrameEstimate]) -> list[tuple[np.ndarray, str]]:

@@ -12,7 +12,8 @@ value crossing one boundary:
     graph       board observations -> GTSAM factors: keys, the factors with their Jacobians, what
                 one image adds to any graph (`frame_graph`), the settings (`EstimatorConfig`)
     solve       factors -> estimate, through five entry points:
-                  estimate_frame    one image alone (`fidex estimate`)
+                  estimate_frame    one image alone (`fidex estimate`); beside it estimate_views,
+                                    several cameras' images of one instant in one graph
                   FixedLagTracker   each frame from the frames up to it (`fidex serve`)
                   solve_batch       one graph over every frame of a recording
                   EpisodeSmoother   the tracker's pass, then the batch (`fidex smooth`)

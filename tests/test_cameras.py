@@ -79,6 +79,25 @@ def test_noisy_two_camera_errors_agree_with_reported_sigmas(so100):
         assert np.mean(np.abs(z) < 3) > 0.9
 
 
+def test_a_camera_that_cannot_be_solved_alone_is_placed_against_the_others_joints(so100):
+    """Camera 1 sees only the gripper's board: alone (no readings) it cannot tell itself from the
+    joints; beside camera 0, which places the gripper, its pose is found exactly."""
+    others = tuple(board.name for board in so100.spec.boards if board.name != "gripper")
+    for seed in range(400):
+        views = corner_views(so100, seed, 2, hidden=((), others), offset_scale_rad=0.0)
+        if "gripper" in _links(views, 0) and _links(views, 1) == {"gripper"}:
+            break
+    else:
+        pytest.fail("no instant where camera 1 sees the gripper's board alone")
+    second = views.views[1]
+    alone = estimate_frame(so100.model, second.observations, second.camera, second.image_size)
+    assert alone.status == FAILED and "only one link seen" in alone.reasons[0]
+    estimate = estimate_views(so100.model, views.views)
+    assert set(estimate.cameras) == {"cam0", "cam1"}
+    translation_m, rotation_rad = _camera_errors(estimate, views)[1]
+    assert translation_m < 1e-6 and rotation_rad < 1e-6
+
+
 def test_one_camera_through_estimate_views_matches_estimate_frame(so100):
     views = corner_views(so100, 3, 1, noise_px=0.3)
     view = views.views[0]

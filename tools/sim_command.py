@@ -57,8 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--physics-rate", type=float, default=100.0, metavar="HZ",
                         help="physics ticks and servo readings per second (default: %(default)s)")
     parser.add_argument("--cameras", type=int, default=1, metavar="N",
-                        help="cameras around the arm, 90 degrees apart in azimuth (default: %(default)s: today's one "
-                             "camera on fidex/<robot>/camera/image; more: named cam0, cam1, ...)")
+                        help="cameras around the arm, 90 degrees apart in azimuth (default: %(default)s, on "
+                             "fidex/<robot>/camera/image; N > 1: named cam0, cam1, ..., each on "
+                             "fidex/<robot>/camera/<name>/image)")
     parser.add_argument("--objects", default="", metavar="NAMES",
                         help="objects on the table, comma-separated names under robots/objects/ or paths, or 'all' "
                              "(default: none); their true poses come with the truth")

@@ -132,6 +132,14 @@ def test_an_uncalibrated_second_camera_gets_its_focal_length(so100):
     assert estimate.cameras["cam0"].focal_sigma_px is None
 
 
+def test_no_camera_solvable_alone_fails_with_each_cameras_reason(so100):
+    view = corner_views(so100, 0, 1).views[0]
+    blind = [CameraView("a", [], view.camera, view.image_size), CameraView("b", [], view.camera, view.image_size)]
+    estimate = estimate_views(so100.model, blind)
+    assert estimate.status == FAILED
+    assert estimate.reasons == ["camera a: no boards detected", "camera b: no boards detected"]
+
+
 def test_camera_names_must_be_distinct(so100):
     view = corner_views(so100, 0, 1).views[0]
     with pytest.raises(ValueError, match="distinct names"):

@@ -192,7 +192,8 @@ def estimate_views(model: RobotModel, views: list[CameraView], encoders: dict[st
     joint from the camera that sees it best, every camera placed against those angles; each lone
     solution is a start of its own when the mixed one fits poorly. The estimate's `cameras` hold
     each camera's pose by name; its `base_T_camera` is the first's that saw a board. A camera that
-    saw nothing, or nothing it can be placed from, is left out and said so.
+    saw nothing, or nothing it can be placed from, is left out and said so; when no camera can be
+    solved alone, nothing gives the joints a start and the estimate fails with each camera's reasons.
     """
     start = time.perf_counter()
     names = [view.name for view in views]
@@ -201,7 +202,7 @@ def estimate_views(model: RobotModel, views: list[CameraView], encoders: dict[st
     readings = encoder_vector(model, encoders)
     lone = {view.name: estimate_frame(model, view.observations, view.camera, view.image_size, encoders, config, known)
             for view in views}
-    solved = [lone[view.name] for view in views if lone[view.name].status != FAILED]
+    solved = {view.name: lone[view.name] for view in views if lone[view.name].status != FAILED}
     seeing = [view for view in views if view.observations]
     reasons = [f"camera {view.name}: no boards detected" for view in views if not view.observations]
     if not solved:
@@ -248,13 +249,15 @@ def _placements(problem: _Problem, angles: np.ndarray, lone: dict[str, FrameEsti
             for view in problem.views]
 
 
-def _view_starts(model: RobotModel, lone: list[FrameEstimate]) -> list[tuple[np.ndarray, str]]:
-    """Starting angles for the cameras' joint solve: each joint from the camera seeing it best, then
-    each camera's own solution, the one that observes most joints first."""
-    angles = [np.array([e.joints[n] for n in model.joint_names]) for e in lone]
-    sigmas = [np.array([e.joint_sigmas[n] for n in model.joint_names]) for e in lone]
-    order = sorted(range(len(lone)), key=lambda i: len(lone[i].unobserved_joints))
-    return [(best_seen_angles(angles, sigmas), "best seen")] + [(angles[i], f"camera {i}") for i in order]
+def _view_starts(model: RobotModel, solved: dict[str, FrameEstimate]) -> list[tuple[np.ndarray, str]]:
+    """Starting angles for the cameras' joint solve (from the lone solves that answered, by camera
+    name): each joint from the camera seeing it best, then each camera's own solution, the one that
+    observes most joints first."""
+    angles = {name: np.array([e.joints[n] for n in model.joint_names]) for name, e in solved.items()}
+    sigmas = [np.array([e.joint_sigmas[n] for n in model.joint_names]) for e in solved.values()]
+    order = sorted(solved, key=lambda name: len(solved[name].unobserved_joints))
+    return [(best_seen_angles(list(angles.values()), sigmas), "best seen")] + [(angles[name], f"camera {name}")
+                                                                               for name in order]
 
 
 def _best_and_rivals(solutions: list["_Solution"]) -> tuple["_Solution", list["_Solution"]]:

@@ -17,7 +17,10 @@ DesignSettings.observable_deg (1 deg, what fidex design and the issue's 9.3 % co
 1 deg for the five arm joints alone (the jaw's board is small); joint error over all joints with readings and without, median and p90
 (deg); each camera's pose error against the truth (median translation mm / rotation deg); the
 camera-to-camera pose error of cam0_T_cam1 (for the single cameras: from their two separate
-solves). Then the issue's targets against the numbers. docs/cameras.md keeps a run's table.
+solves). A second table asks what the geometry alone allows: the same solves without readings on
+ideal corners (every marker of every board turned less than 80 degrees from the camera and inside
+the image, nothing occluded, Gaussian noise of IDEAL_NOISE_PX), i.e. a perfect detector and an arm
+that hides nothing. Then the issue's targets against the numbers. docs/cameras.md keeps a run's table.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from fidex_graph.model.transforms import invert, rotation_angle
 from fidex_graph.solve.cameras import CameraView
 from fidex_graph.solve.estimator import FAILED, estimate_frame, estimate_views
 from fidex_graph.solve.pipeline import FramePipeline
+from fidex_graph.synthetic.recording import corner_observations
+from fidex_graph.synthetic.scenes import Scene
 from fidex.service.sim_loading import load_sim
 
 CAMERAS = ("cam0", "cam1", "cam2")
@@ -47,6 +52,7 @@ TARGET_ALL_OBSERVABLE = 0.95
 TARGET_ERROR_RATIO = 0.7
 TARGET_CAMERA_MM, TARGET_CAMERA_DEG = 1.0, 0.05
 OBSERVABLE_DEG = DesignSettings().observable_deg
+IDEAL_NOISE_PX = 0.3  # about the detector's random corner error on renders (docs/estimator.md: 0.22-0.46 px)
 
 
 @dataclass
@@ -59,6 +65,7 @@ class Row:
     arm_within_deg: list[bool] = field(default_factory=list)  # the same, the gripper aside
     estimate_ms: list[float] = field(default_factory=list)
     joint_observable: list[np.ndarray] = field(default_factory=list)  # (n,) bool per view: sigma < 0.2 rad, no readings
+    ideal_observable: list[np.ndarray] = field(default_factory=list)  # the same on ideal corners
     errors_deg: list[np.ndarray] = field(default_factory=list)  # per answered view, every joint, with readings
     errors_free_deg: list[np.ndarray] = field(default_factory=list)  # the same without readings
     camera_errors: dict[str, list[tuple[float, float]]] = field(default_factory=dict)  # name -> (mm, deg) per view
@@ -84,6 +91,18 @@ def solve(robot, config, views: list[CameraView], readings):
     return estimate, poses
 
 
+def observed(robot, estimate) -> np.ndarray:
+    """(n,) bool: the joints an estimate does not list as unobserved (none, when it failed)."""
+    return np.array([estimate.status != FAILED and n not in estimate.unobserved_joints for n in robot.model.joint_names])
+
+
+def ideal_views(robot, angles: np.ndarray, ring: dict[str, np.ndarray], camera, rng) -> dict[str, CameraView]:
+    """Each camera's view of the arm at `angles` (rad) as a perfect detector would give it with
+    nothing occluded: the projected corners of every board facing it, plus IDEAL_NOISE_PX noise."""
+    return {name: CameraView(name, corner_observations(robot, Scene(angles, base_T_camera, camera), rng, IDEAL_NOISE_PX),
+                             camera, (camera.width, camera.height)) for name, base_T_camera in ring.items()}
+
+
 def measure(view_count: int, seed: int, say) -> dict[tuple[str, ...], Row]:
     robot = load_robot("so100")
     sim = load_sim()
@@ -98,6 +117,7 @@ def measure(view_count: int, seed: int, say) -> dict[tuple[str, ...], Row]:
         config = pipeline.config
         views = {name: CameraView(name, pipeline.observe(image).observations, camera, (camera.width, camera.height))
                  for name, image in images.items()}
+        ideal = ideal_views(robot, truth, ring, camera, np.random.default_rng([seed, v, 2]))
         single_poses = {}
         for combination, row in rows.items():
             chosen = [views[name] for name in combination]
@@ -108,8 +128,8 @@ def measure(view_count: int, seed: int, say) -> dict[tuple[str, ...], Row]:
             row.estimate_ms.append(estimate.estimate_ms)
             sigmas_deg = {n: np.degrees(s) for n, s in free.joint_sigmas.items()} if free.status != FAILED else {}
             row.all_observable.append(free.status != FAILED and not free.unobserved_joints)
-            row.joint_observable.append(np.array([free.status != FAILED and n not in free.unobserved_joints
-                                                  for n in robot.model.joint_names]))
+            row.joint_observable.append(observed(robot, free))
+            row.ideal_observable.append(observed(robot, solve(robot, config, [ideal[n] for n in combination], None)[0]))
             row.all_within_deg.append(bool(sigmas_deg) and max(sigmas_deg.values()) < OBSERVABLE_DEG)
             row.arm_within_deg.append(bool(sigmas_deg) and max(s for n, s in sigmas_deg.items() if n != "gripper")
                                       < OBSERVABLE_DEG)
@@ -166,11 +186,13 @@ def table(rows: dict[tuple[str, ...], Row]) -> str:
     return "\n".join(lines)
 
 
-def joint_table(rows: dict[tuple[str, ...], Row], names: list[str]) -> str:
-    """Per joint, the share of views where the images alone observe it (sigma < 0.2 rad)."""
-    lines = ["| cameras | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+def joint_table(rows: dict[tuple[str, ...], Row], names: list[str], ideal: bool = False) -> str:
+    """Per joint, the share of views where the images alone observe it (sigma < 0.2 rad), then every joint;
+    `ideal`: on the ideal corners."""
+    lines = ["| cameras | " + " | ".join(names) + " | every joint |", "|---|" + "---|" * (len(names) + 1)]
     for combination, row in rows.items():
-        share = np.mean(row.joint_observable, axis=0)
+        observed_by_view = np.array(row.ideal_observable if ideal else row.joint_observable)
+        share = list(np.mean(observed_by_view, axis=0)) + [np.mean(np.all(observed_by_view, axis=1))]
         lines.append(f"| {'+'.join(combination)} | " + " | ".join(f"{s:.0%}" for s in share) + " |")
     return "\n".join(lines)
 
@@ -217,7 +239,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{time.time() - started:.0f} s, {time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC\n")
     print(table(rows))
     print("\nEach joint observed by the images alone (sigma < 0.2 rad, no readings), share of views:\n")
-    print(joint_table(rows, load_robot("so100").model.joint_names))
+    names = load_robot("so100").model.joint_names
+    print(joint_table(rows, names))
+    print(f"\nThe same on ideal corners (every facing board's markers, nothing occluded, {IDEAL_NOISE_PX} px noise):\n")
+    print(joint_table(rows, names, ideal=True))
     print()
     print(verdicts(rows))
     return 0

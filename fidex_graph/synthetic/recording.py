@@ -74,11 +74,18 @@ def corner_recording(robot: Robot, trajectory: Trajectory, scene: Scene, rng: np
         base_T_camera = scene.base_T_camera if bump is None or stamp < bump[0] else scene.base_T_camera @ bump[1]
         covered = tuple(name for name, (start, end) in hidden.items() if start <= stamp < end)
         seen = Scene(angles, base_T_camera, scene.camera, covered)
-        detections = [MarkerDetection(i, c + rng.normal(scale=noise_px, size=c.shape) if noise_px else c)
-                      for i, c in project_corners(robot, seen).items()]
+        observations = corner_observations(robot, seen, rng, noise_px)
         motor = angles + play * side
         raw = np.round(motor / tick) * tick if quantise else motor
-        frames.append(RecordedFrame(float(stamp), group_by_board(robot.spec, detections, scene.camera),
+        frames.append(RecordedFrame(float(stamp), observations,
                                     dict(zip(robot.model.joint_names, (raw - offsets).tolist())) if readings else None,
                                     angles.copy(), base_T_camera.copy(), side.copy()))
     return CornerRecording(scene.camera, frames, offsets, play, hidden)
+
+
+def corner_observations(robot: Robot, scene: Scene, rng: np.random.Generator, noise_px: float) -> list[BoardObservation]:
+    """What a perfect detector reports of `scene`: every visible marker's projected corners
+    (project_corners) plus Gaussian noise of `noise_px` (px; none drawn when 0), grouped by board."""
+    detections = [MarkerDetection(i, c + rng.normal(scale=noise_px, size=c.shape) if noise_px else c)
+                  for i, c in project_corners(robot, scene).items()]
+    return group_by_board(robot.spec, detections, scene.camera)

@@ -193,14 +193,15 @@ def write_grasp_plot(out: Path, rows: list[dict]) -> Path:
     figure, success = plt.subplots(figsize=(6.4, 4.0))
     success.bar(x - 0.2, [100 * row["success"] for row in rows], width=0.4, color="tab:green", label="success (%)")
     success.set_ylabel("grasps lifted and held (%)")
-    success.set_ylim(0, 105)
+    success.set_ylim(0, 130)  # room above the bars for the legend
+    errors = [np.nan if row["grasp_error_mm"] is None else row["grasp_error_mm"] for row in rows]
     error = success.twinx()
-    error.bar(x + 0.2, [np.nan if row["grasp_error_mm"] is None else row["grasp_error_mm"] for row in rows],
-              width=0.4, color="tab:grey", label="grasp-point error (mm)")
+    error.bar(x + 0.2, errors, width=0.4, color="tab:grey", label="grasp-point error (mm)")
     error.set_ylabel("median grasp-point error (mm)")
+    error.set_ylim(0, 1.3 * max([e for e in errors if np.isfinite(e)], default=1.0))
     success.set_xticks(x, methods, rotation=20)
     success.set_title(f"{rows[0]['grasps'] if rows else 0} puck placements")
-    figure.legend(loc="upper center", ncol=2, fontsize="small", bbox_to_anchor=(0.5, 0.92))
+    figure.legend(loc="upper center", ncol=2, fontsize="small", bbox_to_anchor=(0.5, 0.88))
     figure.tight_layout()
     path = out / "grasp.png"
     figure.savefig(path, dpi=100)

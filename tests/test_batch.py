@@ -184,12 +184,11 @@ def test_the_batch_estimates_an_unknown_focal_length_within_its_sigma(so100):
     assert_camera_within_its_sigmas(solved.estimates, rec, independent_frames=None)
 
 
-def smoothed_in_windows(robot, rec, noise_px, window_frames, overlap_frames):
+def smoothed_in_windows(robot, rec, noise_px, window_frames):
     """rec through the smoother (fidex_graph.solve.smoothing) as a recording's corners, no images: guided
     detection is off, so the images are never looked at. Returned: the episode solved in windows
     of `window_frames`, and the same causal pass solved as one batch."""
-    smoother = EpisodeSmoother(robot, rec.camera, SIZE, SmoothingOptions(window_frames=window_frames,
-                                                                         overlap_frames=overlap_frames, guided=False),
+    smoother = EpisodeSmoother(robot, rec.camera, SIZE, SmoothingOptions(window_frames=window_frames, guided=False),
                                EstimatorConfig(marker_corner_sigma_px=noise_px))
     blank = np.zeros((SIZE[1], SIZE[0]), np.uint8)
     names = robot.model.joint_names
@@ -197,33 +196,39 @@ def smoothed_in_windows(robot, rec, noise_px, window_frames, overlap_frames):
         smoother.add(blank, f.stamp, np.array([f.readings[n] for n in names]),
                      ImageObservations([], f.observations, SIZE, 0.0))
     windowed = smoother.finish()
-    smoother.options = SmoothingOptions(window_frames=len(rec.frames), overlap_frames=0, guided=False)  # one batch
+    smoother.options = SmoothingOptions(window_frames=len(rec.frames), guided=False)  # one batch
     return windowed, smoother.finish()
 
 
-def test_a_recording_solved_in_windows_agrees_with_the_whole_batch_and_the_truth(so100):
-    """A recording longer than window_frames: the shared variables from keyframes, then overlapping
-    windows (here 90 frames in windows of 40 sharing 10: three windows, every third frame a keyframe).
-    Each frame's state holds the truth within its sigmas, as the whole batch's does; it differs from
-    the whole batch's by less than 3 of its sigmas (a window holds less than the whole recording,
-    so its estimate differs from the whole one's by less than its own spread); and it is that frame's,
-    in order: the arm sways by many sigmas from one frame to the next, so a frame reported from its
-    window at the wrong place would be far off."""
+def test_a_recording_solved_in_windows_equals_the_one_solve_within_its_sigmas(so100):
+    """A recording longer than window_frames (here 90 frames in windows of 30: three windows, every
+    third frame a keyframe). Each frame's state differs from the one solve's by well under its
+    sigma (both hold the same information, counted once); holds the truth within its sigmas; and
+    is that frame's, in order: the arm sways by many sigmas from one frame to the next, so a frame
+    reported at the wrong place would be far off. The shared calibration and camera agree with the
+    one solve's within a fraction of their sigmas, with sigmas no smaller than the one solve's
+    would allow (the windows must not count any frame twice) and not much larger."""
     scene, trajectory = sway(so100, 4, 3.0)
     rec = corner_recording(so100, trajectory, scene, np.random.default_rng(7), noise_px=0.3,
                            offsets=np.radians([1.0, -2.0, 0.5, 1.5, -1.0, 2.0]), play=np.full(6, np.radians(0.7)))
-    windowed, whole = smoothed_in_windows(so100, rec, 0.3, window_frames=40, overlap_frames=10)
+    windowed, whole = smoothed_in_windows(so100, rec, 0.3, window_frames=30)
     assert len(windowed.estimates) == len(rec.frames) and all(e.smoothed for e in windowed.estimates)
+    assert windowed.batch_iterations > whole.batch_iterations  # the keyframes and three windows were solved
     arm = slice(0, 5)
     w_errors, w_sigmas = errors(so100, windowed.estimates, rec)[:, arm], sigmas(so100, windowed.estimates)[:, arm]
-    f_errors = errors(so100, whole.estimates, rec)[:, arm]
+    f_errors, f_sigmas = errors(so100, whole.estimates, rec)[:, arm], sigmas(so100, whole.estimates)[:, arm]
     step = np.abs(np.diff([f.true_angles for f in rec.frames], axis=0))[:, arm]
     assert np.median(step / w_sigmas[1:]) > 3  # a frame's neighbour is far from it by its sigmas
-    for z in (w_errors / w_sigmas, f_errors / sigmas(so100, whole.estimates)[:, arm]):
+    for z in (w_errors / w_sigmas, f_errors / f_sigmas):
         assert np.mean(np.abs(z) < 3) > 0.95 and 0.4 < np.sqrt(np.mean(z**2)) < 1.4, np.sqrt(np.mean(z**2))
-    difference = (w_errors - f_errors) / w_sigmas
+    difference = (w_errors - f_errors) / f_sigmas
     assert np.any(difference != 0)  # the windows were solved, not the whole
-    assert np.mean(np.abs(difference) < 3) > 0.99, np.abs(difference).max()
-    error = windowed.calibration.offsets - rec.offsets
-    assert np.all(np.abs(error) <= 3 * windowed.calibration.offset_sigmas + np.radians(0.02)), np.degrees(error)
+    assert np.sqrt(np.mean(difference**2)) < 0.5 and np.abs(difference).max() < 2, np.abs(difference).max()
+    assert np.all((w_sigmas > 0.8 * f_sigmas) & (w_sigmas < 1.5 * f_sigmas))
+    calibration, one = windowed.calibration, whole.calibration
+    assert np.all(np.abs(calibration.offsets - one.offsets) < 0.5 * one.offset_sigmas)
+    assert np.all((calibration.offset_sigmas > 0.8 * one.offset_sigmas) &
+                  (calibration.offset_sigmas < 1.5 * one.offset_sigmas))
+    error = calibration.offsets - rec.offsets
+    assert np.all(np.abs(error) <= 3 * calibration.offset_sigmas + np.radians(0.02)), np.degrees(error)
     assert_camera_within_its_sigmas(windowed.estimates, rec, independent_frames=None)

@@ -11,9 +11,7 @@ units, one scale per joint (the motor map: angle = scale * reading + offset - pl
 The causal tracker's pass over the recording gives every variable its starting point.
 
 A recording longer than SmoothingOptions.window_frames (fidex_graph.solve.smoothing) is solved in
-overlapping windows so memory stays flat: first the shared variables over keyframes spread across
-the whole recording, then each window with those as priors; each frame is reported from the window
-it lies deepest in.
+windows that add up to this one solve (fidex_graph.solve.batch_windows), so memory stays flat.
 """
 
 from __future__ import annotations
@@ -66,44 +64,79 @@ class BatchResult:
     cameras: dict[int, tuple[np.ndarray, np.ndarray]]  # segment -> (base_T_camera, 6x6 covariance)
     iterations: int
     solve_ms: float
+    phases_ms: dict[str, float] = field(default_factory=dict)  # CPU ms: build, optimise, reject, marginals, report
 
 
 def solve(model: RobotModel, frames: list[BatchFrame], camera: CameraIntrinsics | None, image_size: tuple[int, int],
           calibration: ReadingModel, config: EstimatorConfig = EstimatorConfig(),
           tracking: TrackerConfig = TrackerConfig(),
           camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-          held_by_gravity: np.ndarray | None = None) -> BatchResult:
+          held_by_gravity: np.ndarray | None = None,
+          entry: tuple[np.ndarray, np.ndarray] | None = None) -> BatchResult:
     """Every frame's state, the calibration and the cameras from one graph over `frames`.
 
-    `calibration` is the prior of the shared reading model (its covariance, or its sigmas);
-    `camera_priors` segment -> (pose, covariance) replace the causal pass's widened ones
-    (a window inside a long recording gets them from the keyframe solve); `held_by_gravity` (n,)
-    bool: the joints whose sides come from gravity (reading_model.held_by_gravity), not the motion.
+    `calibration` is the prior of the shared reading model (its covariance, or its sigmas), its mean
+    the starting point; `camera_priors` segment -> (pose, covariance) replace the causal pass's
+    widened ones and are started from (a window of a long recording gets them from the keyframe
+    solve, fidex_graph.solve.batch_windows); `held_by_gravity` (n,) bool: the joints whose sides
+    come from gravity (reading_model.held_by_gravity), not the motion; `entry` (angles (n,) rad,
+    sigmas (n,) rad): what the frames before these say of the first frame's joints, in place of
+    the weak priors a recording's first frame gets.
+
+    The cost of the result is never above the starting point's: Levenberg-Marquardt only descends,
+    and once wrong detections are out the second solve starts from whichever of the first solution
+    and the causal pass fits the cleaned graph better.
     """
-    start = time.perf_counter()
+    clock = _Clock()
     problem = _Graph(model, frames, camera, image_size, calibration, config, tracking, camera_priors,
-                     np.zeros(len(model.joints), bool) if held_by_gravity is None else held_by_gravity)
+                     np.zeros(len(model.joints), bool) if held_by_gravity is None else held_by_gravity, entry)
+    clock.lap("build")
     result, iterations = problem.optimise(problem.values)
+    clock.lap("optimise")
     rejected = problem.reject_outliers(result)
+    clock.lap("reject")
     if rejected:
-        result, more = problem.optimise(result)
+        start = min((result, problem.values), key=problem.graph.error)
+        result, more = problem.optimise(start)
         iterations += more
-    solve_ms = (time.perf_counter() - start) * 1e3
-    return problem.report(result, rejected, iterations, solve_ms)
+        clock.lap("optimise")
+    return problem.report(result, rejected, iterations, clock)
+
+
+class _Clock:
+    """The CPU time (ms, a shared machine's fairer measure) of a solve's phases, summed by name, and its wall time."""
+
+    def __init__(self):
+        self.begun, self.last = time.perf_counter(), time.process_time()
+        self.phases_ms: dict[str, float] = {}
+
+    def lap(self, phase: str) -> None:
+        now = time.process_time()
+        self.phases_ms[phase] = self.phases_ms.get(phase, 0.0) + (now - self.last) * 1e3
+        self.last = now
+
+    @property
+    def wall_ms(self) -> float:
+        return (time.perf_counter() - self.begun) * 1e3
+
+
+def surest_camera(frames: list[BatchFrame], segment: int) -> BatchFrame:
+    """The frame of a static camera segment whose starting camera the causal pass was surest of."""
+    return min((f for f in frames if f.camera_segment == segment), key=lambda f: np.trace(f.start_camera_covariance[3:, 3:]))
 
 
 class _Graph:
     """The batch graph of one window and what reporting needs of it."""
 
     def __init__(self, model, frames, camera, image_size, calibration, config, tracking, camera_priors,
-                 held_by_gravity):
+                 held_by_gravity, entry):
         self.model, self.frames, self.camera, self.image_size = model, frames, camera, image_size
         self.config, self.tracking, self.calibration = config, tracking, calibration
         self.n = len(model.joints)
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
         self.has_readings = any(f.readings is not None for f in frames)
-        self.held_by_gravity = held_by_gravity
+        self.held_by_gravity, self.entry = held_by_gravity, entry
         self.sides, self.unknown_frames = self._sides() if self.has_readings else (None, None)
         self._add_cameras(camera_priors or {})
         if self.has_readings:
@@ -129,11 +162,10 @@ class _Graph:
             key = self._camera_key(t)
             if self.values.exists(key):
                 continue
-            start = frame if tracking.camera_motion == "moving" else self._surest_camera(frame.camera_segment)
-            self.values.insert(key, gtsam.Pose3(start.start_base_T_camera))
             # The keyframe solve's camera (a window inside a long recording), else the causal pass's, widened.
             pose, covariance = priors[frame.camera_segment] if frame.camera_segment in priors else \
-                (start.start_base_T_camera, borrowed_camera_covariance(start.start_camera_covariance))
+                self.camera_prior(t)
+            self.values.insert(key, gtsam.Pose3(pose))
             if tracking.camera_motion == "static" or t == 0:
                 self.graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(pose), gtsam.noiseModel.Gaussian.Covariance(
                     regularised(covariance))))
@@ -144,10 +176,12 @@ class _Graph:
                 self.graph.add(gtsam.BetweenFactorPose3(self._camera_key(t - 1), key, gtsam.Pose3(),
                                                         gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
 
-    def _surest_camera(self, segment: int) -> BatchFrame:
-        """The frame of a static segment whose starting camera the causal pass was surest of."""
-        return min((f for f in self.frames if f.camera_segment == segment),
-                   key=lambda f: np.trace(f.start_camera_covariance[3:, 3:]))
+    def camera_prior(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """The causal pass's camera as frame t's camera prior (pose, covariance), widened: a static
+        segment's from the frame of it whose camera the causal pass was surest of."""
+        start = self.frames[t] if self.tracking.camera_motion == "moving" else \
+            surest_camera(self.frames, self.frames[t].camera_segment)
+        return start.start_base_T_camera, borrowed_camera_covariance(start.start_camera_covariance)
 
     def calibration_keys(self) -> list[int]:
         out = [keys.offset_key(j) for j in range(self.n)] + [keys.play_key(j) for j in range(self.n)]
@@ -207,7 +241,10 @@ class _Graph:
         constant_velocity = tracking.motion_model == "constant_velocity"
         if constant_velocity:
             self._add_velocity(t, frame)
-        if t == 0:
+        if t == 0 and self.entry is not None:
+            for key, angle, sigma in zip(frame_keys.joints, *self.entry):
+                self.graph.add(gtsam.PriorFactorDouble(key, float(angle), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+        elif t == 0:
             add_weak_joint_priors(self.graph, frame_keys.joints, config)
         elif not constant_velocity:
             noise = gtsam.noiseModel.Isotropic.Sigma(1, tracking.joint_speed_rad_s *
@@ -246,8 +283,16 @@ class _Graph:
     # -------------------------------------------------------------- solving
 
     def optimise(self, values: gtsam.Values) -> tuple[gtsam.Values, int]:
-        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, lm_params(self.config))
+        params = lm_params(self.config)
+        params.setOrdering(self.ordering())
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
         return optimizer.optimize(), optimizer.iterations()
+
+    def ordering(self) -> gtsam.Ordering:
+        """COLAMD with the shared variables eliminated last: the frames then eliminate along the chain, each
+        clique a frame, its neighbour and the shared block, so fill and memory grow with the frames, not their
+        square (unconstrained, COLAMD eliminates a shared variable early and couples every frame it touches)."""
+        return gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(self.graph, self.layout().shared)
 
     def reject_outliers(self, values: gtsam.Values) -> dict[int, list[int]]:
         """Drop the wrong detections (fidex_graph.solve.policy) from their frames' marker factors; frame -> ids."""
@@ -286,8 +331,9 @@ class _Graph:
         return Layout(frames, shared + ([keys.focal_key()] if self.estimate_focal else []))
 
     def report(self, values: gtsam.Values, rejected: dict[int, list[int]], iterations: int,
-               solve_ms: float) -> BatchResult:
+               clock: _Clock) -> BatchResult:
         marginals = block_marginals(self.graph, values, self.layout())
+        clock.lap("marginals")
         names = self.model.joint_names
         calibration = self._calibration(values, marginals) if self.has_readings else None
         cameras = {}
@@ -330,7 +376,8 @@ class _Graph:
             judge_smoothed(estimate, self.model, self.config, angles, sigmas, calibration is not None,
                            self.estimate_focal)
             estimates.append(estimate)
-        return BatchResult(estimates, calibration, cameras, iterations, solve_ms)
+        clock.lap("report")
+        return BatchResult(estimates, calibration, cameras, iterations, clock.wall_ms, dict(clock.phases_ms))
 
     def _calibration(self, values: gtsam.Values, marginals: Marginals) -> ReadingModel:
         calibration_keys = self.calibration_keys()

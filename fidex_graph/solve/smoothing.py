@@ -14,13 +14,12 @@ refines the map's scales and offsets with everything else.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from fidex_graph.solve import batch, motor_map
+from fidex_graph.solve import batch, batch_windows, motor_map
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
 from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
@@ -42,15 +41,14 @@ REFIT_SCALE_SHARE = 0.05
 class SmoothingOptions:
     causal: bool = False  # the tracker's causal estimates only, no batch solve
     reading_units: str | None = "rad"  # "rad", "dataset" (a motor map is fitted), None: no readings
-    window_frames: int = 1800  # a longer recording is solved in overlapping windows of this many frames
-    overlap_frames: int = 300  # frames two windows share; each frame is reported from the window it is deepest in
+    window_frames: int = 1800  # a longer recording is solved in windows of at most this many (batch_windows)
     guided: bool = True  # guided detection in the causal pass
 
     def __post_init__(self):
         if self.reading_units not in (*READING_UNITS, None):
             raise ValueError(f"reading_units must be one of {READING_UNITS} or None")
-        if self.window_frames < 10 or not 0 <= self.overlap_frames < self.window_frames // 2:
-            raise ValueError("window_frames must be >= 10 and overlap_frames in [0, window_frames / 2)")
+        if self.window_frames < 10:
+            raise ValueError("window_frames must be >= 10")
 
 
 @dataclass
@@ -68,6 +66,8 @@ class SmoothedEpisode:
     camera: CameraIntrinsics | None = None  # the intrinsics used; None: the focal length was estimated
     image_size: tuple[int, int] = (0, 0)
     held_by_gravity: np.ndarray | None = None  # (n,) bool: joints whose play's side gravity gives, not the motion
+    batch_iterations: int = 0  # the batch's Levenberg-Marquardt iterations, every solve's
+    batch_phases_ms: dict[str, float] = field(default_factory=dict)  # its CPU time by phase (batch.BatchResult)
 
 
 class EpisodeSmoother:
@@ -124,6 +124,7 @@ class EpisodeSmoother:
         episode.held_by_gravity = held
         episode.estimates = solved.estimates
         episode.calibration, episode.cameras = solved.calibration, solved.cameras
+        episode.batch_iterations, episode.batch_phases_ms = solved.iterations, solved.phases_ms
         if maps is not None and solved.calibration is not None:
             episode.motor_map = _refined(maps, solved.calibration)
         return episode
@@ -222,30 +223,13 @@ class EpisodeSmoother:
 
     def _solve(self, frames: list[batch.BatchFrame], calibration: batch.ReadingModel,
                held: np.ndarray | None) -> batch.BatchResult:
-        options = self.options
-        model = self.robot.model
+        """One solve over the whole recording, or beyond window_frames the same in windows (memory stays flat)."""
+        model, options = self.robot.model, self.options
         if len(frames) <= options.window_frames:
             return batch.solve(model, frames, self.camera, self.image_size, calibration, self.config, self.tracking,
                                held_by_gravity=held)
-        # The shared variables from keyframes spread over the whole recording, then each window with them as priors.
-        stride = math.ceil(len(frames) / options.window_frames)
-        keyframes = batch.solve(model, frames[::stride], self.camera, self.image_size, calibration, self.config,
-                                self.tracking, held_by_gravity=held)
-        shared = keyframes.calibration if keyframes.calibration is not None else calibration
-        estimates: list[FrameEstimate | None] = [None] * len(frames)
-        step = options.window_frames - options.overlap_frames
-        for begin in range(0, len(frames), step):
-            end = min(begin + options.window_frames, len(frames))
-            solved = batch.solve(model, frames[begin:end], self.camera, self.image_size, shared, self.config,
-                                 self.tracking, keyframes.cameras, held)
-            keep_from = begin + (options.overlap_frames // 2 if begin else 0)
-            keep_to = end - (options.overlap_frames // 2 if end < len(frames) else 0)
-            for k in range(keep_from, keep_to):
-                estimates[k] = solved.estimates[k - begin]
-            if end == len(frames):
-                break
-        return batch.BatchResult(estimates, keyframes.calibration, keyframes.cameras, keyframes.iterations,
-                                 keyframes.solve_ms)
+        return batch_windows.solve(model, frames, self.camera, self.image_size, calibration, self.config,
+                                   self.tracking, held, options.window_frames)
 
 
 def _no_readings(n: int) -> batch.ReadingModel:

@@ -1,0 +1,205 @@
+"""A recording too long for one batch solve (fidex_graph.solve.batch), solved in windows that add up
+to the one solve: every frame solved once, each piece of information counted once.
+
+1. The keyframes (every stride-th frame, as many as a window holds) are solved as one batch: the
+   variables every frame shares (the reading model, each static camera) from across the whole
+   recording, and a warm start for the keyframes' own states.
+2. The recording is cut into consecutive windows that do not overlap. Each is solved with the
+   shared variables started at the keyframe solution and held by a prior that carries what the
+   frames *outside* the window say of them: the keyframes' information less the prior, scaled from
+   the keyframes to the frames outside (a window's own frames enter the graph themselves, so the
+   keyframe posterior as a prior would count them twice). Its first frame gets what the window
+   before says of it (that window's last frame, widened by the motion model over the interval), as
+   the motion factor between them would in one solve.
+3. The shared variables reported are the windows' own information fused (information form, about
+   the keyframe solution): the prior once, each window's data once.
+
+Approximations, all in the direction of a wider answer: a shared block's information from outside a
+window is the keyframes' per frame (frames of one view alike), the shared blocks are fused one by
+one (their cross-covariances dropped), and the frames just before a window boundary see the
+frames after it only through that window's shared variables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import gtsam
+import numpy as np
+
+from fidex_graph.graph.config import EstimatorConfig, TrackerConfig
+from fidex_graph.graph.reading_model import ReadingModel
+from fidex_graph.graph.temporal_factors import frame_interval
+from fidex_graph.model.robot_model import RobotModel
+from fidex_graph.solve import batch
+from fidex_graph.solve.estimator import FrameEstimate
+from fidex_graph.solve.policy import borrowed_camera_covariance, regularised
+from fidex_graph.vision.camera import CameraIntrinsics
+
+
+def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntrinsics | None,
+          image_size: tuple[int, int], calibration: ReadingModel, config: EstimatorConfig, tracking: TrackerConfig,
+          held_by_gravity: np.ndarray | None, window_frames: int) -> batch.BatchResult:
+    """batch.solve's answer for `frames`, solved in windows of at most `window_frames` (see the module)."""
+    stride = math.ceil(len(frames) / window_frames)
+    keyframe_frames = frames[::stride]
+    keyframes = batch.solve(model, keyframe_frames, camera, image_size, calibration, config, tracking,
+                            held_by_gravity=held_by_gravity)
+    static = tracking.camera_motion == "static"
+    count = math.ceil(len(frames) / window_frames)
+    edges = np.linspace(0, len(frames), count + 1).round().astype(int)
+    fusion = _Fusion(calibration, keyframes, keyframe_frames, static)
+    estimates: list[FrameEstimate] = []
+    iterations, solve_ms, phases_ms = keyframes.iterations, keyframes.solve_ms, dict(keyframes.phases_ms)
+    entry = None
+    for begin, end in zip(edges[:-1], edges[1:]):
+        window = [_warm(frames[k], keyframes.estimates[k // stride], model) if k % stride == 0 else frames[k]
+                  for k in range(begin, end)]
+        calibration_prior = fusion.calibration_prior(len(frames) - (end - begin))
+        calibration_prior = calibration if calibration_prior is None else calibration_prior  # no readings
+        camera_priors = {segment: fusion.camera_prior(segment, sum(f.camera_segment == segment for f in frames) -
+                                                      sum(f.camera_segment == segment for f in window))
+                         for segment in {f.camera_segment for f in window}} if static else None
+        solved = batch.solve(model, window, camera, image_size, calibration_prior, config, tracking, camera_priors,
+                             held_by_gravity, entry)
+        fusion.add(solved, calibration_prior, camera_priors)
+        estimates += solved.estimates
+        iterations, solve_ms = iterations + solved.iterations, solve_ms + solved.solve_ms
+        for phase, ms in solved.phases_ms.items():
+            phases_ms[phase] = phases_ms.get(phase, 0.0) + ms
+        if end < len(frames):
+            entry = _entry(solved.estimates[-1], model, tracking,
+                           frame_interval(frames[end].stamp, frames[end - 1].stamp))
+    shared = fusion.calibration()
+    if shared is not None:
+        for estimate in estimates:
+            _report_calibration(estimate, model, shared)
+    cameras = fusion.cameras() if static else keyframes.cameras
+    return batch.BatchResult(estimates, shared, cameras, iterations, solve_ms, phases_ms)
+
+
+def _warm(frame: batch.BatchFrame, solved: FrameEstimate, model: RobotModel) -> batch.BatchFrame:
+    """A keyframe started from the keyframe solve's state instead of the causal pass's."""
+    return dataclasses.replace(frame, start_angles=np.array([solved.joints[n] for n in model.joint_names]))
+
+
+def _entry(last: FrameEstimate, model: RobotModel, tracking: TrackerConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """What a window's last frame says of the next frame's joints: (angles, sigmas) rad, its sigmas
+    widened by the random walk over `dt` (s); under a constant-velocity model, whose velocities a
+    window does not hand on, that walk is looser than the model's and so still safe."""
+    names = model.joint_names
+    sigmas = np.array([last.joint_sigmas[n] for n in names])
+    return np.array([last.joints[n] for n in names]), np.hypot(sigmas, tracking.joint_speed_rad_s * dt)
+
+
+def _report_calibration(estimate: FrameEstimate, model: RobotModel, shared: ReadingModel) -> None:
+    names = model.joint_names
+    estimate.offsets = dict(zip(names, shared.offsets.tolist()))
+    estimate.offset_sigmas = dict(zip(names, shared.offset_sigmas.tolist()))
+    estimate.play = dict(zip(names, shared.play.tolist()))
+    estimate.play_sigmas = dict(zip(names, shared.play_sigmas.tolist()))
+
+
+def _information(covariance: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(regularised(covariance))
+
+
+def _positive(matrix: np.ndarray) -> np.ndarray:
+    """The positive semidefinite part of a symmetric matrix (an information difference that
+    linearisation left slightly indefinite)."""
+    values, vectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    return (vectors * np.maximum(values, 0.0)) @ vectors.T
+
+
+class _Fusion:
+    """The shared variables' priors for each window and, from the windows' solutions, their fusion.
+
+    Every block is written in coordinates about the keyframe solution (a vector's difference, a
+    pose's Logmap(keyframe^-1 pose)): prior information Λ0 at δ0, the keyframes' information per
+    keyframe i; a window's prior Λ0 + outside · i at 0; its solution Λw at δw. The fused block is
+    Λ = Λ0 + Σ (Λw − prior_w), Λ δ = Λ0 δ0 + Σ Λw δw.
+    """
+
+    def __init__(self, prior: ReadingModel, keyframes: batch.BatchResult, keyframe_frames: list[batch.BatchFrame],
+                 static: bool):
+        self.keyframes = keyframes
+        self.blocks: dict[object, dict] = {}
+        if keyframes.calibration is not None:
+            mean, covariance = prior.mean_and_covariance()
+            centre, solved = keyframes.calibration.mean_and_covariance()
+            self._start("calibration", mean - centre, _information(covariance), _information(solved),
+                        len(keyframe_frames))
+        if not static:
+            return
+        for segment, (pose, covariance) in keyframes.cameras.items():
+            start = batch.surest_camera(keyframe_frames, segment)
+            prior_pose = gtsam.Pose3(start.start_base_T_camera)
+            self._start(segment, gtsam.Pose3(pose).localCoordinates(prior_pose),
+                        _information(borrowed_camera_covariance(start.start_camera_covariance)),
+                        _information(covariance), sum(f.camera_segment == segment for f in keyframe_frames))
+
+    def _start(self, block, delta0: np.ndarray, prior: np.ndarray, solved: np.ndarray, keyframes: int) -> None:
+        self.blocks[block] = {"prior": prior, "per_frame": _positive(solved - prior) / max(keyframes, 1),
+                              "information": prior.copy(), "vector": prior @ delta0}
+
+    def _window_information(self, block, outside: int) -> np.ndarray:
+        entry = self.blocks[block]
+        return entry["prior"] + outside * entry["per_frame"]
+
+    def calibration_prior(self, outside: int) -> ReadingModel | None:
+        """The reading model's prior for a window with `outside` frames of the recording beyond it."""
+        solved = self.keyframes.calibration
+        if solved is None:
+            return None
+        covariance = np.linalg.inv(self._window_information("calibration", outside))
+        return _reading_model(solved, solved.mean_and_covariance()[0], covariance)
+
+    def camera_prior(self, segment: int, outside: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.keyframes.cameras[segment][0], np.linalg.inv(self._window_information(segment, outside))
+
+    def add(self, solved: batch.BatchResult, calibration_prior: ReadingModel | None,
+            camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None) -> None:
+        """A window's solution: its information beyond its prior, at its solution, into the fusion."""
+        if solved.calibration is not None and calibration_prior is not None:
+            mean, covariance = solved.calibration.mean_and_covariance()
+            self._fold("calibration", mean - calibration_prior.mean_and_covariance()[0], covariance,
+                       calibration_prior.mean_and_covariance()[1])
+        for segment, (prior_pose, prior_covariance) in (camera_priors or {}).items():
+            pose, covariance = solved.cameras[segment]
+            self._fold(segment, gtsam.Pose3(prior_pose).localCoordinates(gtsam.Pose3(pose)), covariance,
+                       prior_covariance)
+
+    def _fold(self, block, delta: np.ndarray, covariance: np.ndarray, prior_covariance: np.ndarray) -> None:
+        entry, information = self.blocks[block], _information(covariance)
+        entry["information"] = entry["information"] + information - _information(prior_covariance)
+        entry["vector"] = entry["vector"] + information @ delta
+
+    def _fused(self, block) -> tuple[np.ndarray, np.ndarray]:
+        """(delta about the keyframe solution, covariance) of a block, every window folded in."""
+        entry = self.blocks[block]
+        covariance = np.linalg.inv(regularised(_positive(entry["information"])))
+        return covariance @ entry["vector"], covariance
+
+    def calibration(self) -> ReadingModel | None:
+        solved = self.keyframes.calibration
+        if solved is None:
+            return None
+        delta, covariance = self._fused("calibration")
+        return _reading_model(solved, solved.mean_and_covariance()[0] + delta, covariance)
+
+    def cameras(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        out = {}
+        for segment, (pose, _) in self.keyframes.cameras.items():
+            delta, covariance = self._fused(segment)
+            out[segment] = (gtsam.Pose3(pose).retract(delta).matrix(), covariance)
+        return out
+
+
+def _reading_model(like: ReadingModel, mean: np.ndarray, covariance: np.ndarray) -> ReadingModel:
+    """A reading model shaped as `like` (with or without scales) at `mean` with `covariance`."""
+    n = len(like.offsets)
+    sigmas = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    scaled = like.scales is not None
+    return ReadingModel(mean[:n], sigmas[:n], mean[n:2 * n], sigmas[n:2 * n], mean[2 * n:] if scaled else None,
+                        sigmas[2 * n:] if scaled else None, covariance, like.gravity_sided)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fidex_graph.graph import keys
+from fidex_graph.graph import keys, levenberg_marquardt
 from fidex_graph.graph.block_marginals import Layout, Marginals, marginals as block_marginals
 from fidex_graph.vision.board_observation import BoardObservation
 from fidex_graph.vision.camera import CameraIntrinsics
@@ -283,10 +283,8 @@ class _Graph:
     # -------------------------------------------------------------- solving
 
     def optimise(self, values: gtsam.Values) -> tuple[gtsam.Values, int]:
-        params = lm_params(self.config)
-        params.setOrdering(self.ordering())
-        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
-        return optimizer.optimize(), optimizer.iterations()
+        # gtsam's optimiser would copy the whole Values into every Python factor (levenberg_marquardt)
+        return levenberg_marquardt.optimise(self.graph, values, lm_params(self.config), self.ordering())
 
     def ordering(self) -> gtsam.Ordering:
         """COLAMD with the shared variables eliminated last: the frames then eliminate along the chain, each

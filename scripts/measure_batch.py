@@ -8,8 +8,9 @@ noise, random offsets and play, readings in radians), fed to `EpisodeSmoother` w
 (guided detection off), so the numbers are the causal pass's and the batch's alone. Each
 (frames, seed) runs in a child process for its own peak RSS. `--window` sets
 SmoothingOptions.window_frames (default: larger than every recording, one solve). Prints a
-markdown table: CPU seconds of the causal pass and of the batch (ms per frame, and the batch's
-phases), the batch's LM iterations, peak RSS, and the median arm-joint error of the batch, the
+markdown table, a row as each recording is done: CPU ms per frame of the causal pass, of
+`finish` (the batch and what it prepares: the motor map, the sides held by gravity) and of the
+batch solves alone by phase, the batch's LM iterations, peak RSS, and the median arm-joint error of the batch, the
 causal pass and per-frame solves (every 10th frame) with the share of batch errors within 3σ.
 """
 
@@ -97,34 +98,33 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         print(json.dumps(measure(lengths[0], seeds[0], args.window or lengths[0])))
         return 0
-    rows = []
+    window = f"windows of {args.window}" if args.window else "one solve"
+    print(f"batch of `fidex smooth` on corner recordings ({window}); {platform.machine()}, "
+          f"{len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}\n")
+    print("| frames | seed | load | causal ms/frame | finish ms/frame | batch solve ms/frame (build / LM / reject / "
+          "marginals / report) | LM iterations | peak RSS MB (after causal) | joint error ° batch / causal / per-frame "
+          "(batch on those frames) | batch within 3σ |")
+    print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
     for frames in lengths:
         for seed in seeds:
             load = os.getloadavg()[0]
             child = subprocess.run([sys.executable, "-m", "scripts.measure_batch", "--child", "--frames", str(frames),
-                                    "--seeds", str(seed), "--window", str(args.window)],
-                                   capture_output=True, text=True)
+                                    "--seeds", str(seed), "--window", str(args.window)], capture_output=True, text=True)
             if child.returncode:
                 print(child.stderr, file=sys.stderr)
                 return 1
-            rows.append((json.loads(child.stdout.splitlines()[-1]), load))
-            print(f"done {frames} frames, seed {seed}", file=sys.stderr, flush=True)
-    window = f"windows of {args.window}" if args.window else "one solve"
-    print(f"batch of `fidex smooth` on corner recordings ({window}); {platform.machine()}, "
-          f"{len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}\n")
-    print("| frames | seed | load | causal ms/frame | batch ms/frame | build / LM / reject / marginals / report ms "
-          "per frame | LM iterations | peak RSS MB (after causal) | joint error ° batch / causal / per-frame "
-          "(batch on those frames) | batch within 3σ |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for row, load in rows:
-        frames = row["frames"]
-        phases = " / ".join(f"{row['phases_ms'].get(k, float('nan')) / frames:.1f}"
-                            for k in ("build", "optimise", "reject", "marginals", "report"))
-        print(f"| {frames} | {row['seed']} | {load:.1f} | {row['causal_s'] * 1e3 / frames:.1f} | "
-              f"{row['batch_s'] * 1e3 / frames:.1f} | {phases} | {row['iterations']} | {row['rss_mb']:.0f} "
-              f"({row['rss_causal_mb']:.0f}) | {row['batch_deg']:.3f} / {row['causal_deg']:.3f} / "
-              f"{row['alone_deg']:.3f} ({row['batch_on_alone_frames_deg']:.3f}) | {row['within_3_sigma']:.1%} |")
+            print(_row(json.loads(child.stdout.splitlines()[-1]), load), flush=True)
     return 0
+
+
+def _row(row: dict, load: float) -> str:
+    frames = row["frames"]
+    phases = " / ".join(f"{row['phases_ms'].get(k, float('nan')) / frames:.1f}"
+                        for k in ("build", "optimise", "reject", "marginals", "report"))
+    return (f"| {frames} | {row['seed']} | {load:.1f} | {row['causal_s'] * 1e3 / frames:.1f} | "
+            f"{row['batch_s'] * 1e3 / frames:.1f} | {sum(row['phases_ms'].values()) / frames:.1f} ({phases}) | {row['iterations']} | {row['rss_mb']:.0f} "
+            f"({row['rss_causal_mb']:.0f}) | {row['batch_deg']:.3f} / {row['causal_deg']:.3f} / "
+            f"{row['alone_deg']:.3f} ({row['batch_on_alone_frames_deg']:.3f}) | {row['within_3_sigma']:.1%} |")
 
 
 if __name__ == "__main__":

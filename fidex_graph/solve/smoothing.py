@@ -41,7 +41,9 @@ REFIT_SCALE_SHARE = 0.05
 class SmoothingOptions:
     causal: bool = False  # the tracker's causal estimates only, no batch solve
     reading_units: str | None = "rad"  # "rad", "dataset" (a motor map is fitted), None: no readings
-    window_frames: int = 1800  # a longer recording is solved in windows of at most this many (batch_windows)
+    # A longer recording is solved in windows of at most this many frames (batch_windows), each adding
+    # ~0.25 MB a frame to the batch's memory (docs/smooth.md, "The batch at scale"): 600, 20 s at 30 fps.
+    window_frames: int = 600
     guided: bool = True  # guided detection in the causal pass
 
     def __post_init__(self):

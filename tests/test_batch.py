@@ -16,6 +16,7 @@ from fidex_graph.solve.estimator import estimate_frame
 from fidex_graph.solve.pipeline import ImageObservations
 from fidex_graph.solve.smoothing import EpisodeSmoother, SmoothingOptions
 from fidex_graph.synthetic.recording import corner_recording, play_sides
+from fidex_graph.model.transforms import axis_angle_to_matrix, make_transform
 from test_tracker import (SIZE, assert_camera_within_its_sigmas, errors, orbiting_camera, recording, sigmas, sway,
                           track)
 
@@ -232,3 +233,23 @@ def test_a_recording_solved_in_windows_equals_the_one_solve_within_its_sigmas(so
     error = calibration.offsets - rec.offsets
     assert np.all(np.abs(error) <= 3 * calibration.offset_sigmas + np.radians(0.02)), np.degrees(error)
     assert_camera_within_its_sigmas(windowed.estimates, rec, independent_frames=None)
+
+
+def test_a_bumped_camera_solved_in_windows_has_each_pose_within_its_sigmas(so100):
+    """A camera bump half-way through 120 frames solved in windows of 40: each static segment's pose
+    fused from the windows that saw it agrees with the truth within its covariance, as every frame's
+    state does; and with the one solve's within a fraction of its sigmas (measured: chi2 1.3 and 0.8)."""
+    bump = make_transform(axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), np.radians(1.0)), np.array([0.006, -0.004, 0.0]))
+    _, rec = recording(so100, 51, 4.0, noise_px=0.3, bump=(2.0, bump))
+    windowed, whole = smoothed_in_windows(so100, rec, 0.3, window_frames=40)
+    assert len(windowed.cameras) == len(whole.cameras) >= 2
+    for segment, (pose, covariance) in windowed.cameras.items():
+        frame = rec.frames[windowed.segments.index(segment) + 5]  # a frame of that segment after the bump's detection
+        error = gtsam.Pose3(frame.true_base_T_camera).localCoordinates(gtsam.Pose3(pose))
+        assert error @ np.linalg.solve(covariance, error) < 22.5, (segment, error)  # chi2(6) at 99.9 %
+        one_pose, one_covariance = whole.cameras[segment]
+        difference = gtsam.Pose3(one_pose).localCoordinates(gtsam.Pose3(pose))
+        # both from the same corners: apart by well under the one solve's spread (6 dof, 0.7 sigma rms each)
+        assert difference @ np.linalg.solve(one_covariance, difference) < 3.0, (segment, difference)
+    z = (errors(so100, windowed.estimates, rec) / sigmas(so100, windowed.estimates))[:, :5]
+    assert np.mean(np.abs(z) < 3) > 0.95

@@ -51,6 +51,7 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
     edges = np.linspace(0, len(frames), count + 1).round().astype(int)
     fusion = _Fusion(calibration, keyframes, keyframe_frames, static)
     estimates: list[FrameEstimate] = []
+    cameras: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the windows' own, the last of each segment's
     iterations, solve_ms, phases_ms = keyframes.iterations, keyframes.solve_ms, dict(keyframes.phases_ms)
     entry = None
     for begin, end in zip(edges[:-1], edges[1:]):
@@ -58,12 +59,15 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
                   for k in range(begin, end)]
         calibration_prior = fusion.calibration_prior(len(frames) - (end - begin))
         calibration_prior = calibration if calibration_prior is None else calibration_prior  # no readings
+        # A segment too short to hold a keyframe keeps the causal pass's prior, and its window's pose.
         camera_priors = {segment: fusion.camera_prior(segment, sum(f.camera_segment == segment for f in frames) -
                                                       sum(f.camera_segment == segment for f in window))
-                         for segment in {f.camera_segment for f in window}} if static else None
+                         for segment in {f.camera_segment for f in window} if segment in keyframes.cameras} \
+            if static else None
         solved = batch.solve(model, window, camera, image_size, calibration_prior, config, tracking, camera_priors,
                              held_by_gravity, entry)
         fusion.add(solved, calibration_prior, camera_priors)
+        cameras.update(solved.cameras)
         estimates += solved.estimates
         iterations, solve_ms = iterations + solved.iterations, solve_ms + solved.solve_ms
         for phase, ms in solved.phases_ms.items():
@@ -75,7 +79,8 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
     if shared is not None:
         for estimate in estimates:
             _report_calibration(estimate, model, shared)
-    cameras = fusion.cameras() if static else keyframes.cameras
+    if static:
+        cameras.update(fusion.cameras())
     return batch.BatchResult(estimates, shared, cameras, iterations, solve_ms, phases_ms)
 
 

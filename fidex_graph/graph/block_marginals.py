@@ -91,7 +91,8 @@ def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, layout: L
 
 def _information(linear: gtsam.GaussianFactorGraph, layout: Layout):
     """The blocks of H = J^T J: frame diagonals (T), frame t with t+1 (T-1), frame t with the shared (T), shared."""
-    where = layout.locate()
+    where = {key: (block, np.arange(start, start + keys.dimension(key))) for key, (block, start) in
+             layout.locate().items()}
     sizes, shared_size = layout.sizes()
     count = len(sizes)
     diagonal = [np.zeros((d, d)) for d in sizes]
@@ -103,29 +104,37 @@ def _information(linear: gtsam.GaussianFactorGraph, layout: Layout):
         if factor is None:
             continue
         information = _factor_information(factor)
-        factor_keys = list(factor.keys())
-        spans, column = [], 0
-        for key in factor_keys:
-            width = keys.dimension(key)
-            block, start = where[key]
-            spans.append((block, start, start + width, column, column + width))
-            column += width
-        frames = {s[0] for s in spans if s[0] >= 0}
+        groups = _columns_by_block(factor.keys(), where)
+        frames = [block for block in groups if block >= 0]
         if frames and max(frames) - min(frames) > 1:
             raise ValueError("a factor ties frames that are not neighbours")
-        for a_block, a0, a1, ia0, ia1 in spans:
-            for b_block, b0, b1, ib0, ib1 in spans:
-                part = information[ia0:ia1, ib0:ib1]  # the lower triangle's blocks are the transposes: skipped
+        for a_block, (a_factor, a_columns) in groups.items():
+            for b_block, (b_factor, b_columns) in groups.items():
+                # the lower triangle's blocks are the transposes: skipped
                 if b_block < 0:
-                    if a_block < 0:
-                        shared[a0:a1, b0:b1] += part
-                    else:
-                        arrow[a_block][a0:a1, b0:b1] += part
+                    target = shared if a_block < 0 else arrow[a_block]
                 elif a_block == b_block:
-                    diagonal[a_block][a0:a1, b0:b1] += part
+                    target = diagonal[a_block]
                 elif a_block >= 0 and b_block == a_block + 1:
-                    upper[a_block][a0:a1, b0:b1] += part
+                    target = upper[a_block]
+                else:
+                    continue
+                target[np.ix_(a_columns, b_columns)] += information[np.ix_(a_factor, b_factor)]
     return diagonal, upper, arrow, shared
+
+
+def _columns_by_block(factor_keys, where: dict[int, tuple[int, np.ndarray]]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """block -> (the factor's columns in it, their columns in the block): a factor's information is
+    then added a block pair at a time, not a key pair at a time."""
+    groups: dict[int, tuple[list, list]] = {}
+    column = 0
+    for key in factor_keys:
+        block, columns = where[key]
+        factor_columns, block_columns = groups.setdefault(block, ([], []))
+        factor_columns.append(np.arange(column, column + len(columns)))
+        block_columns.append(columns)
+        column += len(columns)
+    return {block: (np.concatenate(f), np.concatenate(b)) for block, (f, b) in groups.items()}
 
 
 def _factor_information(factor) -> np.ndarray:

@@ -185,12 +185,12 @@ def test_the_batch_estimates_an_unknown_focal_length_within_its_sigma(so100):
     assert_camera_within_its_sigmas(solved.estimates, rec, independent_frames=None)
 
 
-def smoothed_in_windows(robot, rec, noise_px, window_frames):
+def smoothed_in_windows(robot, rec, noise_px, window_frames, **tracking):
     """rec through the smoother (fidex_graph.solve.smoothing) as a recording's corners, no images: guided
     detection is off, so the images are never looked at. Returned: the episode solved in windows
     of `window_frames`, and the same causal pass solved as one batch."""
     smoother = EpisodeSmoother(robot, rec.camera, SIZE, SmoothingOptions(window_frames=window_frames, guided=False),
-                               EstimatorConfig(marker_corner_sigma_px=noise_px))
+                               EstimatorConfig(marker_corner_sigma_px=noise_px), TrackerConfig(**tracking))
     blank = np.zeros((SIZE[1], SIZE[0]), np.uint8)
     names = robot.model.joint_names
     for f in rec.frames:
@@ -253,3 +253,18 @@ def test_a_bumped_camera_solved_in_windows_has_each_pose_within_its_sigmas(so100
         assert difference @ np.linalg.solve(one_covariance, difference) < 3.0, (segment, difference)
     z = (errors(so100, windowed.estimates, rec) / sigmas(so100, windowed.estimates))[:, :5]
     assert np.mean(np.abs(z) < 3) > 0.95
+
+
+def test_a_moving_camera_solved_in_windows_equals_the_one_solve_within_its_sigmas(so100):
+    """camera_motion="moving" in windows of 30 over 90 frames (a pose per frame, no camera shared
+    across windows): the joints and offsets as the one solve's within a fraction of its sigmas, every
+    frame's camera within its covariance of the truth."""
+    rec = orbiting_camera(so100, 4, 3.0)
+    windowed, whole = smoothed_in_windows(so100, rec, 0.3, window_frames=30, camera_motion="moving")
+    arm = slice(0, 5)
+    difference = (errors(so100, windowed.estimates, rec) - errors(so100, whole.estimates, rec))[:, arm] / \
+        sigmas(so100, whole.estimates)[:, arm]
+    assert np.any(difference != 0) and np.sqrt(np.mean(difference**2)) < 0.5, np.sqrt(np.mean(difference**2))
+    calibration, one = windowed.calibration, whole.calibration
+    assert np.all(np.abs(calibration.offsets - one.offsets) < 0.5 * one.offset_sigmas)
+    assert_camera_within_its_sigmas(windowed.estimates, rec, independent_frames=len(rec.frames) // 10)

@@ -185,11 +185,12 @@ def test_the_batch_estimates_an_unknown_focal_length_within_its_sigma(so100):
     assert_camera_within_its_sigmas(solved.estimates, rec, independent_frames=None)
 
 
-def smoothed_in_windows(robot, rec, noise_px, window_frames, **tracking):
+def smoothed_in_windows(robot, rec, noise_px, window_frames, intrinsics=True, **tracking):
     """rec through the smoother (fidex_graph.solve.smoothing) as a recording's corners, no images: guided
     detection is off, so the images are never looked at. Returned: the episode solved in windows
     of `window_frames`, and the same causal pass solved as one batch."""
-    smoother = EpisodeSmoother(robot, rec.camera, SIZE, SmoothingOptions(window_frames=window_frames, guided=False),
+    smoother = EpisodeSmoother(robot, rec.camera if intrinsics else None, SIZE,
+                               SmoothingOptions(window_frames=window_frames, guided=False),
                                EstimatorConfig(marker_corner_sigma_px=noise_px), TrackerConfig(**tracking))
     blank = np.zeros((SIZE[1], SIZE[0]), np.uint8)
     names = robot.model.joint_names
@@ -268,3 +269,19 @@ def test_a_moving_camera_solved_in_windows_equals_the_one_solve_within_its_sigma
     calibration, one = windowed.calibration, whole.calibration
     assert np.all(np.abs(calibration.offsets - one.offsets) < 0.5 * one.offset_sigmas)
     assert_camera_within_its_sigmas(windowed.estimates, rec, independent_frames=len(rec.frames) // 10)
+
+
+def test_an_unknown_focal_length_solved_in_windows_is_the_one_solves(so100):
+    """No intrinsics, windows of 30 over 90 frames: one focal length for the recording, as the one
+    solve's within a fraction of its sigma and as sure, and the truth within 3 sigmas."""
+    scene, trajectory = sway(so100, 4, 3.0)
+    rec = corner_recording(so100, trajectory, scene, np.random.default_rng(5), noise_px=0.3,
+                           offsets=np.radians([1.0, -2.0, 0.5, 1.5, -1.0, 2.0]), play=np.full(6, np.radians(0.7)))
+    windowed, whole = smoothed_in_windows(so100, rec, 0.3, window_frames=30, intrinsics=False)
+    truth = rec.camera.camera_matrix[0, 0]
+    focal = {e.camera_matrix[0, 0] for e in windowed.estimates}
+    assert len(focal) == 1 and len({e.focal_sigma_px for e in windowed.estimates}) == 1
+    focal, sigma = focal.pop(), windowed.estimates[0].focal_sigma_px
+    one, one_sigma = whole.estimates[0].camera_matrix[0, 0], whole.estimates[0].focal_sigma_px
+    assert abs(focal - one) < 0.5 * one_sigma and 0.8 * one_sigma < sigma < 1.5 * one_sigma, (focal - one, sigma, one_sigma)
+    assert abs(focal - truth) < 3 * sigma

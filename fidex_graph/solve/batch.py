@@ -57,6 +57,16 @@ class BatchFrame:
     objects: dict[str, tuple[list[BoardObservation], int, np.ndarray]] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Outside:
+    """What the rest of a recording says of a window of it (fidex_graph.solve.batch_windows), in place
+    of the priors a whole recording's solve takes from the causal pass."""
+
+    cameras: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # segment -> (pose, 6x6 cov.)
+    entry: tuple[np.ndarray, np.ndarray] | None = None  # the first frame's joints: (angles, sigmas) (n,) rad
+    focal: tuple[float, float] | None = None  # (focal length, sigma) px, when it is estimated
+
+
 @dataclass
 class BatchResult:
     estimates: list[FrameEstimate]
@@ -70,26 +80,23 @@ class BatchResult:
 def solve(model: RobotModel, frames: list[BatchFrame], camera: CameraIntrinsics | None, image_size: tuple[int, int],
           calibration: ReadingModel, config: EstimatorConfig = EstimatorConfig(),
           tracking: TrackerConfig = TrackerConfig(),
-          camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-          held_by_gravity: np.ndarray | None = None,
-          entry: tuple[np.ndarray, np.ndarray] | None = None) -> BatchResult:
+          held_by_gravity: np.ndarray | None = None, outside: Outside = Outside()) -> BatchResult:
     """Every frame's state, the calibration and the cameras from one graph over `frames`.
 
     `calibration` is the prior of the shared reading model (its covariance, or its sigmas), its mean
-    the starting point; `camera_priors` segment -> (pose, covariance) replace the causal pass's
-    widened ones and are started from (a window of a long recording gets them from the keyframe
-    solve, fidex_graph.solve.batch_windows); `held_by_gravity` (n,) bool: the joints whose sides
-    come from gravity (reading_model.held_by_gravity), not the motion; `entry` (angles (n,) rad,
-    sigmas (n,) rad): what the frames before these say of the first frame's joints, in place of
-    the weak priors a recording's first frame gets.
+    the starting point; `held_by_gravity` (n,) bool: the joints whose sides come from gravity
+    (reading_model.held_by_gravity), not the motion; `outside`: for a window of a long recording,
+    what the rest of it says (fidex_graph.solve.batch_windows) — its cameras and focal length
+    replace the causal pass's widened priors and are started from, its entry replaces the weak
+    priors a recording's first frame gets.
 
     The cost of the result is never above the starting point's: Levenberg-Marquardt only descends,
     and once wrong detections are out the second solve starts from whichever of the first solution
     and the causal pass fits the cleaned graph better.
     """
     clock = _Clock()
-    problem = _Graph(model, frames, camera, image_size, calibration, config, tracking, camera_priors,
-                     np.zeros(len(model.joints), bool) if held_by_gravity is None else held_by_gravity, entry)
+    problem = _Graph(model, frames, camera, image_size, calibration, config, tracking,
+                     np.zeros(len(model.joints), bool) if held_by_gravity is None else held_by_gravity, outside)
     clock.lap("build")
     result, iterations = problem.optimise(problem.values)
     clock.lap("optimise")
@@ -128,17 +135,17 @@ def surest_camera(frames: list[BatchFrame], segment: int) -> BatchFrame:
 class _Graph:
     """The batch graph of one window and what reporting needs of it."""
 
-    def __init__(self, model, frames, camera, image_size, calibration, config, tracking, camera_priors,
-                 held_by_gravity, entry):
+    def __init__(self, model, frames, camera, image_size, calibration, config, tracking, held_by_gravity,
+                 outside: Outside):
         self.model, self.frames, self.camera, self.image_size = model, frames, camera, image_size
         self.config, self.tracking, self.calibration = config, tracking, calibration
         self.n = len(model.joints)
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.markers: dict[int, tuple[int, MarkerFactor]] = {}  # frame -> (graph index, its marker factor)
         self.has_readings = any(f.readings is not None for f in frames)
-        self.held_by_gravity, self.entry = held_by_gravity, entry
+        self.held_by_gravity, self.outside = held_by_gravity, outside
         self.sides, self.unknown_frames = self._sides() if self.has_readings else (None, None)
-        self._add_cameras(camera_priors or {})
+        self._add_cameras(outside.cameras)
         if self.has_readings:
             self._add_calibration()
         if self.estimate_focal:
@@ -210,10 +217,10 @@ class _Graph:
         return sides, unknown_frames
 
     def _add_focal(self) -> None:
-        focal = float(max(self.image_size))
+        guess = float(max(self.image_size))
+        focal, sigma = self.outside.focal or (guess, borrowed_focal_sigma(guess, None))
         self.values.insert(keys.focal_key(), focal)
-        self.graph.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(
-            1, borrowed_focal_sigma(focal, None))))
+        self.graph.add(gtsam.PriorFactorDouble(keys.focal_key(), focal, gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
 
     def _image(self, observations: list[BoardObservation]) -> ImageData:
         if self.camera is not None:
@@ -241,8 +248,8 @@ class _Graph:
         constant_velocity = tracking.motion_model == "constant_velocity"
         if constant_velocity:
             self._add_velocity(t, frame)
-        if t == 0 and self.entry is not None:
-            for key, angle, sigma in zip(frame_keys.joints, *self.entry):
+        if t == 0 and self.outside.entry is not None:
+            for key, angle, sigma in zip(frame_keys.joints, *self.outside.entry):
                 self.graph.add(gtsam.PriorFactorDouble(key, float(angle), gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
         elif t == 0:
             add_weak_joint_priors(self.graph, frame_keys.joints, config)

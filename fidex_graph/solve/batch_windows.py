@@ -34,7 +34,7 @@ from fidex_graph.graph.temporal_factors import frame_interval
 from fidex_graph.model.robot_model import RobotModel
 from fidex_graph.solve import batch
 from fidex_graph.solve.estimator import FrameEstimate
-from fidex_graph.solve.policy import borrowed_camera_covariance, regularised
+from fidex_graph.solve.policy import borrowed_camera_covariance, borrowed_focal_sigma, regularised
 from fidex_graph.vision.camera import CameraIntrinsics
 
 
@@ -49,7 +49,7 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
     static = tracking.camera_motion == "static"
     count = math.ceil(len(frames) / window_frames)
     edges = np.linspace(0, len(frames), count + 1).round().astype(int)
-    fusion = _Fusion(calibration, keyframes, keyframe_frames, static)
+    fusion = _Fusion(calibration, keyframes, frames, keyframe_frames, static, image_size)
     estimates: list[FrameEstimate] = []
     cameras: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the windows' own, the last of each segment's
     iterations, solve_ms, phases_ms = keyframes.iterations, keyframes.solve_ms, dict(keyframes.phases_ms)
@@ -63,10 +63,11 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
         camera_priors = {segment: fusion.camera_prior(segment, sum(f.camera_segment == segment for f in frames) -
                                                       sum(f.camera_segment == segment for f in window))
                          for segment in {f.camera_segment for f in window} if segment in keyframes.cameras} \
-            if static else None
-        solved = batch.solve(model, window, camera, image_size, calibration_prior, config, tracking, camera_priors,
-                             held_by_gravity, entry)
-        fusion.add(solved, calibration_prior, camera_priors)
+            if static else {}
+        focal = fusion.focal_prior(len(frames) - (end - begin)) if camera is None else None
+        solved = batch.solve(model, window, camera, image_size, calibration_prior, config, tracking, held_by_gravity,
+                             batch.Outside(camera_priors, entry, focal))
+        fusion.add(solved, calibration_prior, camera_priors, focal)
         cameras.update(solved.cameras)
         estimates += solved.estimates
         iterations, solve_ms = iterations + solved.iterations, solve_ms + solved.solve_ms
@@ -81,6 +82,11 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
             _report_calibration(estimate, model, shared)
     if static:
         cameras.update(fusion.cameras())
+    focal = fusion.focal()
+    if focal is not None:  # one focal length for the recording, as one solve gives
+        for estimate in estimates:
+            estimate.camera_matrix[0, 0] = estimate.camera_matrix[1, 1] = focal[0]
+            estimate.focal_sigma_px = focal[1]
     return batch.BatchResult(estimates, shared, cameras, iterations, solve_ms, phases_ms)
 
 
@@ -126,15 +132,19 @@ class _Fusion:
     Λ = Λ0 + Σ (Λw − prior_w), Λ δ = Λ0 δ0 + Σ Λw δw.
     """
 
-    def __init__(self, prior: ReadingModel, keyframes: batch.BatchResult, keyframe_frames: list[batch.BatchFrame],
-                 static: bool):
+    def __init__(self, prior: ReadingModel, keyframes: batch.BatchResult, frames: list[batch.BatchFrame],
+                 keyframe_frames: list[batch.BatchFrame], static: bool, image_size: tuple[int, int]):
         self.keyframes = keyframes
         self.blocks: dict[object, dict] = {}
         if keyframes.calibration is not None:
             mean, covariance = prior.mean_and_covariance()
             centre, solved = keyframes.calibration.mean_and_covariance()
             self._start("calibration", mean - centre, _information(covariance), _information(solved),
-                        len(keyframe_frames))
+                        len(keyframe_frames), len(frames))
+        if _focal(keyframes) is not None:  # the batch's guess and prior when the intrinsics are unknown
+            guess, (focal, sigma) = float(max(image_size)), _focal(keyframes)
+            self._start("focal", np.array([guess - focal]), np.array([[borrowed_focal_sigma(guess, None) ** -2.0]]),
+                        np.array([[sigma ** -2.0]]), len(keyframe_frames), len(frames))
         if not static:
             return
         for segment, (pose, covariance) in keyframes.cameras.items():
@@ -142,11 +152,13 @@ class _Fusion:
             prior_pose = gtsam.Pose3(start.start_base_T_camera)
             self._start(segment, gtsam.Pose3(pose).localCoordinates(prior_pose),
                         _information(borrowed_camera_covariance(start.start_camera_covariance)),
-                        _information(covariance), sum(f.camera_segment == segment for f in keyframe_frames))
+                        _information(covariance), sum(f.camera_segment == segment for f in keyframe_frames),
+                        sum(f.camera_segment == segment for f in frames))
 
-    def _start(self, block, delta0: np.ndarray, prior: np.ndarray, solved: np.ndarray, keyframes: int) -> None:
+    def _start(self, block, delta0: np.ndarray, prior: np.ndarray, solved: np.ndarray, keyframes: int,
+               frames: int) -> None:
         self.blocks[block] = {"prior": prior, "per_frame": _positive(solved - prior) / max(keyframes, 1),
-                              "information": prior.copy(), "vector": prior @ delta0}
+                              "frames": frames, "information": prior.copy(), "vector": prior @ delta0}
 
     def _window_information(self, block, outside: int) -> np.ndarray:
         entry = self.blocks[block]
@@ -163,14 +175,21 @@ class _Fusion:
     def camera_prior(self, segment: int, outside: int) -> tuple[np.ndarray, np.ndarray]:
         return self.keyframes.cameras[segment][0], np.linalg.inv(self._window_information(segment, outside))
 
+    def focal_prior(self, outside: int) -> tuple[float, float]:
+        return _focal(self.keyframes)[0], float(self._window_information("focal", outside)[0, 0] ** -0.5)
+
     def add(self, solved: batch.BatchResult, calibration_prior: ReadingModel | None,
-            camera_priors: dict[int, tuple[np.ndarray, np.ndarray]] | None) -> None:
+            camera_priors: dict[int, tuple[np.ndarray, np.ndarray]], focal_prior: tuple[float, float] | None) -> None:
         """A window's solution: its information beyond its prior, at its solution, into the fusion."""
         if solved.calibration is not None and calibration_prior is not None:
             mean, covariance = solved.calibration.mean_and_covariance()
             self._fold("calibration", mean - calibration_prior.mean_and_covariance()[0], covariance,
                        calibration_prior.mean_and_covariance()[1])
-        for segment, (prior_pose, prior_covariance) in (camera_priors or {}).items():
+        if focal_prior is not None:
+            focal, sigma = _focal(solved)
+            self._fold("focal", np.array([focal - focal_prior[0]]), np.array([[sigma ** 2]]),
+                       np.array([[focal_prior[1] ** 2]]))
+        for segment, (prior_pose, prior_covariance) in camera_priors.items():
             pose, covariance = solved.cameras[segment]
             self._fold(segment, gtsam.Pose3(prior_pose).localCoordinates(gtsam.Pose3(pose)), covariance,
                        prior_covariance)
@@ -181,10 +200,14 @@ class _Fusion:
         entry["vector"] = entry["vector"] + information @ delta
 
     def _fused(self, block) -> tuple[np.ndarray, np.ndarray]:
-        """(delta about the keyframe solution, covariance) of a block, every window folded in."""
+        """(delta about the keyframe solution, covariance) of a block: the windows' estimates weighed by
+        their information; the covariance that of the prior and every frame at the keyframes' information
+        per frame. The windows' own marginal informations are not added up for it: each holds, through
+        the other shared blocks it is correlated with (a focal length with the camera's distance), some
+        of the outside information its window's priors carried, so their sum would count that again."""
         entry = self.blocks[block]
-        covariance = np.linalg.inv(regularised(_positive(entry["information"])))
-        return covariance @ entry["vector"], covariance
+        delta = np.linalg.solve(regularised(_positive(entry["information"])), entry["vector"])
+        return delta, np.linalg.inv(self._window_information(block, entry["frames"]))
 
     def calibration(self) -> ReadingModel | None:
         solved = self.keyframes.calibration
@@ -193,12 +216,24 @@ class _Fusion:
         delta, covariance = self._fused("calibration")
         return _reading_model(solved, solved.mean_and_covariance()[0] + delta, covariance)
 
+    def focal(self) -> tuple[float, float] | None:
+        if "focal" not in self.blocks:
+            return None
+        delta, covariance = self._fused("focal")
+        return _focal(self.keyframes)[0] + float(delta[0]), float(np.sqrt(covariance[0, 0]))
+
     def cameras(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         out = {}
         for segment, (pose, _) in self.keyframes.cameras.items():
             delta, covariance = self._fused(segment)
             out[segment] = (gtsam.Pose3(pose).retract(delta).matrix(), covariance)
         return out
+
+
+def _focal(solved: batch.BatchResult) -> tuple[float, float] | None:
+    """(focal length, sigma) px of a solve that estimated it, else None."""
+    first = solved.estimates[0]
+    return None if first.focal_sigma_px is None else (float(first.camera_matrix[0, 0]), first.focal_sigma_px)
 
 
 def _reading_model(like: ReadingModel, mean: np.ndarray, covariance: np.ndarray) -> ReadingModel:

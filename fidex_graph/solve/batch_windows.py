@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import Counter
 
 import gtsam
 import numpy as np
@@ -46,48 +47,44 @@ def solve(model: RobotModel, frames: list[batch.BatchFrame], camera: CameraIntri
     keyframe_frames = frames[::stride]
     keyframes = batch.solve(model, keyframe_frames, camera, image_size, calibration, config, tracking,
                             held_by_gravity=held_by_gravity)
-    static = tracking.camera_motion == "static"
+    fusion = _Fusion(calibration, keyframes, frames, keyframe_frames, tracking.camera_motion == "static", image_size)
     count = math.ceil(len(frames) / window_frames)
     edges = np.linspace(0, len(frames), count + 1).round().astype(int)
-    fusion = _Fusion(calibration, keyframes, frames, keyframe_frames, static, image_size)
-    estimates: list[FrameEstimate] = []
-    cameras: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the windows' own, the last of each segment's
-    iterations, solve_ms, phases_ms = keyframes.iterations, keyframes.solve_ms, dict(keyframes.phases_ms)
-    entry = None
+    solves, entry = [keyframes], None
     for begin, end in zip(edges[:-1], edges[1:]):
         window = [_warm(frames[k], keyframes.estimates[k // stride], model) if k % stride == 0 else frames[k]
                   for k in range(begin, end)]
-        calibration_prior = fusion.calibration_prior(len(frames) - (end - begin))
-        calibration_prior = calibration if calibration_prior is None else calibration_prior  # no readings
-        # A segment too short to hold a keyframe keeps the causal pass's prior, and its window's pose.
-        camera_priors = {segment: fusion.camera_prior(segment, sum(f.camera_segment == segment for f in frames) -
-                                                      sum(f.camera_segment == segment for f in window))
-                         for segment in {f.camera_segment for f in window} if segment in keyframes.cameras} \
-            if static else {}
-        focal = fusion.focal_prior(len(frames) - (end - begin)) if camera is None else None
-        solved = batch.solve(model, window, camera, image_size, calibration_prior, config, tracking, held_by_gravity,
-                             batch.Outside(camera_priors, entry, focal))
-        fusion.add(solved, calibration_prior, camera_priors, focal)
-        cameras.update(solved.cameras)
-        estimates += solved.estimates
-        iterations, solve_ms = iterations + solved.iterations, solve_ms + solved.solve_ms
-        for phase, ms in solved.phases_ms.items():
-            phases_ms[phase] = phases_ms.get(phase, 0.0) + ms
+        calibration_prior, outside = fusion.priors(window, entry)
+        solved = batch.solve(model, window, camera, image_size, calibration_prior or calibration, config, tracking,
+                             held_by_gravity, outside)
+        fusion.add(solved, calibration_prior, outside)
+        solves.append(solved)
         if end < len(frames):
             entry = _entry(solved.estimates[-1], model, tracking,
                            frame_interval(frames[end].stamp, frames[end - 1].stamp))
-    shared = fusion.calibration()
-    if shared is not None:
-        for estimate in estimates:
+    return _fused_result(model, solves, fusion)
+
+
+def _fused_result(model: RobotModel, solves: list[batch.BatchResult], fusion: "_Fusion") -> batch.BatchResult:
+    """The windows' frames (solves[1:]) with the fused shared variables, and what every solve cost."""
+    estimates = [e for solved in solves[1:] for e in solved.estimates]
+    shared, focal = fusion.calibration(), fusion.focal()
+    for estimate in estimates:
+        if shared is not None:
             _report_calibration(estimate, model, shared)
-    if static:
-        cameras.update(fusion.cameras())
-    focal = fusion.focal()
-    if focal is not None:  # one focal length for the recording, as one solve gives
-        for estimate in estimates:
+        if focal is not None:  # one focal length for the recording, as one solve gives
             estimate.camera_matrix[0, 0] = estimate.camera_matrix[1, 1] = focal[0]
             estimate.focal_sigma_px = focal[1]
-    return batch.BatchResult(estimates, shared, cameras, iterations, solve_ms, phases_ms)
+    cameras: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for solved in solves[1:]:  # the last pose of each segment (a moving camera's), then the fused static ones
+        cameras.update(solved.cameras)
+    cameras.update(fusion.cameras())
+    phases_ms: dict[str, float] = {}
+    for solved in solves:
+        for phase, ms in solved.phases_ms.items():
+            phases_ms[phase] = phases_ms.get(phase, 0.0) + ms
+    return batch.BatchResult(estimates, shared, cameras, sum(s.iterations for s in solves),
+                             sum(s.solve_ms for s in solves), phases_ms)
 
 
 def _warm(frame: batch.BatchFrame, solved: FrameEstimate, model: RobotModel) -> batch.BatchFrame:
@@ -134,7 +131,8 @@ class _Fusion:
 
     def __init__(self, prior: ReadingModel, keyframes: batch.BatchResult, frames: list[batch.BatchFrame],
                  keyframe_frames: list[batch.BatchFrame], static: bool, image_size: tuple[int, int]):
-        self.keyframes = keyframes
+        self.keyframes, self.frames = keyframes, len(frames)
+        self.segment_frames = Counter(f.camera_segment for f in frames)
         self.blocks: dict[object, dict] = {}
         if keyframes.calibration is not None:
             mean, covariance = prior.mean_and_covariance()
@@ -153,7 +151,7 @@ class _Fusion:
             self._start(segment, gtsam.Pose3(pose).localCoordinates(prior_pose),
                         _information(borrowed_camera_covariance(start.start_camera_covariance)),
                         _information(covariance), sum(f.camera_segment == segment for f in keyframe_frames),
-                        sum(f.camera_segment == segment for f in frames))
+                        self.segment_frames[segment])
 
     def _start(self, block, delta0: np.ndarray, prior: np.ndarray, solved: np.ndarray, keyframes: int,
                frames: int) -> None:
@@ -163,6 +161,18 @@ class _Fusion:
     def _window_information(self, block, outside: int) -> np.ndarray:
         entry = self.blocks[block]
         return entry["prior"] + outside * entry["per_frame"]
+
+    def priors(self, window: list[batch.BatchFrame],
+               entry: tuple[np.ndarray, np.ndarray] | None) -> tuple[ReadingModel | None, batch.Outside]:
+        """A window's reading-model prior (None: no readings) and what the rest of the recording says,
+        each shared block's from the frames outside the window. A camera segment too short to hold a
+        keyframe keeps the causal pass's prior (and its window's pose)."""
+        outside = self.frames - len(window)
+        in_window = Counter(f.camera_segment for f in window)
+        cameras = {segment: self.camera_prior(segment, self.segment_frames[segment] - frames)
+                   for segment, frames in in_window.items() if segment in self.blocks}
+        focal = self.focal_prior(outside) if "focal" in self.blocks else None
+        return self.calibration_prior(outside), batch.Outside(cameras, entry, focal)
 
     def calibration_prior(self, outside: int) -> ReadingModel | None:
         """The reading model's prior for a window with `outside` frames of the recording beyond it."""
@@ -178,18 +188,17 @@ class _Fusion:
     def focal_prior(self, outside: int) -> tuple[float, float]:
         return _focal(self.keyframes)[0], float(self._window_information("focal", outside)[0, 0] ** -0.5)
 
-    def add(self, solved: batch.BatchResult, calibration_prior: ReadingModel | None,
-            camera_priors: dict[int, tuple[np.ndarray, np.ndarray]], focal_prior: tuple[float, float] | None) -> None:
+    def add(self, solved: batch.BatchResult, calibration_prior: ReadingModel | None, outside: batch.Outside) -> None:
         """A window's solution: its information beyond its prior, at its solution, into the fusion."""
         if solved.calibration is not None and calibration_prior is not None:
             mean, covariance = solved.calibration.mean_and_covariance()
             self._fold("calibration", mean - calibration_prior.mean_and_covariance()[0], covariance,
                        calibration_prior.mean_and_covariance()[1])
-        if focal_prior is not None:
+        if outside.focal is not None:
             focal, sigma = _focal(solved)
-            self._fold("focal", np.array([focal - focal_prior[0]]), np.array([[sigma ** 2]]),
-                       np.array([[focal_prior[1] ** 2]]))
-        for segment, (prior_pose, prior_covariance) in camera_priors.items():
+            self._fold("focal", np.array([focal - outside.focal[0]]), np.array([[sigma ** 2]]),
+                       np.array([[outside.focal[1] ** 2]]))
+        for segment, (prior_pose, prior_covariance) in outside.cameras.items():
             pose, covariance = solved.cameras[segment]
             self._fold(segment, gtsam.Pose3(prior_pose).localCoordinates(gtsam.Pose3(pose)), covariance,
                        prior_covariance)
@@ -223,8 +232,11 @@ class _Fusion:
         return _focal(self.keyframes)[0] + float(delta[0]), float(np.sqrt(covariance[0, 0]))
 
     def cameras(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """The static cameras' fused poses (none for a moving camera)."""
         out = {}
         for segment, (pose, _) in self.keyframes.cameras.items():
+            if segment not in self.blocks:
+                continue
             delta, covariance = self._fused(segment)
             out[segment] = (gtsam.Pose3(pose).retract(delta).matrix(), covariance)
         return out

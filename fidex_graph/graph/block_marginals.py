@@ -25,6 +25,7 @@ import gtsam
 import numpy as np
 
 from fidex_graph.graph import keys
+from fidex_graph.graph.levenberg_marquardt import linearise
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, layout: L
 
     Every factor may touch the shared block and at most two consecutive frames; ValueError otherwise.
     """
-    diagonal, upper, arrow, shared = _information(graph.linearize(values), layout)
+    diagonal, upper, arrow, shared = _information(linearise(graph, values), layout)
     inverse_diagonal, solve = _block_tridiagonal(diagonal, upper)
     across = solve(arrow)  # X = A^-1 E, per frame (d_t, m)
     schur = shared - sum(e.T @ x for e, x in zip(arrow, across))

@@ -7,7 +7,9 @@ evaluation then costs the size of the whole graph, a recording's solve the squar
 `linearize` called from Python on a Values Python owns, 0.1 s and 0.4 s). Here every evaluation is
 on a Values Python owns, so each costs its factor alone; the algorithm is gtsam's (isotropic
 damping λI, λ divided by the factor on success and multiplied on failure, its stopping rules), on
-the same parameters (fidex_graph.solve.policy.lm_params).
+the same parameters (fidex_graph.solve.policy.lm_params). A tall linear factor (an image's corners:
+~1000 rows over 14 columns, 128 kB) is kept as its Hessian (1.5 kB), which the Cholesky elimination
+forms anyway: the solve's memory is then the graph's, not its corners' Jacobians.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, params: gt
     dimensions = [(key, keys.dimension(key)) for key in values.keys()]
     iterations = 0
     while iterations < params.getMaxIterations():
-        linear = graph.linearize(current)
+        linear = linearise(graph, current)
         step = None
         while damping <= params.getlambdaUpperBound():
             trial = current.retract(_damped(linear, dimensions, damping).optimize(ordering))
@@ -44,6 +46,21 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, params: gt
         if _converged(params, previous, new_error):
             break
     return current, iterations
+
+
+def linearise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+    """`graph` linearised at `values` (a Values Python owns), each factor with more rows than columns as
+    its Hessian."""
+    linear = gtsam.GaussianFactorGraph()
+    for index in range(graph.size()):
+        factor = graph.at(index)
+        if factor is None:
+            continue
+        piece = factor.linearize(values)
+        if isinstance(piece, gtsam.JacobianFactor) and piece.rows() > piece.cols():
+            piece = gtsam.HessianFactor(piece)
+        linear.push_back(piece)
+    return linear
 
 
 def _damped(linear: gtsam.GaussianFactorGraph, dimensions: list[tuple[int, int]], damping: float):

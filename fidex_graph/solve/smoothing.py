@@ -41,8 +41,8 @@ REFIT_SCALE_SHARE = 0.05
 class SmoothingOptions:
     causal: bool = False  # the tracker's causal estimates only, no batch solve
     reading_units: str | None = "rad"  # "rad", "dataset" (a motor map is fitted), None: no readings
-    # A longer recording is solved in windows of at most this many frames (batch_windows), each adding
-    # ~0.25 MB a frame to the batch's memory (docs/smooth.md, "The batch at scale"): 600, 20 s at 30 fps.
+    # A longer recording is solved in windows of at most this many frames (batch_windows), each frame adding
+    # ~0.13 MB to the batch's peak memory (docs/smooth.md, "The batch at scale"): 600, 20 s at 30 fps.
     window_frames: int = 600
     guided: bool = True  # guided detection in the causal pass
 

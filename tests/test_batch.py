@@ -285,3 +285,19 @@ def test_an_unknown_focal_length_solved_in_windows_is_the_one_solves(so100):
     one, one_sigma = whole.estimates[0].camera_matrix[0, 0], whole.estimates[0].focal_sigma_px
     assert abs(focal - one) < 0.5 * one_sigma and 0.8 * one_sigma < sigma < 1.5 * one_sigma, (focal - one, sigma, one_sigma)
     assert abs(focal - truth) < 3 * sigma
+
+
+def test_a_wrong_detection_is_rejected_and_the_solve_ends_where_the_clean_one_does(so100):
+    """One marker 25 px off in one frame: the batch names it among that frame's rejected markers, and
+    after the second solve (from the better of its first solution and the causal pass) no frame is
+    further than a fifth of its sigma from the batch over the clean recording."""
+    _, clean = recording(so100, 61, 2.0, noise_px=0.3)
+    _, spoilt = recording(so100, 61, 2.0, noise_px=0.3)
+    board = max(spoilt.frames[30].observations, key=lambda o: len(o.marker_ids))
+    board.pixels[0] += 25.0
+    reference = batch_over(so100, clean, track(so100, clean, noise_px=0.3))
+    solved = batch_over(so100, spoilt, track(so100, spoilt, noise_px=0.3))
+    assert board.marker_ids[0] in solved.estimates[30].rejected_markers
+    assert not any(e.rejected_markers for k, e in enumerate(solved.estimates) if k != 30)
+    shift = np.abs(errors(so100, solved.estimates, spoilt) - errors(so100, reference.estimates, clean))
+    assert np.all(shift < 0.2 * sigmas(so100, reference.estimates)), (shift / sigmas(so100, reference.estimates)).max()

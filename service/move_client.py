@@ -305,12 +305,21 @@ def estimator_calibration(session: zenoh.Session, robot: str, timeout_s: float =
         raise MoveError(f"malformed reply on {key}: {err}") from None
 
 
-def wait_for_object(session: zenoh.Session, robot: str, name: str, timeout_s: float = 5.0) -> ObjectMessage | None:
-    """The first pose of object `name` the estimator publishes after this call, within timeout_s; None
-    when none comes (the object is not in view, or the estimator was not started with it)."""
+def wait_for_object(session: zenoh.Session, robot: str, name: str, timeout_s: float = 5.0,
+                    settled_m: float | None = None) -> ObjectMessage | None:
+    """The first pose of object `name` the estimator publishes after this call whose every translation
+    sigma is within `settled_m` (None: any pose), waiting up to timeout_s; then the most certain pose
+    that came, or None when none came (the object is not in view, or the estimator was not started
+    with it)."""
     key = protocol.object_key(robot, name)
     arrived: list[ObjectMessage] = []
     done = threading.Condition()
+
+    def uncertainty(message: ObjectMessage) -> float:
+        return max(message.translation_sigmas)
+
+    def settled() -> bool:
+        return bool(arrived) and (settled_m is None or uncertainty(arrived[-1]) <= settled_m)
 
     def on_object(sample: zenoh.Sample) -> None:
         try:
@@ -325,8 +334,9 @@ def wait_for_object(session: zenoh.Session, robot: str, name: str, timeout_s: fl
     subscriber = session.declare_subscriber(key, on_object)
     try:
         with done:
-            done.wait_for(lambda: arrived, timeout_s)
-            return arrived[0] if arrived else None
+            if done.wait_for(settled, timeout_s):
+                return arrived[-1]
+            return min(arrived, key=uncertainty) if arrived else None
     finally:
         subscriber.undeclare()
 

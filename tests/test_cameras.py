@@ -6,7 +6,6 @@ from corner_scenes import corner_views
 from test_sim_world_service import SIZE, WorldThread
 from zenoh_helpers import Inbox, validate
 
-from fidex_graph.graph.config import EstimatorConfig
 from fidex_graph.model.transforms import invert, rotation_angle
 from fidex_graph.solve.cameras import CameraView
 from fidex_graph.solve.estimator import FAILED, OK, estimate_frame, estimate_views

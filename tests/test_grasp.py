@@ -81,6 +81,18 @@ def test_a_pose_seen_too_near_slides_along_the_sight_onto_the_table(puck):
     np.testing.assert_array_equal(on_the_table(puck, on_a_box, base_p_camera, TABLE_Z), on_a_box)
 
 
+def test_a_pose_seen_further_off_slides_only_as_far_as_its_sigma_along_the_sight_allows(puck):
+    standing = standing_pose(puck, np.array([0.05, -0.2]), 0.3, TABLE_Z)
+    base_p_camera = np.array([0.1, -0.7, 0.4])
+    sight = (base_p_camera - standing[:3, 3]) / np.linalg.norm(base_p_camera - standing[:3, 3])
+    seen = standing.copy()
+    seen[:3, 3] += 0.05 * sight  # 50 mm too near: beyond MAX_SLIDE_M
+    loose = np.full(3, 0.02)  # 20 mm every way: 3 sigma along the sight is 60 mm
+    np.testing.assert_allclose(on_the_table(puck, seen, base_p_camera, TABLE_Z, loose), standing, atol=1e-12)
+    tight = np.full(3, 0.005)  # 5 mm every way: 50 mm is 10 sigma, the estimate stands
+    np.testing.assert_array_equal(on_the_table(puck, seen, base_p_camera, TABLE_Z, tight), seen)
+
+
 def test_an_object_out_of_reach_is_refused_in_one_line(so100, puck):
     with pytest.raises(UnreachableGraspError) as raised:
         plan_at(so100, puck, (0.0, -0.6))

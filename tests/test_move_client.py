@@ -12,8 +12,9 @@ import zenoh
 from fidex.service import protocol
 from fidex.service.actuator.safety import SafetyLimits, Watchdog, safe_command
 from fidex.service.control import move
-from fidex.service.move_client import MoveError, StateWatch, ZenohArm, estimator_calibration, ramp_toward
-from fidex.service.protocol import CommandMessage, EncoderMessage, OffsetsMessage, StateMessage
+from fidex.service.move_client import (MoveError, StateWatch, ZenohArm, estimator_calibration, ramp_toward,
+                                       wait_for_object)
+from fidex.service.protocol import CommandMessage, EncoderMessage, ObjectMessage, OffsetsMessage, StateMessage
 
 pytestmark = pytest.mark.integration
 
@@ -250,3 +251,30 @@ def test_fidex_move_reports_bad_targets_and_absent_services_in_one_line(capsys):
         code = main(["move", *argv])
         err = capsys.readouterr().err
         assert code in (1, 2) and message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def _puck_seen(seq: int, sigma_m: float) -> ObjectMessage:
+    return ObjectMessage("so100", "puck", 1.7e9 + seq, seq, np.eye(4), [0.01] * 3, [sigma_m, sigma_m / 2, sigma_m], 2)
+
+
+@pytest.mark.parametrize("sigmas_mm, settled_mm, expect_seq", [
+    ((12.0, 6.0, 2.0, 1.0), 2.5, 2),  # the first pose within the bound, not the first pose
+    ((12.0, 4.0, 6.0), 2.5, 1),  # none settles before the timeout: the most certain that came
+    ((12.0, 6.0), None, 0),  # no bound: the first
+])
+def test_wait_for_object_waits_for_a_settled_pose(peers, sigmas_mm, settled_mm, expect_seq):
+    service_side, client_side = peers
+    publisher = service_side.declare_publisher(protocol.object_key("so100", "puck"))
+
+    def publish():
+        time.sleep(0.3)  # after the subscriber is declared
+        for seq, sigma_mm in enumerate(sigmas_mm):
+            publisher.put(_puck_seen(seq, sigma_mm / 1000).to_json())
+            time.sleep(0.05)
+
+    publishing = threading.Thread(target=publish, daemon=True)
+    publishing.start()
+    settled = None if settled_mm is None else settled_mm / 1000
+    seen = wait_for_object(client_side, "so100", "puck", timeout_s=1.5, settled_m=settled)
+    publishing.join()  # before the sessions close
+    assert seen is not None and seen.seq == expect_seq

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import zenoh
 
-from fidex_graph.model.grasp_plan import GraspPlan, UnreachableGraspError, on_the_table, plan_grasp
+from fidex_graph.model.grasp_plan import FINGER_CLEARANCE_M, GraspPlan, UnreachableGraspError, on_the_table, plan_grasp
 from fidex_graph.model.grasping import GraspError
 from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import UnknownRobotError, load_robot
@@ -91,12 +91,14 @@ def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec,
     """See the object, plan, carry the plan out: what was seen, the pose planned for, the plan, the outcome.
     `refine`: delta refinement's (tolerance rad, corrections) at the grasp pose, None for none; each
     wait for the services up to `timeout_s`."""
-    seen = wait_for_object(session, robot.name, spec.name, timeout_s)
+    seen = wait_for_object(session, robot.name, spec.name, timeout_s, settled_m=SETTLED_SIGMA_M)
     if seen is None:
         raise MoveError(f"object {spec.name} not seen on {protocol.object_key(robot.name, spec.name)} "
                         f"within {timeout_s:g} s")
+    sigma_mm = max(seen.translation_sigmas) * 1000
     say(f"object {spec.name} at ({', '.join(f'{v * 1000:.1f}' for v in seen.base_T_object[:3, 3])}) mm "
-        f"from {seen.markers} markers")
+        f"from {seen.markers} markers, sigma {sigma_mm:.1f} mm" +
+        ("" if sigma_mm <= SETTLED_SIGMA_M * 1000 else f" (not settled within {timeout_s:g} s: the most certain seen)"))
     base_T_object = standing(robot, spec, seen, latest_state(session, robot.name, timeout_s), say)
     first = estimator_calibration(session, robot.name, timeout_s)
     answers = iter((first, None))
@@ -119,6 +121,10 @@ def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec,
 
 
 CALIBRATION_POLL_S = 0.2
+# The plan waits for an object pose this certain (every translation sigma): the finger clearance is the
+# grasp's margin, and a fresh track's first poses from one small board are 5-20 mm uncertain and were
+# once 14 mm off sideways (tests/test_grasp.py, seed 5).
+SETTLED_SIGMA_M = FINGER_CLEARANCE_M / 3
 
 
 def standing(robot, spec, seen: ObjectMessage, state: StateMessage, say) -> np.ndarray:
@@ -126,7 +132,8 @@ def standing(robot, spec, seen: ObjectMessage, state: StateMessage, say) -> np.n
     top-down grasp's object stands (grasp_plan.on_the_table); as seen without a camera pose."""
     if state.base_T_camera is None:
         return seen.base_T_object
-    base_T_object = on_the_table(spec, seen.base_T_object, state.base_T_camera[:3, 3], robot.facts.mounting_plane_z)
+    base_T_object = on_the_table(spec, seen.base_T_object, state.base_T_camera[:3, 3], robot.facts.mounting_plane_z,
+                                 np.array(seen.translation_sigmas))
     slide_mm = np.linalg.norm(base_T_object[:3, 3] - seen.base_T_object[:3, 3]) * 1000
     say(f"standing on the table: moved {slide_mm:.1f} mm along the camera's sight" if slide_mm else
         "kept as seen: not standing on the table")

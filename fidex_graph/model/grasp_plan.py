@@ -39,16 +39,22 @@ class UnreachableGraspError(ValueError):
     """No pose of the plan converges within the bounds; the message is one line for the user."""
 
 
-# Slid further than this, the object is not standing on the table (it sits on something) or the sight
-# line is too flat to tell: the estimate stands as it is.
+# Slid further than this and further than SLIDE_SIGMAS of the estimate's own uncertainty along the
+# sight, the object is not standing on the table (it sits on something) or the sight line is too flat
+# to tell: the estimate stands as it is. The sigmas matter for a fresh estimate from one small board:
+# `fidex grasp` once planned from a first look 30 mm off along the sight (seed 5 of tests/test_grasp.py).
 MAX_SLIDE_M = 0.03
+SLIDE_SIGMAS = 3.0
 
 
-def on_the_table(spec: ObjectSpec, base_T_object: np.ndarray, base_p_camera: np.ndarray, table_z: float) -> np.ndarray:
+def on_the_table(spec: ObjectSpec, base_T_object: np.ndarray, base_p_camera: np.ndarray, table_z: float,
+                 translation_sigmas: np.ndarray | None = None) -> np.ndarray:
     """base_T_object (4x4, m) moved along the camera's line of sight (from `base_p_camera`, m) to where
     the object's centre is when it stands on the plane z = `table_z` (m): a small board's pose is least
     certain along the sight, since only its apparent size tells the distance (FACTS.md: the detector
-    shrinks markers by ~1 px). Unchanged when that moves it more than MAX_SLIDE_M."""
+    shrinks markers by ~1 px). Unchanged when that moves it more than MAX_SLIDE_M and more than
+    SLIDE_SIGMAS of the estimate's sigma along the sight (`translation_sigmas`: (3,) m, 1 sigma, in
+    the object frame, as the estimator reports them)."""
     base_p_centre = base_T_object[:3, 3]
     sight = base_p_centre - base_p_camera
     out = np.array(base_T_object, float)
@@ -56,7 +62,11 @@ def on_the_table(spec: ObjectSpec, base_T_object: np.ndarray, base_p_camera: np.
         return out
     along = (table_z + spec.shape.height / 2 - base_p_camera[2]) / sight[2]
     slid = base_p_camera + along * sight
-    if np.linalg.norm(slid - base_p_centre) <= MAX_SLIDE_M:
+    allowed = MAX_SLIDE_M
+    if translation_sigmas is not None:
+        object_sight = base_T_object[:3, :3].T @ sight / np.linalg.norm(sight)
+        allowed = max(allowed, SLIDE_SIGMAS * float(np.linalg.norm(object_sight * translation_sigmas)))
+    if np.linalg.norm(slid - base_p_centre) <= allowed:
         out[:3, 3] = slid
     return out
 

@@ -138,7 +138,8 @@ def _seen_plan(robot: Robot, puck, single, start: dict[str, float], rng: np.rand
     """The plan from the start image's view of the puck, slid onto the table as `fidex grasp` slides it,
     the IK from the readings plus the image's offsets (None: out of reach as seen)."""
     seen = single.objects[OBJECT]
-    base_T_object = on_the_table(puck, seen.base_T_object, single.base_T_camera[:3, 3], robot.facts.mounting_plane_z)
+    base_T_object = on_the_table(puck, seen.base_T_object, single.base_T_camera[:3, 3], robot.facts.mounting_plane_z,
+                                 seen.sigmas[1])
     offsets = single.offsets or {}
     return _plan(robot, puck, base_T_object, np.array([start[name] + offsets.get(name, 0.0)
                                                        for name in robot.model.joint_names]), rng)

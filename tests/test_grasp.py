@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from fidex_graph.model.grasp_plan import (FINGER_CLEARANCE_M, LIFT_M, OPEN_RAD, PRE_GRASP_M, SQUEEZE_RAD,
-                                          UnreachableGraspError, on_the_table, plan_grasp)
+                                          UnreachableGraspError, on_the_table, plan_grasp, upright)
 from fidex_graph.model.objects import load_objects
 from fidex_graph.model.transforms import axis_angle_to_matrix, transform_points
 from fidex.service import protocol
@@ -91,6 +91,18 @@ def test_a_pose_seen_further_off_slides_only_as_far_as_its_sigma_along_the_sight
     np.testing.assert_allclose(on_the_table(puck, seen, base_p_camera, TABLE_Z, loose), standing, atol=1e-12)
     tight = np.full(3, 0.005)  # 5 mm every way: 50 mm is 10 sigma, the estimate stands
     np.testing.assert_array_equal(on_the_table(puck, seen, base_p_camera, TABLE_Z, tight), seen)
+
+
+def test_a_pose_on_the_wrong_tilt_branch_stands_upright_about_its_board(puck):
+    standing = standing_pose(puck, np.array([0.05, -0.2]), 0.3, TABLE_Z)
+    board = standing @ puck.boards[0].link_T_board
+    tipped = np.eye(4)  # 73 degrees over about the object's x through the board's centre (x keeps the yaw)
+    tipped[:3, :3] = axis_angle_to_matrix(standing[:3, 0], np.radians(73.0))
+    tipped[:3, 3] = board[:3, 3] - tipped[:3, :3] @ board[:3, 3]
+    seen = tipped @ standing
+    assert np.linalg.norm(seen[:3, 3] - standing[:3, 3]) > 0.01  # the centre swung off with the tilt
+    np.testing.assert_allclose(upright(puck, seen, ["top"]), standing, atol=1e-12)
+    np.testing.assert_allclose(upright(puck, seen), standing, atol=1e-12)  # no board named: all its boards
 
 
 def test_an_object_out_of_reach_is_refused_in_one_line(so100, puck):

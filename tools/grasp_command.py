@@ -10,7 +10,8 @@ import time
 import numpy as np
 import zenoh
 
-from fidex_graph.model.grasp_plan import FINGER_CLEARANCE_M, GraspPlan, UnreachableGraspError, on_the_table, plan_grasp
+from fidex_graph.model.grasp_plan import (FINGER_CLEARANCE_M, GraspPlan, UnreachableGraspError, on_the_table, plan_grasp,
+                                          upright)
 from fidex_graph.model.grasping import GraspError
 from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import UnknownRobotError, load_robot
@@ -122,19 +123,21 @@ def grasp(session: zenoh.Session, arm: ZenohArm, watch: StateWatch, robot, spec,
 
 CALIBRATION_POLL_S = 0.2
 # The plan waits for an object pose this certain (every translation sigma): the finger clearance is the
-# grasp's margin, and a fresh track's first poses from one small board are 5-20 mm uncertain and were
-# once 14 mm off sideways (tests/test_grasp.py, seed 5).
+# grasp's margin, and a fresh track's first poses from one small board are 5-20 mm uncertain
+# (tests/test_grasp.py, seed 5).
 SETTLED_SIGMA_M = FINGER_CLEARANCE_M / 3
 
 
 def standing(robot, spec, seen: ObjectMessage, state: StateMessage, say) -> np.ndarray:
-    """The seen pose (4x4, m) slid along the camera's sight onto robot.toml's mounting plane, where a
-    top-down grasp's object stands (grasp_plan.on_the_table); as seen without a camera pose."""
+    """The seen pose (4x4, m) stood upright about its seen boards (grasp_plan.upright) and slid along the
+    camera's sight onto robot.toml's mounting plane, where a top-down grasp's object stands
+    (grasp_plan.on_the_table); not slid without a camera pose."""
+    stood = upright(spec, seen.base_T_object, seen.boards)
     if state.base_T_camera is None:
-        return seen.base_T_object
-    base_T_object = on_the_table(spec, seen.base_T_object, state.base_T_camera[:3, 3], robot.facts.mounting_plane_z,
+        return stood
+    base_T_object = on_the_table(spec, stood, state.base_T_camera[:3, 3], robot.facts.mounting_plane_z,
                                  np.array(seen.translation_sigmas))
-    slide_mm = np.linalg.norm(base_T_object[:3, 3] - seen.base_T_object[:3, 3]) * 1000
+    slide_mm = np.linalg.norm(base_T_object[:3, 3] - stood[:3, 3]) * 1000
     say(f"standing on the table: moved {slide_mm:.1f} mm along the camera's sight" if slide_mm else
         "kept as seen: not standing on the table")
     return base_T_object

@@ -12,6 +12,7 @@ Metres and radians, link-side angles in RobotModel joint order, poses in the rob
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,8 +40,7 @@ class UnreachableGraspError(ValueError):
     """No pose of the plan converges within the bounds; the message is one line for the user."""
 
 
-# Slid further than this and further than SLIDE_SIGMAS of the estimate's own uncertainty along the
-# sight, the object is not standing on the table (it sits on something) or the sight line is too flat
+# Slid further than this and further than SLIDE_SIGMAS of the estimate's own uncertainty, the object is not standing on the table (it sits on something) or the sight line is too flat
 # to tell: the estimate stands as it is. The sigmas matter for a fresh estimate from one small board:
 # `fidex grasp` once planned from a first look 30 mm off along the sight (seed 5 of tests/test_grasp.py).
 MAX_SLIDE_M = 0.03
@@ -53,8 +53,8 @@ def on_the_table(spec: ObjectSpec, base_T_object: np.ndarray, base_p_camera: np.
     the object's centre is when it stands on the plane z = `table_z` (m): a small board's pose is least
     certain along the sight, since only its apparent size tells the distance (FACTS.md: the detector
     shrinks markers by ~1 px). Unchanged when that moves it more than MAX_SLIDE_M and more than
-    SLIDE_SIGMAS of the estimate's sigma along the sight (`translation_sigmas`: (3,) m, 1 sigma, in
-    the object frame, as the estimator reports them)."""
+    SLIDE_SIGMAS of the estimate's largest translation sigma (`translation_sigmas`: (3,) m, 1 sigma,
+    as the estimator reports them)."""
     base_p_centre = base_T_object[:3, 3]
     sight = base_p_centre - base_p_camera
     out = np.array(base_T_object, float)
@@ -62,10 +62,8 @@ def on_the_table(spec: ObjectSpec, base_T_object: np.ndarray, base_p_camera: np.
         return out
     along = (table_z + spec.shape.height / 2 - base_p_camera[2]) / sight[2]
     slid = base_p_camera + along * sight
-    allowed = MAX_SLIDE_M
-    if translation_sigmas is not None:
-        object_sight = base_T_object[:3, :3].T @ sight / np.linalg.norm(sight)
-        allowed = max(allowed, SLIDE_SIGMAS * float(np.linalg.norm(object_sight * translation_sigmas)))
+    # the largest sigma bounds the one along the sight in any frame (an upright pose's is not the seen one's)
+    allowed = MAX_SLIDE_M if translation_sigmas is None else max(MAX_SLIDE_M, SLIDE_SIGMAS * max(translation_sigmas))
     if np.linalg.norm(slid - base_p_centre) <= allowed:
         out[:3, 3] = slid
     return out
@@ -84,6 +82,21 @@ def levelled(base_T_grasp: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = np.column_stack([x, np.cross(up, x), up])
     out[:3, 3] = base_T_grasp[:3, 3]
+    return out
+
+
+def upright(spec: ObjectSpec, base_T_object: np.ndarray, seen_boards: Sequence[str] = ()) -> np.ndarray:
+    """base_T_object (4x4, m) of an object standing upright (its z up) at `levelled`'s yaw, turned
+    about the centre of the boards seen (`seen_boards` by name; all its boards when none is named):
+    what a small board pins down is its centre, while its tilt can be two-fold (the estimator's
+    "ambiguous tilt"): one branch held the puck 73 degrees over, its centre 15 mm off and its top
+    board's centre 0.4 mm off (tests/test_grasp.py, seed 5, under load)."""
+    boards = [b for b in spec.boards if b.name in seen_boards] or list(spec.boards)
+    object_p_boards = np.mean([b.link_T_board[:3, 3] for b in boards], axis=0)
+    base_T_object = np.asarray(base_T_object, float)
+    base_p_boards = base_T_object[:3, :3] @ object_p_boards + base_T_object[:3, 3]
+    out = levelled(base_T_object)
+    out[:3, 3] = base_p_boards - out[:3, :3] @ object_p_boards
     return out
 
 

@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fidex_graph.graph.config import EstimatorConfig
-from fidex_graph.model.grasp_plan import GraspPlan, UnreachableGraspError, levelled, on_the_table, plan_grasp
+from fidex_graph.model.grasp_plan import (GraspPlan, UnreachableGraspError, levelled, on_the_table, plan_grasp,
+                                          upright)
 from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import Robot
 from fidex_graph.model.transforms import transform_points
@@ -135,11 +136,11 @@ def grasp_bench(robot: Robot, seed: int, placements: int, progress, sweep: Sweep
 
 
 def _seen_plan(robot: Robot, puck, single, start: dict[str, float], rng: np.random.Generator) -> GraspPlan | None:
-    """The plan from the start image's view of the puck, slid onto the table as `fidex grasp` slides it,
+    """The plan from the start image's view of the puck, stood upright and slid onto the table as `fidex grasp` does,
     the IK from the readings plus the image's offsets (None: out of reach as seen)."""
     seen = single.objects[OBJECT]
-    base_T_object = on_the_table(puck, seen.base_T_object, single.base_T_camera[:3, 3], robot.facts.mounting_plane_z,
-                                 seen.sigmas[1])
+    stood = upright(puck, seen.base_T_object, seen.boards)
+    base_T_object = on_the_table(puck, stood, single.base_T_camera[:3, 3], robot.facts.mounting_plane_z, seen.sigmas[1])
     offsets = single.offsets or {}
     return _plan(robot, puck, base_T_object, np.array([start[name] + offsets.get(name, 0.0)
                                                        for name in robot.model.joint_names]), rng)

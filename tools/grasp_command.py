@@ -10,8 +10,8 @@ import time
 import numpy as np
 import zenoh
 
-from fidex_graph.model.grasp_plan import (FINGER_CLEARANCE_M, GraspPlan, UnreachableGraspError, on_the_table, plan_grasp,
-                                          upright)
+from fidex_graph.model.grasp_plan import (FINGER_CLEARANCE_M, GraspPlan, UnreachableGraspError, on_the_table,
+                                          plan_grasp, upright)
 from fidex_graph.model.grasping import GraspError
 from fidex_graph.model.objects import load_objects
 from fidex_graph.model.robots import UnknownRobotError, load_robot

@@ -40,9 +40,10 @@ class UnreachableGraspError(ValueError):
     """No pose of the plan converges within the bounds; the message is one line for the user."""
 
 
-# Slid further than this and further than SLIDE_SIGMAS of the estimate's own uncertainty, the object is not standing on the table (it sits on something) or the sight line is too flat
-# to tell: the estimate stands as it is. The sigmas matter for a fresh estimate from one small board:
-# `fidex grasp` once planned from a first look 30 mm off along the sight (seed 5 of tests/test_grasp.py).
+# Slid further than this and further than SLIDE_SIGMAS of the estimate's own uncertainty, the object
+# is not standing on the table (it sits on something) or the sight line is too flat to tell: the
+# estimate stands as it is. The sigmas matter for a fresh estimate from one small board, 5-20 mm
+# uncertain in its first frames (tests/test_grasp.py, seed 5).
 MAX_SLIDE_M = 0.03
 SLIDE_SIGMAS = 3.0
 
@@ -90,7 +91,7 @@ def upright(spec: ObjectSpec, base_T_object: np.ndarray, seen_boards: Sequence[s
     about the centre of the boards seen (`seen_boards` by name; all its boards when none is named):
     what a small board pins down is its centre, while its tilt can be two-fold (the estimator's
     "ambiguous tilt"): one branch held the puck 73 degrees over, its centre 15 mm off and its top
-    board's centre 0.4 mm off (tests/test_grasp.py, seed 5, under load)."""
+    board's centre 0.5 mm from the right branch's (tests/test_grasp.py, seed 5, under load)."""
     boards = [b for b in spec.boards if b.name in seen_boards] or list(spec.boards)
     object_p_boards = np.mean([b.link_T_board[:3, 3] for b in boards], axis=0)
     base_T_object = np.asarray(base_T_object, float)

@@ -219,17 +219,18 @@ def estimate_views(model: RobotModel, views: list[CameraView], encoders: dict[st
                                         else _starting_camera_matrix(view.observations, view.camera, view.image_size),
                                         view.camera is None, view.name) for view in seeing], readings, known)
     starts = _view_starts(model, solved)
-    placeable = [pose is not None for pose in _placements(problem, starts[0][0], lone)]
+    first_poses = _placements(problem, starts[0][0], lone)  # the first start's, kept for its solve below
     reasons += [f"camera {view.name}: no pose puts its boards in front of it"
-                for view, ok in zip(problem.views, placeable) if not ok]
-    problem = replace(problem, views=tuple(view for view, ok in zip(problem.views, placeable) if ok))
+                for view, pose in zip(problem.views, first_poses) if pose is None]
+    problem = replace(problem, views=tuple(view for view, pose in zip(problem.views, first_poses) if pose is not None))
     if not problem.views:
         return FrameEstimate(FAILED, reasons, estimate_ms=_ms(start))
+    first_poses = [pose for pose in first_poses if pose is not None]
     solutions = []
-    for angles, label in starts:
+    for index, (angles, label) in enumerate(starts):
         if solutions and (min(s.rms_sigmas for s in solutions) < ACCEPTABLE_RMS_SIGMAS or not config.multi_start):
             break
-        poses = _placements(problem, angles, lone)
+        poses = first_poses if index == 0 else _placements(problem, angles, lone)
         if all(pose is not None for pose in poses):
             solutions.append(_solve(problem, _Start(tuple(poses), angles, label)))
     best, rivals = _best_and_rivals(solutions)
